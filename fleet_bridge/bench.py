@@ -9,6 +9,7 @@ import tracemalloc
 import numpy as np
 
 from mission.config import Mission, load_mission
+from mission.errors import InputError
 from mission.importance import ImportanceState
 from mission.scenario import Scenario, angle_bins
 from mission.viewpoints import VirtualField
@@ -29,7 +30,7 @@ def bench_mission(name: str) -> Mission:
             "name": "large", "field": {"x": [0.0, 1000.0], "y": [0.0, 1000.0]},
             "fleet": {"start": start}, "grid": {"cell": [0.75, 0.75]},
             "virtual_field": {"ground_cell": 0.75}})
-    raise ValueError(f"scenario {name!r}: allowed {SCENARIOS}")
+    raise InputError(f"scenario {name!r}: allowed {SCENARIOS}")
 
 
 def fresh(sc: Scenario) -> Scenario:
@@ -40,17 +41,16 @@ def fresh(sc: Scenario) -> Scenario:
 
 
 def time_ticks(sc: Scenario, ticks: int) -> np.ndarray:
-    """Wall time of each controller tick (psi update + neighbourhoods + all QPs), ms."""
+    """Wall time of each coverage step (psi update + neighbourhoods + all QPs), ms."""
     p = sc.start.copy()
     dt = sc.mission.run.dt
+    step = sc.step()
     out = np.empty(ticks)
     for k in range(ticks):
         t0 = time.perf_counter()
-        view = sc.stencil.view(p)
-        cmd = sc.controller.command(p, sc.state, view)
-        sc.state.decay(view, dt)
+        rec = step(k * dt, dt, p, np.zeros_like(p))
         out[k] = (time.perf_counter() - t0) * 1e3
-        p = p + cmd.u * dt
+        p = p + rec.cmd.u * dt
     return out
 
 
@@ -73,6 +73,7 @@ def time_reference(sc: Scenario, ticks: int) -> np.ndarray:
 
 def time_compression(sc: Scenario) -> tuple[float, float, int]:
     vf = sc.vfield
+    assert vf is not None, "the compression benchmark needs a priority-map scenario"
     fresh = VirtualField(vf.ground, vf.phi0, angle_bins(sc.mission), vf.z_c, vf.target_z)
     gc.collect()
     tracemalloc.start()

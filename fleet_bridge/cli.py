@@ -5,16 +5,15 @@ import argparse
 import json
 import signal
 import sys
+import time
 from pathlib import Path
 
-from mission.config import MissionError, load_mission, preset_names
+from mission.config import Mission, MissionError, load_mission, preset_names
+from mission.errors import FleetBridgeError, InputError
 from mission.priority import PriorityError
 
-from .link import LinkError
-from .rundir import RunDirError
 
-
-def _mission(args) -> "Mission":  # noqa: F821
+def _mission(args) -> Mission:
     overrides = {}
     if getattr(args, "duration", None) is not None:
         overrides["run"] = {"duration": args.duration}
@@ -45,7 +44,8 @@ def cmd_simulate(args) -> int:
         else:
             simulate(sc, observers, progress=not args.quiet)
             s = rec.close(completed=True)
-    print(f"J: {s['J0']:.4g} -> {s['J_final']:.4g} ({100 * s['J_final_fraction']:.1f} % of J0) in {s['t_final']:.0f} s; "
+    print(f"J: {s['J0']:.4g} -> {s['J_final']:.4g} ({100 * s['J_final_fraction']:.1f} % of J0) "
+          f"in {s['t_final']:.0f} s; "
           f"10 % at {s['t_10pct']} s, 1 % at {s['t_1pct']} s; max speed {s['max_speed']:.2f} m/s, "
           f"min separation {s['min_separation']} m; dropped {100 * s['dropped_fraction']:.3f} %")
     print(f"run directory: {args.out}  (draw the figures with: fleet-bridge report {args.out})")
@@ -84,10 +84,15 @@ def cmd_demo(args) -> int:
     from .flight import demo
     from .report import report
 
-    s = asyncio.run(demo(args.vehicles, Path(args.out), args.backend, args.base_port, args.speed_factor,
-                         broker=_broker(args)))
+    if args.px4:
+        from .flight import demo_px4
+        s = asyncio.run(demo_px4(args.vehicles, Path(args.out), args.px4, args.backend, broker=_broker(args)))
+    else:
+        s = asyncio.run(demo(args.vehicles, Path(args.out), args.backend, args.base_port, args.speed_factor,
+                             broker=_broker(args)))
     figs = report(args.out)
-    print(f"demo: {args.vehicles} emulated vehicles, J {s['J0']:.4g} -> {s['J_final']:.4g} "
+    kind = "PX4 SITL" if args.px4 else "emulated"
+    print(f"demo: {args.vehicles} {kind} vehicles, J {s['J0']:.4g} -> {s['J_final']:.4g} "
           f"({100 * s['J_final_fraction']:.1f} % of J0) in {s['t_final']:.0f} s of flight; "
           f"max speed {s['max_speed']:.2f} m/s, min separation {s['min_separation']:.2f} m")
     print(f"run directory: {args.out}")
@@ -99,7 +104,7 @@ def cmd_fly(args) -> int:
     import asyncio
 
     from .flight import fly
-    from .manager import FlightSettings, PreflightError
+    from .manager import PreflightError
 
     if args.resume:
         out = Path(args.resume)
@@ -109,8 +114,7 @@ def cmd_fly(args) -> int:
     else:
         raise MissionError("fly needs a MISSION file (or --resume RUN_DIR)")
     try:
-        settings = FlightSettings(time_limit=m.run.duration, on_end=args.on_end,
-                                  end_fraction=m.run.end_fraction or FlightSettings.end_fraction)
+        settings = m.flight.model_copy(update={"on_end": args.on_end}) if args.on_end else m.flight
         res = asyncio.run(fly(m, args.vehicle, out, args.backend, args.dry_run, settings=settings,
                               priority=args.priority, broker=_broker(args, m), resume=bool(args.resume)))
     except PreflightError as e:
@@ -126,14 +130,55 @@ def cmd_fly(args) -> int:
     return 0
 
 
+def _home(spec: str) -> tuple[float, float, float]:
+    try:
+        lat, lon, alt = (float(v) for v in spec.split(","))
+    except ValueError:
+        raise InputError(f"--home {spec!r}: expected LAT,LON,ALT") from None
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+        raise InputError(f"--home {spec!r}: latitude in [-90, 90], longitude in [-180, 180]")
+    return lat, lon, alt
+
+
+def cmd_px4_sitl(args) -> int:
+    from sim.emulator import spaced_homes
+
+    from .px4_sitl import Px4Error, Px4Fleet, api_url
+
+    if not 1 <= args.vehicles <= 10:
+        raise InputError(f"--vehicles {args.vehicles}: allowed 1..10 (PX4 SITL gives instances above 9 one port)")
+    fleet = Px4Fleet(args.package, spaced_homes(args.vehicles, _home(args.home), args.spacing), args.workdir)
+    stop = {"signal": None}
+
+    def on_signal(sig, _frame):
+        stop["signal"] = sig
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        fleet.start()
+        for i, home in enumerate(fleet.homes):
+            print(f"vehicle {i + 1}: PX4 SITL instance {i}, {api_url(i)} (GCS UDP {18570 + i}), home "
+                  f"{home[0]:.7f}, {home[1]:.7f}, {home[2]:.1f}", flush=True)
+        print(f"{fleet.n} PX4 instances running in {fleet.workdir}; Ctrl-C stops them", flush=True)
+        while stop["signal"] is None:
+            dead = fleet.dead()
+            if dead:
+                tail = fleet.log(dead[0]).strip().splitlines()[-5:]
+                raise Px4Error(f"PX4 instance {dead[0]} stopped on its own; its log ends:\n  " + "\n  ".join(tail))
+            time.sleep(0.2)
+    finally:
+        fleet.stop()
+        for s, h in old.items():
+            signal.signal(s, h)
+    print("PX4 instances shut down", flush=True)
+    return 0
+
+
 def cmd_emulate(args) -> int:
     import asyncio
 
     from sim.emulator import EmulatedFleet
 
-    home = tuple(float(v) for v in args.home.split(","))
-    if len(home) != 3:
-        raise MissionError(f"--home {args.home!r}: expected LAT,LON,ALT")
+    home = _home(args.home)
 
     async def run():
         async with EmulatedFleet(args.vehicles, base_port=args.base_port, home=home, spacing=args.spacing,
@@ -153,10 +198,11 @@ def cmd_emulate(args) -> int:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.add_signal_handler(sig, stop.set)
             await stop.wait()
-            if args.stats_json:
-                Path(args.stats_json).write_text(json.dumps(fleet.report()))
+            return fleet.report()
 
-    asyncio.run(run())
+    report = asyncio.run(run())
+    if args.stats_json:
+        Path(args.stats_json).write_text(json.dumps(report))
     return 0
 
 
@@ -312,8 +358,18 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=["mavsdk", "pymavlink"], default="mavsdk")
     p.add_argument("--base-port", type=int, default=14540)
     p.add_argument("--speed-factor", type=float, default=2.5, help="simulated time per wall second")
+    p.add_argument("--px4", metavar="PACKAGE", help="fly real PX4 SITL (SIH) instances from this package "
+                   "(a PX4 SITL tree or its .tar.gz) instead of the emulator; real time")
     _broker_args(p)
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("px4-sitl", help="run N PX4 SITL (SIH) instances in the foreground; Ctrl-C stops them")
+    p.add_argument("--vehicles", type=int, default=3)
+    p.add_argument("--package", required=True, help="PX4 SITL tree (bin/px4 and etc/) or its .tar.gz")
+    p.add_argument("--home", default="47.397742,8.545594,488.0", help="LAT,LON,ALT of vehicle 1")
+    p.add_argument("--spacing", type=float, default=2.5, help="m between homes, eastwards")
+    p.add_argument("--workdir", help="instances' working directories (default: a temporary folder, removed)")
+    p.set_defaults(func=cmd_px4_sitl)
 
     p = sub.add_parser("fly", help="fly a mission with PX4 vehicles (SITL or real)")
     p.add_argument("mission", nargs="?", help="mission file (.toml or .yaml); with --resume, the run's own")
@@ -325,7 +381,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/flight")
     p.add_argument("--dry-run", action="store_true", help="connect and run the preflight gate only")
     p.add_argument("--resume", metavar="RUN_DIR", help="go on with an interrupted flight from its last psi")
-    p.add_argument("--on-end", choices=["land", "return"], default="land", help="what the vehicles do at the end")
+    p.add_argument("--on-end", choices=["land", "return"], default=None,
+                   help="what the vehicles do at the end (default: the mission's flight.on_end, land)")
     _broker_args(p)
     p.set_defaults(func=cmd_fly)
 
@@ -403,7 +460,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     try:
         return args.func(args)
-    except (MissionError, PriorityError, RunDirError, LinkError, ValueError) as err:  # ReplayError is one
+    except FleetBridgeError as err:        # user-facing; anything else is a bug and keeps its traceback
         print(f"fleet-bridge: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from mission.config import Mission
+from mission.errors import InputError
 from mission.survey import SurveyPlanner
 from sim.simulator import simulate
 from sim.sources import scenario_for
@@ -21,14 +22,16 @@ SURVEY_SPACINGS = (0.5, 1.0, 2.0, 4.0)     # x sigma
 def planner_scenario(m: Mission, planner: str, priority=None, spacing: float | None = None):
     sc = scenario_for(m, priority)
     if planner == "survey":
-        sc = dataclasses.replace(sc, controller=SurveyPlanner(sc.flight_box, m.fleet.n, m.fleet.u_max, spacing,
+        if spacing is None:
+            raise InputError("a survey needs a lane spacing")
+        sc = dataclasses.replace(sc, planner=SurveyPlanner(sc.flight_box, m.fleet.n, m.fleet.u_max, spacing,
                                                               m.sensing.sigma, m.sensing.delta, dt=m.run.dt))
     return sc
 
 
 def runs_for(m: Mission, planners: list[str]) -> list[tuple[str, Mission, str, float | None]]:
     """(label, mission, planner, lane spacing) for every run the comparison makes."""
-    out = []
+    out: list[tuple[str, Mission, str, float | None]] = []
     for p in planners:
         if p == "aacc":
             out.append((f"aacc gamma={m.controller.gamma}", m, "aacc", None))
@@ -39,7 +42,7 @@ def runs_for(m: Mission, planners: list[str]) -> list[tuple[str, Mission, str, f
             for k in SURVEY_SPACINGS:
                 out.append((f"survey lanes {k * m.sensing.sigma:g} m", m, "survey", k * m.sensing.sigma))
         else:
-            raise ValueError(f"--planners: unknown planner {p!r}; allowed aacc, survey")
+            raise InputError(f"--planners: unknown planner {p!r}; allowed aacc, survey")
     return out
 
 
@@ -84,7 +87,7 @@ def compare(m: Mission, planners: list[str], out: str | Path, priority=None, pro
 
 
 def table(rows: list[dict]) -> str:
-    fmt = lambda v: "-" if v is None else (f"{v:.3f}" if isinstance(v, float) and v < 10 else f"{v:g}")  # noqa: E731
+    fmt = lambda v: "-" if v is None else (f"{v:.3f}" if isinstance(v, float) and v < 10 else f"{v:g}")
     head = "| planner | J(60 s) | J(120 s) | J(240 s) | t 10 % | t 1 % | distance |\n|---|---|---|---|---|---|---|"
     body = [f"| {r['planner']} | {fmt(r['J_60s'])} | {fmt(r['J_120s'])} | {fmt(r['J_240s'])} | {fmt(r['t_10pct'])} | "
             f"{fmt(r['t_1pct'])} | {r['distance_m']:g} m |" for r in rows]

@@ -8,12 +8,12 @@ from pathlib import Path
 
 import numpy as np
 
-from mission.config import Mission, load_mission
+from mission.config import FlightConfig, Mission, load_mission
 from mission.frames import FieldFrame
 from sim.sources import scenario_for
 
 from .link import LinkError, VehicleLink
-from .manager import FlightSettings, MissionManager, PreflightError
+from .manager import MissionManager, PreflightError
 from .rundir import RunRecorder
 
 DEMO_SPEED_FACTOR = 2.5     # the 4-minute ifac2022 mission in under 2 minutes of wall time
@@ -35,40 +35,90 @@ def parse_vehicle(spec: str) -> tuple[str, int | None]:
     return url, int(sid) if sid else None
 
 
+def start_homes(m: Mission) -> list[tuple[float, float, float]]:
+    """Each vehicle's home (WGS84) at its start position of the mission, on the ground."""
+    frame = FieldFrame(m.field.origin, m.field.heading_deg)
+    out = []
+    for x, y in m.fleet.start:
+        lat, lon, alt = frame.to_geodetic(x, y, 0.0)
+        out.append((float(lat), float(lon), float(alt)))
+    return out
+
+
 def demo_mission(n: int) -> Mission:
     """ifac2022, with start positions along the field edge for fleets other than 3."""
     over = {"fleet": {"start": [[5.0 + 2.5 * i, 0.5] for i in range(n)]}} if n != 3 else {}
     return load_mission(preset="ifac2022", overrides=over)
 
 
-async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = "mavsdk", dry_run: bool = False,
-              settings: FlightSettings | None = None, priority=None, on_manager=None, broker=None,
-              resume: bool = False) -> dict:
-    """Connect, preflight and (unless dry_run) fly the mission; returns the summary or the preflight report.
+def _resume_point(out: Path, m: Mission | None) -> tuple[Mission, dict]:
+    """An interrupted flight's mission and its last saved state (t, J)."""
+    if not (out / "psi" / "latest.npy").exists():
+        raise LinkError(f"{out}: nothing to resume (no psi/latest.npy)")
+    return m or load_mission(path=out / "mission.toml"), json.loads((out / "psi" / "latest.json").read_text())
 
-    ``resume``: ``out`` is the run directory of an interrupted flight; its mission and its last psi
-    (at most a second old) come back and the mission goes on from there.
-    """
-    latest = None
-    if resume:
-        out = Path(out)
-        if not (out / "psi" / "latest.npy").exists():
-            raise LinkError(f"{out}: nothing to resume (no psi/latest.npy)")
-        m = m or load_mission(path=out / "mission.toml")
-        latest = json.loads((out / "psi" / "latest.json").read_text())
-    sc = scenario_for(m, priority)
-    if resume:
-        sc.state.restore(np.load(out / "psi" / "latest.npy"))
-    m = sc.mission                       # a priority raster may carry the field frame
-    frame = FieldFrame(m.field.origin, m.field.heading_deg)
-    out = Path(out)
-    (out / "tlogs").mkdir(parents=True, exist_ok=True)
+
+def _url_links(vehicles: list[str], backend: str, tlogs: Path) -> list[VehicleLink]:
     links = []
     for i, spec in enumerate(vehicles):
         url, sid = parse_vehicle(spec)
-        links.append(make_link(url, backend, sid, out / "tlogs" / f"vehicle_{i + 1}.tlog"))
-    rec = RunRecorder(out, sc, altitude=True, resume=resume)
+        links.append(make_link(url, backend, sid, tlogs / f"vehicle_{i + 1}.tlog"))
+    return links
+
+
+def _name_tlogs(links: list[VehicleLink], tlogs: Path) -> None:
+    for i, ln in enumerate(links):
+        src = tlogs / f"vehicle_{i + 1}.tlog"
+        if ln.state.sysid and src.exists():
+            src.rename(tlogs / f"vehicle_{ln.state.sysid}.tlog")
+
+
+async def _run_with_signals(mgr: MissionManager, rec: RunRecorder) -> dict:
+    """Fly, with SIGINT/SIGTERM turned into an abort (land everyone, keep the run)."""
+    loop = asyncio.get_running_loop()
+    try:
+        loop.add_signal_handler(signal.SIGINT, mgr.abort, "SIGINT")
+        loop.add_signal_handler(signal.SIGTERM, mgr.abort, "SIGTERM")
+    except (NotImplementedError, RuntimeError):
+        pass
+    try:
+        return await mgr.run()
+    except PreflightError as e:
+        rec.close(completed=False, preflight=e.report)
+        raise
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                loop.remove_signal_handler(sig)
+            except (NotImplementedError, RuntimeError):
+                pass
+
+
+async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = "mavsdk", dry_run: bool = False,
+              settings: FlightConfig | None = None, priority=None, on_manager=None, broker=None,
+              resume: bool = False, links: list[VehicleLink] | None = None) -> dict:
+    """Connect, preflight and (unless dry_run) fly the mission; returns the summary or the preflight report.
+
+    ``resume``: ``out`` is the run directory of an interrupted flight; its mission and its last psi
+    (at most a second old) come back and the mission goes on from there. ``links``: ready links
+    (the in-memory fleet) instead of vehicle URLs.
+    """
+    out = Path(out)
+    latest = None
     if resume:
+        m, latest = _resume_point(out, m)
+    if m is None:
+        raise LinkError("fly needs a mission (or resume=True with a run directory)")
+    sc = scenario_for(m, priority)
+    if latest is not None:
+        sc.state.restore(np.load(out / "psi" / "latest.npy"))
+    m = sc.mission                       # a priority raster may carry the field frame
+    frame = FieldFrame(m.field.origin, m.field.heading_deg)
+    tlogs = out / "tlogs"
+    tlogs.mkdir(parents=True, exist_ok=True)
+    links = _url_links(vehicles, backend, tlogs) if links is None else links
+    rec = RunRecorder(out, sc, altitude=True, resume=resume)
+    if latest is not None:
         rec.event("resume", t=latest["t"], J=sc.state.J, J_saved=latest["J"])
     pub = telemetry = None
     if broker is not None:
@@ -79,13 +129,10 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
         rec.on_event = telemetry.event
     try:
         await asyncio.gather(*(ln.connect() for ln in links))
-        for i, ln in enumerate(links):
-            src = out / "tlogs" / f"vehicle_{i + 1}.tlog"
-            if ln.state.sysid and src.exists():
-                src.rename(out / "tlogs" / f"vehicle_{ln.state.sysid}.tlog")
-        mgr = MissionManager(sc, links, frame, rec, settings or FlightSettings(time_limit=m.run.duration))
+        _name_tlogs(links, tlogs)
+        mgr = MissionManager(sc, links, frame, rec, settings)
         mgr.telemetry = telemetry
-        if resume:
+        if latest is not None:
             mgr.resuming, mgr.t_offset = True, float(latest["t"])
         if on_manager:
             on_manager(mgr)
@@ -93,23 +140,7 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
             rep = await mgr.preflight()
             rec.close(completed=True, dry_run=True)
             return {"preflight": rep}
-        loop = asyncio.get_running_loop()
-        try:
-            loop.add_signal_handler(signal.SIGINT, mgr.abort, "SIGINT")
-            loop.add_signal_handler(signal.SIGTERM, mgr.abort, "SIGTERM")
-        except (NotImplementedError, RuntimeError):
-            pass
-        try:
-            return await mgr.run()
-        except PreflightError as e:
-            rec.close(completed=False, preflight=e.report)
-            raise
-        finally:
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                try:
-                    loop.remove_signal_handler(sig)
-                except (NotImplementedError, RuntimeError):
-                    pass
+        return await _run_with_signals(mgr, rec)
     finally:
         await asyncio.gather(*(ln.close() for ln in links), return_exceptions=True)
         if not rec.closed:
@@ -120,17 +151,37 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
 
 async def demo(n: int, out: Path, backend: str = "mavsdk", base_port: int = 14540,
                speed_factor: float = DEMO_SPEED_FACTOR, mission: Mission | None = None,
-               settings: FlightSettings | None = None, fleet_options: dict | None = None,
+               settings: FlightConfig | None = None, fleet_options: dict | None = None,
                on_fleet=None, on_manager=None, broker=None) -> dict:
-    """N emulated vehicles at the mission's start positions, flown through real MAVLink."""
+    """N emulated vehicles at the mission's start positions, flown through real MAVLink.
+
+    ``backend = "memory"``: the in-memory fleet and links instead (no sockets; the event loop's time).
+    """
     from sim.emulator import EmulatedFleet
 
     m = mission or demo_mission(n)
-    frame = FieldFrame(m.field.origin, m.field.heading_deg)
-    homes = [tuple(float(v) for v in frame.to_geodetic(x, y, 0.0)) for x, y in m.fleet.start]
-    opts = {"homes": homes, **(fleet_options or {})}
+    opts = {"homes": start_homes(m), **(fleet_options or {})}
+    if backend == "memory":
+        from .memory_link import MemoryFleet
+
+        async with MemoryFleet(**opts) as mem:
+            if on_fleet:
+                on_fleet(mem)
+            return await fly(m, [], out, backend, settings=settings, on_manager=on_manager, broker=broker,
+                             links=list(mem.links()))
     async with EmulatedFleet(len(opts["homes"]), base_port=base_port, speed_factor=speed_factor, **opts) as fleet:
         if on_fleet:
             on_fleet(fleet)
         urls = [f"udpin://0.0.0.0:{base_port + i}" for i in range(fleet.n)]
         return await fly(m, urls, out, backend, settings=settings, on_manager=on_manager, broker=broker)
+
+
+async def demo_px4(n: int, out: Path, package: str | Path, backend: str = "mavsdk", mission: Mission | None = None,
+                   settings: FlightConfig | None = None, on_manager=None, broker=None) -> dict:
+    """The demo mission flown by N real PX4 SITL (SIH) instances started from ``package``, in real time."""
+    from .px4_sitl import Px4Fleet, api_url
+
+    m = mission or demo_mission(n)
+    with Px4Fleet(package, start_homes(m), Path(out) / "px4"):
+        return await fly(m, [api_url(i) for i in range(m.fleet.n)], out, backend, settings=settings,
+                         on_manager=on_manager, broker=broker)

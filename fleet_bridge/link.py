@@ -9,21 +9,31 @@ from __future__ import annotations
 
 import asyncio
 import math
-from abc import ABC, abstractmethod
 import time
+from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mav
 
-PX4_MODES = {(3, 0): "POSCTL", (2, 0): "ALTCTL", (6, 0): "OFFBOARD", (4, 1): "READY", (4, 2): "TAKEOFF",
-             (4, 3): "HOLD", (4, 4): "MISSION", (4, 5): "RTL", (4, 6): "LAND", (1, 0): "MANUAL"}
+from mission.errors import FleetBridgeError
+from sim.px4 import mode_name
+
 SETPOINT_TTL = 0.5        # s wall: a setpoint not refreshed within this is replaced by zero velocity
 SETPOINT_STREAM_HZ = 20.0
 
 
-class LinkError(RuntimeError):
+class LinkError(FleetBridgeError, RuntimeError):
     """A vehicle that cannot be reached or refused a command; the message names it."""
+
+
+def clock() -> float:
+    """The bridge's clock: the event loop's time (monotonic; virtual under a test's fake-time loop)."""
+    try:
+        return asyncio.get_running_loop().time()
+    except RuntimeError:
+        return time.monotonic()
 
 
 @dataclass
@@ -46,6 +56,7 @@ class VehicleState:
     home: tuple[float, float, float] | None = None
     positions: int = 0
     updated: asyncio.Event = field(default_factory=asyncio.Event)
+    listeners: set[Callable[[], None]] = field(default_factory=set)   # called after every message (wake-ups)
 
     @property
     def landed(self) -> bool:
@@ -57,6 +68,11 @@ class VehicleState:
 
     def apply(self, name: str, f: dict, now: float) -> None:
         """Update from one MAVLink message given as a field dict."""
+        self._apply(name, f, now)
+        for wake in tuple(self.listeners):
+            wake()
+
+    def _apply(self, name: str, f: dict, now: float) -> None:
         if name == "GLOBAL_POSITION_INT":
             self.t = f["time_boot_ms"] / 1000.0
             self.lat, self.lon = f["lat"] * 1e-7, f["lon"] * 1e-7
@@ -71,8 +87,7 @@ class VehicleState:
             self.heartbeat_wall = now
             self.armed = bool(f["base_mode"] & mav.MAV_MODE_FLAG_SAFETY_ARMED)
             cm = f["custom_mode"]
-            main, sub = (cm >> 16) & 0xFF, (cm >> 24) & 0xFF
-            self.mode = PX4_MODES.get((main, sub if main == 4 else 0), f"{main}.{sub}")
+            self.mode = mode_name(cm)
         elif name == "EXTENDED_SYS_STATE":
             self.landed_state = f["landed_state"]
         elif name == "SYS_STATUS":
@@ -123,19 +138,28 @@ class VehicleLink(ABC):
     def set_velocity(self, vn: float, ve: float, vd: float) -> None:
         """Latest velocity setpoint (NED, m/s); the stream sends it until its time-to-live runs out."""
         self._sp = (float(vn), float(ve), float(vd))
-        self._sp_wall = time.monotonic()
+        self._sp_wall = clock()
 
     def current_setpoint(self) -> tuple[float, float, float]:
-        if time.monotonic() - self._sp_wall > SETPOINT_TTL:
+        if clock() - self._sp_wall > SETPOINT_TTL:
             return (0.0, 0.0, 0.0)
         return self._sp
 
-    async def wait_for(self, cond, timeout: float, what: str) -> None:
-        end = time.monotonic() + timeout
-        while not cond():
-            if time.monotonic() > end:
-                raise LinkError(f"{self}: timed out waiting for {what}")
-            await asyncio.sleep(0.05)
+    async def wait_for(self, cond: Callable[[], bool], timeout: float, what: str) -> None:
+        """Until cond() holds (checked at every message from the vehicle), or LinkError after timeout."""
+        if cond():
+            return
+        changed = asyncio.Event()
+        self.state.listeners.add(changed.set)
+        try:
+            async with asyncio.timeout(timeout):
+                while not cond():
+                    changed.clear()
+                    await changed.wait()
+        except TimeoutError:
+            raise LinkError(f"{self}: timed out waiting for {what}") from None
+        finally:
+            self.state.listeners.discard(changed.set)
 
     # what each backend provides
     @abstractmethod

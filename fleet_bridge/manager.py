@@ -10,40 +10,32 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from mission.controller import Command, CoverageController
+from mission.config import FlightConfig
+from mission.controller import CoverageController
+from mission.errors import FleetBridgeError
 from mission.frames import FieldFrame
+from mission.geometry import closest_pair
 from mission.scenario import Scenario
 from mission.sensing import observing
+from mission.step import CoverageStep, TickRecord
 
-from .link import LinkError, VehicleLink
+from .link import LinkError, VehicleLink, VehicleState, clock
 from .rundir import RunRecorder
 
+if TYPE_CHECKING:
+    from .mqtt import Telemetry
 
-@dataclass
-class FlightSettings:
-    end_fraction: float = 0.05          # end when J <= this fraction of J0
-    time_limit: float = 240.0           # s of vehicle time in the coverage loop
-    on_end: str = "land"                # "land" or "return"
-    battery_min: float = 0.5            # preflight
-    battery_home: float = 0.2           # in flight: below this a vehicle goes home
-    silent_after: float = 1.5           # s wall without positions: the vehicle leaves the partition
-    offboard_retries: int = 2
-    climb_tolerance: float = 0.5        # m around z_c
-    z_gain: float = 1.0                 # 1/s, vertical loop on the relative altitude
-    vz_max: float = 1.0                 # m/s
-    tick_budget: float = 0.25           # s wall of compute per tick before it counts as an overrun
-    collision_margin: float = 0.5       # m added to d_ca: real vehicles lag their setpoints ...
-    lookahead: float = 0.3              # s: ... so the controller sees where they will be (p + v * lookahead)
-    takeoff_timeout: float = 60.0       # s wall
-    preflight_wait: float = 15.0        # s wall for every vehicle's telemetry before the gate judges
-    land_timeout: float = 120.0         # s wall
+WAKE_S = 0.5       # s: waits on vehicle messages also wake this often (a silent fleet sends none)
+ACK_GRACE = 3.0    # s: how long a command without acknowledgement may take to show in telemetry
 
 
-class PreflightError(RuntimeError):
+class PreflightError(FleetBridgeError):
     def __init__(self, report: list[dict]):
         self.report = report
         bad = [r for r in report if not r["ok"]]
@@ -59,7 +51,7 @@ class Member:
     active: bool = True
     why_out: str = ""
     offboard_failures: int = 0
-    offboard_wall: float = 0.0          # when offboard was last (re)started: older heartbeats say nothing
+    offboard_wall: float = 0.0          # clock() when offboard was last (re)started: older heartbeats say nothing
     p: np.ndarray = field(default_factory=lambda: np.zeros(2))
     z: float = 0.0
     v: np.ndarray = field(default_factory=lambda: np.zeros(2))
@@ -67,19 +59,24 @@ class Member:
 
 class MissionManager:
     def __init__(self, sc: Scenario, links: list[VehicleLink], frame: FieldFrame, recorder: RunRecorder,
-                 settings: FlightSettings | None = None):
+                 settings: FlightConfig | None = None):
         self.sc = sc
         self.m = sc.mission
         self.fleet = [Member(i, link) for i, link in enumerate(links)]
         self.frame = frame
         self.rec = recorder
-        self.s = settings or FlightSettings(time_limit=self.m.run.duration)
+        self.s = settings or self.m.flight
+        self.time_limit = self.s.time_limit if self.s.time_limit is not None else self.m.run.duration
         self._abort = asyncio.Event()
+        self._changed = asyncio.Event()       # any vehicle reported anything
+        for mb in self.fleet:
+            mb.link.state.listeners.add(self._changed.set)
         self._controllers: dict[tuple[int, ...], CoverageController] = {}
+        self._step: CoverageStep | None = None
         self.t0: float | None = None
         self.inject_fault_at: float | None = None     # tests: a controller fault at this mission time
         self.ticks = 0
-        self.telemetry = None                         # fleet_bridge.mqtt.Telemetry when a broker is set
+        self.telemetry: Telemetry | None = None       # live MQTT telemetry when a broker is set
         self.t_offset = 0.0                           # mission time already flown (a resumed mission)
         self.resuming = False
 
@@ -95,6 +92,22 @@ class MissionManager:
         if not self._abort.is_set():
             self.event("abort", reason=why)
             self._abort.set()
+            self._changed.set()
+
+    async def _until(self, cond: Callable[[], bool], timeout: float) -> bool:
+        """Wait until cond() holds, re-checked at every vehicle message (and every WAKE_S); False on timeout."""
+        try:
+            async with asyncio.timeout(timeout):
+                while not cond():
+                    self._changed.clear()
+                    try:
+                        async with asyncio.timeout(WAKE_S):
+                            await self._changed.wait()
+                    except TimeoutError:
+                        pass
+            return True
+        except TimeoutError:
+            return cond()
 
     # -- positions -------------------------------------------------------------
     def _read(self, mb: Member) -> None:
@@ -115,9 +128,7 @@ class MissionManager:
             return st.t is not None and st.home is not None and st.battery == st.battery and st.gps_fix > 0
 
         # lossy or slow links: give every vehicle's telemetry a moment to arrive before judging it
-        end = time.monotonic() + self.s.preflight_wait
-        while not all(complete(mb.link.state) for mb in self.fleet) and time.monotonic() < end:
-            await asyncio.sleep(0.1)
+        await self._until(lambda: all(complete(mb.link.state) for mb in self.fleet), self.s.preflight_wait)
 
         def check(name, ok, detail):
             rep.append({"check": name, "ok": bool(ok), "detail": detail})
@@ -152,12 +163,9 @@ class MissionManager:
                     check(f"vehicle {st.sysid} {name}", True, f"{val:g}")
                 except LinkError as e:
                     check(f"vehicle {st.sysid} {name}", False, str(e))
-        P = np.array([mb.p for mb in self.fleet])
-        if len(P) > 1:
-            d = np.hypot(*(P[:, None, :] - P[None, :, :]).transpose(2, 0, 1))
-            np.fill_diagonal(d, np.inf)
-            check("start separation", d.min() > m.controller.d_ca,
-                  f"closest pair {d.min():.2f} m (d_ca = {m.controller.d_ca} m)")
+        if len(self.fleet) > 1:
+            d = closest_pair(np.array([mb.p for mb in self.fleet]))[2]
+            check("start separation", d > m.controller.d_ca, f"closest pair {d:.2f} m (d_ca = {m.controller.d_ca} m)")
         self.rec.event("preflight", report=rep)
         return rep
 
@@ -176,12 +184,24 @@ class MissionManager:
             await self._come_home()
         return self.rec.close(completed=not self._abort.is_set())
 
-    async def _all(self, fn, members=None, what=""):
+    async def _all(self, fn: Callable[[Member], Awaitable[None]], members: list[Member] | None = None,
+                   what: str = "") -> None:
         members = [mb for mb in (members or self.fleet) if mb.active]
         res = await asyncio.gather(*(fn(mb) for mb in members), return_exceptions=True)
         for mb, r in zip(members, res):
             if isinstance(r, Exception):
                 self._drop(mb, f"{what}: {r}")
+
+    async def _confirmed(self, mb: Member, what: str, command: Awaitable[None],
+                         done: Callable[[VehicleState], bool]) -> None:
+        """A command whose acknowledgement may be lost on a lossy link: believe the vehicle's own telemetry."""
+        try:
+            await command
+        except LinkError:
+            if not await self._until(lambda: done(mb.link.state), ACK_GRACE):
+                raise
+            self.event("ack_lost", vehicle=mb.link.state.sysid, command=what,
+                       detail="no acknowledgement, but the vehicle reports it done")
 
     def _drop(self, mb: Member, why: str) -> None:
         if mb.active:
@@ -192,24 +212,28 @@ class MissionManager:
     async def _take_off(self) -> None:
         z_c = self.m.fleet.z_c
         self.event("arming")
-        await self._all(lambda mb: mb.link.arm(), what="arm")
-        await self._all(lambda mb: mb.link.takeoff(z_c), what="takeoff")
+        await self._all(lambda mb: self._confirmed(mb, "arm", mb.link.arm(), lambda st: st.armed), what="arm")
+        await self._all(lambda mb: self._confirmed(mb, "takeoff", mb.link.takeoff(z_c),
+                                                   lambda st: st.mode == "TAKEOFF" or st.alt_rel > 0.5),
+                        what="takeoff")
         self.event("takeoff", altitude=z_c)
-        end = time.monotonic() + self.s.takeoff_timeout
-        while any(abs(mb.link.state.alt_rel - z_c) > self.s.climb_tolerance for mb in self.fleet if mb.active):
-            if self._abort.is_set():
-                return
-            if time.monotonic() > end:
-                for mb in self.fleet:
-                    if mb.active and abs(mb.link.state.alt_rel - z_c) > self.s.climb_tolerance:
-                        self._drop(mb, f"did not reach z_c (at {mb.link.state.alt_rel:.1f} m)")
-                break
-            await asyncio.sleep(0.05)
+
+        def low(mb: Member) -> bool:
+            return mb.active and not abs(mb.link.state.alt_rel - z_c) <= self.s.climb_tolerance
+        await self._until(lambda: self._abort.is_set() or not any(low(mb) for mb in self.fleet),
+                          self.s.takeoff_timeout)
+        if self._abort.is_set():
+            return
+        for mb in self.fleet:
+            if low(mb):
+                self._drop(mb, f"did not reach z_c (at {mb.link.state.alt_rel:.1f} m)")
         self.event("at_altitude", altitudes=[round(mb.link.state.alt_rel, 2) for mb in self.fleet])
+        await self._offboard()
+
+    async def _offboard(self) -> None:
         for mb in self.fleet:
             mb.link.set_velocity(0.0, 0.0, 0.0)
-        for mb in self.fleet:
-            mb.offboard_wall = time.monotonic()
+            mb.offboard_wall = clock()
         await self._all(lambda mb: mb.link.start_offboard(), what="offboard start")
         self.event("offboard")
 
@@ -217,11 +241,7 @@ class MissionManager:
         """Resume with the vehicles still in the air (their failsafe holds them): back to z_c, offboard."""
         self.event("rejoin", altitudes=[round(mb.link.state.alt_rel, 2) for mb in self.fleet],
                    modes=[mb.link.state.mode for mb in self.fleet])
-        for mb in self.fleet:
-            mb.link.set_velocity(0.0, 0.0, 0.0)
-            mb.offboard_wall = time.monotonic()
-        await self._all(lambda mb: mb.link.start_offboard(), what="offboard start")
-        self.event("offboard")
+        await self._offboard()
 
     def _controller(self, alive: tuple[int, ...]) -> CoverageController:
         """The controller for the vehicles still in the partition (rebuilt when one leaves)."""
@@ -245,100 +265,105 @@ class MissionManager:
         self.event("hold", reason=why)
 
     async def _cover(self) -> None:
+        """The coverage loop: one step per position report of the reference vehicle, until an end test."""
         if self._abort.is_set():
             return
-        sc, st = self.sc, self.sc.state
-        end_J = self.s.end_fraction * st.J0
         ref = self._reference()
-        if ref is None:
+        if ref is None or ref.link.state.t is None:
             return
-        self.t0 = ref.link.state.t
+        self.t0 = t_prev = ref.link.state.t
         self.event("coverage_start", vehicle_time=self.t0, reference=ref.link.state.sysid)
-        t_prev = self.t0
-        prev_view = None
-        wait = 1.0
+        self._step = self.sc.step()
         while not self._abort.is_set():
-            ref = self._reference()
-            if ref is None:
+            t_now = await self._next_report()
+            if t_now is None:
                 self.event("no_vehicles")
                 return
-            ref.link.state.updated.clear()
-            try:
-                await asyncio.wait_for(ref.link.state.updated.wait(), wait)
-            except asyncio.TimeoutError:
-                pass
-            now = time.monotonic()
-            for mb in self.fleet:
-                if mb.active and now - mb.link.state.position_wall > self.s.silent_after:
-                    self._drop(mb, "silent: no position reports")
-                    await self._try(mb.link.land())
-            ref = self._reference()
-            if ref is None:
-                continue
-            t_now = ref.link.state.t
-            dt = t_now - t_prev
-            if dt <= 0:
+            if t_now <= t_prev:
                 continue
             members = [mb for mb in self.fleet if mb.active]
-            alive = tuple(mb.index for mb in members)
-            for mb in members:
-                self._read(mb)
-            # psi decays over the elapsed vehicle time, seen from the last tick's observing positions
-            if prev_view is not None:
-                st.decay(prev_view, dt)
+            rec = self._tick(members, self.t_offset + t_now - self.t0, t_now - t_prev)
             t_prev = t_now
-            P = np.array([mb.p for mb in members])
-            # the command takes effect after the link latency and the vehicle's velocity lag
-            P_ahead = P + self.s.lookahead * np.array([mb.v for mb in members])
-            P_ahead = np.clip(P_ahead, [sc.flight_box.x0, sc.flight_box.y0], [sc.flight_box.x1, sc.flight_box.y1])
-            c0 = time.monotonic()
-            try:
-                if self.inject_fault_at is not None and t_now - self.t0 >= self.inject_fault_at:
-                    self.inject_fault_at = None
-                    raise RuntimeError("injected controller fault")
-                view = sc.stencil.view(P)
-                cmd = self._controller(alive).command(P_ahead, st, sc.stencil.view(P_ahead))
-            except Exception as e:   # noqa: BLE001 - any controller failure: zero velocity and hold
-                self._hold_all(f"controller fault: {e!r}")
-                self.event("controller_fault", error=repr(e))
+            if rec is None:
                 return
-            if time.monotonic() - c0 > self.s.tick_budget:
-                self._hold_all("tick overrun")
-                self.event("tick_overrun", compute_s=time.monotonic() - c0)
-                return
-            self._setpoints(members, cmd.u)
-            obs = observing([mb.z for mb in members], [mb.link.state.vel_ned[2] for mb in members], self.m.fleet.z_c)
-            prev_view = view if obs.all() else (sc.stencil.view(P[obs]) if obs.any() else None)
-            self._record(self.t_offset + t_now - self.t0, members, cmd, st.j_near(view))
             self.ticks += 1
             await self._faults(members)
-            if st.J <= end_J:
-                self.event("coverage_done", J_fraction=st.J / st.J0)
-                return
-            if self.t_offset + t_now - self.t0 >= self.s.time_limit:
-                self.event("time_limit", J_fraction=st.J / st.J0)
+            if self._finished(t_now):
                 return
 
-    def _record(self, t: float, members: list[Member], cmd: Command, j_near: np.ndarray) -> None:
-        n = len(self.fleet)
-        p = np.full((n, 2), np.nan)
-        v = np.full((n, 2), np.nan)
-        z = np.full(n, np.nan)
-        full = Command(u=np.zeros((n, 2)), I=np.full(n, np.nan), h=np.full(n, np.nan), slack=np.full(n, np.nan),
-                       u_nom=np.zeros((n, 2)), solved=cmd.solved)
-        jn = np.full(n, np.nan)
-        for k, mb in enumerate(members):
-            p[mb.index], v[mb.index], z[mb.index] = mb.p, mb.v, mb.z
-            full.I[mb.index], full.h[mb.index], full.slack[mb.index] = cmd.I[k], cmd.h[k], cmd.slack[k]
-            jn[mb.index] = j_near[k]
+    async def _next_report(self) -> float | None:
+        """Wait (at most a second) for the reference vehicle's next position; drop the silent ones.
+
+        Returns the reference's vehicle time, or None when no vehicle is left.
+        """
+        ref = self._reference()
+        if ref is None:
+            return None
+        ref.link.state.updated.clear()
+        try:
+            async with asyncio.timeout(1.0):
+                await ref.link.state.updated.wait()
+        except TimeoutError:
+            pass
+        now = clock()
+        for mb in self.fleet:
+            if mb.active and now - mb.link.state.position_wall > self.s.silent_after:
+                self._drop(mb, "silent: no position reports")
+                await self._try(mb.link.land())
+        ref = self._reference()
+        return None if ref is None else ref.link.state.t
+
+    def _tick(self, members: list[Member], t: float, dt: float) -> TickRecord | None:
+        """One coverage step on the members' reported positions; setpoints out; recorded. None: stop."""
+        assert self._step is not None
+        box = self.sc.flight_box
+        for mb in members:
+            self._read(mb)
+        P = np.array([mb.p for mb in members])
+        V = np.array([mb.v for mb in members])
+        # the command takes effect after the link latency and the vehicle's velocity lag
+        ahead = np.clip(P + self.s.lookahead * V, [box.x0, box.y0], [box.x1, box.y1])
+        obs = observing(np.array([mb.z for mb in members]), np.array([mb.link.state.vel_ned[2] for mb in members]),
+                        self.m.fleet.z_c)
+        c0 = time.perf_counter()
+        try:
+            if self.inject_fault_at is not None and t - self.t_offset >= self.inject_fault_at:
+                self.inject_fault_at = None
+                raise RuntimeError("injected controller fault")
+            rec = self._step(t, dt, P, V, steer=ahead, observing=obs,
+                             planner=self._controller(tuple(mb.index for mb in members)))
+        except Exception as e:
+            self._hold_all(f"controller fault: {e!r}")
+            self.event("controller_fault", error=repr(e))
+            return None
+        compute = time.perf_counter() - c0
+        if compute > self.s.tick_budget:
+            self._hold_all("tick overrun")
+            self.event("tick_overrun", compute_s=compute)
+            return None
+        self._setpoints(members, rec.cmd.u)
+        z = np.full(len(self.fleet), np.nan)
+        index = [mb.index for mb in members]
+        z[index] = [mb.z for mb in members]
         # vehicles out of the partition are NaN: they no longer take part in the mission
-        self.rec.tick(t, self.sc.state.J, jn, p, v, full, z=z)
-        if self.ticks % max(1, int(round(self.m.run.snapshot_every / self.m.run.dt))) == 0:
-            self.rec.snapshot(t, self.sc.state.psi)
+        full = rec.expanded(index, len(self.fleet))
+        self.rec.record(full, z=z)
         if self.telemetry is not None:
-            self._publish(t, p, v, full)
+            self._publish(full)
+        return rec
 
-    def _publish(self, t: float, p: np.ndarray, v: np.ndarray, cmd: Command) -> None:
+    def _finished(self, t_now: float) -> bool:
+        st = self.sc.state
+        if self.s.end_fraction * st.J0 >= st.J:
+            self.event("coverage_done", J_fraction=st.J / st.J0)
+            return True
+        assert self.t0 is not None
+        if self.t_offset + t_now - self.t0 >= self.time_limit:
+            self.event("time_limit", J_fraction=st.J / st.J0)
+            return True
+        return False
+
+    def _publish(self, rec: TickRecord) -> None:
         vehicles = []
         for mb in self.fleet:
             st = mb.link.state
@@ -347,9 +372,10 @@ class MissionManager:
             vehicles.append({"sysid": st.sysid, "lat": st.lat, "lon": st.lon, "alt_rel": st.alt_rel,
                              "x": mb.p[0], "y": mb.p[1], "vx": mb.v[0], "vy": mb.v[1], "mode": st.mode,
                              "armed": st.armed, "battery": st.battery, "active": mb.active})
-        st = self.sc.state
-        self.telemetry.tick(t, st.J, st.J0, vehicles, cmd.I, cmd.h, cmd.slack, np.hypot(v[:, 0], v[:, 1]))
-        self.telemetry.psi(t, self.sc.grid, st.psi, float(st.psi0.max()))
+        imp, cmd, v = self.sc.state, rec.cmd, rec.v
+        assert self.telemetry is not None
+        self.telemetry.tick(rec.t, imp.J, imp.J0, vehicles, cmd.I, cmd.h, cmd.slack, np.hypot(v[:, 0], v[:, 1]))
+        self.telemetry.psi(rec.t, self.sc.grid, imp.psi, float(imp.psi0.max()))
 
     async def _faults(self, members: list[Member]) -> None:
         for mb in members:
@@ -364,10 +390,10 @@ class MissionManager:
                     self._drop(mb, f"left offboard ({st.mode}) {mb.offboard_failures} times")
                     await self._try(mb.link.land())
                 else:
-                    mb.offboard_wall = time.monotonic()
+                    mb.offboard_wall = clock()
                     await self._try(mb.link.start_offboard())
 
-    async def _try(self, coro) -> bool:
+    async def _try(self, coro: Awaitable[None]) -> bool:
         try:
             await coro
             return True
@@ -386,14 +412,12 @@ class MissionManager:
         self.event("ending", action=action, vehicles=[mb.link.state.sysid for mb in flying])
         await asyncio.gather(*(self._try(mb.link.return_home() if action == "return" else mb.link.land())
                                for mb in flying))
-        end = time.monotonic() + self.s.land_timeout
 
-        def waiting():   # a vehicle that stopped reporting cannot be watched any longer
-            now = time.monotonic()
+        def waiting() -> list[Member]:   # a vehicle that stopped reporting cannot be watched any longer
+            now = clock()
             return [mb for mb in flying if mb.link.state.armed and now - mb.link.state.position_wall
                     < self.s.silent_after]
-        while waiting() and time.monotonic() < end:
-            await asyncio.sleep(0.1)
+        await self._until(lambda: not waiting(), self.s.land_timeout)
         self.event("landed", vehicles={mb.link.state.sysid: {"armed": mb.link.state.armed,
                                                              "alt": round(mb.link.state.alt_rel, 2)}
                                        for mb in flying})

@@ -4,12 +4,11 @@ from __future__ import annotations
 import asyncio
 import math
 import struct
-import time
 from urllib.parse import urlparse
 
 from pymavlink.dialects.v20 import common as mav
 
-from .link import SETPOINT_STREAM_HZ, LinkError, VehicleLink
+from .link import SETPOINT_STREAM_HZ, LinkError, VehicleLink, clock
 
 VELOCITY_ONLY = 0xDC7   # ignore position, acceleration, yaw and yaw rate
 RESULTS = {v: k for k, v in vars(mav).items() if k.startswith("MAV_RESULT_") and isinstance(v, int)}
@@ -49,9 +48,9 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
     def datagram_received(self, data, addr):
         try:
             msgs = self.rx.parse_buffer(data) or []
-        except Exception:   # noqa: BLE001 - a corrupt packet must not stop the link
+        except Exception:
             return
-        now = time.monotonic()
+        now = clock()
         for m in msgs:
             if m.get_type() == "BAD_DATA":
                 continue
@@ -137,7 +136,7 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
             self.tx.command_long_send(self.state.sysid, 1, cmd, 0, *p)
             try:
                 result = await asyncio.wait_for(fut, timeout)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 continue
             if result == mav.MAV_RESULT_ACCEPTED:
                 return
@@ -187,7 +186,7 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
             self.tx.param_request_read_send(self.state.sysid, 1, name.encode(), -1)
             try:
                 value, _ = await asyncio.wait_for(fut, 1.0)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 continue
             return struct.unpack("<i", struct.pack("<f", value))[0] if integer else value
         raise LinkError(f"{self}: parameter {name} not answered")
@@ -203,6 +202,6 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
             try:
                 await asyncio.wait_for(fut, 1.0)
                 return
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 continue
         raise LinkError(f"{self}: parameter {name} not set")

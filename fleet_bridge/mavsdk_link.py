@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import json
-import time
+from typing import Any
 
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
@@ -19,7 +19,7 @@ from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 from mavsdk.plugins.offboard import VelocityNedYaw
 from pymavlink.dialects.v20 import common as mav
 
-from .link import SETPOINT_STREAM_HZ, LinkError, VehicleLink
+from .link import SETPOINT_STREAM_HZ, LinkError, VehicleLink, clock
 
 _SDKS: dict[str, Mavsdk] = {}
 _USERS: dict[str, int] = {}      # links per URL: the last one to close destroys the Mavsdk instance
@@ -44,10 +44,16 @@ class MavsdkLink(VehicleLink):
 
     def __init__(self, url: str, sysid: int | None = None, tlog=None):
         super().__init__(url, sysid, tlog)
-        self.system = None
+        self.system: Any = None
         self._tasks: list[asyncio.Task] = []
         self.streaming = False
-        self._encoder = None
+        self._encoder: Any = None
+        # MAVSDK plugins, made once the autopilot answered (connect)
+        self.action: Any = None
+        self.offboard: Any = None
+        self.param: Any = None
+        self.telemetry: Any = None
+        self.direct: Any = None
 
     async def connect(self, timeout: float = 15.0) -> None:
         sdk = _SDKS.get(self.url)
@@ -55,19 +61,19 @@ class MavsdkLink(VehicleLink):
             sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
             try:
                 await sdk.add_any_connection(self.url)
-            except Exception as e:   # noqa: BLE001 - MAVSDK raises its own connection errors
+            except Exception as e:
                 raise LinkError(f"{self.url}: cannot open: {e}") from None
             _SDKS[self.url] = sdk
         _USERS[self.url] = _USERS.get(self.url, 0) + 1
         self._registered = True
-        end = time.monotonic() + timeout
+        end = clock() + timeout
         while self.system is None:
             for s in await sdk.get_systems():
                 if await s.has_autopilot() and (self.want_sysid is None or await s.get_system_id() == self.want_sysid):
                     self.system = s
                     break
             if self.system is None:
-                if time.monotonic() > end:
+                if clock() > end:
                     raise LinkError(f"{self.url}: no autopilot" + (f" with system id {self.want_sysid}"
                                                                    if self.want_sysid else "") + " answered")
                 await asyncio.sleep(0.2)
@@ -92,7 +98,7 @@ class MavsdkLink(VehicleLink):
             if m.system_id != sysid or m.component_id != 1:
                 continue
             f = json.loads(m.fields_json)
-            self.state.apply(m.message_name, f, time.monotonic())
+            self.state.apply(m.message_name, f, clock())
             if self.tlog and m.message_name in TLOGGED:
                 pkt = _packet(m.message_name, f, sysid, self._encoder)
                 if pkt:
@@ -118,7 +124,7 @@ class MavsdkLink(VehicleLink):
     async def _call(self, what: str, coro):
         try:
             return await coro
-        except Exception as e:   # noqa: BLE001 - MAVSDK plugin errors carry the PX4 result
+        except Exception as e:
             raise LinkError(f"{self}: {what} failed: {e}") from None
 
     async def arm(self):

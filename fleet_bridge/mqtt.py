@@ -24,6 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
+from mission.errors import InputError
+from mission.step import TickRecord
+
 SCHEMA = Path(__file__).parent / "schema" / "mqtt-v1.json"
 PREFIX = "fleet-bridge/v1"
 
@@ -38,14 +41,14 @@ class BrokerSettings:
     ca_file: str | None = None
 
     @classmethod
-    def parse(cls, spec: str, **kw) -> "BrokerSettings":
+    def parse(cls, spec: str, **kw) -> BrokerSettings:
         host, _, port = spec.rpartition(":") if ":" in spec else (spec, "", "")
         if not host:
-            raise ValueError(f"--broker {spec!r}: expected HOST[:PORT]")
+            raise InputError(f"--broker {spec!r}: expected HOST[:PORT]")
         try:
             return cls(host, int(port) if port else (8883 if kw.get("tls") else 1883), **kw)
         except ValueError:
-            raise ValueError(f"--broker {spec!r}: port must be a number") from None
+            raise InputError(f"--broker {spec!r}: port must be a number") from None
 
 
 def _clean(x):
@@ -103,7 +106,7 @@ class Publisher:
         """Publish the final status, flush what is queued (briefly), stop."""
         self.publish(self.topic("status"), {"state": final_state, "wall": time.time()}, qos=1, retain=True)
         end = time.monotonic() + timeout
-        while not self.q.empty() and self.connected and time.monotonic() < end:
+        while not self.q.empty() and self.connected and time.monotonic() < end:  # noqa: ASYNC110 - a bounded drain
             await asyncio.sleep(0.02)
         self._stop.set()
         if self._task:
@@ -202,14 +205,14 @@ class _SimTelemetry:
     def __init__(self, tel: Telemetry, sc, J0: float):
         self.tel, self.sc, self.J0 = tel, sc, J0
 
-    def tick(self, t, J, j_near, p, v, cmd) -> None:
+    def record(self, rec: TickRecord, psi: np.ndarray | None) -> None:
+        p, v, cmd = rec.p, rec.v, rec.cmd
         vehicles = [{"sysid": i + 1, "lat": None, "lon": None, "alt_rel": self.sc.mission.fleet.z_c,
                      "x": p[i, 0], "y": p[i, 1], "vx": v[i, 0], "vy": v[i, 1], "mode": "SIMULATED", "armed": True,
                      "battery": None, "active": True} for i in range(len(p))]
-        self.tel.tick(t, J, self.J0, vehicles, cmd.I, cmd.h, cmd.slack, np.hypot(v[:, 0], v[:, 1]))
-
-    def snapshot(self, t, psi) -> None:
-        self.tel.psi(t, self.sc.grid, psi, float(self.sc.state.psi0.max()))
+        self.tel.tick(rec.t, rec.J, self.J0, vehicles, cmd.I, cmd.h, cmd.slack, np.hypot(v[:, 0], v[:, 1]))
+        if psi is not None:
+            self.tel.psi(rec.t, self.sc.grid, psi, float(self.sc.state.psi0.max()))
 
 
 def live_simulation(sc, rec, broker: BrokerSettings, progress: bool = False) -> dict:
@@ -224,12 +227,9 @@ def live_simulation(sc, rec, broker: BrokerSettings, progress: bool = False) -> 
         rec.on_event = lambda r: loop.call_soon_threadsafe(tel.event, r)
         obs = _SimTelemetry(tel, sc, sc.state.J0)
 
-        class Bridge:      # hands every call over to the event loop
-            def tick(self, *a):
-                loop.call_soon_threadsafe(obs.tick, *[x.copy() if isinstance(x, np.ndarray) else x for x in a])
-
-            def snapshot(self, t, psi):
-                loop.call_soon_threadsafe(obs.snapshot, t, psi.copy())
+        class Bridge:      # hands every record (and psi when a snapshot is due) over to the event loop
+            def record(self, rec: TickRecord) -> None:
+                loop.call_soon_threadsafe(obs.record, rec, sc.state.psi.copy() if rec.snapshot else None)
 
         for _ in range(20):                 # give the publisher a moment to connect
             if pub.connected:

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from mission.config import Mission, load_mission
-from mission.controller import Command, coverage_terms
+from mission.errors import FleetBridgeError
 from mission.frames import FieldFrame
 from mission.sensing import ALTITUDE_GATE, CLIMB_GATE, observing
 from sim.sources import scenario_for
@@ -24,7 +24,7 @@ from .rundir import RunRecorder, read_timeseries
 MAX_GAP = 1.0
 
 
-class ReplayError(ValueError):
+class ReplayError(FleetBridgeError, ValueError):
     """A log that cannot be replayed; the message names the file."""
 
 
@@ -53,7 +53,7 @@ def read_ulog(path: Path) -> list[Track]:
 
     try:
         ulog = ULog(str(path), ["vehicle_global_position", "home_position"])
-    except Exception as e:   # noqa: BLE001 - pyulog raises many kinds on corrupt files
+    except Exception as e:
         raise ReplayError(f"{path}: not a readable ULog file: {e}") from None
     pos = [d for d in ulog.data_list if d.name == "vehicle_global_position"]
     if not pos or len(pos[0].data["timestamp"]) < 2:
@@ -72,14 +72,14 @@ def read_tlog(path: Path) -> list[Track]:
 
     try:
         log = mavutil.mavlink_connection(str(path), robust_parsing=True)
-    except Exception as e:   # noqa: BLE001
+    except Exception as e:
         raise ReplayError(f"{path}: not a readable tlog: {e}") from None
     rows: dict[int, list] = {}
     home: dict[int, float] = {}
     while True:
         try:
             m = log.recv_match(type=["GLOBAL_POSITION_INT", "HOME_POSITION"])
-        except Exception:   # noqa: BLE001 - a corrupt tail ends the log
+        except Exception:
             break
         if m is None:
             break
@@ -158,15 +158,15 @@ def resample(tracks: list[Track], dt: float) -> tuple[np.ndarray, np.ndarray]:
 def replay(paths: list[str | Path], out: str | Path, mission: Mission | None = None,
            gated: bool = True) -> dict:
     """Recompute coverage; ``gated``: count observations only as mission.sensing.observing says."""
-    paths = [Path(p) for p in paths]
-    if mission is None and paths[0].is_dir() and (paths[0] / "mission.toml").exists():
-        mission = load_mission(path=paths[0] / "mission.toml")      # a run directory brings its own
-    tracks = read_logs(paths, mission)
+    logs = [Path(p) for p in paths]
+    if mission is None and logs[0].is_dir() and (logs[0] / "mission.toml").exists():
+        mission = load_mission(path=logs[0] / "mission.toml")      # a run directory brings its own
+    tracks = read_logs(logs, mission)
     if mission is None:
         first = tracks[0]
+        alt0 = first.home_alt if first.home_alt is not None else first.alt[0]
         mission = load_mission(preset="ifac2022", overrides={
-            "name": "replay", "field": {"origin": [float(first.lat[0]), float(first.lon[0]),
-                                                   float(first.home_alt if first.home_alt is not None else first.alt[0])]}})
+            "name": "replay", "field": {"origin": [float(first.lat[0]), float(first.lon[0]), float(alt0)]}})
     m = mission
     dt = m.run.dt
     t, geo = resample(tracks, dt)
@@ -181,26 +181,13 @@ def replay(paths: list[str | Path], out: str | Path, mission: Mission | None = N
     rec.event("replay", gated=gated, altitude_gate=ALTITUDE_GATE, climb_gate=CLIMB_GATE, max_gap=MAX_GAP)
     for tr in tracks:
         rec.event("track", name=tr.name, reports=len(tr.t), span_s=float(tr.t[-1] - tr.t[0]), gaps=tr.gaps)
-    st = sc.state
-    prev_view, snap = None, max(1, int(round(m.run.snapshot_every / dt)))
+    step = sc.step()
     vel = np.gradient(xyz, dt, axis=0) if len(t) > 1 else np.zeros_like(xyz)
     for k, tk in enumerate(t):
         P = xyz[k, :, :2]
         z = geo[k, :, 2] - np.array(home_alt)
-        alive = np.isfinite(P[:, 0])
-        if gated:
-            alive &= observing(z, vel[k, :, 2], m.fleet.z_c)
-        if prev_view is not None:
-            st.decay(prev_view, dt)
-        prev_view = sc.stencil.view(P[alive]) if alive.any() else None
-        I = np.full(n, np.nan)
-        jn = np.full(n, np.nan)
-        if prev_view is not None:
-            I[alive] = coverage_terms(prev_view, st.psi, m.sensing.sigma, m.sensing.delta)[0]
-            jn[alive] = st.j_near(prev_view)
-        cmd = Command(u=np.zeros((n, 2)), I=I, h=I - sc.controller.gamma(st), slack=np.full(n, np.nan),
-                      u_nom=np.zeros((n, 2)), solved=True)
-        rec.tick(float(tk), st.J, jn, P, vel[k, :, :2], cmd, z=z)
-        if k % snap == 0 or k == len(t) - 1:
-            rec.snapshot(float(tk), st.psi)
-    return rec.close(completed=True, replayed=[str(p) for p in paths])
+        present = np.flatnonzero(np.isfinite(P[:, 0]))
+        obs = observing(z[present], vel[k, present, 2], m.fleet.z_c) if gated else np.ones(len(present), bool)
+        r = step(float(tk), dt, P[present], vel[k, present, :2], observing=obs, command=False)
+        rec.record(r.expanded(present, n), z=z)
+    return rec.close(completed=True, replayed=[str(p) for p in logs])

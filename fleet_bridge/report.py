@@ -10,17 +10,17 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
-from matplotlib.patches import Circle  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.animation import FuncAnimation, PillowWriter
+from matplotlib.patches import Circle
 
-from mission.config import Mission, parse_mission  # noqa: E402
-from mission.grid import Grid  # noqa: E402
-from mission.scenario import angle_bins  # noqa: E402
-from mission.viewpoints import VirtualField  # noqa: E402
+from mission.config import Mission, parse_mission
+from mission.grid import Grid
+from mission.scenario import angle_bins
+from mission.viewpoints import VirtualField
 
-from .rundir import RunDirError, read_timeseries  # noqa: E402
+from .rundir import RunDirError, read_timeseries
 
 CHECKPOINTS = [(10, 20, 0), (10, 40, 0), (21, 30, 0), (28, 60, 0), (46, 80, 0), (49, 10, 0)]
 

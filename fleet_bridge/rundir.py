@@ -20,20 +20,23 @@ import csv
 import json
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from mission.config import dump_mission
-from mission.controller import Command
+from mission.errors import FleetBridgeError
 from mission.metrics import RunningSummary
 from mission.scenario import Scenario
+from mission.step import TickRecord
 
 FLUSH_S = 1.0
 LATEST_S = 1.0      # s of mission time between resume states: a crash loses at most this much coverage
 
 
-class RunDirError(ValueError):
+class RunDirError(FleetBridgeError, ValueError):
     """A folder that is not a readable run directory; the message names it."""
 
 
@@ -87,7 +90,9 @@ class RunRecorder:
         self._started = time.perf_counter()
         self._last_flush = self._started
         self._last_latest = -math.inf
-        self.on_event = None        # e.g. live telemetry: called with every event record
+        self.on_event: Callable[[dict], None] | None = None   # e.g. live telemetry: called with every event
+        self._last_t: float | None = None
+        self._snapped = False
         mode = "a" if resume else "w"
         if resume:
             for name in ("timeseries.csv", "controller.csv", "psi/index.csv"):
@@ -120,7 +125,7 @@ class RunRecorder:
     def _write_field(self):
         sc = self.sc
         g = sc.grid
-        data = {"grid": np.array([g.x0, g.y0, g.cx, g.cy, g.nx, g.ny], float),
+        data: dict[str, Any] = {"grid": np.array([g.x0, g.y0, g.cx, g.cy, g.nx, g.ny], float),
                 "flight_box": np.array([sc.flight_box.x0, sc.flight_box.x1, sc.flight_box.y0, sc.flight_box.y1])}
         if sc.vfield is not None:
             gg = sc.vfield.ground
@@ -137,19 +142,23 @@ class RunRecorder:
         if self.on_event is not None:
             self.on_event(rec)
 
-    def tick(self, t: float, J: float, j_near: np.ndarray, p: np.ndarray, v: np.ndarray, cmd: Command,
-             z: np.ndarray | None = None) -> None:
-        row = [f"{t:.3f}", f"{J:.6g}", f"{j_near[0]:.6g}"]
+    def record(self, rec: TickRecord, z: np.ndarray | None = None) -> None:
+        """One tick's row in timeseries.csv and controller.csv, and its psi snapshot when one is due."""
+        t, p, v, cmd = rec.t, rec.p, rec.v, rec.cmd
+        row = [f"{t:.3f}", f"{rec.J:.6g}", f"{rec.j_near[0]:.6g}"]
         for i in range(self.n):
             row += [f"{p[i, 0]:.4f}", f"{p[i, 1]:.4f}", f"{v[i, 0]:.4f}", f"{v[i, 1]:.4f}"]
         if self.altitude:
-            row += [f"{zi:.3f}" for zi in z]
+            row += [f"{zi:.3f}" for zi in (z if z is not None else np.full(self.n, np.nan))]
         self._ts.writerow(row)
         speed = np.hypot(v[:, 0], v[:, 1])
-        self._ctl.writerow([f"{t:.3f}"] + [f"{x:.6g}" for arr in (cmd.I, cmd.h, cmd.slack, speed, j_near)
+        self._ctl.writerow([f"{t:.3f}"] + [f"{x:.6g}" for arr in (cmd.I, cmd.h, cmd.slack, speed, rec.j_near)
                                            for x in arr] + [int(cmd.solved)])
-        self.summary.tick(t, J, p, v)
+        self.summary.tick(t, rec.J, p, v)
         self.qp_failures += not cmd.solved
+        self._last_t, self._snapped = t, rec.snapshot
+        if rec.snapshot:
+            self.snapshot(t, self.sc.state.psi)
         now = time.perf_counter()
         if now - self._last_flush >= FLUSH_S:
             self.flush()
@@ -192,6 +201,8 @@ class RunRecorder:
         return s
 
     def close(self, **extra) -> dict:
+        if self._last_t is not None and not self._snapped:     # the final psi is always on disk
+            self.snapshot(self._last_t, self.sc.state.psi)
         s = self.write_summary(**extra)
         self.event("end", t=s["t_final"], J_final_fraction=s["J_final_fraction"])
         for f in (self._ts_f, self._ctl_f, self._idx_f, self._log):

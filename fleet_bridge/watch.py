@@ -6,6 +6,8 @@ import json
 import sys
 import time
 
+from mission.errors import InputError
+
 from .mqtt import PREFIX, BrokerSettings
 
 
@@ -19,8 +21,8 @@ def render(missions: dict) -> str:
         lines.append(f"  {'id':>3} {'mode':>9} {'armed':>5} {'x':>7} {'y':>7} {'alt':>6} {'speed':>6} {'batt':>5}")
         for sid, v in sorted(m.get("vehicles", {}).items()):
             sp = (v.get("vx") or 0) ** 2 + (v.get("vy") or 0) ** 2
-            fmt = lambda x, f: (f"{x:{f}}" if isinstance(x, (int, float)) else "   -")  # noqa: E731
-            lines.append(f"  {sid:>3} {v.get('mode', '?'):>9} {str(v.get('armed')):>5} {fmt(v.get('x'), '7.1f')} "
+            fmt = lambda x, f: (f"{x:{f}}" if isinstance(x, (int, float)) else "   -")
+            lines.append(f"  {sid:>3} {v.get('mode', '?'):>9} {v.get('armed')!s:>5} {fmt(v.get('x'), '7.1f')} "
                          f"{fmt(v.get('y'), '7.1f')} {fmt(v.get('alt_rel'), '6.1f')} {sp ** 0.5:6.2f} "
                          f"{fmt((v.get('battery') or 0) * 100, '4.0f')}%" + ("" if v.get("active", True) else "  out"))
         for e in m.get("events", [])[-5:]:
@@ -33,7 +35,7 @@ async def watch(broker: BrokerSettings | None, mission: str = "+", seconds: floa
     import aiomqtt
 
     if broker is None:
-        raise ValueError("watch needs --broker HOST[:PORT]")
+        raise InputError("watch needs --broker HOST[:PORT]")
     missions: dict = {}
     end = time.monotonic() + seconds if seconds else None
     async with aiomqtt.Client(broker.host, broker.port, username=broker.username, password=broker.password) as c:
@@ -42,7 +44,7 @@ async def watch(broker: BrokerSettings | None, mission: str = "+", seconds: floa
         while end is None or time.monotonic() < end:
             try:
                 msg = await asyncio.wait_for(anext(c.messages), 0.5)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 continue
             parts = str(msg.topic).split("/")
             try:

@@ -16,10 +16,12 @@ import tomli_w
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from .errors import FleetBridgeError
+
 Pair = tuple[float, float]
 
 
-class MissionError(ValueError):
+class MissionError(FleetBridgeError, ValueError):
     """A mission file or value that cannot be used; the message names the key."""
 
 
@@ -152,6 +154,27 @@ class RunConfig(_Model):
     velocity_lag: float = Field(0.0, ge=0)
 
 
+class FlightConfig(_Model):
+    """How a flight through real (or emulated) autopilots is run: end, margins, timeouts, failsafes."""
+
+    end_fraction: float = Field(0.05, ge=0, lt=1)        # end when J <= this fraction of J0
+    time_limit: float | None = Field(None, gt=0)          # s of vehicle time in the coverage loop; None: run.duration
+    on_end: Literal["land", "return"] = "land"
+    battery_min: float = Field(0.5, ge=0, le=1)          # preflight
+    battery_home: float = Field(0.2, ge=0, le=1)         # in flight: below this a vehicle goes home
+    silent_after: float = Field(1.5, gt=0)               # s without positions: the vehicle leaves the partition
+    offboard_retries: int = Field(2, ge=0, le=20)
+    climb_tolerance: float = Field(0.5, gt=0)            # m around z_c
+    z_gain: float = Field(1.0, gt=0)                     # 1/s, vertical loop on the relative altitude
+    vz_max: float = Field(1.0, gt=0)                     # m/s
+    tick_budget: float = Field(0.25, gt=0)               # s of compute per tick before it counts as an overrun
+    collision_margin: float = Field(0.5, ge=0)           # m added to d_ca: real vehicles lag their setpoints ...
+    lookahead: float = Field(0.3, ge=0)                  # s: ... so the controller steers on p + v * lookahead
+    takeoff_timeout: float = Field(60.0, gt=0)           # s
+    preflight_wait: float = Field(15.0, ge=0)            # s for every vehicle's telemetry before the gate judges
+    land_timeout: float = Field(120.0, gt=0)             # s
+
+
 class MqttConfig(_Model):
     """Live telemetry broker (off unless given here or with --broker)."""
 
@@ -172,6 +195,7 @@ class Mission(_Model):
     grid: GridConfig = GridConfig()
     importance: ImportanceConfig = ImportanceConfig()
     run: RunConfig = RunConfig()
+    flight: FlightConfig = FlightConfig()
     mqtt: MqttConfig | None = None
 
     @model_validator(mode="after")
@@ -186,6 +210,11 @@ class Mission(_Model):
         if self.virtual_field.target_z >= self.fleet.z_c:
             raise ValueError("virtual_field.target_z must lie below fleet.z_c")
         return self
+
+    @property
+    def time_limit(self) -> float:
+        """Mission time a flight may spend covering: flight.time_limit, else run.duration."""
+        return self.flight.time_limit if self.flight.time_limit is not None else self.run.duration
 
     @property
     def flight_margin(self) -> float:

@@ -37,13 +37,20 @@ import osqp
 import scipy.sparse as sp
 
 from .config import ControllerConfig, SensingConfig
+from .geometry import pairwise
 from .grid import Box
 from .importance import ImportanceState
 from .neighbourhood import LocalView
 from .nominal import CentroidNominal
 
-_INF = np.inf
 _BIG = 1e30                # OSQP's infinity
+_SOLVED = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+
+# Per drone block: rows (constraint index inside the block) and matrix entries (in _vals order).
+# rows: coverage | box x, box y | speed polygon (m) | collisions (k)
+_ROW_COVER, _ROW_BOX, _ROW_POLY = 0, 1, 3
+# entries: coverage (g_hat_x, g_hat_y, -t) | box (1, 1) | polygon (cos, sin) x m | collisions (n_x, n_y) x k
+_VAL_COVER, _VAL_T, _VAL_BOX, _VAL_POLY = 0, 2, 3, 5
 _COLLISION_MARGIN = 1e-3
 _CONDITION = 1e3          # cap on the per-block curvature ratio (see command())
 
@@ -89,7 +96,7 @@ class CoverageController:
         m = ctrl.polygon_sides
         self._poly_angles = 2 * np.pi * np.arange(m) / m
         self._poly_b = u_max * np.cos(np.pi / m)   # inscribed: vertices on the disc
-        self.rows = 1 + 2 + m + self.k
+        self.rows = _ROW_POLY + m + self.k
         self._build()
 
     # -- problem structure -------------------------------------------------
@@ -98,23 +105,23 @@ class CoverageController:
         rows, cols = [], []
         for i in range(n):
             r, v = i * R, 3 * i
-            rows += [r, r, r, r + 1, r + 2]
+            rows += [r + _ROW_COVER] * 3 + [r + _ROW_BOX, r + _ROW_BOX + 1]
             cols += [v, v + 1, v + 2, v, v + 1]
             for j in range(m + k):
-                rows += [r + 3 + j, r + 3 + j]
+                rows += [r + _ROW_POLY + j] * 2
                 cols += [v, v + 1]
         nnz = len(rows)
         tag = sp.coo_matrix((np.arange(1, nnz + 1, dtype=float), (rows, cols)), shape=(n * R, 3 * n)).tocsc()
         self._perm = tag.data.astype(np.int64) - 1   # CSC slot -> our entry order
         self._A = sp.csc_matrix((np.ones(nnz), tag.indices, tag.indptr), shape=tag.shape)
         self._vals = np.zeros((n, nnz // n))
-        self._vals[:, 2] = -1.0              # -t in the coverage row
-        self._vals[:, 3:5] = 1.0             # box rows
-        self._pv = self._vals[:, 5:5 + 2 * m]
+        self._vals[:, _VAL_T] = -1.0                      # -t in the coverage row
+        self._vals[:, _VAL_BOX:_VAL_POLY] = 1.0           # box rows
+        self._pv = self._vals[:, _VAL_POLY:_VAL_POLY + 2 * m]
         self._lo = np.full((n, R), -_BIG)
         self._hi = np.full((n, R), _BIG)
-        self._lo[:, 0] = 0.0
-        self._hi[:, 3:3 + m] = self._poly_b
+        self._lo[:, _ROW_COVER] = 0.0
+        self._hi[:, _ROW_POLY:_ROW_POLY + m] = self._poly_b
         self._Px = np.ones((n, 3))
         self._q = np.zeros((n, 3))
         self._zero = np.zeros((n, 2))
@@ -142,7 +149,7 @@ class CoverageController:
         # c = b / s, the speed along g_hat the barrier asks for; where s = 0 it has no weight below
         cclip = np.maximum(b * inv, -self.u_max)
 
-        self._vals[:, 0:2] = g * inv[:, None]
+        self._vals[:, _VAL_COVER:_VAL_T] = g * inv[:, None]
         # speed polygon turned so an edge faces g_hat (or u_nom): a saturated drone moves along the
         # gradient, not towards the nearest vertex, and the solver meets no degenerate vertex
         d = np.where(pos[:, None], g, u_nom)
@@ -150,8 +157,9 @@ class CoverageController:
         self._pv[:, 0::2] = np.cos(ang)
         self._pv[:, 1::2] = np.sin(ang)
         # field box: u_x + a_b (x - x0) >= 0 and -u_x + a_b (x1 - x) >= 0; demands kept inside the polygon
-        self._lo[:, 1:3] = np.minimum(-c.box_gain * (p - self._box_lo), self._inner)
-        self._hi[:, 1:3] = np.maximum(c.box_gain * (self._box_hi - p), -self._inner)
+        box = slice(_ROW_BOX, _ROW_POLY)
+        self._lo[:, box] = np.minimum(-c.box_gain * (p - self._box_lo), self._inner)
+        self._hi[:, box] = np.maximum(c.box_gain * (self._box_hi - p), -self._inner)
         if self.k:
             self._collision_rows(p)
         # cost: eps |u - u_nom|^2 + rho s^2 (c - t)^2, each block divided by its own (eps + rho s^2):
@@ -205,7 +213,7 @@ class CoverageController:
         x = res.x
         if x is None or not np.all(np.isfinite(x)):
             return np.zeros(self.n, dtype=bool)
-        if res.info.status_val in (1, 2):
+        if res.info.status_val in _SOLVED:
             return np.ones(self.n, dtype=bool)
         ax = (self._A @ x).reshape(self.n, self.rows)
         return np.all((ax >= self._lo - tol) & (ax <= self._hi + tol), axis=1)
@@ -213,13 +221,12 @@ class CoverageController:
     def _collision_rows(self, p):
         """For the k nearest neighbours j: n_ij . u_i >= -a_c (|p_i - p_j|^2 - d_ca^2) / (2 |p_i - p_j|)."""
         n, m = self.n, self.c.polygon_sides
-        diff = p[:, None, :] - p[None, :, :]
-        dist = np.hypot(diff[..., 0], diff[..., 1])
-        np.fill_diagonal(dist, _INF)
+        diff, dist = pairwise(p)
         nb = self._others if self.k == n - 1 else np.argsort(dist, axis=1)[:, :self.k]
         d = np.maximum(np.take_along_axis(dist, nb, axis=1), 1e-9)
         unit = diff[np.arange(n)[:, None], nb] / d[..., None]      # (N, k, 2) (p_i - p_j) / |.|
-        base = 5 + 2 * m
+        base = _VAL_POLY + 2 * m
         self._vals[:, base:base + 2 * self.k] = unit.reshape(n, 2 * self.k)
         hij = d ** 2 - (self.c.d_ca ** 2) * (1 + _COLLISION_MARGIN)
-        self._lo[:, 3 + m:3 + m + self.k] = -self.c.collision_gain * hij / (2 * d)
+        row = _ROW_POLY + m
+        self._lo[:, row:row + self.k] = -self.c.collision_gain * hij / (2 * d)

@@ -19,7 +19,7 @@ class Box:
     y0: float
     y1: float
 
-    def expanded(self, margin: float) -> "Box":
+    def expanded(self, margin: float) -> Box:
         return Box(self.x0 - margin, self.x1 + margin, self.y0 - margin, self.y1 + margin)
 
     def contains(self, p: np.ndarray, tol: float = 0.0) -> np.ndarray:
@@ -44,7 +44,7 @@ class Grid:
     ny: int
 
     @classmethod
-    def covering(cls, box: Box, cx: float, cy: float) -> "Grid":
+    def covering(cls, box: Box, cx: float, cy: float) -> Grid:
         """The smallest grid of (cx, cy) cells anchored at the box corner that covers it."""
         nx = int(np.ceil((box.x1 - box.x0) / cx - 1e-9))
         ny = int(np.ceil((box.y1 - box.y0) / cy - 1e-9))
@@ -52,7 +52,7 @@ class Grid:
 
     @classmethod
     def from_centres(cls, xc: tuple[float, float], yc: tuple[float, float],
-                     nx: int, ny: int) -> "Grid":
+                     nx: int, ny: int) -> Grid:
         """Grid whose first and last cell centres are ``xc`` and ``yc`` (inclusive)."""
         cx = (xc[1] - xc[0]) / (nx - 1) if nx > 1 else 1.0
         cy = (yc[1] - yc[0]) / (ny - 1) if ny > 1 else 1.0

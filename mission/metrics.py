@@ -5,14 +5,12 @@ import math
 
 import numpy as np
 
+from .geometry import closest_pair
+
 
 def min_separation(p: np.ndarray) -> float:
     """Smallest distance between two drones at positions p (N, 2), NaN rows left out; inf for one drone."""
-    if len(p) < 2:
-        return math.inf
-    d = np.hypot(*(p[:, None, :] - p[None, :, :]).transpose(2, 0, 1))[np.triu_indices(len(p), 1)]
-    d = d[np.isfinite(d)]
-    return float(d.min()) if d.size else math.inf
+    return closest_pair(p)[2]
 
 
 class RunningSummary:
@@ -35,7 +33,7 @@ class RunningSummary:
         self.t, self.J = t, J
         self.ticks += 1
         for f, when in self.reached.items():
-            if when is None and J <= f * self.J0:
+            if when is None and f * self.J0 >= J:
                 self.reached[f] = t
         speed = np.hypot(v[:, 0], v[:, 1])
         if np.any(np.isfinite(speed)):

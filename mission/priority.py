@@ -13,10 +13,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .errors import FleetBridgeError
 from .grid import Grid
 
 
-class PriorityError(ValueError):
+class PriorityError(FleetBridgeError, ValueError):
     """A priority raster that cannot be used; the message names the file."""
 
 
@@ -28,12 +29,12 @@ class PriorityMap:
     heading_deg: float | None = None            # bearing of the rows, when the raster says
 
     @classmethod
-    def from_image(cls, img: np.ndarray, cell: float, x0: float = 0.0, y0: float = 0.0) -> "PriorityMap":
+    def from_image(cls, img: np.ndarray, cell: float, x0: float = 0.0, y0: float = 0.0) -> PriorityMap:
         img = np.asarray(img, dtype=float)
         nrow, ncol = img.shape
         return cls(Grid(x0, y0, cell, cell, ncol, nrow), np.ascontiguousarray(img[::-1, :].T))
 
-    def resampled(self, cell: float) -> "PriorityMap":
+    def resampled(self, cell: float) -> PriorityMap:
         """Area-averaged onto ``cell``-sized ground cells over the same extent."""
         g = self.grid
         if abs(g.cx - cell) < 1e-9 and abs(g.cy - cell) < 1e-9:
@@ -42,9 +43,10 @@ class PriorityMap:
         ny = max(1, int(round(g.ny * g.cy / cell)))
         interp = cv2.INTER_AREA if cell > g.cx else cv2.INTER_LINEAR
         v = cv2.resize(self.values.astype(np.float32), (ny, nx), interpolation=interp).astype(float)
-        return replace(self, grid=Grid(g.x0, g.y0, g.nx * g.cx / nx, g.ny * g.cy / ny, nx, ny), values=np.maximum(v, 0.0))
+        grid = Grid(g.x0, g.y0, g.nx * g.cx / nx, g.ny * g.cy / ny, nx, ny)
+        return replace(self, grid=grid, values=np.maximum(v, 0.0))
 
-    def scaled(self, scale_max: float | None) -> "PriorityMap":
+    def scaled(self, scale_max: float | None) -> PriorityMap:
         """Rescale so the maximum is ``scale_max`` (None keeps the values)."""
         if scale_max is None:
             return self

@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -40,8 +41,8 @@ class Raster:
 
     data: dict[str, np.ndarray]
     valid: np.ndarray
-    crs: object
-    transform: object
+    crs: Any              # rasterio.crs.CRS
+    transform: Any        # affine.Affine
     path: Path
 
     @property
@@ -173,7 +174,7 @@ def row_heading(mask: np.ndarray, valid: np.ndarray, transform, max_side: int = 
     its 2-D power spectrum (zero-padded, sub-bin refined) gives the row normal.
     """
     scale = min(1.0, max_side / max(mask.shape))
-    m = np.where(valid, mask.astype(np.float32) - mask[valid].mean(), 0.0).astype(np.float32)
+    m: np.ndarray = np.where(valid, mask.astype(np.float32) - mask[valid].mean(), 0.0).astype(np.float32)
     if scale < 1:
         m = cv2.resize(m, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
     h, w = m.shape
@@ -202,7 +203,7 @@ def row_heading(mask: np.ndarray, valid: np.ndarray, transform, max_side: int = 
 
 @dataclass
 class FieldGrid:
-    transform: object          # rotated affine: pixel (col, row) -> metric CRS
+    transform: Any             # rotated affine: pixel (col, row) -> metric CRS
     shape: tuple[int, int]     # (rows, cols): rows along y, cols along x
     heading: float             # degrees
     origin_xy: tuple[float, float]   # metric coordinates of the field corner (x = 0, y = 0)

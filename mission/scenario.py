@@ -15,11 +15,13 @@ import numpy as np
 
 from .config import Mission, MissionError
 from .controller import CoverageController
+from .geometry import closest_pair
 from .grid import Box, Grid
 from .importance import ImportanceState
 from .neighbourhood import Stencil
 from .nominal import CentroidNominal
 from .priority import PriorityMap
+from .step import CoverageStep, Planner
 from .viewpoints import AngleBins, Compression, VirtualField
 
 DROP_WARN = 0.005
@@ -36,10 +38,17 @@ class Scenario:
     state: ImportanceState
     stencil: Stencil
     controller: CoverageController
+    planner: Planner | None = None      # what flies the mission: the controller unless, e.g., a survey
 
     @property
     def start(self) -> np.ndarray:
         return np.asarray(self.mission.fleet.start, dtype=float)
+
+    def step(self) -> CoverageStep:
+        """A fresh tick sequence over this scenario's psi (the state is shared, not copied)."""
+        m = self.mission
+        return CoverageStep(self.state, self.stencil, self.planner or self.controller, self.controller.gamma,
+                            m.sensing.sigma, m.sensing.delta, int(round(m.run.snapshot_every / m.run.dt)))
 
 
 def angle_bins(m: Mission) -> AngleBins:
@@ -54,13 +63,10 @@ def check_start(m: Mission, flight_box: Box) -> None:
     if np.any(out):
         raise MissionError(f"fleet.start = {p[out].tolist()}: outside the flight box "
                            f"x [{flight_box.x0:g}, {flight_box.x1:g}], y [{flight_box.y0:g}, {flight_box.y1:g}]")
-    if len(p) > 1:
-        d = np.hypot(*(p[:, None, :] - p[None, :, :]).transpose(2, 0, 1))
-        np.fill_diagonal(d, np.inf)
-        if d.min() <= m.controller.d_ca:
-            i, j = np.unravel_index(np.argmin(d), d.shape)
-            raise MissionError(f"fleet.start: drones {i + 1} and {j + 1} are {d.min():.3g} m apart, "
-                               f"must be more than controller.d_ca = {m.controller.d_ca}")
+    i, j, d = closest_pair(p)
+    if d <= m.controller.d_ca:
+        raise MissionError(f"fleet.start: drones {i + 1} and {j + 1} are {d:.3g} m apart, "
+                           f"must be more than controller.d_ca = {m.controller.d_ca}")
 
 
 def build(m: Mission, priority: PriorityMap | None = None,
@@ -77,6 +83,7 @@ def build(m: Mission, priority: PriorityMap | None = None,
         vfield = VirtualField(pm.grid, pm.values, angle_bins(m), m.fleet.z_c, m.virtual_field.target_z)
         comp = vfield.compress(grid)
     else:
+        assert psi0 is not None
         grid, values = psi0
         if values.shape != grid.shape:
             raise MissionError(f"importance.psi0: array shape {values.shape} does not match the "

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from .controller import Command, coverage_terms
+from .errors import InputError
 from .grid import Box
 from .importance import ImportanceState
 from .neighbourhood import LocalView
@@ -19,7 +20,7 @@ from .neighbourhood import LocalView
 def lanes(box: Box, n: int, spacing: float, along: str = "y") -> list[np.ndarray]:
     """Waypoints (K, 2) of each drone's serpentine over its strip."""
     if spacing <= 0:
-        raise ValueError(f"lane spacing {spacing}: must be > 0")
+        raise InputError(f"lane spacing {spacing}: must be > 0")
     a0, a1, b0, b1 = (box.x0, box.x1, box.y0, box.y1) if along == "y" else (box.y0, box.y1, box.x0, box.x1)
     edges = np.linspace(a0, a1, n + 1)
     out = []

@@ -80,7 +80,7 @@ def train(r, labels: np.ndarray, out: str | Path, steps: int = 300, tile: int = 
     opt = torch.optim.Adam(net.parameters(), lr=3e-3)
     lossf = torch.nn.BCEWithLogitsLoss(reduction="none")
     losses = []
-    for step in range(steps):
+    for _step in range(steps):
         idx = rng.integers(0, len(keep), batch)
         xb = np.stack([xn[:, y:y + tile, x_:x_ + tile] for y, x_ in (keep[i] for i in idx)])
         yb = np.stack([labels[y:y + tile, x_:x_ + tile] for y, x_ in (keep[i] for i in idx)]).astype(np.float32)
@@ -102,9 +102,9 @@ def train(r, labels: np.ndarray, out: str | Path, steps: int = 300, tile: int = 
 
     model = onnx.load(str(out))
     meta = {"bands": ",".join(BANDS), "mean": json.dumps(mean.tolist()), "std": json.dumps(std.tolist()),
-            "trained_on": source or str(r.path), "steps": str(steps)}
-    for k, v in meta.items():
-        model.metadata_props.add(key=k, value=v)
+            "trained_on": str(source or r.path), "steps": str(steps)}
+    for key, text in meta.items():
+        model.metadata_props.add(key=key, value=text)
     onnx.save(model, str(out))
     params = sum(p.numel() for p in net.parameters())
     return {"model": str(out), "parameters": params, "loss_first": float(np.mean(losses[:20])),
@@ -122,7 +122,7 @@ def segment_unet(r, model: str | Path, tile: int = 512) -> np.ndarray:
 
         sess = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"])
         meta = sess.get_modelmeta().custom_metadata_map
-        run = lambda a: sess.run(None, {"bands": a})[0]  # noqa: E731
+        run = lambda a: sess.run(None, {"bands": a})[0]
     except ImportError:
         import cv2
         import onnx

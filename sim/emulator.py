@@ -19,44 +19,20 @@ from dataclasses import dataclass, field
 import pymap3d
 from pymavlink.dialects.v20 import common as mav
 
+from mission.errors import InputError
+
 from .px4 import INT, PARAMS, RANGES, Mode
+from .telemetry import DEFAULT_RATES, Faults, Streams, geodetic, message
 from .vehicle import Refused, Vehicle
 
 PHYSICS_HZ = 50.0
 FORCE_MAGIC = 21196
 PX4_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255     # 1.15.0 official
 
-# PX4-like default stream rates (Hz); SET_MESSAGE_INTERVAL changes them
-DEFAULT_RATES = {
-    mav.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
-    mav.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
-    mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
-    mav.MAVLINK_MSG_ID_GPS_RAW_INT: 5.0,
-    mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
-    mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 10.0,
-    mav.MAVLINK_MSG_ID_ATTITUDE: 10.0,
-    mav.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
-    mav.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5,
-}
-SENSORS = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_3D_ACCEL | mav.MAV_SYS_STATUS_SENSOR_3D_MAG
-           | mav.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | mav.MAV_SYS_STATUS_SENSOR_GPS
-           | mav.MAV_SYS_STATUS_PREARM_CHECK)
 CAPABILITIES = (mav.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                 | mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                 | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                 | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE | mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
-
-
-@dataclass
-class Faults:
-    """Per-vehicle fault injection (probabilities per packet; times in simulated seconds)."""
-
-    loss_in: float = 0.0
-    loss_out: float = 0.0
-    latency: float = 0.0
-    silent_at: float | None = None
-    gps_loss_at: float | None = None
-    low_battery_at: float | None = None
 
 
 @dataclass
@@ -75,7 +51,7 @@ class LinkStats:
 class EmulatedVehicle(asyncio.DatagramProtocol):
     """One vehicle's MAVLink endpoint around its kinematic model."""
 
-    def __init__(self, fleet: "EmulatedFleet", index: int, home: tuple[float, float, float]):
+    def __init__(self, fleet: EmulatedFleet, index: int, home: tuple[float, float, float]):
         self.fleet = fleet
         self.index = index
         self.sysid = fleet.sysids[index]
@@ -83,8 +59,7 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
         self.model = Vehicle(self.sysid)
         self.faults = Faults(loss_in=fleet.loss, loss_out=fleet.loss, latency=fleet.latency)
         self.stats = LinkStats()
-        self.rates = dict(DEFAULT_RATES)
-        self._due = {m: 0.0 for m in self.rates}
+        self.streams = Streams()
         self.tx = mav.MAVLink(self, srcSystem=self.sysid, srcComponent=1)
         self.rx = mav.MAVLink(None)
         self.rx.robust_parsing = True
@@ -101,12 +76,12 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
 
     @property
     def port(self) -> int:
+        assert self.transport is not None, "not bound yet"
         return self.transport.get_extra_info("sockname")[1]
 
     @property
     def silent(self) -> bool:
-        s = self.faults.silent_at
-        return s is not None and self.model.t >= s
+        return self.faults.silent(self.model.t)
 
     def write(self, buf: bytes) -> None:
         """pymavlink's file: every packed message goes out through here."""
@@ -117,7 +92,8 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
             return
         self.stats.tx_messages += 1
         if self.faults.latency > 0:
-            self.fleet.loop.call_later(self.faults.latency / self.fleet.speed_factor, self._sendto, bytes(buf))
+            delay = self.faults.latency / self.fleet.speed_factor
+            asyncio.get_running_loop().call_later(delay, self._sendto, bytes(buf))
         else:
             self._sendto(buf)
 
@@ -133,7 +109,7 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
             self.stats.dropped_in += 1
             return
         if self.faults.latency > 0:
-            self.fleet.loop.call_later(self.faults.latency / self.fleet.speed_factor, self.receive, data)
+            asyncio.get_running_loop().call_later(self.faults.latency / self.fleet.speed_factor, self.receive, data)
         else:
             self.receive(data)
 
@@ -141,7 +117,7 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
         """Parse and handle bytes; malformed input is counted, never raised."""
         try:
             msgs = self.rx.parse_buffer(data) or []
-        except Exception:       # noqa: BLE001 - any garbage on the wire must not stop the vehicle
+        except Exception:
             self.stats.rx_bad += 1
             self.rx = mav.MAVLink(None)
             self.rx.robust_parsing = True
@@ -173,10 +149,10 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
                 self._param_value(name, i)
         elif kind == "PARAM_REQUEST_READ" and self._for_me(m):
             names = list(PARAMS)
-            name = _param_name(m.param_id) if m.param_index < 0 else (
+            wanted = _param_name(m.param_id) if m.param_index < 0 else (
                 names[m.param_index] if m.param_index < len(names) else None)
-            if name in PARAMS:
-                self._param_value(name, names.index(name))
+            if wanted in PARAMS:
+                self._param_value(wanted, names.index(wanted))
         elif kind == "PARAM_SET" and self._for_me(m):
             name = _param_name(m.param_id)
             if name in PARAMS:
@@ -228,14 +204,7 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
                     raise Refused(mav.MAV_RESULT_UNSUPPORTED, "mode not supported")
                 v.request_mode(mode)
             elif cmd == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
-                msg_id, interval = int(p[0]), p[1]
-                if interval < 0:
-                    self.rates[msg_id] = 0.0
-                elif interval == 0:
-                    self.rates[msg_id] = DEFAULT_RATES.get(msg_id, 0.0)
-                else:
-                    self.rates[msg_id] = 1e6 / interval
-                self._due[msg_id] = v.t
+                self.streams.set_interval(int(p[0]), p[1], v.t)
             elif cmd == mav.MAV_CMD_REQUEST_MESSAGE:
                 follow = int(p[0])
                 if not self._can_send(follow):
@@ -261,59 +230,23 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
         self.tx.param_value_send(name.encode(), wire, ptype, len(PARAMS), index)
 
     def geodetic(self) -> tuple[float, float, float]:
-        n, e, d = self.model.pos
-        return pymap3d.ned2geodetic(n, e, d, *self.home)
+        return geodetic(self.model, self.home)
 
     def _can_send(self, msg_id: int) -> bool:
         return msg_id in DEFAULT_RATES or msg_id == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION
 
     def _send(self, msg_id: int) -> None:
-        v = self.model
-        tb = int(v.t * 1000)
-        t = self.tx
-        if msg_id == mav.MAVLINK_MSG_ID_HEARTBEAT:
-            base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav.MAV_MODE_FLAG_SAFETY_ARMED if v.armed else 0)
-            status = mav.MAV_STATE_ACTIVE if v.armed else mav.MAV_STATE_STANDBY
-            t.heartbeat_send(mav.MAV_TYPE_HEXAROTOR, mav.MAV_AUTOPILOT_PX4, base, v.mode.custom_mode, status)
-        elif msg_id == mav.MAVLINK_MSG_ID_SYS_STATUS:
-            health = SENSORS
-            if not v.gps_ok:
-                health &= ~mav.MAV_SYS_STATUS_SENSOR_GPS
-            if v.armable() is not None and not v.armed:
-                health &= ~mav.MAV_SYS_STATUS_PREARM_CHECK
-            volt = int(1000 * (14.0 + 2.8 * v.battery))
-            t.sys_status_send(SENSORS, SENSORS, health, 300, volt, 1200 if v.armed else 50,
-                              int(round(100 * v.battery)), 0, 0, 0, 0, 0, 0)
-        elif msg_id == mav.MAVLINK_MSG_ID_GPS_RAW_INT:
-            lat, lon, alt = self.geodetic()
-            fix, sats = (3, 12) if v.gps_ok else (0, 0)
-            t.gps_raw_int_send(int(v.t * 1e6), fix, int(lat * 1e7), int(lon * 1e7), int(alt * 1000), 80, 120,
-                               int(100 * math.hypot(v.vel[0], v.vel[1])), int(math.degrees(v.yaw) % 360 * 100), sats)
-        elif msg_id == mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
-            if not v.gps_ok:
-                return
-            lat, lon, alt = self.geodetic()
+        if msg_id == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            self.tx.autopilot_version_send(CAPABILITIES, PX4_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x26AC,
+                                           0x11, self.sysid)
+            return
+        msg = message(self.model, self.home, msg_id)
+        if msg is None:
+            return
+        name, fields = msg
+        if msg_id == mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             self._position_sent = time.monotonic()
-            t.global_position_int_send(tb, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
-                                       int(round(v.altitude * 1000)), *(int(round(100 * x)) for x in v.vel),
-                                       int(math.degrees(v.yaw) % 360 * 100))
-        elif msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            t.local_position_ned_send(tb, *map(float, v.pos), *map(float, v.vel))
-        elif msg_id == mav.MAVLINK_MSG_ID_ATTITUDE:
-            t.attitude_send(tb, 0.0, 0.0, float(v.yaw), 0.0, 0.0, 0.0)
-        elif msg_id == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
-            t.extended_sys_state_send(mav.MAV_VTOL_STATE_UNDEFINED, v.landed_state)
-        elif msg_id == mav.MAVLINK_MSG_ID_HOME_POSITION:
-            lat, lon, alt = self.home
-            t.home_position_send(int(lat * 1e7), int(lon * 1e7), int(alt * 1000), 0.0, 0.0, 0.0,
-                                 [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(v.t * 1e6))
-        elif msg_id == mav.MAVLINK_MSG_ID_BATTERY_STATUS:
-            cells = [int(1000 * (3.5 + 0.7 * v.battery))] * 4 + [65535] * 6
-            t.battery_status_send(0, mav.MAV_BATTERY_FUNCTION_ALL, mav.MAV_BATTERY_TYPE_LIPO, 2500, cells,
-                                  1200 if v.armed else 50, -1, -1, int(round(100 * v.battery)))
-        elif msg_id == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-            t.autopilot_version_send(CAPABILITIES, PX4_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x26AC, 0x11,
-                                     self.sysid)
+        getattr(self.tx, name.lower() + "_send")(**fields)
 
     def tick(self, dt: float) -> None:
         """Advance physics by dt and send what is due."""
@@ -322,24 +255,27 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
         if self._pending_sp is not None:
             self.stats.motion_latency.append(time.monotonic() - self._pending_sp)
             self._pending_sp = None
-        if f.gps_loss_at is not None and v.t >= f.gps_loss_at and v.gps_ok:
-            v.gps_ok = False
-            v._log("GPS lost")
-            if not v.landed:
-                v.land()
-        if f.low_battery_at is not None and v.t >= f.low_battery_at:
-            v.battery = min(v.battery, v.params["BAT_LOW_THR"] - 0.01)
-            f.low_battery_at = None
-        for msg_id, hz in self.rates.items():
-            if hz > 0 and v.t >= self._due.get(msg_id, 0.0):
-                self._send(msg_id)
-                self._due[msg_id] = max(self._due.get(msg_id, 0.0) + 1.0 / hz, v.t)
+        f.apply(v)
+        for msg_id in self.streams.due(v.t):
+            self._send(msg_id)
+
+
+def _factory(ev: EmulatedVehicle):
+    """The protocol factory create_datagram_endpoint wants, for an endpoint made beforehand."""
+    return lambda: ev
 
 
 def _param_name(raw) -> str:
     if isinstance(raw, bytes):
         raw = raw.decode("ascii", "ignore")
     return raw.split("\x00")[0]
+
+
+def spaced_homes(n: int, home: tuple[float, float, float], spacing: float) -> list[tuple[float, float, float]]:
+    """Vehicle i's home ``i * spacing`` metres east of ``home`` (the emulator's and px4-sitl's layout)."""
+    lat, lon, alt = home
+    return [tuple(float(v) for v in pymap3d.ned2geodetic(0.0, i * spacing, 0.0, lat, lon, alt))  # type: ignore[misc]
+            for i in range(n)]
 
 
 class EmulatedFleet:
@@ -350,30 +286,28 @@ class EmulatedFleet:
                  listen_base: int = 0, target_host: str = "127.0.0.1", seed: int = 0,
                  homes: list[tuple[float, float, float]] | None = None, sysids: list[int] | None = None):
         if n < 1 or n > 250:
-            raise ValueError(f"--vehicles {n}: allowed 1..250")
+            raise InputError(f"--vehicles {n}: allowed 1..250")
         if speed_factor <= 0:
-            raise ValueError(f"--speed-factor {speed_factor}: must be > 0")
+            raise InputError(f"--speed-factor {speed_factor}: must be > 0")
         if not 0 <= loss < 1:
-            raise ValueError(f"--loss {loss}: allowed 0 <= P < 1")
+            raise InputError(f"--loss {loss}: allowed 0 <= P < 1")
         self.n, self.base_port, self.speed_factor = n, base_port, speed_factor
         self.loss, self.latency, self.seed = loss, latency, seed
         self.listen_base, self.target_host = listen_base, target_host
-        lat, lon, alt = home
-        self.homes = homes or [pymap3d.ned2geodetic(0.0, i * spacing, 0.0, lat, lon, alt) for i in range(n)]
+        self.homes = homes or spaced_homes(n, home, spacing)
         if len(self.homes) != n:
-            raise ValueError(f"{len(self.homes)} home points for {n} vehicles")
+            raise InputError(f"{len(self.homes)} home points for {n} vehicles")
         self.sysids = sysids or list(range(1, n + 1))
         self.vehicles: list[EmulatedVehicle] = []
         self.t = 0.0
         self._task: asyncio.Task | None = None
-        self.loop: asyncio.AbstractEventLoop | None = None
 
-    async def start(self) -> "EmulatedFleet":
-        self.loop = asyncio.get_running_loop()
+    async def start(self) -> EmulatedFleet:
+        loop = asyncio.get_running_loop()
         for i in range(self.n):
             ev = EmulatedVehicle(self, i, self.homes[i])
             port = self.listen_base + i if self.listen_base else 0
-            await self.loop.create_datagram_endpoint(lambda ev=ev: ev, local_addr=("127.0.0.1", port))
+            await loop.create_datagram_endpoint(_factory(ev), local_addr=("127.0.0.1", port))
             self.vehicles.append(ev)
         self._task = asyncio.create_task(self._run())
         return self
@@ -397,9 +331,10 @@ class EmulatedFleet:
 
     async def _run(self) -> None:
         dt = 1.0 / PHYSICS_HZ
-        wall0 = self.loop.time()
+        loop = asyncio.get_running_loop()
+        wall0 = loop.time()
         while True:
-            target = (self.loop.time() - wall0) * self.speed_factor
+            target = (loop.time() - wall0) * self.speed_factor
             steps = 0
             while self.t + dt <= target + 1e-9 and steps < 50:
                 self.t += dt
@@ -411,7 +346,7 @@ class EmulatedFleet:
     async def sleep(self, sim_seconds: float) -> None:
         """Wait for a span of simulated time."""
         end = self.t + sim_seconds
-        while self.t < end:
+        while self.t < end:  # noqa: ASYNC110 - simulated time advances in physics steps of another task
             await asyncio.sleep(min(0.05, (end - self.t) / self.speed_factor + 0.001))
 
     def ports(self) -> list[int]:
@@ -419,10 +354,11 @@ class EmulatedFleet:
 
     def report(self) -> dict:
         """Link and setpoint statistics of every vehicle (for `emulate --stats-json` and benchmarks)."""
-        out = {"sim_time": self.t, "vehicles": []}
+        vehicles: list[dict] = []
+        out = {"sim_time": self.t, "vehicles": vehicles}
         for ev in self.vehicles:
             st = ev.model.stats
-            out["vehicles"].append({
+            vehicles.append({
                 "sysid": ev.sysid, "setpoints": st.count, "setpoint_gaps_offboard": list(st.gaps),
                 "motion_latency": list(ev.stats.motion_latency), "response_latency": list(ev.stats.response_latency),
                 "rx_bad": ev.stats.rx_bad, "tx_messages": ev.stats.tx_messages, "mode": ev.model.mode.name,

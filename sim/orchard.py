@@ -29,7 +29,7 @@ class OrchardLayout:
     @classmethod
     def generate(cls, field: Box, seed: int = 0, row_spacing: float = ROW_SPACING,
                  tree_spacing: float = TREE_SPACING, headland: float = 3.0,
-                 gap_rate: float = 0.08, canopy_radius: tuple[float, float] = CANOPY_RADIUS) -> "OrchardLayout":
+                 gap_rate: float = 0.08, canopy_radius: tuple[float, float] = CANOPY_RADIUS) -> OrchardLayout:
         rng = np.random.default_rng(seed)
         width = field.x1 - field.x0
         n_rows = max(1, int((width - row_spacing / 2) // row_spacing) + 1)

@@ -26,12 +26,24 @@ class Mode(Enum):
         return (main << 16) | (sub << 24)
 
     @classmethod
-    def from_custom(cls, main: int, sub: int) -> "Mode | None":
+    def from_custom(cls, main: int, sub: int) -> Mode | None:
         """The mode a DO_SET_MODE asks for; sub-modes only matter under AUTO."""
         for m in cls:
             if m.value[0] == main and (main != MAIN_AUTO or m.value[1] == sub):
                 return m
         return None
+
+
+NAMES = {MAIN_MANUAL: "MANUAL", MAIN_ACRO: "ACRO", MAIN_STABILIZED: "STABILIZED", (MAIN_AUTO, SUB_MISSION): "MISSION"}
+
+
+def mode_name(custom_mode: int) -> str:
+    """The name of a PX4 custom_mode as HEARTBEAT carries it (MAIN.SUB for one this table lacks)."""
+    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+    m = Mode.from_custom(main, sub)
+    if m is not None:
+        return m.name
+    return NAMES.get((main, sub) if main == MAIN_AUTO else main, f"{main}.{sub}")
 
 
 # COM_OBL_RC_ACT: what PX4 does after COM_OF_LOSS_T without offboard setpoints

@@ -43,21 +43,27 @@ def reference_command(ctrl: CoverageController, p: np.ndarray, state: Importance
     inner = ctrl._poly_b / np.sqrt(2)
     for i in range(n):
         G, h = [], []
-        G.append([-g[i, 0], -g[i, 1], -1.0]); h.append(-b[i])
-        lo_x = min(-c.box_gain * (p[i, 0] - box.x0), inner); hi_x = max(c.box_gain * (box.x1 - p[i, 0]), -inner)
-        lo_y = min(-c.box_gain * (p[i, 1] - box.y0), inner); hi_y = max(c.box_gain * (box.y1 - p[i, 1]), -inner)
-        G += [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]]; h += [hi_x, -lo_x, hi_y, -lo_y]
+        G.append([-g[i, 0], -g[i, 1], -1.0])
+        h.append(-b[i])
+        lo_x = min(-c.box_gain * (p[i, 0] - box.x0), inner)
+        hi_x = max(c.box_gain * (box.x1 - p[i, 0]), -inner)
+        lo_y = min(-c.box_gain * (p[i, 1] - box.y0), inner)
+        hi_y = max(c.box_gain * (box.y1 - p[i, 1]), -inner)
+        G += [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]]
+        h += [hi_x, -lo_x, hi_y, -lo_y]
         s = np.hypot(*g[i])
         face = np.arctan2(g[i, 1], g[i, 0]) if s > 0 else np.arctan2(u_nom[i, 1], u_nom[i, 0])
         for k in range(m):
             a = face + 2 * np.pi * k / m
-            G.append([np.cos(a), np.sin(a), 0.0]); h.append(ctrl._poly_b)
+            G.append([np.cos(a), np.sin(a), 0.0])
+            h.append(ctrl._poly_b)
         for j in range(n):
             if j == i:
                 continue
             dv = p[i] - p[j]
             hij = dv @ dv - c.d_ca ** 2 * (1 + 1e-3)
-            G.append([-2 * dv[0], -2 * dv[1], 0.0]); h.append(c.collision_gain * hij)
+            G.append([-2 * dv[0], -2 * dv[1], 0.0])
+            h.append(c.collision_gain * hij)
         P = matrix(np.diag([2 * c.eps, 2 * c.eps, 2 * c.slack_weight]))
         q = matrix(np.array([-2 * c.eps * u_nom[i, 0], -2 * c.eps * u_nom[i, 1], 0.0]))
         sol = solvers.qp(P, q, matrix(np.array(G, float)), matrix(np.array(h, float)))

@@ -15,6 +15,8 @@ from .orchard import synthetic_priority
 
 def load_psi0(m: Mission) -> tuple[Grid, np.ndarray]:
     cfg = m.importance.psi0
+    if cfg is None:
+        raise MissionError("importance.source = 'psi0' needs an [importance.psi0] table")
     path = Path(cfg.path)
     if not path.exists():
         raise MissionError(f"importance.psi0.path = {cfg.path!r}: file not found")

@@ -98,7 +98,7 @@ class Vehicle:
             return 4
         return 2
 
-    def _log(self, what: str) -> None:
+    def note(self, what: str) -> None:
         self.events.append((self.t, what))
 
     def _set_mode(self, mode: Mode, why: str = "") -> None:
@@ -106,7 +106,7 @@ class Vehicle:
             self.mode = mode
             self.hold_point = self.pos.copy()
             self._rtl_phase = 0
-            self._log(f"mode {mode.name}" + (f" ({why})" if why else ""))
+            self.note(f"mode {mode.name}" + (f" ({why})" if why else ""))
 
     def armable(self) -> str | None:
         """None when arming is allowed, else the reason PX4 would give."""
@@ -128,7 +128,7 @@ class Vehicle:
         self.armed = True
         self._armed_at = self.t
         self._flew = False
-        self._log("armed")
+        self.note("armed")
 
     def disarm(self, force: bool = False) -> None:
         if not self.landed and not force:
@@ -136,7 +136,7 @@ class Vehicle:
         self.armed = False
         self.vel[:] = 0
         self._set_mode(Mode.HOLD)
-        self._log("disarmed")
+        self.note("disarmed")
 
     def takeoff(self, alt_rel: float | None = None) -> None:
         if not self.armed:
@@ -204,10 +204,10 @@ class Vehicle:
         P = self.params
         if self.mode is Mode.OFFBOARD and (self.setpoint is None or self.t - self.setpoint.t > P["COM_OF_LOSS_T"]):
             self._set_mode(OFFBOARD_LOSS_ACTIONS.get(int(P["COM_OBL_RC_ACT"]), Mode.POSCTL), "offboard lost")
-        if self.armed and self.landed and not self._flew and self.mode is not Mode.TAKEOFF:
-            if self.mode is not Mode.OFFBOARD and self.t - self._armed_at > P["COM_DISARM_PRFLT"]:
-                self.disarm()
-                self._log("auto-disarm before takeoff")
+        if self.armed and self.landed and not self._flew and self.mode not in (Mode.TAKEOFF, Mode.OFFBOARD) \
+                and self.t - self._armed_at > P["COM_DISARM_PRFLT"]:
+            self.disarm()
+            self.note("auto-disarm before takeoff")
         target = self._velocity_target() if self.armed else np.zeros(3)
         self._respond(target, dt)
         self.pos += self.vel * dt
@@ -291,7 +291,7 @@ class Vehicle:
                 self.landed = True
                 self._landed_since = self.t
                 self.vel[:] = 0
-                self._log("landed")
+                self.note("landed")
             if self.landed:
                 self.vel[:2] = 0
                 if self.armed and self.mode in (Mode.LAND, Mode.RTL) and \
@@ -301,4 +301,4 @@ class Vehicle:
             self.landed = False
             self._flew = True
             self._landed_since = None
-            self._log("airborne")
+            self.note("airborne")

@@ -6,7 +6,7 @@ import pytest
 
 from mission.config import load_mission
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parent / "data"      # test inputs shipped with the repository (README there)
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 

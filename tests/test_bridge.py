@@ -1,7 +1,10 @@
-"""The mission manager flying emulated vehicles through real MAVLink, end to end."""
+"""The mission manager flying emulated vehicles through real MAVLink over UDP, end to end.
+
+The manager's fault logic is tested in virtual time on in-memory vehicles (test_manager.py);
+these flights prove the real backends, the emulator and the sockets together.
+"""
 import csv
 import json
-import math
 import signal
 import subprocess
 import sys
@@ -12,8 +15,7 @@ import pytest
 from pymavlink import mavutil
 
 from fleet_bridge.flight import demo, fly
-from fleet_bridge.manager import FlightSettings, PreflightError
-from mission.config import load_mission
+from mission.config import FlightConfig, load_mission
 from mission.metrics import min_separation
 from sim.emulator import EmulatedFleet
 
@@ -76,7 +78,7 @@ def check_flight(out, fleet, m, end_fraction, settings_margin=0.0):
 async def test_mission_end_to_end(tmp_path, backend):
     m = small_mission()
     fleets = []
-    s = FlightSettings(end_fraction=0.4, time_limit=120)
+    s = FlightConfig(end_fraction=0.4, time_limit=120)
     await demo(3, tmp_path, backend, free_udp_base(3), speed_factor=3.0, mission=m, settings=s,
                on_fleet=fleets.append)
     check_flight(tmp_path, fleets[0], m, 0.4)
@@ -86,85 +88,10 @@ async def test_mission_with_loss_and_latency(tmp_path):
     m = small_mission()
     fleets = []
     await demo(3, tmp_path, "mavsdk", free_udp_base(3), speed_factor=2.0, mission=m,
-               settings=FlightSettings(end_fraction=0.5, time_limit=120),
+               settings=FlightConfig(end_fraction=0.5, time_limit=120),
                fleet_options={"loss": 0.1, "latency": 0.1}, on_fleet=fleets.append)
     check_flight(tmp_path, fleets[0], m, 0.5)
     assert all(v.stats.dropped_in > 0 for v in fleets[0].vehicles)
-
-
-async def test_silent_vehicle_leaves_and_the_others_finish(tmp_path):
-    m = small_mission()
-    fleets = []
-
-    def arm_fault(fleet):
-        fleets.append(fleet)
-        fleet.vehicles[2].faults.silent_at = 11.0      # a few seconds into the coverage
-
-    await demo(3, tmp_path, "mavsdk", free_udp_base(3), speed_factor=3.0, mission=m,
-               settings=FlightSettings(end_fraction=0.15, time_limit=150), on_fleet=arm_fault)
-    ev = events(tmp_path)
-    out = [e for e in ev if e["event"] == "vehicle_out"]
-    assert len(out) == 1 and out[0]["vehicle"] == 3 and "silent" in out[0]["reason"]
-    assert out[0]["t"] is not None
-    assert "coverage_done" in [e["event"] for e in ev]
-    _, a = read_ts(tmp_path)
-    assert np.isnan(a[-1, 3 + 4 * 2])                 # drone 3 is out of the partition
-    for v in fleets[0].vehicles[:2]:
-        assert v.model.landed and not v.model.armed
-
-
-async def test_controller_fault_sends_zero_velocity_and_holds(tmp_path):
-    m = small_mission()
-    fleets, mgrs = [], []
-
-    def arm(mgr):
-        mgr.inject_fault_at = 8.0
-        mgrs.append(mgr)
-
-    await demo(3, tmp_path, "pymavlink", free_udp_base(3), speed_factor=2.0, mission=m,
-               settings=FlightSettings(end_fraction=0.01, time_limit=120), on_fleet=fleets.append, on_manager=arm)
-    ev = events(tmp_path)
-    fault = next(e for e in ev if e["event"] == "controller_fault")
-    hold = next(e for e in ev if e["event"] == "hold")
-    assert "injected" in fault["error"] and "controller fault" in hold["reason"]
-    start = next(e for e in ev if e["event"] == "coverage_start")["vehicle_time"]
-    t_fault = start + fault["t"]                       # vehicle time of the fault
-    for v in fleets[0].vehicles:
-        after = [r for r in v.model.stats.recent if r[0] >= t_fault - 1e-9 and not math.isnan(r[1])]
-        assert after, "no setpoint after the fault"
-        assert after[0][0] <= t_fault + 0.1              # within one tick (plus a physics step)
-        assert all(math.hypot(r[1], r[2]) < 1e-6 for r in after)
-        assert v.model.landed and not v.model.armed
-
-
-async def test_preflight_refusals_arm_nobody(tmp_path):
-    m = small_mission()
-    # duplicate system ids
-    fleets = []
-    with pytest.raises(PreflightError, match="duplicated: \\[2\\]"):
-        await demo(3, tmp_path / "dup", "pymavlink", free_udp_base(3), speed_factor=2.0, mission=m,
-                   fleet_options={"sysids": [1, 2, 2]}, on_fleet=fleets.append)
-    assert not any(v.model.armed for v in fleets[0].vehicles)
-    assert (tmp_path / "dup" / "summary.json").exists()
-    # no GPS on one vehicle
-    fleets = []
-
-    def no_gps(fleet):
-        fleets.append(fleet)
-        fleet.vehicles[1].faults.gps_loss_at = 0.0
-
-    with pytest.raises(PreflightError, match="vehicle 2 GPS"):
-        await demo(3, tmp_path / "gps", "pymavlink", free_udp_base(3), speed_factor=2.0, mission=m, on_fleet=no_gps)
-    assert not any(v.model.armed for v in fleets[0].vehicles)
-    # vehicles standing too close together (the mission's starts are fine)
-    from mission.frames import FieldFrame
-    frame = FieldFrame(m.field.origin, m.field.heading_deg)
-    homes = [tuple(float(v) for v in frame.to_geodetic(x, 2.0, 0.0)) for x in (4.0, 4.3, 12.0)]
-    fleets = []
-    with pytest.raises(PreflightError, match="start separation"):
-        await demo(3, tmp_path / "close", "pymavlink", free_udp_base(3), speed_factor=2.0, mission=m,
-                   fleet_options={"homes": homes}, on_fleet=fleets.append)
-    assert not any(v.model.armed for v in fleets[0].vehicles)
 
 
 def test_sigint_lands_everyone_and_keeps_the_run(tmp_path):
@@ -179,7 +106,7 @@ def test_sigint_lands_everyone_and_keeps_the_run(tmp_path):
             break
         time.sleep(0.5)
     p.send_signal(signal.SIGINT)
-    stdout, stderr = p.communicate(timeout=120)
+    _stdout, stderr = p.communicate(timeout=120)
     assert p.returncode == 0, stderr[-2000:]
     ev = events(out)
     kinds = [e["event"] for e in ev]
@@ -190,24 +117,6 @@ def test_sigint_lands_everyone_and_keeps_the_run(tmp_path):
     assert len(a) > 100
     s = json.loads((out / "summary.json").read_text())
     assert s["completed"] is False and s["ticks"] == len(a)
-
-
-async def test_low_battery_sends_that_vehicle_home(tmp_path):
-    m = small_mission()
-    fleets = []
-
-    def low(fleet):
-        fleets.append(fleet)
-        fleet.vehicles[0].faults.low_battery_at = 12.0
-
-    await demo(3, tmp_path, "pymavlink", free_udp_base(3), speed_factor=3.0, mission=m,
-               settings=FlightSettings(end_fraction=0.3, time_limit=100), on_fleet=low)
-    ev = events(tmp_path)
-    out = next(e for e in ev if e["event"] == "vehicle_out")
-    assert out["vehicle"] == 1 and "low battery" in out["reason"]
-    v = fleets[0].vehicles[0].model
-    assert any(what.startswith("mode RTL") for _, what in v.events)
-    assert v.landed and not v.armed and np.hypot(*v.pos[:2]) < 1.0      # back at its home
 
 
 async def test_fly_dry_run_connects_and_streams_nothing(tmp_path):

@@ -33,7 +33,7 @@ def test_bad_values_name_key_value_and_what_is_allowed(over, key, allowed):
         load_mission(preset="ifac2022", overrides=over)
     msg = str(e.value)
     assert key in msg and allowed in msg
-    value = list(list(over.values())[0].values())[0]
+    value = next(iter(next(iter(over.values())).values()))
     assert repr(value) in msg
 
 

@@ -113,7 +113,7 @@ def _escape_case(distance: tuple[float, float], nominal: str):
     sc = build(m, psi0=(grid, psi0.reshape(grid.shape)))
     p = sc.start.copy()
     speeds, dirs = [], []
-    for k in range(20):                                          # one second at 20 Hz
+    for _k in range(20):                                          # one second at 20 Hz
         view = sc.stencil.view(p)
         cmd = sc.controller.command(p, sc.state, view)
         sc.state.decay(view, m.run.dt)

@@ -4,7 +4,8 @@ import time
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.offboard import OffboardAsync
@@ -251,7 +252,7 @@ def test_receive_path_never_crashes_on_bad_bytes(data):
     for p in pkts:
         ev.receive(p)
     assert np.all(np.isfinite(ev.model.pos)) and np.all(np.isfinite(ev.model.vel))
-    assert ev.model.params["COM_OBL_RC_ACT"] in range(0, 8)
+    assert ev.model.params["COM_OBL_RC_ACT"] in range(8)
 
 
 def test_position_and_mixed_setpoints_in_local_and_body_frames():

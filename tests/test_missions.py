@@ -1,6 +1,7 @@
 """Whole missions: invariants on randomised missions and the seed's behaviour on the ifac2022 preset."""
 import numpy as np
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from mission.config import load_mission
 from mission.metrics import min_separation

@@ -13,8 +13,8 @@ import jsonschema
 import pytest
 
 from fleet_bridge.flight import demo
-from fleet_bridge.manager import FlightSettings
 from fleet_bridge.mqtt import SCHEMA, BrokerSettings
+from mission.config import FlightConfig
 
 from .conftest import free_udp_base
 from .test_bridge import small_mission
@@ -77,7 +77,7 @@ async def collect(port: int, into: list, stop: asyncio.Event, pattern="fleet-bri
                 while not stop.is_set():
                     try:
                         msg = await asyncio.wait_for(anext(c.messages), 0.2)
-                    except asyncio.TimeoutError:
+                    except TimeoutError:
                         continue
                     into.append((str(msg.topic), json.loads(msg.payload), msg.retain))
         except aiomqtt.MqttError:
@@ -94,7 +94,7 @@ async def test_demo_publishes_valid_telemetry(tmp_path, broker):
     sub = asyncio.create_task(collect(broker.port, msgs, stop))
     await asyncio.sleep(0.3)
     await demo(3, tmp_path / "run", "pymavlink", free_udp_base(3), speed_factor=3.0, mission=small_mission(),
-               settings=FlightSettings(end_fraction=0.5, time_limit=60),
+               settings=FlightConfig(end_fraction=0.5, time_limit=60),
                broker=BrokerSettings("127.0.0.1", broker.port))
     await asyncio.sleep(0.5)
     stop.set()
@@ -156,7 +156,7 @@ async def test_broker_down_mid_mission_never_stops_it(tmp_path, broker):
 
     task = asyncio.create_task(outage())
     s = await demo(3, tmp_path / "run", "pymavlink", free_udp_base(3), speed_factor=2.0, mission=small_mission(),
-                   settings=FlightSettings(end_fraction=0.1, time_limit=90),
+                   settings=FlightConfig(end_fraction=0.1, time_limit=90),
                    broker=BrokerSettings("127.0.0.1", broker.port), on_manager=mgrs.append)
     await task
     pub = mgrs[0].telemetry.pub
@@ -177,7 +177,7 @@ async def test_simulate_publishes_and_watch_shows_it(tmp_path, broker):
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     screen = io.StringIO()
     missions = await watch(BrokerSettings("127.0.0.1", broker.port), "+", seconds=8.0, out=screen)
-    out, err = p.communicate(timeout=60)
+    _out, err = p.communicate(timeout=60)
     assert p.returncode == 0, err
     m = missions["ifac2022"]
     assert set(m["vehicles"]) == {1, 2, 3} and m["coverage"]["J_fraction"] < 1.0

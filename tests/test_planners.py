@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from mission.config import load_mission
-from mission.survey import SurveyPlanner, lanes
 from mission.grid import Box
+from mission.survey import SurveyPlanner, lanes
 from sim.simulator import Trace, simulate
 from sim.sources import scenario_for
 
@@ -17,7 +17,7 @@ from sim.sources import scenario_for
 def t10(m, survey_spacing=None):
     sc = scenario_for(m)
     if survey_spacing is not None:
-        sc = dataclasses.replace(sc, controller=SurveyPlanner(sc.flight_box, m.fleet.n, m.fleet.u_max, survey_spacing,
+        sc = dataclasses.replace(sc, planner=SurveyPlanner(sc.flight_box, m.fleet.n, m.fleet.u_max, survey_spacing,
                                                               m.sensing.sigma, m.sensing.delta))
     tr = Trace()
     simulate(sc, [tr])

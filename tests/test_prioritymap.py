@@ -12,7 +12,7 @@ from mission import prioritymap as pm
 from mission.priority import PriorityError, load_priority
 from sim.orchard import synth_orthomosaic
 
-from .conftest import SHARED
+from .conftest import DATA
 
 BANDS = ["B", "G", "R", "RE", "NIR"]
 
@@ -82,7 +82,7 @@ def test_synthetic_orthomosaic(tmp_path, heading, crs):
 
 
 def test_real_orthomosaic_rows(tmp_path):
-    path = SHARED / "multispectral_rows_615.tif"
+    path = DATA / "multispectral_rows_615.tif"
     r = pm.read_raster(path, ["B", "G", "R", "RE", "NIR"])
     with rasterio.open(path) as ds:
         raw = ds.read(1)
@@ -107,7 +107,7 @@ def test_real_orthomosaic_rows(tmp_path):
 
 
 def test_independent_method_is_calibrated():
-    _, mask, profile, _ = synth_orthomosaic((20.0, 24.0), 0.08, 25.0, seed=3)
+    _, mask, _profile, _ = synth_orthomosaic((20.0, 24.0), 0.08, 25.0, seed=3)
     assert angle_diff(independent_heading(mask == 1, mask != 255), 25.0) <= 2.0
 
 

@@ -7,19 +7,18 @@ from pymavlink.dialects.v20 import common as mav
 
 from fleet_bridge.flight import demo
 from fleet_bridge.link import Tlog
-from fleet_bridge.manager import FlightSettings
 from fleet_bridge.replay import ReplayError, read_ulog, replay
 from fleet_bridge.report import report
-from mission.config import load_mission
+from mission.config import FlightConfig, load_mission
 
-from .conftest import SHARED, free_udp_base
+from .conftest import DATA, free_udp_base
 
 # Real-time flights over UDP on a shared 2-core machine: a test that loses a race with the scheduler is
 # run once more (the same assertions); a real defect fails both times.
 pytestmark = pytest.mark.flaky(reruns=1)
 
 
-ULG = SHARED / "px4_sitl_takeoff_rtl.ulg"
+ULG = DATA / "px4_sitl_takeoff_rtl.ulg"
 
 
 def ts(path):
@@ -47,7 +46,7 @@ async def test_replay_of_a_flights_tlogs_reproduces_its_J(tmp_path):
     m = load_mission(preset="ifac2022")     # the seed's field: J0 large against the start-up transients
     flight = tmp_path / "flight"
     await demo(3, flight, "mavsdk", free_udp_base(3), speed_factor=3.0, mission=m,
-               settings=FlightSettings(end_fraction=0.0, time_limit=45))
+               settings=FlightConfig(end_fraction=0.0, time_limit=45))
     tlogs = sorted((flight / "tlogs").glob("*.tlog"))
     assert len(tlogs) == 3
     s = replay(tlogs, tmp_path / "replay", load_mission(path=flight / "mission.toml"))

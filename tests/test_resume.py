@@ -1,13 +1,15 @@
 """Kill the bridge mid-mission, resume: psi comes back from the last state and the mission completes."""
-import pytest
 import csv
+import functools
 import json
+import operator
 import signal
 import subprocess
 import sys
 import time
 
 import numpy as np
+import pytest
 
 from mission.config import dump_mission
 from mission.frames import FieldFrame
@@ -42,7 +44,7 @@ def test_resume_after_a_bridge_crash(tmp_path):
     for _ in range(4):
         emu.stdout.readline()
     out = tmp_path / "run"
-    vehicles = sum((["--vehicle", f"udpin://0.0.0.0:{base + i}"] for i in range(3)), [])
+    vehicles = functools.reduce(operator.iadd, (["--vehicle", f"udpin://0.0.0.0:{base + i}"] for i in range(3)), [])
     try:
         first = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "fly", str(tmp_path / "mission.toml"),
                                   *vehicles, "--backend", "pymavlink", "--out", str(out)],
@@ -66,7 +68,7 @@ def test_resume_after_a_bridge_crash(tmp_path):
     finally:
         emu.send_signal(signal.SIGINT)
         emu.wait(timeout=30)
-    head, after = rows(out)
+    _head, after = rows(out)
     ev = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
     kinds = [e["event"] for e in ev]
     assert "resume" in kinds and "rejoin" in kinds and "coverage_done" in kinds

@@ -40,7 +40,7 @@ def trained(tmp_path_factory):
 
 
 def test_unet_is_small_and_learns(trained):
-    tmp, out = trained
+    _tmp, out = trained
     params = int(out.split("U-Net: ")[1].split()[0])
     assert params <= 2_000_000
     first, last = (float(x) for x in out.split("loss ")[1].split(" over")[0].split(" -> "))

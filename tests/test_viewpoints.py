@@ -2,7 +2,8 @@
 import math
 
 import numpy as np
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from mission.grid import Grid
 from mission.importance import ImportanceState
@@ -104,7 +105,7 @@ def test_phi_on_demand_equals_full_5d_integration(rng):
     X = grid.centres()[kx * grid.ny + ky]
     full = np.broadcast_to(vf.phi0[:, :, None, None], xs.shape).copy()
     p = np.array([[1.0, 1.0], [3.0, 2.5]])
-    for step in range(60):
+    for _step in range(60):
         view = stencil.view(p)
         state.decay(view, 0.05)
         d2 = np.stack([((X - q) ** 2).sum(-1) for q in p])

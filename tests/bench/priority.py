@@ -13,8 +13,8 @@ import rasterio
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from mission import prioritymap as pm  # noqa: E402
-from sim.orchard import synth_orthomosaic  # noqa: E402
+from mission import prioritymap as pm
+from sim.orchard import synth_orthomosaic
 
 
 def run() -> dict:

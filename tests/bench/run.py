@@ -11,8 +11,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from fleet_bridge.bench import SCENARIOS, run  # noqa: E402
-from tests.bench.fleet import bridge_bench, emulator_bench  # noqa: E402
+from fleet_bridge.bench import SCENARIOS, run
+from tests.bench.fleet import bridge_bench, emulator_bench
 
 if __name__ == "__main__":
     for name in sys.argv[1:] or [*SCENARIOS, "emulator", "bridge"]:

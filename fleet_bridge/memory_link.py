@@ -1,0 +1,193 @@
+"""An in-memory vehicle link: the bridge's VehicleLink driving sim.vehicle.Vehicle directly, no sockets.
+
+It exists so the mission manager's logic (faults, timeouts, preflight,
+take-over rules) can be tested deterministically in the event loop's own
+time: the fleet steps its vehicles in loop time and hands each telemetry
+message to the link's state exactly as a backend would after decoding it
+(the same field dicts the UDP emulator packs, from sim.telemetry). Under a
+virtual-time loop (looptime in the tests) a minute of flight takes well under
+a second. The real backends over UDP stay covered by the end-to-end tests.
+"""
+from __future__ import annotations
+
+import asyncio
+import random
+
+from sim.px4 import Mode
+from sim.telemetry import Faults, Streams, message
+from sim.vehicle import FRAME_LOCAL_NED, Refused, Vehicle
+
+from .link import SETPOINT_STREAM_HZ, LinkError, VehicleLink, clock
+
+PHYSICS_HZ = 50.0
+VELOCITY_ONLY = 0xDC7
+
+
+class MemoryVehicle:
+    """One simulated vehicle of the fleet with its stream rates and faults."""
+
+    def __init__(self, sysid: int, home: tuple[float, float, float], faults: Faults, seed: int):
+        self.sysid = sysid
+        self.home = home
+        self.model = Vehicle(sysid)
+        self.faults = faults
+        self.streams = Streams()
+        self.link: MemoryLink | None = None
+        self.rng = random.Random(seed)
+        self.dropped_in = 0
+
+
+class MemoryFleet:
+    """N vehicles stepped at PHYSICS_HZ of loop time; ``async with MemoryFleet(homes)`` runs them."""
+
+    def __init__(self, homes: list[tuple[float, float, float]], loss: float = 0.0, latency: float = 0.0,
+                 sysids: list[int] | None = None, seed: int = 0):
+        ids = sysids or list(range(1, len(homes) + 1))
+        self.vehicles = [MemoryVehicle(s, h, Faults(loss_in=loss, loss_out=loss, latency=latency), seed * 1000 + i)
+                         for i, (s, h) in enumerate(zip(ids, homes))]
+        self.n = len(self.vehicles)
+        self.t = 0.0
+        self._task: asyncio.Task | None = None
+
+    async def __aenter__(self) -> MemoryFleet:
+        self._task = asyncio.create_task(self._run())
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        if self._task:
+            self._task.cancel()
+            await asyncio.gather(self._task, return_exceptions=True)
+
+    def links(self) -> list[MemoryLink]:
+        return [MemoryLink(self, i) for i in range(self.n)]
+
+    async def _run(self) -> None:
+        dt = 1.0 / PHYSICS_HZ
+        loop = asyncio.get_running_loop()
+        start = loop.time()
+        k = 0
+        while True:
+            k += 1
+            self.t = k * dt
+            for mv in self.vehicles:
+                v = mv.model
+                v.step(dt)
+                mv.faults.apply(v)
+                for msg_id in mv.streams.due(v.t):
+                    self._deliver(mv, msg_id)
+            await asyncio.sleep(max(0.0, start + self.t - loop.time()))
+
+    def _deliver(self, mv: MemoryVehicle, msg_id: int) -> None:
+        link = mv.link
+        if link is None or mv.faults.silent(mv.model.t):
+            return
+        msg = message(mv.model, mv.home, msg_id)
+        if msg is None:
+            return
+        if mv.faults.loss_out and mv.rng.random() < mv.faults.loss_out:
+            return
+        name, fields = msg
+        if mv.faults.latency > 0:
+            asyncio.get_running_loop().call_later(mv.faults.latency, link.receive, name, fields)
+        else:
+            link.receive(name, fields)
+
+
+class MemoryLink(VehicleLink):
+    backend = "memory"
+
+    def __init__(self, fleet: MemoryFleet, index: int):
+        super().__init__(f"memory://{index}", fleet.vehicles[index].sysid)
+        self.mv = fleet.vehicles[index]
+        self.streaming = False
+        self._task: asyncio.Task | None = None
+
+    def receive(self, name: str, fields: dict) -> None:
+        self.state.apply(name, fields, clock())
+
+    async def connect(self, timeout: float = 15.0) -> None:
+        self.mv.link = self
+        self.state.sysid = self.mv.sysid
+        self._task = asyncio.create_task(self._stream())
+        await self.wait_for(lambda: self.state.heartbeat_wall > 0, timeout, "a heartbeat")
+        try:    # a vehicle without GPS has no position: the preflight gate reports it
+            await self.wait_for(lambda: self.state.t is not None and self.state.home is not None, 3.0, "position")
+        except LinkError:
+            pass
+
+    async def close(self) -> None:
+        self.mv.link = None
+        if self._task:
+            self._task.cancel()
+            await asyncio.gather(self._task, return_exceptions=True)
+
+    def _reachable(self) -> None:
+        if self.mv.faults.silent(self.mv.model.t):
+            raise LinkError(f"{self}: command not acknowledged")
+
+    def _do(self, what: str, fn, *args) -> None:
+        self._reachable()
+        try:
+            fn(*args)
+        except Refused as r:
+            raise LinkError(f"{self}: {what} refused: {r}") from None
+
+    async def _stream(self) -> None:
+        while True:
+            if self.streaming:
+                self._send_setpoint()
+            await asyncio.sleep(1.0 / SETPOINT_STREAM_HZ)
+
+    def _send_setpoint(self) -> None:
+        f = self.mv.faults
+        if f.silent(self.mv.model.t) or (f.loss_in and self.mv.rng.random() < f.loss_in):
+            self.mv.dropped_in += 1
+            return
+        self.mv.model.offboard_setpoint(FRAME_LOCAL_NED, VELOCITY_ONLY, (0.0, 0.0, 0.0), self.current_setpoint())
+        self.setpoints_sent += 1
+
+    def set_velocity(self, vn: float, ve: float, vd: float) -> None:
+        super().set_velocity(vn, ve, vd)
+        if self.streaming:
+            self._send_setpoint()
+
+    async def arm(self) -> None:
+        self._do("arming", self.mv.model.arm)
+
+    async def disarm(self) -> None:
+        self._do("disarming", self.mv.model.disarm)
+
+    async def takeoff(self, alt_rel: float) -> None:
+        self._do("takeoff", self.mv.model.takeoff, alt_rel)
+
+    async def land(self) -> None:
+        self.streaming = False
+        self._do("land", self.mv.model.land)
+
+    async def return_home(self) -> None:
+        self.streaming = False
+        self._do("return", self.mv.model.return_home)
+
+    async def hold(self) -> None:
+        self._do("hold", self.mv.model.request_mode, Mode.HOLD)
+        self.streaming = False
+
+    async def start_offboard(self) -> None:
+        self.streaming = True
+        self._send_setpoint()
+        await asyncio.sleep(0.1)
+        self._do("offboard", self.mv.model.request_mode, Mode.OFFBOARD)
+
+    async def stop_offboard(self) -> None:
+        await self.hold()
+
+    async def get_param(self, name: str, integer: bool) -> float:
+        self._reachable()
+        if name not in self.mv.model.params:
+            raise LinkError(f"{self}: parameter {name} not answered")
+        value = self.mv.model.params[name]
+        return int(value) if integer else float(value)
+
+    async def set_param(self, name: str, value: float, integer: bool) -> None:
+        self._reachable()
+        self.mv.model.params[name] = int(value) if integer else float(value)

@@ -1,0 +1,105 @@
+"""One coverage tick, the same for the simulator, flights, replay and the benchmark.
+
+A tick is: psi decays over the elapsed dt as seen from the positions of the
+drones that were observing at the previous tick (exact for positions held
+over dt), the local view of the reported positions is built, the planner
+commands (on the same or on predicted positions), and one typed record comes
+out. The snapshot cadence lives here too, so every run directory gets psi
+snapshots at the same ticks whatever produced them.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from .controller import Command, coverage_terms
+from .importance import ImportanceState
+from .neighbourhood import LocalView, Stencil
+
+
+class Planner(Protocol):
+    """What gives velocities for a tick: the coverage controller or a survey."""
+
+    def command(self, positions: np.ndarray, state: ImportanceState, view: LocalView) -> Command: ...
+
+
+@dataclass(frozen=True)
+class TickRecord:
+    """What one tick saw and decided, for the drones that took part in it."""
+
+    k: int                 # tick number from the start of this step sequence
+    t: float               # mission time, s
+    J: float               # total importance after this tick's decay
+    p: np.ndarray          # (N, 2) reported positions, field frame
+    v: np.ndarray          # (N, 2) reported velocities
+    cmd: Command
+    j_near: np.ndarray     # (N,) importance within 2 sigma of each drone
+    snapshot: bool         # a psi snapshot is due at this tick
+
+    def expanded(self, index: list[int] | np.ndarray, n: int) -> TickRecord:
+        """The record over a fleet of n, this tick's drones at ``index``, the others NaN (not taking part)."""
+        index = np.asarray(index, dtype=int)
+
+        def put(a: np.ndarray, fill: float = np.nan) -> np.ndarray:
+            out = np.full((n, *a.shape[1:]), fill)
+            out[index] = a
+            return out
+
+        c = self.cmd
+        cmd = Command(u=put(c.u, 0.0), I=put(c.I), h=put(c.h), slack=put(c.slack), u_nom=put(c.u_nom, 0.0),
+                      solved=c.solved)
+        return TickRecord(self.k, self.t, self.J, put(self.p), put(self.v), cmd, put(self.j_near), self.snapshot)
+
+
+class CoverageStep:
+    """The tick sequence of one mission: holds the observing view between ticks and the tick count."""
+
+    def __init__(self, state: ImportanceState, stencil: Stencil, planner: Planner,
+                 gamma: Callable[[ImportanceState], float],
+                 sigma: float, delta: float, snapshot_every: int):
+        self.state = state
+        self.stencil = stencil
+        self.planner = planner
+        self._gamma = gamma
+        self.sigma, self.delta = sigma, delta
+        self.snapshot_every = max(1, snapshot_every)
+        self.k = 0
+        self._observed: LocalView | None = None
+
+    def __call__(self, t: float, dt: float, p: np.ndarray, v: np.ndarray, *,
+                 steer: np.ndarray | None = None, observing: np.ndarray | None = None,
+                 planner: Planner | None = None, command: bool = True) -> TickRecord:
+        """One tick at mission time t, dt after the previous one.
+
+        ``steer``: positions to command on (a flight's look-ahead), default p. ``observing``: which
+        drones observe from now until the next tick (default all). ``planner``: this tick's planner
+        (a flight rebuilds it when a vehicle leaves). ``command=False``: no planner, only the
+        coverage terms (a replay).
+        """
+        st = self.state
+        if self._observed is not None:
+            st.decay(self._observed, dt)
+        p = np.asarray(p, dtype=float)
+        view = self.stencil.view(p)
+        if command:
+            plan = planner or self.planner
+            cmd = plan.command(p if steer is None else steer, st, view if steer is None else self.stencil.view(steer))
+        else:
+            cmd = self._passive(view)
+        if observing is None or observing.all():
+            self._observed = view
+        else:
+            self._observed = self.stencil.view(p[observing]) if observing.any() else None
+        rec = TickRecord(self.k, t, st.J, p, np.asarray(v, dtype=float), cmd, st.j_near(view),
+                         self.k % self.snapshot_every == 0)
+        self.k += 1
+        return rec
+
+    def _passive(self, view: LocalView) -> Command:
+        n = view.idx.shape[0]
+        I = coverage_terms(view, self.state.psi, self.sigma, self.delta)[0]
+        return Command(u=np.zeros((n, 2)), I=I, h=I - self._gamma(self.state), slack=np.full(n, np.nan),
+                       u_nom=np.zeros((n, 2)), solved=True)

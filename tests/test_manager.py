@@ -1,0 +1,203 @@
+"""The mission manager's logic on in-memory vehicles, in the event loop's virtual time (looptime).
+
+No sockets and no real waiting: a minute of flight takes about a second, and
+the same mission flown twice gives the same run byte for byte. The real
+backends over UDP are covered by test_bridge.py.
+"""
+import json
+import math
+
+import looptime
+import numpy as np
+import pytest
+
+from fleet_bridge.flight import demo
+from fleet_bridge.manager import PreflightError
+from fleet_bridge.memory_link import PHYSICS_HZ
+from mission.config import FlightConfig, load_mission
+from mission.frames import FieldFrame
+from mission.metrics import min_separation
+from sim.px4 import Mode
+
+from .test_bridge import SMALL, events, read_ts
+
+pytestmark = pytest.mark.looptime
+
+
+def small_mission(**flight):
+    return load_mission(preset="ifac2022", overrides={**SMALL, "flight": flight} if flight else SMALL)
+
+
+async def test_mission_flies_lands_and_keeps_its_guarantees(tmp_path):
+    m = small_mission()
+    fleets = []
+    await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.3, time_limit=120),
+               on_fleet=fleets.append)
+    kinds = [e["event"] for e in events(tmp_path)]
+    assert kinds[:6] == ["start", "preflight", "arming", "takeoff", "at_altitude", "offboard"]
+    assert "coverage_done" in kinds and kinds[-2:] == ["landed", "end"]
+    _head, a = read_ts(tmp_path)
+    assert a[-1, 1] <= 0.3 * a[0, 1]
+    P = np.stack([a[:, [3 + 4 * i, 4 + 4 * i]] for i in range(3)], 1)
+    V = np.stack([a[:, [5 + 4 * i, 6 + 4 * i]] for i in range(3)], 1)
+    assert np.nanmax(np.hypot(V[..., 0], V[..., 1])) <= m.fleet.u_max + 0.05
+    assert min(min_separation(p) for p in P) >= m.controller.d_ca
+    assert np.nanmax(np.abs(a[:, -3:] - m.fleet.z_c)) < 1.0
+    for v in fleets[0].vehicles:
+        assert v.model.landed and not v.model.armed
+        assert v.model.stats.max_gap_offboard <= 0.11          # 20 Hz stream, no gap in virtual time
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["completed"] is True and (tmp_path / "psi" / "index.csv").exists()
+
+
+@pytest.mark.looptime(False)
+def test_the_same_mission_twice_gives_the_same_run(tmp_path):
+    m = small_mission()
+    for name in ("a", "b"):       # each in a fresh virtual-time loop starting at t = 0
+        loop = looptime.new_event_loop(start=0.0)
+        try:
+            loop.run_until_complete(demo(3, tmp_path / name, "memory", mission=m,
+                                         settings=FlightConfig(end_fraction=0.6, time_limit=60)))
+        finally:
+            loop.close()
+    assert (tmp_path / "a" / "timeseries.csv").read_text() == (tmp_path / "b" / "timeseries.csv").read_text()
+
+
+async def test_flight_table_of_the_mission_file_is_used(tmp_path):
+    m = small_mission(time_limit=6.0, end_fraction=0.0)
+    await demo(3, tmp_path, "memory", mission=m)
+    ev = events(tmp_path)
+    limit = next(e for e in ev if e["event"] == "time_limit")
+    assert 6.0 <= limit["t"] <= 6.2
+    assert "flight" in (tmp_path / "mission.toml").read_text()
+
+
+async def test_silent_vehicle_leaves_and_the_others_finish(tmp_path):
+    m = small_mission()
+    fleets = []
+
+    def arm_fault(fleet):
+        fleets.append(fleet)
+        fleet.vehicles[2].faults.silent_at = 11.0      # a few seconds into the coverage
+
+    await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.15, time_limit=150),
+               on_fleet=arm_fault)
+    ev = events(tmp_path)
+    out = [e for e in ev if e["event"] == "vehicle_out"]
+    assert len(out) == 1 and out[0]["vehicle"] == 3 and "silent" in out[0]["reason"]
+    assert out[0]["t"] is not None
+    assert "coverage_done" in [e["event"] for e in ev]
+    _, a = read_ts(tmp_path)
+    assert np.isnan(a[-1, 3 + 4 * 2])                 # drone 3 is out of the partition
+    for v in fleets[0].vehicles[:2]:
+        assert v.model.landed and not v.model.armed
+
+
+async def test_controller_fault_sends_zero_velocity_and_holds(tmp_path):
+    m = small_mission()
+    fleets = []
+
+    def arm(mgr):
+        mgr.inject_fault_at = 8.0
+
+    await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.01, time_limit=120),
+               on_fleet=fleets.append, on_manager=arm)
+    ev = events(tmp_path)
+    fault = next(e for e in ev if e["event"] == "controller_fault")
+    hold = next(e for e in ev if e["event"] == "hold")
+    assert "injected" in fault["error"] and "controller fault" in hold["reason"]
+    start = next(e for e in ev if e["event"] == "coverage_start")["vehicle_time"]
+    t_fault = start + fault["t"]                       # vehicle time of the fault (ms resolution)
+    for v in fleets[0].vehicles:
+        after = [r for r in v.model.stats.recent if r[0] >= t_fault - 1e-9 and not math.isnan(r[1])]
+        assert after, "no setpoint after the fault"
+        # the zero setpoint goes out at once (a stream setpoint of the same physics step may predate it)
+        zero = [r for r in after if math.hypot(r[1], r[2]) < 1e-6]
+        assert zero and zero[0][0] <= t_fault + 1 / PHYSICS_HZ + 0.001
+        assert all(math.hypot(r[1], r[2]) < 1e-6 for r in after if r[0] > zero[0][0])
+        assert np.allclose(v.model.setpoint.vel, 0.0)    # what the vehicle holds when it is told to land
+        assert v.model.landed and not v.model.armed
+
+
+async def test_preflight_refusals_arm_nobody(tmp_path):
+    m = small_mission()
+    fleets = []
+    with pytest.raises(PreflightError, match="duplicated: \\[2\\]"):
+        await demo(3, tmp_path / "dup", "memory", mission=m, fleet_options={"sysids": [1, 2, 2]},
+                   on_fleet=fleets.append)
+    assert not any(v.model.armed for v in fleets[0].vehicles)
+    assert (tmp_path / "dup" / "summary.json").exists()
+    fleets = []
+
+    def no_gps(fleet):
+        fleets.append(fleet)
+        fleet.vehicles[1].faults.gps_loss_at = 0.0
+
+    with pytest.raises(PreflightError, match="vehicle 2 GPS"):
+        await demo(3, tmp_path / "gps", "memory", mission=m, on_fleet=no_gps)
+    assert not any(v.model.armed for v in fleets[0].vehicles)
+    frame = FieldFrame(m.field.origin, m.field.heading_deg)
+    homes = [tuple(float(v) for v in frame.to_geodetic(x, 2.0, 0.0)) for x in (4.0, 4.3, 12.0)]
+    fleets = []
+    with pytest.raises(PreflightError, match="start separation"):
+        await demo(3, tmp_path / "close", "memory", mission=m, fleet_options={"homes": homes},
+                   on_fleet=fleets.append)
+    assert not any(v.model.armed for v in fleets[0].vehicles)
+
+
+async def test_low_battery_sends_that_vehicle_home(tmp_path):
+    m = small_mission()
+    fleets = []
+
+    def low(fleet):
+        fleets.append(fleet)
+        fleet.vehicles[0].faults.low_battery_at = 12.0
+
+    await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.3, time_limit=100),
+               on_fleet=low)
+    out = next(e for e in events(tmp_path) if e["event"] == "vehicle_out")
+    assert out["vehicle"] == 1 and "low battery" in out["reason"]
+    v = fleets[0].vehicles[0].model
+    assert any(what.startswith("mode RTL") for _, what in v.events)
+    assert v.landed and not v.armed and np.hypot(*v.pos[:2]) < 1.0      # back at its home
+
+
+async def test_offboard_lost_is_retried_then_that_vehicle_lands(tmp_path):
+    m = small_mission()
+    fleets = []
+    await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.2, time_limit=60,
+                                                                        offboard_retries=1),
+               on_fleet=fleets.append, on_manager=lambda mgr: _kick_out_of_offboard(mgr, fleets))
+    ev = events(tmp_path)
+    lost = [e for e in ev if e["event"] == "offboard_lost"]
+    assert [e["attempt"] for e in lost] == [1, 2] and all(e["vehicle"] == 2 for e in lost)
+    out = next(e for e in ev if e["event"] == "vehicle_out")
+    assert out["vehicle"] == 2 and "left offboard" in out["reason"]
+    assert "coverage_done" in [e["event"] for e in ev]
+    assert all(v.model.landed and not v.model.armed for v in fleets[0].vehicles)
+
+
+def _kick_out_of_offboard(mgr, fleets):
+    """Twice, a few seconds apart, something switches vehicle 2 to HOLD behind the bridge's back."""
+    import asyncio
+
+    async def kick():
+        v = fleets[0].vehicles[1].model
+        while v.mode is not Mode.OFFBOARD:
+            await asyncio.sleep(0.1)
+        for _ in range(2):
+            await asyncio.sleep(4.0)
+            v.request_mode(Mode.HOLD)
+            while v.mode is not Mode.OFFBOARD:
+                await asyncio.sleep(0.1)
+    mgr._kick = asyncio.get_running_loop().create_task(kick())
+
+
+async def test_lossy_link_still_completes(tmp_path):
+    m = small_mission()
+    fleets = []
+    await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.5, time_limit=120),
+               fleet_options={"loss": 0.2, "latency": 0.1}, on_fleet=fleets.append)
+    assert "coverage_done" in [e["event"] for e in events(tmp_path)]
+    assert all(v.dropped_in > 0 for v in fleets[0].vehicles)
+    assert all(v.model.landed and not v.model.armed for v in fleets[0].vehicles)
