@@ -11,6 +11,7 @@ import asyncio
 import math
 import time
 from abc import ABC, abstractmethod
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -53,9 +54,12 @@ class VehicleState:
     battery: float = math.nan         # 0..1
     gps_fix: int = 0
     sensors_healthy: int = 0
+    sensors_present: int = 0
+    autopilot: int = 0                # MAV_AUTOPILOT of the heartbeat
     home: tuple[float, float, float] | None = None
     positions: int = 0
     updated: asyncio.Event = field(default_factory=asyncio.Event)
+    texts: deque = field(default_factory=lambda: deque(maxlen=20))   # (severity, STATUSTEXT) of the autopilot
     listeners: set[Callable[[], None]] = field(default_factory=set)   # called after every message (wake-ups)
 
     @property
@@ -65,6 +69,18 @@ class VehicleState:
     @property
     def gps_ok(self) -> bool:
         return self.gps_fix >= 3 and bool(self.sensors_healthy & mav.MAV_SYS_STATUS_SENSOR_GPS)
+
+    def last_warning(self) -> str | None:
+        """The autopilot's most recent warning or worse (STATUSTEXT severity <= WARNING), if any."""
+        return next((t for sev, t in reversed(self.texts) if sev <= mav.MAV_SEVERITY_WARNING), None)
+
+    @property
+    def prearm_ok(self) -> bool:
+        """The autopilot's own pre-arm checks pass (PX4 reports them as a SYS_STATUS sensor bit)."""
+        if self.sensors_healthy & mav.MAV_SYS_STATUS_PREARM_CHECK:
+            return True
+        # PX4 sets only the health bit (never "present"); an autopilot that reports neither: arming will tell
+        return self.autopilot != mav.MAV_AUTOPILOT_PX4 and not self.sensors_present & mav.MAV_SYS_STATUS_PREARM_CHECK
 
     def apply(self, name: str, f: dict, now: float) -> None:
         """Update from one MAVLink message given as a field dict."""
@@ -85,6 +101,7 @@ class VehicleState:
             if f.get("autopilot") == mav.MAV_AUTOPILOT_INVALID:
                 return
             self.heartbeat_wall = now
+            self.autopilot = f["autopilot"]
             self.armed = bool(f["base_mode"] & mav.MAV_MODE_FLAG_SAFETY_ARMED)
             cm = f["custom_mode"]
             self.mode = mode_name(cm)
@@ -92,10 +109,14 @@ class VehicleState:
             self.landed_state = f["landed_state"]
         elif name == "SYS_STATUS":
             self.sensors_healthy = f["onboard_control_sensors_health"]
+            self.sensors_present = f["onboard_control_sensors_present"]
             if f["battery_remaining"] >= 0:
                 self.battery = f["battery_remaining"] / 100.0
         elif name == "GPS_RAW_INT":
             self.gps_fix = f["fix_type"]
+        elif name == "STATUSTEXT":
+            text = f["text"].decode(errors="replace") if isinstance(f["text"], bytes) else str(f["text"])
+            self.texts.append((int(f["severity"]), text.split("\x00")[0].strip()))
         elif name == "HOME_POSITION":
             self.home = (f["latitude"] * 1e-7, f["longitude"] * 1e-7, f["altitude"] / 1000.0)
 

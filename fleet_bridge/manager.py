@@ -124,8 +124,9 @@ class MissionManager:
     async def preflight(self) -> list[dict]:
         rep: list[dict] = []
 
-        def complete(st):
-            return st.t is not None and st.home is not None and st.battery == st.battery and st.gps_fix > 0
+        def complete(st: VehicleState) -> bool:
+            ready = st.prearm_ok or (self.resuming and st.armed)
+            return st.t is not None and st.home is not None and st.battery == st.battery and st.gps_fix > 0 and ready
 
         # lossy or slow links: give every vehicle's telemetry a moment to arrive before judging it
         await self._until(lambda: all(complete(mb.link.state) for mb in self.fleet), self.s.preflight_wait)
@@ -151,6 +152,10 @@ class MissionManager:
             else:
                 check(f"vehicle {st.sysid} landed", st.landed and not st.armed,
                       f"landed state {st.landed_state}, armed {st.armed}")
+                why = st.last_warning()
+                check(f"vehicle {st.sysid} pre-arm checks", st.prearm_ok,
+                      "pass" if st.prearm_ok else f"the autopilot reports them failing in mode {st.mode}"
+                      + (f" (it says: {why})" if why else ""))
             if st.t is not None:
                 self._read(mb)
             box = self.sc.flight_box

@@ -66,6 +66,7 @@ PARAMS: dict[str, tuple[float, str]] = {
     "MPC_XY_VEL_MAX": (12.0, REAL),
     "MPC_XY_CRUISE": (5.0, REAL),
     "MPC_ACC_HOR_MAX": (5.0, REAL),
+    "MPC_ACC_HOR": (3.0, REAL),
     "MPC_Z_VEL_MAX_UP": (3.0, REAL),
     "MPC_Z_VEL_MAX_DN": (1.5, REAL),
     "MPC_TKO_SPEED": (1.5, REAL),

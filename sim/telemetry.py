@@ -103,8 +103,9 @@ def message(v: Vehicle, home: tuple[float, float, float], msg_id: int) -> tuple[
             health &= ~mav.MAV_SYS_STATUS_SENSOR_GPS
         if v.armable() is not None and not v.armed:
             health &= ~mav.MAV_SYS_STATUS_PREARM_CHECK
+        present = SENSORS & ~mav.MAV_SYS_STATUS_PREARM_CHECK      # PX4 reports pre-arm in "health" only
         return "SYS_STATUS", {
-            "onboard_control_sensors_present": SENSORS, "onboard_control_sensors_enabled": SENSORS,
+            "onboard_control_sensors_present": present, "onboard_control_sensors_enabled": present,
             "onboard_control_sensors_health": health, "load": 300,
             "voltage_battery": int(1000 * (14.0 + 2.8 * v.battery)),
             "current_battery": 1200 if v.armed else 50, "battery_remaining": int(round(100 * v.battery)),

@@ -2,7 +2,9 @@
 
 Kinematics: a first-order velocity response (time constant TAU) towards the
 mode's velocity target, with the horizontal acceleration limit MPC_ACC_HOR_MAX
-and the speed limits MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP/DN. Positions are local
+and the speed limits MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP/DN. The horizontal
+response, the take-off spool-up and the failsafe without RC follow what the
+real PX4 SITL (SIH) does in the same scripted session (tests/conformance.py). Positions are local
 NED metres from the vehicle's home; the emulator turns them into WGS84.
 """
 from __future__ import annotations
@@ -15,7 +17,12 @@ import numpy as np
 
 from .px4 import OFFBOARD_LOSS_ACTIONS, PARAMS, Mode
 
-TAU = 0.25            # s, velocity response
+TAU = 0.35            # s, velocity response
+# Measured on the PX4 SITL (SIH) build with the same scripted session (tests/conformance.py):
+VEL_FF = 0.75         # a horizontal velocity target is first reached to this fraction (2.3 of 3 m/s in 2 s) ...
+VEL_TI = 15.0         # s ... and the rest is closed slowly (2.43 m/s after 5 s)
+SPOOLUP_S = 2.5       # s from the take-off command to leaving the ground
+TKO_RAMP_S = 4.0      # s over which the climb speed ramps up to MPC_TKO_SPEED
 POS_GAIN = 1.0        # 1/s, position hold and position setpoints
 HOVER_DRAIN = 1 / 1500.0   # battery fraction per second hovering (25 min)
 SPEED_DRAIN = 1 / 60000.0  # extra per (m/s)^2 per second
@@ -75,6 +82,9 @@ class Vehicle:
         self.hold_point = np.zeros(3)
         self.takeoff_alt = 0.0
         self.setpoint: Setpoint | None = None
+        self.rc = False               # no RC transmitter: PX4 turns Position/Altitude fallbacks into RTL
+        self._takeoff_t0 = 0.0
+        self._vint = np.zeros(2)      # the slow part of the horizontal velocity response
         self.stats = SetpointStats()
         self._landed_since: float | None = 0.0
         self._armed_at = 0.0
@@ -144,6 +154,7 @@ class Vehicle:
         if not self.gps_ok:
             raise Refused(DENIED, "takeoff denied: no GPS")
         self.takeoff_alt = alt_rel if alt_rel is not None and math.isfinite(alt_rel) else self.params["MIS_TAKEOFF_ALT"]
+        self._takeoff_t0 = self.t
         self._set_mode(Mode.TAKEOFF)
 
     def land(self) -> None:
@@ -153,7 +164,8 @@ class Vehicle:
         self._set_mode(Mode.RTL)
 
     def request_mode(self, mode: Mode) -> None:
-        if mode is Mode.OFFBOARD and not self.setpoints_streaming():
+        if mode is Mode.OFFBOARD and self.armed and not self.setpoints_streaming():
+            # disarmed, PX4 (SIH, measured) accepts OFFBOARD without a stream; armed it needs one
             raise Refused(TEMPORARILY_REJECTED, "offboard denied: no setpoint stream")
         if mode is Mode.TAKEOFF:
             self.takeoff()
@@ -202,8 +214,12 @@ class Vehicle:
     def step(self, dt: float) -> None:
         self.t += dt
         P = self.params
-        if self.mode is Mode.OFFBOARD and (self.setpoint is None or self.t - self.setpoint.t > P["COM_OF_LOSS_T"]):
-            self._set_mode(OFFBOARD_LOSS_ACTIONS.get(int(P["COM_OBL_RC_ACT"]), Mode.POSCTL), "offboard lost")
+        if self.mode is Mode.OFFBOARD and self.armed and \
+                (self.setpoint is None or self.t - self.setpoint.t > P["COM_OF_LOSS_T"]):
+            action = OFFBOARD_LOSS_ACTIONS.get(int(P["COM_OBL_RC_ACT"]), Mode.POSCTL)
+            if action in (Mode.POSCTL, Mode.ALTCTL) and not self.rc:
+                action = Mode.RTL                  # as PX4 does without RC (measured)
+            self._set_mode(action, "offboard lost")
         if self.armed and self.landed and not self._flew and self.mode not in (Mode.TAKEOFF, Mode.OFFBOARD) \
                 and self.t - self._armed_at > P["COM_DISARM_PRFLT"]:
             self.disarm()
@@ -226,7 +242,8 @@ class Vehicle:
         m = self.mode
         if m is Mode.TAKEOFF:
             v = self._hold(self.hold_point)
-            v[2] = -P["MPC_TKO_SPEED"]
+            since = self.t - self._takeoff_t0 - SPOOLUP_S
+            v[2] = -P["MPC_TKO_SPEED"] * min(1.0, max(0.0, since) / TKO_RAMP_S)
             if self.altitude >= self.takeoff_alt - 0.05:
                 self._set_mode(Mode.HOLD, "takeoff done")
                 v = self._hold(self.hold_point)
@@ -275,10 +292,16 @@ class Vehicle:
         hs = float(np.hypot(*h))
         if hs > P["MPC_XY_VEL_MAX"]:
             h = h * (P["MPC_XY_VEL_MAX"] / hs)
+        sp = self.setpoint
+        if self.landed or not (self.mode is Mode.OFFBOARD and sp is not None and sp.pos is None):
+            self._vint[:] = 0.0          # position-controlled modes close their own error
+        else:                            # velocity-only offboard setpoints: the response measured on PX4 SIH
+            self._vint += (h - self.vel[:2]) * dt / VEL_TI
+            h = VEL_FF * h + self._vint
         vz = min(max(target[2], -P["MPC_Z_VEL_MAX_UP"]), P["MPC_Z_VEL_MAX_DN"])
         dv = (np.array([h[0], h[1], vz]) - self.vel) * min(1.0, dt / TAU)
         ah = float(np.hypot(dv[0], dv[1]))
-        lim = P["MPC_ACC_HOR_MAX"] * dt
+        lim = P["MPC_ACC_HOR"] * dt
         if ah > lim:
             dv[:2] *= lim / ah
         self.vel += dv

@@ -69,8 +69,10 @@ async def _fly(fleet, index, system, vel, fly_s):
     await fleet.sleep(fly_s)
     moved, dt = ev.model.pos - p0, fleet.t - t0
     expect = np.array(vel) * dt
-    # first-order response: the vehicle lags the command by about TAU
-    assert np.allclose(moved[:2], expect[:2], atol=0.35 * np.hypot(vel[0], vel[1]) + 0.2), (moved, expect)
+    # the response measured on PX4 SITL (SIH): about 75-80 % of the velocity at once, the rest slowly
+    ratio = np.hypot(*moved[:2]) / np.hypot(*expect[:2])
+    cos = moved[:2] @ expect[:2] / (np.hypot(*moved[:2]) * np.hypot(*expect[:2]))
+    assert 0.6 <= ratio <= 1.0 and cos > 0.99, (moved, expect)
     await off.stop()
     await act.land()
     await _until(lambda: not ev.model.armed, fleet, 30, "landing and disarm")
@@ -126,9 +128,13 @@ async def test_refusals_as_px4_gives_them():
         await a.connect()
         await b.wait_for(lambda: True, 1, "")
         await asyncio.gather(b.connect(timeout=5), return_exceptions=True)   # no GPS: no position either
-        # offboard without a setpoint stream
+        # offboard without a setpoint stream: accepted while disarmed (as PX4 SITL does), refused when armed
+        await a.command(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0)
+        await a.command(mav.MAV_CMD_DO_SET_MODE, 1, 4, 3)
+        await a.arm()
         with pytest.raises(LinkError, match="TEMPORARILY_REJECTED"):
             await a.command(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0)
+        await a.disarm()
         # unknown commands
         with pytest.raises(LinkError, match="UNSUPPORTED"):
             await a.command(31999)
@@ -142,12 +148,14 @@ async def test_refusals_as_px4_gives_them():
 
 
 async def test_offboard_loss_falls_back_to_the_configured_action():
-    actions = {0: Mode.POSCTL, 3: Mode.RTL, 4: Mode.LAND, 5: Mode.HOLD}
+    # 0 (Position) without RC is RTL, as PX4 SITL does; with RC (vehicle 2) it is Position
+    actions = {0: Mode.RTL, 1: Mode.POSCTL, 3: Mode.RTL, 4: Mode.LAND, 5: Mode.HOLD}
     base = free_udp_base(len(actions))
     async with EmulatedFleet(len(actions), base_port=base, speed_factor=2.0) as fleet:
         links = [MavlinkLink(f"udpin://0.0.0.0:{base + i}") for i in range(len(actions))]
         await asyncio.gather(*(ln.connect() for ln in links))
-        for ln, act in zip(links, actions):
+        fleet.vehicles[1].model.rc = True
+        for ln, act in zip(links, [0, 0, 3, 4, 5]):
             await ln.set_param("COM_OBL_RC_ACT", act, integer=True)
             assert await ln.get_param("COM_OBL_RC_ACT", True) == act
             await ln.arm()
@@ -276,7 +284,7 @@ def test_position_and_mixed_setpoints_in_local_and_body_frames():
     for _ in range(150):
         v.offboard_setpoint(FRAME_BODY_NED, 0xDC7, (0, 0, 0), (1.0, 0.0, 0.0))
         v.step(0.02)
-    assert v.vel[1] > 0.9 and abs(v.vel[0]) < 0.1
+    assert v.vel[1] > 0.75 and abs(v.vel[0]) < 0.1      # PX4 SIH's response: about 80 % after 3 s
     # mixed: position with a velocity feed-forward
     mixed = 0b110111000000
     for _ in range(300):

@@ -78,7 +78,7 @@ async def test_silent_vehicle_leaves_and_the_others_finish(tmp_path):
 
     def arm_fault(fleet):
         fleets.append(fleet)
-        fleet.vehicles[2].faults.silent_at = 11.0      # a few seconds into the coverage
+        fleet.vehicles[2].faults.silent_at = 20.0      # a few seconds into the coverage (take-off ends ~13 s)
 
     await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.15, time_limit=150),
                on_fleet=arm_fault)

@@ -1,0 +1,89 @@
+"""The same mission on the simulator, the emulator and the real PX4 SITL (SIH), side by side; and the
+conformance session (tests/conformance.py) against PX4 and the emulator.
+
+    FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py            # the three-way mission (about 2 min)
+    FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py conformance
+
+Prints one JSON object per run (and, for conformance, the README's markdown table on stderr).
+"""
+import asyncio
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+from fleet_bridge.flight import demo, demo_px4, start_homes  # noqa: E402
+from fleet_bridge.px4_sitl import Px4Fleet, api_url  # noqa: E402
+from fleet_bridge.rundir import RunRecorder, read_timeseries  # noqa: E402
+from mission.config import FlightConfig, load_mission  # noqa: E402
+from sim.emulator import EmulatedFleet  # noqa: E402
+from sim.simulator import simulate  # noqa: E402
+from sim.sources import scenario_for  # noqa: E402
+from tests import conformance  # noqa: E402
+from tests.conftest import free_udp_base  # noqa: E402
+
+FIELD = {"name": "bench-px4", "field": {"x": [0.0, 24.0], "y": [0.0, 24.0]},
+         "fleet": {"start": [[4.0, 2.0], [8.0, 2.0], [12.0, 2.0]]}, "run": {"duration": 40.0}}
+SECONDS = 40.0
+
+
+def summary_row(kind: str, run: Path) -> dict:
+    s = json.loads((run / "summary.json").read_text())
+    ts = read_timeseries(run)
+    t, J = ts["t"] - ts["t"][0], ts["J"] / s["J0"]
+    n = s["drones"]
+    speed = np.hypot(*[np.stack([ts[f"v{a}{i}"] for i in range(1, n + 1)]) for a in "xy"])
+    at = {f"J_{k}s": round(float(J[np.argmin(np.abs(t - k))]), 4) for k in (10, 20, 30, 40) if t[-1] >= k - 0.1}
+    return {"run": kind, **at, "J_final": round(s["J_final_fraction"], 4), "min_separation_m": s["min_separation"],
+            "max_speed": round(s["max_speed"], 2), "mean_speed": round(float(np.nanmean(speed)), 2),
+            "distance_m": round(s["distance_flown"], 1)}
+
+
+async def three_way(package: str) -> list[dict]:
+    m = load_mission(preset="ifac2022", overrides=FIELD)
+    flight = FlightConfig(end_fraction=0.0, time_limit=SECONDS)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp)
+        sc = scenario_for(m)
+        with RunRecorder(out / "sim", sc) as rec:
+            simulate(sc, [rec])
+            rec.close(completed=True)
+        rows.append(summary_row("simulator", out / "sim"))
+        await demo(3, out / "emu", "mavsdk", free_udp_base(3), speed_factor=1.0, mission=m, settings=flight)
+        rows.append(summary_row("emulator (MAVSDK)", out / "emu"))
+        await demo_px4(3, out / "px4", package, "mavsdk", mission=m, settings=flight)
+        rows.append(summary_row("PX4 SITL SIH (MAVSDK)", out / "px4"))
+    return rows
+
+
+async def conformance_run(package: str) -> dict:
+    m = load_mission(preset="ifac2022", overrides=FIELD)
+    home = start_homes(m)[0]
+    base = free_udp_base(1)
+
+    async def emulated():
+        async with EmulatedFleet(1, base_port=base, homes=[home]):
+            return await conformance.session(f"udpin://0.0.0.0:{base}")
+    with tempfile.TemporaryDirectory() as tmp, Px4Fleet(package, [home], Path(tmp)):
+        real, emu = await asyncio.gather(conformance.session(api_url(0)), emulated())
+    rows = conformance.compare(emu, real)
+    print(conformance.table(rows), file=sys.stderr)
+    return {"bench": "conformance", "rows": rows}
+
+
+if __name__ == "__main__":
+    package = os.environ.get("FLEET_BRIDGE_PX4_SITL")
+    if not package:
+        sys.exit("set FLEET_BRIDGE_PX4_SITL to a PX4 SITL tree or its .tar.gz")
+    if sys.argv[1:] == ["conformance"]:
+        print(json.dumps(asyncio.run(conformance_run(package))), flush=True)
+    else:
+        for row in asyncio.run(three_way(package)):
+            print(json.dumps({"bench": "px4-three-way", **row}), flush=True)

@@ -1,0 +1,196 @@
+"""One scripted session against a PX4-like vehicle, to hold the emulator to the real PX4 (SITL, SIH).
+
+The same script runs through the bridge's raw pymavlink link against either:
+connect, message rates, parameters, offboard entry without a setpoint stream,
+arm and take off, offboard entry with one, a velocity step, offboard loss
+(the autopilot's own failsafe), return to launch until disarmed. It returns
+what an operator or the bridge would see: mode sequence, command results,
+timings and the velocity response. ``compare`` states the tolerances.
+"""
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mav
+
+from fleet_bridge.link import LinkError, clock
+from fleet_bridge.mavlink_link import MavlinkLink
+
+STEP_SPEED = 3.0       # m/s north
+STEP_S = 5.0
+TAKEOFF_ALT = 5.0
+
+
+async def _sample(link: MavlinkLink, seconds: float, out: list, modes: list) -> None:
+    """Record (t, vn, ve, alt, mode) at every position report for a while; modes as they change."""
+    end = clock() + seconds
+    while clock() < end:
+        link.state.updated.clear()
+        try:
+            async with asyncio.timeout(0.5):
+                await link.state.updated.wait()
+        except TimeoutError:
+            pass
+        st = link.state
+        out.append((clock(), st.vel_ned[0], st.vel_ned[1], st.alt_rel, st.mode))
+        if not modes or modes[-1] != st.mode:
+            modes.append(st.mode)
+
+
+async def _until(link: MavlinkLink, cond, timeout: float, samples: list, modes: list) -> float | None:
+    """Seconds until cond() holds (sampling meanwhile), None on timeout."""
+    t0 = clock()
+    while clock() - t0 < timeout:
+        if cond():
+            return round(clock() - t0, 2)
+        await _sample(link, 0.1, samples, modes)
+    return None
+
+
+async def _result(coro) -> str:
+    try:
+        await coro
+        return "ACCEPTED"
+    except LinkError as e:
+        return str(e).rsplit(": ", 1)[-1]
+
+
+def step_response(samples: list, t0: float, target: float) -> dict:
+    """Time to 63 % of the target (the response's time constant), overshoot and top speed after a step at t0.
+
+    (PX4 SIH reaches about 80 % of a 3 m/s step within the 5 s: a 10-90 % rise time is undefined there.)
+    """
+    a = np.array([(t - t0, vn) for t, vn, *_ in samples if t >= t0])
+    if len(a) < 3:
+        return {"t63_s": None, "overshoot": None, "top_speed": None}
+    t, v = a[:, 0], a[:, 1]
+    idx = np.flatnonzero(v >= 0.63 * target)
+    return {"t63_s": round(float(t[idx[0]]), 2) if idx.size else None,
+            "overshoot": round(float(v.max()) / target - 1, 3), "top_speed": round(float(v.max()), 2)}
+
+
+async def session(url: str) -> dict:
+    """The scripted session against the vehicle on ``url`` (pymavlink backend); the vehicle ends landed."""
+    link = MavlinkLink(url)
+    samples: list = []
+    modes: list = []
+    out: dict = {}
+    await link.connect(timeout=20)
+    try:
+        if link.state.mode != "HOLD":      # a vehicle used before (PX4 restores the last chosen mode)
+            await _result(link.hold())
+            await _sample(link, 1.5, samples, [])
+        modes.append(link.state.mode)
+        # the bridge asks for 20 Hz positions at connect; count what arrives
+        p0, h0, t0 = link.state.positions, link.state.heartbeat_wall, clock()
+        beats = 0
+        end = t0 + 3.0
+        while clock() < end:
+            hb = link.state.heartbeat_wall
+            await asyncio.sleep(0.05)
+            beats += link.state.heartbeat_wall != hb
+        out["position_hz"] = round((link.state.positions - p0) / (clock() - t0), 1)
+        out["heartbeat_hz"] = round(beats / (clock() - t0), 1)
+        del h0
+        out["COM_OF_LOSS_T"] = await link.get_param("COM_OF_LOSS_T", False)
+        out["COM_OBL_RC_ACT"] = await link.get_param("COM_OBL_RC_ACT", True)
+        out["ready_s"] = await _until(link, lambda: link.state.prearm_ok, 20, samples, modes)
+        out["offboard_without_stream"] = await _result(link.command(
+            mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0, retries=1))
+        await _sample(link, 1.0, samples, modes)
+        out["mode_after_offboard_without_stream"] = link.state.mode
+        if link.state.mode != "HOLD":
+            await _result(link.hold())
+            await _sample(link, 1.2, samples, modes)      # heartbeats are 1 Hz: let the mode show
+        t_arm = clock()
+        out["arm"] = await _result(link.arm())
+        while out["arm"] != "ACCEPTED" and clock() - t_arm < 15:      # PX4 settles its heading after start
+            await _sample(link, 0.5, samples, modes)
+            out["arm"] = await _result(link.arm())
+        out["arm_wait_s"] = round(clock() - t_arm, 1)
+        out["takeoff"] = await _result(link.takeoff(TAKEOFF_ALT))
+        t_climb = clock()
+        out["climb_s"] = await _until(link, lambda: link.state.alt_rel >= TAKEOFF_ALT - 0.3, 40, samples, modes)
+        await _sample(link, 2.0, samples, modes)
+        out["hover_alt"] = round(link.state.alt_rel, 2)
+        out["climb_trace"] = [(round(t - t_climb, 2), round(a, 2)) for t, _, _, a, _ in samples if t >= t_climb][::5]
+        link.set_velocity(0.0, 0.0, 0.0)
+        out["offboard_with_stream"] = await _result(link.start_offboard())
+        await _sample(link, 1.0, samples, modes)
+        t_step = clock()
+        while clock() - t_step < STEP_S:
+            link.set_velocity(STEP_SPEED, 0.0, 0.0)
+            await _sample(link, 0.05, samples, modes)
+        out.update(step_response(samples, t_step, STEP_SPEED))
+        out["step_trace"] = [(round(t - t_step, 3), round(vn, 2)) for t, vn, *_ in samples if t >= t_step]
+        while clock() - t_step < STEP_S + 3.0:
+            link.set_velocity(0.0, 0.0, 0.0)
+            await _sample(link, 0.05, samples, modes)
+        link.streaming = False                     # the companion stops: the autopilot's own failsafe
+        out["failsafe_s"] = await _until(link, lambda: link.state.mode != "OFFBOARD", 10, samples, modes)
+        out["failsafe_mode"] = link.state.mode
+        await _sample(link, 2.0, samples, modes)
+        out["rtl"] = await _result(link.return_home())
+        top = [link.state.alt_rel]
+        out["rtl_disarmed_s"] = await _until(link, lambda: (top.append(link.state.alt_rel) or not link.state.armed),
+                                             90, samples, modes)
+        out["rtl_max_alt"] = round(max(top), 1)
+        seen = [m for m in modes if m != "UNKNOWN"]
+        # up to the first RTL: after landing PX4 restores the mode the operator last chose, the emulator HOLD
+        out["modes"] = seen[:seen.index("RTL") + 1] if "RTL" in seen else seen
+    finally:
+        if link.state.armed:
+            try:
+                await link.land()
+            except LinkError:
+                pass
+        await link.close()
+    return out
+
+
+# name: (how the two must agree, tolerance) -- "same" compares values, "abs"/"rel" numbers
+TOLERANCES = {
+    "offboard_without_stream": ("same", None),
+    "mode_after_offboard_without_stream": ("same", None),
+    "arm": ("same", None),
+    "takeoff": ("same", None),
+    "offboard_with_stream": ("same", None),
+    "failsafe_mode": ("same", None),
+    "rtl": ("same", None),
+    "modes": ("same", None),
+    "heartbeat_hz": ("abs", 0.5),
+    "position_hz": ("rel", 0.3),
+    "hover_alt": ("abs", 1.2),        # PX4 SIH's relative altitude wanders by about a metre (3.9-5.6 m seen)
+    "failsafe_s": ("abs", 1.1),       # both seen through 1 Hz heartbeats
+    "top_speed": ("rel", 0.1),
+    "t63_s": ("abs", 0.4),
+    "overshoot": ("abs", 0.1),
+    "rtl_max_alt": ("abs", 3.0),
+    "rtl_disarmed_s": ("abs", 20.0),    # PX4 lands slower (descent slow-down below 10 m, land detector)
+}
+
+
+def compare(emulator: dict, px4: dict) -> list[dict]:
+    """One row per measured item: both values, the tolerance and whether the emulator is within it."""
+    rows = []
+    for key, (how, tol) in TOLERANCES.items():
+        e, p = emulator.get(key), px4.get(key)
+        if how == "same":
+            ok = e == p
+        elif e is None or p is None:
+            ok = e is None and p is None
+        elif how == "abs":
+            ok = abs(e - p) <= tol
+        else:
+            ok = abs(e - p) <= tol * max(abs(p), 1e-9)
+        rows.append({"item": key, "px4": p, "emulator": e, "tolerance": f"{how} {tol}" if tol else "equal",
+                     "ok": bool(ok)})
+    return rows
+
+
+def table(rows: list[dict]) -> str:
+    head = "| item | PX4 SITL (SIH) | emulator | tolerance | ok |\n|---|---|---|---|---|"
+    body = [f"| {r['item']} | {r['px4']} | {r['emulator']} | {r['tolerance']} | {'yes' if r['ok'] else 'NO'} |"
+            for r in rows]
+    return "\n".join([head, *body])

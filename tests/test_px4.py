@@ -1,0 +1,128 @@
+"""The bridge and the emulator against the real PX4 SITL (SIH physics), in real time.
+
+Skipped unless FLEET_BRIDGE_PX4_SITL names a PX4 SITL tree or its .tar.gz
+(.ci/run points it at the shared package). Three instances start for
+each test (about 5 s), at the small mission's start positions; the
+conformance session runs against PX4 and the emulator at the same time.
+"""
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from fleet_bridge.flight import fly, start_homes
+from fleet_bridge.px4_sitl import Px4Fleet, api_url
+from mission.config import FlightConfig, load_mission
+from mission.metrics import min_separation
+from sim.emulator import EmulatedFleet
+
+from . import conformance
+from .conftest import free_udp_base
+from .test_bridge import SMALL, events, read_ts
+
+PACKAGE = os.environ.get("FLEET_BRIDGE_PX4_SITL", "")
+pytestmark = [
+    pytest.mark.skipif(not PACKAGE or not Path(PACKAGE).exists(),
+                       reason="no PX4 SITL package: set FLEET_BRIDGE_PX4_SITL to a PX4 SITL tree or its .tar.gz"),
+    pytest.mark.flaky(reruns=1),
+]
+
+
+def small_mission():
+    return load_mission(preset="ifac2022", overrides=SMALL)
+
+
+def test_px4_sitl_command_runs_instances_and_leaves_nothing_behind(tmp_path):
+    work = tmp_path / "work"
+    p = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "px4-sitl", "--vehicles", "2", "--package",
+                          PACKAGE, "--workdir", str(work)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        lines = [p.stdout.readline() for _ in range(3)]
+        assert "udpin://0.0.0.0:14541" in lines[1] and "running" in lines[2], lines
+        conn = mavutil.mavlink_connection("udpin:0.0.0.0:14540")
+        hb = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=10)
+        conn.close()
+        assert hb is not None and hb.autopilot == mavutil.mavlink.MAV_AUTOPILOT_PX4
+    finally:
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=60)
+    assert p.returncode == 0, err
+    assert "shut down" in out
+    left = [c for c in Path("/proc").glob("[0-9]*/cmdline") if str(work) in _read(c)]
+    assert not left, left
+    assert (work / "instance_1" / "px4.log").exists()
+
+
+def _read(path: Path) -> str:
+    try:
+        return path.read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:        # the process ended meanwhile
+        return ""
+
+
+@pytest.fixture
+def px4(tmp_path):
+    """Fresh instances for each test: after a landing PX4 SIH refuses to arm again for a while
+    ("GPS Vertical Pos Drift too high"), which the preflight gate rightly reports."""
+    with Px4Fleet(PACKAGE, start_homes(small_mission()), tmp_path / "px4") as fleet:
+        yield fleet
+    assert not fleet.procs
+
+
+async def test_emulator_holds_to_px4_in_the_same_scripted_session(px4, tmp_path):
+    base = free_udp_base(1)
+    home = px4.homes[0]
+
+    async def emulated():
+        async with EmulatedFleet(1, base_port=base, homes=[home]):
+            return await conformance.session(f"udpin://0.0.0.0:{base}")
+    real, emu = await asyncio.gather(conformance.session(api_url(0)), emulated())
+    rows = conformance.compare(emu, real)
+    (tmp_path / "conformance.md").write_text(conformance.table(rows))
+    (tmp_path / "sessions.json").write_text(json.dumps({"px4": real, "emulator": emu}))
+    bad = [r for r in rows if not r["ok"]]
+    assert not bad, conformance.table(bad)
+    # PX4's own offboard-loss failsafe: COM_OBL_RC_ACT = 0 (Position) without RC means RTL
+    assert real["COM_OBL_RC_ACT"] == 0 and real["failsafe_mode"] == "RTL"
+
+
+async def test_preflight_reads_the_real_parameters(px4, tmp_path):
+    m = small_mission()
+    res = await fly(m, [api_url(i) for i in range(3)], tmp_path, "pymavlink", dry_run=True)
+    checks = {r["check"]: r for r in res["preflight"]}
+    assert all(r["ok"] for r in res["preflight"]), res["preflight"]
+    assert checks["vehicle 1 COM_OBL_RC_ACT"]["detail"] == "0"
+    assert checks["vehicle 3 COM_OF_LOSS_T"]["detail"] == "1"
+    assert checks["vehicle 2 pre-arm checks"]["ok"]
+
+
+@pytest.mark.parametrize("backend", ["mavsdk", "pymavlink"])
+async def test_px4_flies_the_mission(px4, tmp_path, backend):
+    m = small_mission()
+    s = await fly(m, [api_url(i) for i in range(3)], tmp_path, backend,
+                  settings=FlightConfig(end_fraction=0.0, time_limit=25.0))
+    kinds = [e["event"] for e in events(tmp_path)]
+    for k in ("preflight", "arming", "takeoff", "at_altitude", "offboard", "coverage_start", "time_limit",
+              "ending", "landed", "end"):
+        assert k in kinds, kinds
+    assert "vehicle_out" not in kinds
+    landed = next(e for e in events(tmp_path) if e["event"] == "landed")["vehicles"]
+    assert all(not v["armed"] for v in landed.values())
+    _, a = read_ts(tmp_path)
+    P = np.stack([a[:, [3 + 4 * i, 4 + 4 * i]] for i in range(3)], 1)
+    assert min(min_separation(p) for p in P) >= m.controller.d_ca
+    dz = np.abs(a[:, -3:] - m.fleet.z_c)
+    # z_c held: PX4 SIH dips up to about 2 m entering offboard and its altitude wanders; the observing
+    # gate (0.5 m) keeps those ticks out of psi
+    assert np.nanmedian(dz) < 0.3 and np.nanpercentile(dz, 90) < 1.0 and np.nanmax(dz) < 3.0
+    assert s["J_final_fraction"] < 0.8 and s["max_speed"] <= m.fleet.u_max + 0.3
+    for f in ("mission.toml", "summary.json", "timeseries.csv", "controller.csv", "events.jsonl", "field.npz",
+              "psi/psi0.npy", "psi/index.csv", "tlogs/vehicle_1.tlog", "tlogs/vehicle_3.tlog"):
+        assert (tmp_path / f).exists(), f
