@@ -29,10 +29,10 @@ def cmd_simulate(args) -> int:
     from .rundir import RunRecorder
 
     m = _mission(args)
-    if args.planner == "survey":
+    if args.planner in ("survey", "crosshatch"):
         from .compare import planner_scenario
         spacing = args.lane_spacing if args.lane_spacing else 2 * m.sensing.sigma
-        sc = planner_scenario(m, "survey", args.priority, spacing)
+        sc = planner_scenario(m, args.planner, args.priority, spacing)
     else:
         sc = scenario_for(m, args.priority)
     broker = _broker(args, m)
@@ -335,7 +335,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="mission length in seconds")
     p.add_argument("--out", required=True, help="run directory to write")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--planner", choices=["aacc", "survey"], default="aacc")
+    p.add_argument("--planner", choices=["aacc", "survey", "crosshatch"], default="aacc",
+                   help="the coverage controller, or a survey over the field (lanes along the rows; crosshatch adds "
+                        "lanes across)")
     p.add_argument("--lane-spacing", type=float, help="survey lane spacing, m (default 2 sigma)")
     _broker_args(p)
     p.set_defaults(func=cmd_simulate)
@@ -344,7 +346,8 @@ def parser() -> argparse.ArgumentParser:
     _mission_args(p)
     p.add_argument("--priority", help="priority raster as phi(0)")
     p.add_argument("--duration", type=float, help="mission length in seconds")
-    p.add_argument("--planners", default="aacc,survey", help="comma-separated: aacc, survey")
+    p.add_argument("--planners", default="aacc,survey,crosshatch",
+                   help="comma-separated: aacc, survey, crosshatch (surveys sweep their lane spacing, 1-3.5 sigma)")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_compare)
 

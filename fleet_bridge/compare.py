@@ -10,22 +10,26 @@ import numpy as np
 
 from mission.config import Mission
 from mission.errors import InputError
-from mission.survey import SurveyPlanner
+from mission.survey import Pattern, SurveyPlanner
 from sim.simulator import simulate
 from sim.sources import scenario_for
 
 from .rundir import RunRecorder, read_timeseries
 
-SURVEY_SPACINGS = (0.5, 1.0, 2.0, 4.0)     # x sigma
+SURVEY_SPACINGS = (1.0, 1.5, 2.0, 2.5, 3.0, 3.5)     # x sigma: the sweep a fair comparison makes
+SURVEYS = ("survey", "crosshatch")
 
 
 def planner_scenario(m: Mission, planner: str, priority=None, spacing: float | None = None):
+    """The mission's scenario, flown by the coverage controller or by a survey over the field."""
     sc = scenario_for(m, priority)
-    if planner == "survey":
+    if planner in SURVEYS:
         if spacing is None:
-            raise InputError("a survey needs a lane spacing")
-        sc = dataclasses.replace(sc, planner=SurveyPlanner(sc.flight_box, m.fleet.n, m.fleet.u_max, spacing,
-                                                              m.sensing.sigma, m.sensing.delta, dt=m.run.dt))
+            raise InputError(f"a {planner} needs a lane spacing")
+        pattern: Pattern = "crosshatch" if planner == "crosshatch" else "lanes"
+        sc = dataclasses.replace(sc, planner=SurveyPlanner(sc.field, m.fleet.n, m.fleet.u_max, spacing,
+                                                           m.sensing.sigma, m.sensing.delta, pattern,
+                                                           sc.footprint(), dt=m.run.dt))
     return sc
 
 
@@ -38,12 +42,22 @@ def runs_for(m: Mission, planners: list[str]) -> list[tuple[str, Mission, str, f
             if m.controller.gamma != "auto":
                 auto = m.model_copy(update={"controller": m.controller.model_copy(update={"gamma": "auto"})})
                 out.append(("aacc gamma=auto", auto, "aacc", None))
-        elif p == "survey":
+        elif p in SURVEYS:
             for k in SURVEY_SPACINGS:
-                out.append((f"survey lanes {k * m.sensing.sigma:g} m", m, "survey", k * m.sensing.sigma))
+                out.append((f"{p} lanes {k * m.sensing.sigma:g} m", m, p, k * m.sensing.sigma))
         else:
-            raise InputError(f"--planners: unknown planner {p!r}; allowed aacc, survey")
+            raise InputError(f"--planners: unknown planner {p!r}; allowed aacc, survey, crosshatch")
     return out
+
+
+def _mark_best(rows: list[dict]) -> None:
+    """Flag the fastest survey (time to 10 % of J0, then J at the end) of each pattern: the fair baseline."""
+    for kind in SURVEYS:
+        mine = [r for r in rows if r["planner"].startswith(kind + " ")]
+        if mine:
+            best = min(mine, key=lambda r: (r["t_10pct"] if r["t_10pct"] is not None else float("inf"),
+                                            r["J_final"]))
+            best["best_of_sweep"] = True
 
 
 def compare(m: Mission, planners: list[str], out: str | Path, priority=None, progress: bool = False) -> list[dict]:
@@ -54,7 +68,8 @@ def compare(m: Mission, planners: list[str], out: str | Path, priority=None, pro
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    rows = []
+    rows: list[dict] = []
+    curves = []
     fig, ax = plt.subplots(figsize=(7, 4))
     for i, (label, mm, planner, spacing) in enumerate(runs_for(m, planners)):
         sc = planner_scenario(mm, planner, priority, spacing)
@@ -66,9 +81,16 @@ def compare(m: Mission, planners: list[str], out: str | Path, priority=None, pro
         t, J = ts["t"], ts["J"] / ts["J"][0]
         at = {f"J_{k}s": (float(J[np.argmin(np.abs(t - k))]) if t[-1] >= k else None) for k in (60, 120, 240)}
         rows.append({"planner": label, **at, "t_10pct": s["t_10pct"], "t_1pct": s["t_1pct"],
-                     "distance_m": round(s["distance_flown"], 1), "run": run_dir.name})
-        ax.plot(t, J, label=label, lw=1.2 if planner == "aacc" else 0.8,
-                ls="-" if planner == "aacc" else "--")
+                     "J_final": round(s["J_final_fraction"], 4), "distance_m": round(s["distance_flown"], 1),
+                     "run": run_dir.name, "best_of_sweep": False})
+        curves.append((label, planner, t, J))
+    _mark_best(rows)
+    for (label, planner, t, J), r in zip(curves, rows):
+        if planner == "aacc" or r["best_of_sweep"]:
+            ax.plot(t, J, label=label + (" (best)" if r["best_of_sweep"] else ""), lw=1.4 if planner == "aacc" else 1.0,
+                    ls="-" if planner == "aacc" else "--")
+        else:
+            ax.plot(t, J, lw=0.5, color="0.7", ls=":")
     ax.set_xlabel("t [s]")
     ax.set_ylabel("J / J0")
     ax.set_ylim(0, 1.02)
@@ -89,6 +111,7 @@ def compare(m: Mission, planners: list[str], out: str | Path, priority=None, pro
 def table(rows: list[dict]) -> str:
     fmt = lambda v: "-" if v is None else (f"{v:.3f}" if isinstance(v, float) and v < 10 else f"{v:g}")
     head = "| planner | J(60 s) | J(120 s) | J(240 s) | t 10 % | t 1 % | distance |\n|---|---|---|---|---|---|---|"
-    body = [f"| {r['planner']} | {fmt(r['J_60s'])} | {fmt(r['J_120s'])} | {fmt(r['J_240s'])} | {fmt(r['t_10pct'])} | "
+    body = [f"| {r['planner']}{' **(best)**' if r.get('best_of_sweep') else ''} | {fmt(r['J_60s'])} | "
+            f"{fmt(r['J_120s'])} | {fmt(r['J_240s'])} | {fmt(r['t_10pct'])} | "
             f"{fmt(r['t_1pct'])} | {r['distance_m']:g} m |" for r in rows]
     return "\n".join([head, *body])

@@ -35,6 +35,7 @@ class FieldConfig(_Model):
     x: Pair = (0.0, 60.0)
     y: Pair = (0.0, 97.5)
     flight_margin: float | Literal["auto"] = "auto"
+    flight_box: tuple[float, float, float, float] | None = None    # [x0, x1, y0, y1]: overrides the margin
     origin: tuple[float, float, float] = (44.590556, 7.491667, 0.0)
     heading_deg: float = Field(0.0, ge=-360, le=360)
 
@@ -43,6 +44,13 @@ class FieldConfig(_Model):
     def _ordered(cls, v: Pair) -> Pair:
         if not v[1] > v[0]:
             raise ValueError(f"needs [min, max] with max > min, got {list(v)}")
+        return v
+
+    @field_validator("flight_box")
+    @classmethod
+    def _box(cls, v):
+        if v is not None and not (v[1] > v[0] and v[3] > v[2] and all(math.isfinite(x) for x in v)):
+            raise ValueError(f"needs [x0, x1, y0, y1] with x1 > x0 and y1 > y0, got {list(v)}")
         return v
 
     @field_validator("flight_margin")
@@ -76,7 +84,7 @@ class ControllerConfig(_Model):
             raise ValueError("must be >= 0 or 'auto'")
         return v
 
-    gamma: float | Literal["auto"] = 5000.0
+    gamma: float | Literal["auto"] = "auto"         # the product's rule; the ifac2022 preset keeps the seed's 5000
     auto_gamma_factor: float = Field(2.0, gt=0)
     eps: float = Field(1e-4, gt=0)
     slack_weight: float = Field(1.0, gt=0)
@@ -88,6 +96,8 @@ class ControllerConfig(_Model):
     nominal_max: float = Field(5.0, gt=0)
     nominal_weight: float = Field(1.0, gt=0)
     polygon_sides: int = Field(16, ge=16, le=256)
+    speed_limit: Literal["polygon", "clip"] = "polygon"   # |u| <= u_max in the QP, or the QP unbounded and
+    #                                                      u scaled to u_max after it (the authors' code)
     max_neighbours: int = Field(8, ge=1, le=64)
 
 

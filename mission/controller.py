@@ -53,6 +53,7 @@ _ROW_COVER, _ROW_BOX, _ROW_POLY = 0, 1, 3
 _VAL_COVER, _VAL_T, _VAL_BOX, _VAL_POLY = 0, 2, 3, 5
 _COLLISION_MARGIN = 1e-3
 _CONDITION = 1e3          # cap on the per-block curvature ratio (see command())
+_CLIP_CAP = 100.0         # speed_limit = "clip": the barrier's demand c capped at this many u_max
 
 
 @dataclass
@@ -121,7 +122,8 @@ class CoverageController:
         self._lo = np.full((n, R), -_BIG)
         self._hi = np.full((n, R), _BIG)
         self._lo[:, _ROW_COVER] = 0.0
-        self._hi[:, _ROW_POLY:_ROW_POLY + m] = self._poly_b
+        # "clip" (the authors' code): the QP has no speed bound and the result is scaled to u_max afterwards
+        self._hi[:, _ROW_POLY:_ROW_POLY + m] = self._poly_b if self.c.speed_limit == "polygon" else _BIG
         self._Px = np.ones((n, 3))
         self._q = np.zeros((n, 3))
         self._zero = np.zeros((n, 2))
@@ -148,6 +150,8 @@ class CoverageController:
         u_nom = self.nominal.command(p, state) if self.nominal is not None else self._zero
         # c = b / s, the speed along g_hat the barrier asks for; where s = 0 it has no weight below
         cclip = np.maximum(b * inv, -self.u_max)
+        if self.c.speed_limit == "clip":      # unbounded QP: the scale of u is cut after it, keep ADMM in range
+            cclip = np.minimum(cclip, _CLIP_CAP * self.u_max)
 
         self._vals[:, _VAL_COVER:_VAL_T] = g * inv[:, None]
         # speed polygon turned so an edge faces g_hat (or u_nom): a saturated drone moves along the

@@ -22,6 +22,7 @@ from .neighbourhood import Stencil
 from .nominal import CentroidNominal
 from .priority import PriorityMap
 from .step import CoverageStep, Planner
+from .survey import Footprint
 from .viewpoints import AngleBins, Compression, VirtualField
 
 DROP_WARN = 0.005
@@ -43,6 +44,12 @@ class Scenario:
     @property
     def start(self) -> np.ndarray:
         return np.asarray(self.mission.fleet.start, dtype=float)
+
+    def footprint(self) -> Footprint:
+        """Where the field has importance (priority > 0 on the ground, else psi0 > 0): what a survey covers."""
+        if self.vfield is not None:
+            return Footprint(self.vfield.ground, self.vfield.phi0 > 0)
+        return Footprint(self.grid, self.compression.psi0 > 0)
 
     def step(self) -> CoverageStep:
         """A fresh tick sequence over this scenario's psi (the state is shared, not copied)."""
@@ -69,6 +76,12 @@ def check_start(m: Mission, flight_box: Box) -> None:
                            f"must be more than controller.d_ca = {m.controller.d_ca}")
 
 
+def _flight_box(m: Mission) -> Box | None:
+    """field.flight_box when the mission sets it (any importance source)."""
+    fb = m.field.flight_box
+    return None if fb is None else Box(*fb)
+
+
 def build(m: Mission, priority: PriorityMap | None = None,
           psi0: tuple[Grid, np.ndarray] | None = None) -> Scenario:
     """A scenario from a priority map (compressed through the virtual field) or a ready psi0 grid."""
@@ -78,7 +91,7 @@ def build(m: Mission, priority: PriorityMap | None = None,
     if priority is not None:
         pm = priority.resampled(m.virtual_field.ground_cell).scaled(m.importance.scale_max)
         field = pm.grid.box
-        flight_box = field.expanded(m.flight_margin)
+        flight_box = _flight_box(m) or field.expanded(m.flight_margin)
         grid = Grid.covering(flight_box, *m.grid.cell)
         vfield = VirtualField(pm.grid, pm.values, angle_bins(m), m.fleet.z_c, m.virtual_field.target_z)
         comp = vfield.compress(grid)
@@ -89,7 +102,8 @@ def build(m: Mission, priority: PriorityMap | None = None,
             raise MissionError(f"importance.psi0: array shape {values.shape} does not match the "
                                f"grid from x, y, cell {grid.shape}")
         field = Box(m.field.x[0], m.field.x[1], m.field.y[0], m.field.y[1])
-        flight_box = grid.box
+        explicit = _flight_box(m)
+        flight_box = explicit or (grid.box if m.field.flight_margin == "auto" else field.expanded(m.flight_margin))
         comp = Compression(psi0=np.asarray(values, dtype=float).ravel().copy(),
                            total=float(values.sum()), dropped=0.0)
     check_start(m, flight_box)

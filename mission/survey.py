@@ -1,24 +1,56 @@
-"""A plain lawnmower survey, for comparison: boustrophedon lanes flown at the speed limit.
+"""The survey a user would fly instead: boustrophedon lanes over the field, at the speed limit.
 
-The flight box is split across x into N strips, one per drone; each drone flies
-lanes along y (along the rows, the default) spaced ``spacing`` apart in its
-strip, turning at the ends. It answers like the coverage controller
-(``command(p, state, view) -> Command``), so the same simulator and run
-directory serve both.
+The field (the area with priority, not the padded flight box) is split across
+x into N strips, one per drone; each drone flies lanes along y (along the
+rows) spaced ``spacing`` apart in its strip, each lane only as long as the
+field is under it, turning at the ends. ``crosshatch`` adds the second pass
+of the usual 3-D mapping pattern: the field split across y into N strips, lanes
+along x. It answers like the coverage controller (``command(p, state, view)
+-> Command``), so the same simulator, step and run directory serve both.
 """
 from __future__ import annotations
+
+from typing import Literal
 
 import numpy as np
 
 from .controller import Command, coverage_terms
 from .errors import InputError
-from .grid import Box
+from .grid import Box, Grid
 from .importance import ImportanceState
 from .neighbourhood import LocalView
 
+Pattern = Literal["lanes", "crosshatch"]
 
-def lanes(box: Box, n: int, spacing: float, along: str = "y") -> list[np.ndarray]:
-    """Waypoints (K, 2) of each drone's serpentine over its strip."""
+
+class Footprint:
+    """Where the field has importance: a boolean mask on a ground grid, queried per lane."""
+
+    def __init__(self, grid: Grid, valid: np.ndarray):
+        self.grid = grid
+        self.valid = np.asarray(valid, bool).reshape(grid.shape)
+
+    def extent(self, along: str, c: float, half: float) -> tuple[float, float] | None:
+        """The span along the lane (y for lanes along y) of valid cells within ``half`` of the lane at c."""
+        g = self.grid
+        xs = g.x0 + (np.arange(g.nx) + 0.5) * g.cx
+        ys = g.y0 + (np.arange(g.ny) + 0.5) * g.cy
+        if along == "y":
+            cols = np.abs(xs - c) <= half
+            hit = self.valid[cols].any(axis=0) if cols.any() else np.zeros(g.ny, bool)
+            pos, cell = ys, g.cy
+        else:
+            rows = np.abs(ys - c) <= half
+            hit = self.valid[:, rows].any(axis=1) if rows.any() else np.zeros(g.nx, bool)
+            pos, cell = xs, g.cx
+        if not hit.any():
+            return None
+        idx = np.flatnonzero(hit)
+        return float(pos[idx[0]] - cell / 2), float(pos[idx[-1]] + cell / 2)
+
+
+def lanes(box: Box, n: int, spacing: float, along: str = "y", footprint: Footprint | None = None) -> list[np.ndarray]:
+    """Waypoints (K, 2) of each drone's serpentine over its strip of ``box`` (lanes clipped to the footprint)."""
     if spacing <= 0:
         raise InputError(f"lane spacing {spacing}: must be > 0")
     a0, a1, b0, b1 = (box.x0, box.x1, box.y0, box.y1) if along == "y" else (box.y0, box.y1, box.x0, box.x1)
@@ -28,19 +60,32 @@ def lanes(box: Box, n: int, spacing: float, along: str = "y") -> list[np.ndarray
         lo, hi = edges[i], edges[i + 1]
         k = max(1, int(np.ceil((hi - lo) / spacing - 1e-9)))
         cs = lo + (np.arange(k) + 0.5) * (hi - lo) / k            # lanes evenly spread in the strip
-        pts = []
-        for j, c in enumerate(cs):
-            ends = (b0, b1) if j % 2 == 0 else (b1, b0)
+        pts: list[tuple[float, float]] = []
+        for c in cs:
+            ends = (b0, b1) if footprint is None else footprint.extent(along, float(c), (hi - lo) / k / 2)
+            if ends is None:
+                continue                                         # nothing of the field under this lane
+            if len(pts) // 2 % 2 == 1:
+                ends = (ends[1], ends[0])
             pts += [(c, ends[0]), (c, ends[1])]
-        w = np.array(pts)
+        w = np.array(pts) if pts else np.array([[(lo + hi) / 2, b0]])
         out.append(w if along == "y" else w[:, ::-1])
     return out
 
 
+def survey_paths(box: Box, n: int, spacing: float, pattern: Pattern = "lanes",
+                 footprint: Footprint | None = None) -> list[np.ndarray]:
+    paths = lanes(box, n, spacing, "y", footprint)
+    if pattern == "crosshatch":
+        cross = lanes(box, n, spacing, "x", footprint)
+        paths = [np.vstack([a, b]) for a, b in zip(paths, cross)]
+    return paths
+
+
 class SurveyPlanner:
     def __init__(self, box: Box, n: int, u_max: float, spacing: float, sigma: float, delta: float,
-                 along: str = "y", dt: float = 0.05):
-        self.paths = lanes(box, n, spacing, along)
+                 pattern: Pattern = "lanes", footprint: Footprint | None = None, dt: float = 0.05):
+        self.paths = survey_paths(box, n, spacing, pattern, footprint)
         self.next = np.zeros(n, dtype=int)
         self.u_max, self.sigma, self.delta, self.dt = u_max, sigma, delta, dt
         self.n = n

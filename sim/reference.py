@@ -53,7 +53,7 @@ def reference_command(ctrl: CoverageController, p: np.ndarray, state: Importance
         h += [hi_x, -lo_x, hi_y, -lo_y]
         s = np.hypot(*g[i])
         face = np.arctan2(g[i, 1], g[i, 0]) if s > 0 else np.arctan2(u_nom[i, 1], u_nom[i, 0])
-        for k in range(m):
+        for k in range(m if c.speed_limit == "polygon" else 0):     # "clip": no speed rows, scaled after
             a = face + 2 * np.pi * k / m
             G.append([np.cos(a), np.sin(a), 0.0])
             h.append(ctrl._poly_b)
@@ -68,6 +68,7 @@ def reference_command(ctrl: CoverageController, p: np.ndarray, state: Importance
         q = matrix(np.array([-2 * c.eps * u_nom[i, 0], -2 * c.eps * u_nom[i, 1], 0.0]))
         sol = solvers.qp(P, q, matrix(np.array(G, float)), matrix(np.array(h, float)))
         x = np.array(sol["x"]).ravel()
-        out[i] = x[:2]
+        speed = float(np.hypot(*x[:2]))
+        out[i] = x[:2] * (min(1.0, ctrl.u_max / speed) if speed > 0 else 1.0)
         slack[i] = max(x[2], 0.0)
     return out, slack

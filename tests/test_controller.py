@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from mission.config import load_mission
+from mission.config import MissionError, load_mission
 from mission.controller import coverage_terms
 from mission.grid import Grid
 from mission.importance import ImportanceState
@@ -136,3 +136,31 @@ def test_escape_with_centroid_nominal_from_30_m():
     fast = np.flatnonzero(speeds >= 0.8 * u_max)
     assert fast.size and fast[0] < 20
     assert np.all(dirs[fast[0]:, 0] > 0.95)
+
+
+def test_clip_speed_limit_follows_the_reference_with_clip():
+    """speed_limit = "clip" (the authors' code): unbounded QP, then scaled to u_max keeping the direction."""
+    m = load_mission(preset="ifac2022", overrides={"controller": {"speed_limit": "clip"}})
+    sc = scenario_for(m)
+    X = sc.grid.centres()
+    p = sc.start.copy()
+    for k in range(300):
+        view = sc.stencil.view(p)
+        cmd = sc.controller.command(p, sc.state, view)
+        assert cmd.solved and np.all(np.hypot(*cmd.u.T) <= m.fleet.u_max + 1e-9)
+        if k % 30 == 0:
+            u_ref, _ = reference_command(sc.controller, p, sc.state, X)
+            for i in range(3):
+                a, b = cmd.u[i], u_ref[i]
+                if np.hypot(*b) > 0.5:
+                    assert a @ b / (np.hypot(*a) * np.hypot(*b)) > 0.999       # the same direction
+                    assert abs(np.hypot(*a) - np.hypot(*b)) <= 0.02 * m.fleet.u_max
+        sc.state.decay(view, m.run.dt)
+        p = p + cmd.u * m.run.dt
+
+
+def test_flight_box_is_set_explicitly_for_any_source():
+    m = load_mission(preset="orchard", overrides={"field": {"flight_box": [-1.0, 61.0, -1.0, 98.5]}})
+    assert scenario_for(m).flight_box.x0 == -1.0
+    with pytest.raises(MissionError, match="field.flight_box"):
+        load_mission(preset="orchard", overrides={"field": {"flight_box": [3.0, 1.0, 0.0, 5.0]}})

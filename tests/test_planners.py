@@ -1,30 +1,20 @@
-"""Auto gamma against a plain survey, and the compare command."""
+"""The survey baseline (over the field, lanes clipped to it, crosshatch) and the compare command.
+
+Whether the recommended planner beats the best survey is measured in tests/bench/efficiency.py (a
+benchmark, not a timed assert); these tests pin what makes that baseline fair.
+"""
 import dataclasses
 import json
 import subprocess
 import sys
 
 import numpy as np
-import pytest
 
 from mission.config import load_mission
-from mission.grid import Box
-from mission.survey import SurveyPlanner, lanes
+from mission.grid import Box, Grid
+from mission.survey import Footprint, SurveyPlanner, lanes, survey_paths
 from sim.simulator import Trace, simulate
 from sim.sources import scenario_for
-
-
-def t10(m, survey_spacing=None):
-    sc = scenario_for(m)
-    if survey_spacing is not None:
-        sc = dataclasses.replace(sc, planner=SurveyPlanner(sc.flight_box, m.fleet.n, m.fleet.u_max, survey_spacing,
-                                                              m.sensing.sigma, m.sensing.delta))
-    tr = Trace()
-    simulate(sc, [tr])
-    a = tr.arrays()
-    J = a["J"] / a["J"][0]
-    assert np.all(np.diff(J) <= 1e-12) and np.isfinite(J).all()
-    return float(a["t"][np.argmax(J <= 0.1)]) if (J <= 0.1).any() else np.inf
 
 
 def test_lanes_split_the_box_into_strips():
@@ -35,21 +25,51 @@ def test_lanes_split_the_box_into_strips():
     assert all(set(p[:, 1]) == {0.0, 20.0} for p in paths)       # along y, end to end
 
 
-@pytest.mark.parametrize("size", [(20.0, 30.0), (40.0, 50.0)])
-@pytest.mark.parametrize("n", [1, 3, 6])
-def test_auto_gamma_beats_the_best_survey(size, n):
-    start = [[2.0 + 1.5 * i, 1.0] for i in range(n)]
-    base = {"field": {"x": [0.0, size[0]], "y": [0.0, size[1]]}, "fleet": {"start": start},
-            "run": {"duration": 900.0, "end_fraction": 0.1}, "importance": {"seed": n}}
-    auto = load_mission(preset="orchard", overrides=base)
-    assert auto.controller.gamma == "auto"
-    t_auto = t10(auto)
-    sigma = auto.sensing.sigma
-    best = min(t10(auto, k * sigma) for k in (0.5, 1.0, 2.0, 4.0))
-    assert t_auto < best, (t_auto, best)
+def test_lanes_follow_the_field_not_the_box():
+    # a triangle: valid where y <= 20 - 2 x on a 10 x 20 m ground grid of 0.5 m
+    g = Grid(0.0, 0.0, 0.5, 0.5, 20, 40)
+    X, Y = np.meshgrid(g.x0 + (np.arange(20) + 0.5) * 0.5, g.y0 + (np.arange(40) + 0.5) * 0.5, indexing="ij")
+    fp = Footprint(g, Y <= 20 - 2 * X)
+    (path,) = lanes(Box(0, 10, 0, 20), 1, 2.0, footprint=fp)
+    for x, y in path:
+        assert y <= 20 - 2 * (x - 1.0) + 0.5 + 1e-9            # no lane end beyond the field (half a lane, a cell)
+    assert path[:, 1].max() >= 19.0 and path[-2:, 1].max() < 6.0   # the first lane long, the far one short
+    assert all(abs(a - b) > 1 for a, b in zip(path[1::2, 1], path[::2, 1]))   # every lane flies a length
 
 
-def test_compare_writes_curves_and_table(tmp_path):
+def test_lanes_skip_where_there_is_no_field():
+    g = Grid(0.0, 0.0, 1.0, 1.0, 12, 10)
+    valid = np.zeros((12, 10), bool)
+    valid[:4] = True                                             # only x in [0, 4] has importance
+    (path,) = lanes(Box(0, 12, 0, 10), 1, 2.0, footprint=Footprint(g, valid))
+    assert sorted(set(path[:, 0])) == [1.0, 3.0]
+
+
+def test_crosshatch_flies_both_directions():
+    (lanes_y,) = survey_paths(Box(0, 10, 0, 10), 1, 2.5)
+    (cross,) = survey_paths(Box(0, 10, 0, 10), 1, 2.5, "crosshatch")
+    assert len(cross) == 2 * len(lanes_y)
+    second = cross[len(lanes_y):]
+    assert len(set(np.round(second[:, 1], 6))) == 4 and set(np.round(second[:, 0], 6)) == {0.0, 10.0}
+
+
+def test_survey_flies_the_field_at_the_speed_limit():
+    m = load_mission(preset="orchard", overrides={"field": {"x": [0.0, 20.0], "y": [0.0, 30.0]},
+                                                  "fleet": {"start": [[2.0, 1.0], [6.0, 1.0]]},
+                                                  "run": {"duration": 120.0}})
+    sc = scenario_for(m)
+    sp = SurveyPlanner(sc.field, 2, m.fleet.u_max, 2.0, m.sensing.sigma, m.sensing.delta, "lanes", sc.footprint())
+    tr = Trace()
+    simulate(dataclasses.replace(sc, planner=sp), [tr])
+    a = tr.arrays()
+    speed = np.hypot(a["v"][..., 0], a["v"][..., 1])
+    assert speed.max() <= m.fleet.u_max + 1e-9 and np.median(speed[speed > 0.1]) > 0.95 * m.fleet.u_max
+    inside = (a["p"][..., 0] >= -1e-6) & (a["p"][..., 0] <= 20 + 1e-6) & (a["p"][..., 1] <= 30 + 1e-6)
+    assert inside[20:].all()                                      # over the field, not the padded flight box
+    assert sp.done() and a["J"][-1] < 0.5 * a["J"][0]
+
+
+def test_compare_sweeps_the_spacing_and_marks_the_best(tmp_path):
     m = tmp_path / "m.toml"
     m.write_text('preset = "ifac2022"\n[field]\nx = [0.0, 16.0]\ny = [0.0, 20.0]\n'
                  '[fleet]\nstart = [[2.0, 1.0], [5.0, 1.0]]\n')
@@ -58,11 +78,22 @@ def test_compare_writes_curves_and_table(tmp_path):
     assert r.returncode == 0, r.stderr
     rows = json.loads((tmp_path / "cmp" / "compare.json").read_text())
     names = [row["planner"] for row in rows]
-    assert names[:2] == ["aacc gamma=5000.0", "aacc gamma=auto"] and sum(n.startswith("survey") for n in names) == 4
+    assert names[:2] == ["aacc gamma=5000.0", "aacc gamma=auto"]
+    spacings = [float(n.split()[2]) for n in names if n.startswith("survey ")]
+    assert len(spacings) >= 4 and min(spacings) >= 1.0 and max(spacings) <= 3.5     # sigma = 1
+    assert sum(n.startswith("crosshatch ") for n in names) >= 4
+    for kind in ("survey ", "crosshatch "):
+        mine = [row for row in rows if row["planner"].startswith(kind)]
+        best = [row for row in mine if row["best_of_sweep"]]
+        assert len(best) == 1
+
+        def key(row):
+            return (row["t_10pct"] if row["t_10pct"] is not None else np.inf, row["J_final"])
+        assert key(best[0]) == min(key(row) for row in mine)
     assert all(row["J_60s"] is not None and 0 <= row["J_60s"] <= 1 and row["distance_m"] > 0 for row in rows)
     assert (tmp_path / "cmp" / "compare.png").stat().st_size > 10_000
-    assert "| aacc gamma=auto |" in r.stdout
+    assert "| aacc gamma=auto |" in r.stdout and "**(best)**" in r.stdout
     r = subprocess.run([sys.executable, "-m", "fleet_bridge.cli", "simulate", "--mission", str(m), "--planner",
-                        "survey", "--lane-spacing", "1.5", "--duration", "30", "--quiet", "--out", str(tmp_path / "s")],
-                       capture_output=True, text=True)
+                        "crosshatch", "--lane-spacing", "1.5", "--duration", "30", "--quiet", "--out",
+                        str(tmp_path / "s")], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
