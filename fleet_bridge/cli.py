@@ -94,10 +94,26 @@ def cmd_demo(args) -> int:
     kind = "PX4 SITL" if args.px4 else "emulated"
     print(f"demo: {args.vehicles} {kind} vehicles, J {s['J0']:.4g} -> {s['J_final']:.4g} "
           f"({100 * s['J_final_fraction']:.1f} % of J0) in {s['t_final']:.0f} s of flight; "
-          f"max speed {s['max_speed']:.2f} m/s, min separation {s['min_separation']:.2f} m")
+          f"max speed {s['max_speed']:.2f} m/s, min separation {_metres(s['min_separation'])}")
     print(f"run directory: {args.out}")
     print("figures: " + ", ".join(str(f) for f in figs))
-    return 0
+    return _exit_for(s)
+
+
+EXIT_NOT_COMPLETED = 4      # 2: bad input, 3: preflight refused
+
+
+def _metres(v: float | None) -> str:
+    return "-" if v is None else f"{v:.2f} m"
+
+
+def _exit_for(summary: dict) -> int:
+    """0 only for a completed mission; otherwise say how it ended."""
+    if summary.get("completed"):
+        return 0
+    print(f"fleet-bridge: the mission did not complete: outcome {summary.get('outcome', 'unknown')} "
+          "(events.jsonl says why)", file=sys.stderr)
+    return EXIT_NOT_COMPLETED
 
 
 def cmd_fly(args) -> int:
@@ -127,7 +143,7 @@ def cmd_fly(args) -> int:
             print(f"{'ok  ' if r['ok'] else 'FAIL'} {r['check']}: {r['detail']}")
         return 0 if all(r["ok"] for r in res["preflight"]) else 3
     print(json.dumps(res, indent=2))
-    return 0
+    return _exit_for(res)
 
 
 def _home(spec: str) -> tuple[float, float, float]:

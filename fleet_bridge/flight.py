@@ -66,11 +66,13 @@ def _url_links(vehicles: list[str], backend: str, tlogs: Path) -> list[VehicleLi
     return links
 
 
-def _name_tlogs(links: list[VehicleLink], tlogs: Path) -> None:
+def _log_tlogs(links: list[VehicleLink], tlogs: Path, rec: RunRecorder) -> None:
+    """Which system id each link's tlog holds. Files stay named by link (vehicle_<order of --vehicle>):
+    renaming them by system id could move one link's open file onto another's."""
     for i, ln in enumerate(links):
         src = tlogs / f"vehicle_{i + 1}.tlog"
-        if ln.state.sysid and src.exists():
-            src.rename(tlogs / f"vehicle_{ln.state.sysid}.tlog")
+        if src.exists():
+            rec.event("tlog", file=str(src.relative_to(tlogs.parent)), url=ln.url, sysid=ln.state.sysid)
 
 
 async def _run_with_signals(mgr: MissionManager, rec: RunRecorder) -> dict:
@@ -129,7 +131,7 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
         rec.on_event = telemetry.event
     try:
         await asyncio.gather(*(ln.connect() for ln in links))
-        _name_tlogs(links, tlogs)
+        _log_tlogs(links, tlogs, rec)
         mgr = MissionManager(sc, links, frame, rec, settings)
         mgr.telemetry = telemetry
         if latest is not None:

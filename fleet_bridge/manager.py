@@ -73,6 +73,8 @@ class MissionManager:
             mb.link.state.listeners.add(self._changed.set)
         self._controllers: dict[tuple[int, ...], CoverageController] = {}
         self._step: CoverageStep | None = None
+        self._unlanded: list[int] = []          # still armed when the landing wait ended
+        self._unlanded_silent = False           # ... and not reporting any more
         self.t0: float | None = None
         self.inject_fault_at: float | None = None     # tests: a controller fault at this mission time
         self.ticks = 0
@@ -187,7 +189,20 @@ class MissionManager:
             await self._cover()
         finally:
             await self._come_home()
-        return self.rec.close(completed=not self._abort.is_set())
+        outcome = self.outcome()
+        return self.rec.close(completed=outcome == "completed", outcome=outcome)
+
+    def outcome(self) -> str:
+        """completed: ran to its end, every vehicle down and disarmed (a low-battery return counts);
+        aborted: operator or signal; vehicles_lost: a link lost before the end; incomplete: a vehicle
+        refused, dropped out or not seen landed."""
+        if self._abort.is_set():
+            return "aborted"
+        if any(mb.why_out.startswith("silent") for mb in self.fleet) or self._unlanded_silent:
+            return "vehicles_lost"
+        if any(not mb.active and not mb.why_out.startswith("low battery") for mb in self.fleet) or self._unlanded:
+            return "incomplete"
+        return "completed"
 
     async def _all(self, fn: Callable[[Member], Awaitable[None]], members: list[Member] | None = None,
                    what: str = "") -> None:
@@ -423,6 +438,9 @@ class MissionManager:
             return [mb for mb in flying if mb.link.state.armed and now - mb.link.state.position_wall
                     < self.s.silent_after]
         await self._until(lambda: not waiting(), self.s.land_timeout)
+        self._unlanded = [mb.link.state.sysid for mb in flying if mb.link.state.armed]
+        self._unlanded_silent = bool(self._unlanded) and any(mb.link.state.armed and mb not in waiting()
+                                                             for mb in flying)
         self.event("landed", vehicles={mb.link.state.sysid: {"armed": mb.link.state.armed,
                                                              "alt": round(mb.link.state.alt_rel, 2)}
                                        for mb in flying})

@@ -191,6 +191,7 @@ class RunRecorder:
         s = self.summary.as_dict()
         s.update(dropped_mass=comp.dropped, dropped_fraction=comp.dropped_fraction, mass_total=comp.total,
                  qp_failures=self.qp_failures, drones=self.n, grid=list(self.sc.grid.shape),
+                 gamma_used=self.sc.controller.gamma(self.sc.state),
                  flight_box=[self.sc.flight_box.x0, self.sc.flight_box.x1, self.sc.flight_box.y0,
                              self.sc.flight_box.y1],
                  wall_s=time.perf_counter() - self._started)

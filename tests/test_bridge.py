@@ -107,7 +107,8 @@ def test_sigint_lands_everyone_and_keeps_the_run(tmp_path):
         time.sleep(0.5)
     p.send_signal(signal.SIGINT)
     _stdout, stderr = p.communicate(timeout=120)
-    assert p.returncode == 0, stderr[-2000:]
+    assert p.returncode == 4, stderr[-2000:]                 # not completed: aborted by the operator
+    assert "outcome aborted" in stderr
     ev = events(out)
     kinds = [e["event"] for e in ev]
     assert "abort" in kinds and kinds[-1] == "end"
@@ -116,7 +117,7 @@ def test_sigint_lands_everyone_and_keeps_the_run(tmp_path):
     _, a = read_ts(out)
     assert len(a) > 100
     s = json.loads((out / "summary.json").read_text())
-    assert s["completed"] is False and s["ticks"] == len(a)
+    assert s["completed"] is False and s["outcome"] == "aborted" and s["ticks"] == len(a)
 
 
 async def test_fly_dry_run_connects_and_streams_nothing(tmp_path):
@@ -131,3 +132,21 @@ async def test_fly_dry_run_connects_and_streams_nothing(tmp_path):
         checks = {r["check"]: r["detail"] for r in res["preflight"]}
         assert checks["vehicle 2 COM_OBL_RC_ACT"] == "0" and checks["vehicle 1 COM_OF_LOSS_T"] == "1"
         assert all(v.model.stats.count == 0 and not v.model.armed for v in fleet.vehicles)
+
+
+async def test_tlogs_stay_with_their_link_when_ids_come_in_another_order(tmp_path):
+    m = small_mission()
+    base = free_udp_base(3)
+    from fleet_bridge.flight import start_homes
+    async with EmulatedFleet(3, base_port=base, homes=start_homes(m), speed_factor=2.0, sysids=[2, 1, 3]):
+        await fly(m, [f"udpin://0.0.0.0:{base + i}" for i in range(3)], tmp_path, "pymavlink", dry_run=True)
+    seen = {}
+    for k in (1, 2, 3):
+        log = mavutil.mavlink_connection(str(tmp_path / "tlogs" / f"vehicle_{k}.tlog"))
+        ids = set()
+        while (msg := log.recv_match()) is not None:
+            ids.add(msg.get_srcSystem())
+        seen[k] = ids
+    assert seen == {1: {2}, 2: {1}, 3: {3}}                     # nothing renamed onto another link's file
+    named = {e["file"]: e["sysid"] for e in events(tmp_path) if e["event"] == "tlog"}
+    assert named == {"tlogs/vehicle_1.tlog": 2, "tlogs/vehicle_2.tlog": 1, "tlogs/vehicle_3.tlog": 3}

@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 
 def fb(*args, check=True):
@@ -31,11 +32,25 @@ def test_simulate_writes_the_run_directory_contract_and_report_draws_it(tmp_path
     for key in ("J0", "J_final", "t_10pct", "t_1pct", "max_speed", "min_separation", "dropped_mass"):
         assert key in s
     assert s["J_final"] < s["J0"] and s["max_speed"] <= 5.0 + 1e-9 and s["min_separation"] >= 0.5
+    assert s["gamma_used"] == 5000.0                          # the seed's, kept by the ifac2022 preset
     assert (out / "mission.toml").exists() and (out / "psi" / "psi_000000.npy").exists()
     assert len(list((out / "psi").glob("psi_*.npy"))) == 30 // 5 + 1
     r = fb("report", str(out))
     for name in ("J.png", "speed_jnear.png", "psi_snapshots.png", "phi_polar.png", "psi.gif"):
         assert (out / "figures" / name).stat().st_size > 1000
+
+
+def test_orchard_preset_contract_and_the_gamma_it_used(tmp_path):
+    out = tmp_path / "orchard"
+    fb("simulate", "--preset", "orchard", "--duration", "5", "--out", str(out), "--quiet")
+    s = json.loads((out / "summary.json").read_text())
+    sigma, delta = 1.0, 5.0
+    fb_box = s["flight_box"]
+    area = (fb_box[1] - fb_box[0]) * (fb_box[3] - fb_box[2])
+    assert s["gamma_used"] == pytest.approx(2 * delta * 2 * np.pi * sigma ** 2 * s["J0"] / area)   # gamma = "auto"
+    grid = np.load(out / "field.npz")["grid"]
+    assert grid.shape == (6,) and np.load(out / "psi" / "psi0.npy").shape == (int(grid[4]), int(grid[5]))
+    assert 'gamma = "auto"' in (out / "mission.toml").read_text()
 
 
 def test_simulate_reports_bad_input_clearly(tmp_path):

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from fleet_bridge.flight import demo
+from fleet_bridge.link import LinkError
 from fleet_bridge.manager import PreflightError
 from fleet_bridge.memory_link import PHYSICS_HZ
 from mission.config import FlightConfig, load_mission
@@ -47,7 +48,7 @@ async def test_mission_flies_lands_and_keeps_its_guarantees(tmp_path):
         assert v.model.landed and not v.model.armed
         assert v.model.stats.max_gap_offboard <= 0.11          # 20 Hz stream, no gap in virtual time
     s = json.loads((tmp_path / "summary.json").read_text())
-    assert s["completed"] is True and (tmp_path / "psi" / "index.csv").exists()
+    assert s["completed"] is True and s["outcome"] == "completed" and (tmp_path / "psi" / "index.csv").exists()
 
 
 @pytest.mark.looptime(False)
@@ -91,6 +92,8 @@ async def test_silent_vehicle_leaves_and_the_others_finish(tmp_path):
     assert np.isnan(a[-1, 3 + 4 * 2])                 # drone 3 is out of the partition
     for v in fleets[0].vehicles[:2]:
         assert v.model.landed and not v.model.armed
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["outcome"] == "vehicles_lost" and s["completed"] is False     # a loss is not a success
 
 
 async def test_controller_fault_sends_zero_velocity_and_holds(tmp_path):
@@ -160,6 +163,7 @@ async def test_low_battery_sends_that_vehicle_home(tmp_path):
     v = fleets[0].vehicles[0].model
     assert any(what.startswith("mode RTL") for _, what in v.events)
     assert v.landed and not v.armed and np.hypot(*v.pos[:2]) < 1.0      # back at its home
+    assert json.loads((tmp_path / "summary.json").read_text())["outcome"] == "completed"   # sent home as asked
 
 
 async def test_offboard_lost_is_retried_then_that_vehicle_lands(tmp_path):
@@ -175,6 +179,7 @@ async def test_offboard_lost_is_retried_then_that_vehicle_lands(tmp_path):
     assert out["vehicle"] == 2 and "left offboard" in out["reason"]
     assert "coverage_done" in [e["event"] for e in ev]
     assert all(v.model.landed and not v.model.armed for v in fleets[0].vehicles)
+    assert json.loads((tmp_path / "summary.json").read_text())["outcome"] == "incomplete"
 
 
 def _kick_out_of_offboard(mgr, fleets):
@@ -201,3 +206,17 @@ async def test_lossy_link_still_completes(tmp_path):
     assert "coverage_done" in [e["event"] for e in events(tmp_path)]
     assert all(v.dropped_in > 0 for v in fleets[0].vehicles)
     assert all(v.model.landed and not v.model.armed for v in fleets[0].vehicles)
+
+
+async def test_a_fleet_that_never_armed_is_not_called_completed(tmp_path):
+    m = small_mission()
+
+    def refuse(mgr):          # the gate passes, then every autopilot refuses the ARM command itself
+        async def denied():
+            raise LinkError("arm refused: MAV_RESULT_DENIED")
+        for mb in mgr.fleet:
+            mb.link.arm = denied
+    s = await demo(3, tmp_path, "memory", mission=m, on_manager=refuse)
+    assert s["completed"] is False and s["outcome"] == "incomplete"
+    outs = [e for e in events(tmp_path) if e["event"] == "vehicle_out"]
+    assert len(outs) == 3 and all("arm" in e["reason"] for e in outs)
