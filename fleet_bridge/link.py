@@ -23,6 +23,8 @@ from sim.px4 import mode_name
 
 SETPOINT_TTL = 0.5        # s wall: a setpoint not refreshed within this is replaced by zero velocity
 SETPOINT_STREAM_HZ = 20.0
+TIME_JUMP_S = 2.0         # s: a position whose vehicle time jumps further than this (beyond the wall time
+TIME_RATE_MAX = 10.0      # elapsed, times this many: emulators run faster than real time) is not believed
 
 
 class LinkError(FleetBridgeError, RuntimeError):
@@ -59,6 +61,7 @@ class VehicleState:
     home: tuple[float, float, float] | None = None
     positions: int = 0
     updated: asyncio.Event = field(default_factory=asyncio.Event)
+    rejected_positions: int = 0       # positions whose vehicle time jumped (a spoofer, a reboot): not believed
     texts: deque = field(default_factory=lambda: deque(maxlen=20))   # (severity, STATUSTEXT) of the autopilot
     listeners: set[Callable[[], None]] = field(default_factory=set)   # called after every message (wake-ups)
 
@@ -90,7 +93,13 @@ class VehicleState:
 
     def _apply(self, name: str, f: dict, now: float) -> None:
         if name == "GLOBAL_POSITION_INT":
-            self.t = f["time_boot_ms"] / 1000.0
+            t = f["time_boot_ms"] / 1000.0
+            if self.t is not None:
+                ahead = TIME_JUMP_S + TIME_RATE_MAX * max(0.0, now - self.position_wall)
+                if t - self.t > ahead or self.t - t > TIME_JUMP_S:
+                    self.rejected_positions += 1
+                    return
+            self.t = t
             self.lat, self.lon = f["lat"] * 1e-7, f["lon"] * 1e-7
             self.alt_amsl, self.alt_rel = f["alt"] / 1000.0, f["relative_alt"] / 1000.0
             self.vel_ned = (f["vx"] / 100.0, f["vy"] / 100.0, f["vz"] / 100.0)
@@ -148,6 +157,7 @@ class VehicleLink(ABC):
         self._sp = (0.0, 0.0, 0.0)
         self._sp_wall = 0.0
         self.setpoints_sent = 0
+        self.untrusted = 0            # messages claiming this vehicle from another sender, dropped
 
     @property
     def key(self) -> tuple[str, int]:

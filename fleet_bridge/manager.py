@@ -25,13 +25,14 @@ from mission.scenario import Scenario
 from mission.sensing import observing
 from mission.step import CoverageStep, TickRecord
 
-from .link import LinkError, VehicleLink, VehicleState, clock
+from .link import TIME_JUMP_S, LinkError, VehicleLink, VehicleState, clock
 from .rundir import RunRecorder
 
 if TYPE_CHECKING:
     from .mqtt import Telemetry
 
 WAKE_S = 0.5       # s: waits on vehicle messages also wake this often (a silent fleet sends none)
+TRUST_REPORT_S = 5.0   # s between reports of dropped or disbelieved messages, per vehicle
 ACK_GRACE = 3.0    # s: how long a command without acknowledgement may take to show in telemetry
 
 
@@ -52,6 +53,9 @@ class Member:
     why_out: str = ""
     offboard_failures: int = 0
     offboard_wall: float = 0.0          # clock() when offboard was last (re)started: older heartbeats say nothing
+    seen_untrusted: int = 0             # dropped messages already reported ...
+    seen_rejected: int = 0              # ... and positions not believed
+    trust_wall: float = -1e9            # when those were last reported (rate limit)
     p: np.ndarray = field(default_factory=lambda: np.zeros(2))
     z: float = 0.0
     v: np.ndarray = field(default_factory=lambda: np.zeros(2))
@@ -397,8 +401,22 @@ class MissionManager:
         self.telemetry.tick(rec.t, imp.J, imp.J0, vehicles, cmd.I, cmd.h, cmd.slack, np.hypot(v[:, 0], v[:, 1]))
         self.telemetry.psi(rec.t, self.sc.grid, imp.psi, float(imp.psi0.max()))
 
+    def _trust(self, mb: Member) -> None:
+        """Report, at most every TRUST_REPORT_S per vehicle, messages and positions that were not believed."""
+        ln, st = mb.link, mb.link.state
+        new = (ln.untrusted - mb.seen_untrusted, st.rejected_positions - mb.seen_rejected)
+        if (new[0] or new[1]) and clock() - mb.trust_wall >= TRUST_REPORT_S:
+            if new[0]:
+                self.event("untrusted_sender", vehicle=st.sysid, dropped=new[0], total=ln.untrusted,
+                           detail="messages claiming this vehicle from another address")
+            if new[1]:
+                self.event("position_rejected", vehicle=st.sysid, rejected=new[1], total=st.rejected_positions,
+                           detail=f"vehicle time jumped more than {TIME_JUMP_S} s")
+            mb.seen_untrusted, mb.seen_rejected, mb.trust_wall = ln.untrusted, st.rejected_positions, clock()
+
     async def _faults(self, members: list[Member]) -> None:
         for mb in members:
+            self._trust(mb)
             st = mb.link.state
             if st.battery < self.s.battery_home:
                 self._drop(mb, f"low battery {100 * st.battery:.0f} %: returning home")

@@ -36,6 +36,7 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
         self._params: dict[str, asyncio.Future] = {}
         self._tasks: list[asyncio.Task] = []
         self.streaming = False
+        self.peer: tuple | None = None      # the autopilot's address, pinned at its first heartbeat
 
     # -- transport ---------------------------------------------------------
     def connection_made(self, transport):
@@ -55,9 +56,17 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
             if m.get_type() == "BAD_DATA":
                 continue
             src = m.get_srcSystem()
-            if self.want_sysid is None and m.get_type() == "HEARTBEAT" and m.autopilot != mav.MAV_AUTOPILOT_INVALID:
+            autopilot_beat = m.get_type() == "HEARTBEAT" and m.autopilot != mav.MAV_AUTOPILOT_INVALID
+            if self.want_sysid is None and autopilot_beat:
                 self.want_sysid = src
             if src != self.want_sysid or m.get_srcComponent() != 1:
+                continue
+            if self.peer is None and autopilot_beat:
+                self.peer = addr             # pinned: anything else claiming this vehicle is dropped
+            if self.peer is None:
+                continue                     # nothing is believed before the autopilot's heartbeat
+            if addr != self.peer:
+                self.untrusted += 1
                 continue
             if self.remote is None or self.scheme != "udpout":
                 self.remote = addr

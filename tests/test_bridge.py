@@ -150,3 +150,57 @@ async def test_tlogs_stay_with_their_link_when_ids_come_in_another_order(tmp_pat
     assert seen == {1: {2}, 2: {1}, 3: {3}}                     # nothing renamed onto another link's file
     named = {e["file"]: e["sysid"] for e in events(tmp_path) if e["event"] == "tlog"}
     assert named == {"tlogs/vehicle_1.tlog": 2, "tlogs/vehicle_2.tlog": 1, "tlogs/vehicle_3.tlog": 3}
+
+
+@pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
+async def test_a_spoofer_on_the_bridges_port_steers_nothing(tmp_path, backend):
+    """A second sender on the bridge's port claims vehicle 1: a far position 10,000 s ahead, and LAND mode.
+
+    Before: the mission clock jumped to t = 9,967 s, time_limit fired and the run said completed."""
+    import asyncio
+    import socket
+
+    from pymavlink.dialects.v20 import common as mav
+
+    m = small_mission()
+    base = free_udp_base(3)
+    tasks = []
+
+    class Wire:
+        def __init__(self):
+            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+        def write(self, buf):
+            self.sock.sendto(bytes(buf), ("127.0.0.1", base))
+
+    async def spoof(fleet):
+        v = fleet.vehicles[0].model
+        while not v.mode.name == "OFFBOARD":
+            await asyncio.sleep(0.1)
+        await asyncio.sleep(1.0)
+        wire = Wire()
+        enc = mav.MAVLink(wire, srcSystem=1, srcComponent=1)
+        for k in range(60):
+            enc.global_position_int_send(10_000_000 + 50 * k, 0, 0, 500_000, 10_000, 0, 0, 0, 0)
+            enc.heartbeat_send(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, 129, (4 << 16) | (6 << 24), 4)
+            await asyncio.sleep(0.05)
+        wire.sock.close()
+
+    def start(fleet):
+        tasks.append(asyncio.get_running_loop().create_task(spoof(fleet)))
+
+    fleets = []
+    s = await demo(3, tmp_path, backend, base, speed_factor=2.0, mission=m,
+                   settings=FlightConfig(end_fraction=0.0, time_limit=20.0),
+                   on_fleet=lambda f: (fleets.append(f), start(f)))
+    await asyncio.gather(*tasks)
+    ev = events(tmp_path)
+    kinds = [e["event"] for e in ev]
+    limit = next(e for e in ev if e["event"] == "time_limit")
+    assert 20.0 <= limit["t"] <= 21.0 and s["t_final"] <= 21.0     # the mission clock did not jump
+    if backend == "pymavlink":     # the autopilot's address is pinned: the spoofer is dropped and reported
+        assert s["outcome"] == "completed" and "untrusted_sender" in kinds, kinds
+    else:                          # MAVSDK merges senders by system id: only the clock check protects here,
+        assert "position_rejected" in kinds, kinds    # the spoofed heartbeat's mode is believed (README: security)
+    for v in fleets[0].vehicles:                                   # LAND went to the real vehicles
+        assert v.model.landed and not v.model.armed
