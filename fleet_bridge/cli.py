@@ -201,7 +201,7 @@ def cmd_emulate(args) -> int:
                                  speed_factor=args.speed_factor, loss=args.loss, latency=args.latency,
                                  listen_base=args.listen_base) as fleet:
             for spec, attr in ((args.silent_at, "silent_at"), (args.gps_loss_at, "gps_loss_at"),
-                               (args.low_battery_at, "low_battery_at")):
+                               (args.low_battery_at, "low_battery_at"), (args.rc_takeover_at, "rc_takeover_at")):
                 for item in spec or []:
                     i, _, t = item.partition(":")
                     setattr(fleet.vehicles[int(i) - 1].faults, attr, float(t))
@@ -417,6 +417,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--silent-at", action="append", metavar="I:T", help="vehicle I goes silent at time T")
     p.add_argument("--gps-loss-at", action="append", metavar="I:T", help="vehicle I loses GPS at time T")
     p.add_argument("--low-battery-at", action="append", metavar="I:T", help="vehicle I's battery drops at T")
+    p.add_argument("--rc-takeover-at", action="append", metavar="I:T",
+                   help="at time T a pilot switches vehicle I to Position on the RC and holds it there")
     p.add_argument("--stats-json", help="write link and setpoint statistics here on exit")
     p.set_defaults(func=cmd_emulate)
 

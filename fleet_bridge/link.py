@@ -158,6 +158,7 @@ class VehicleLink(ABC):
         self._sp_wall = 0.0
         self.setpoints_sent = 0
         self.untrusted = 0            # messages claiming this vehicle from another sender, dropped
+        self.streaming = False        # the setpoint stream runs (offboard); False stops it commanding nothing
 
     @property
     def key(self) -> tuple[str, int]:

@@ -33,6 +33,8 @@ if TYPE_CHECKING:
 
 WAKE_S = 0.5       # s: waits on vehicle messages also wake this often (a silent fleet sends none)
 TRUST_REPORT_S = 5.0   # s between reports of dropped or disbelieved messages, per vehicle
+PILOT_MODES = ("POSCTL", "ALTCTL", "MANUAL", "STABILIZED", "ACRO")   # modes only an RC pilot flies
+OFFBOARD_CONFIRM_S = 3.0   # s for a vehicle to report OFFBOARD after the request (heartbeats are 1 Hz)
 ACK_GRACE = 3.0    # s: how long a command without acknowledgement may take to show in telemetry
 
 
@@ -51,7 +53,8 @@ class Member:
     link: VehicleLink
     active: bool = True
     why_out: str = ""
-    offboard_failures: int = 0
+    offboard_seen: bool = False         # a heartbeat said OFFBOARD after the bridge asked for it
+    handed_over: bool = False           # a pilot or the autopilot's failsafe has it: never commanded again
     offboard_wall: float = 0.0          # clock() when offboard was last (re)started: older heartbeats say nothing
     seen_untrusted: int = 0             # dropped messages already reported ...
     seen_rejected: int = 0              # ... and positions not believed
@@ -77,6 +80,8 @@ class MissionManager:
             mb.link.state.listeners.add(self._changed.set)
         self._controllers: dict[tuple[int, ...], CoverageController] = {}
         self._step: CoverageStep | None = None
+        self._last_tick_wall: float | None = None
+        self._last_tick_gap = 0.0               # clock() between the last two ticks: the bridge's own stalls
         self._unlanded: list[int] = []          # still armed when the landing wait ended
         self._unlanded_silent = False           # ... and not reporting any more
         self.t0: float | None = None
@@ -197,14 +202,16 @@ class MissionManager:
         return self.rec.close(completed=outcome == "completed", outcome=outcome)
 
     def outcome(self) -> str:
-        """completed: ran to its end, every vehicle down and disarmed (a low-battery return counts);
+        """completed: ran to its end, every vehicle down and disarmed or handed back (a low-battery return,
+        a pilot's takeover);
         aborted: operator or signal; vehicles_lost: a link lost before the end; incomplete: a vehicle
         refused, dropped out or not seen landed."""
         if self._abort.is_set():
             return "aborted"
         if any(mb.why_out.startswith("silent") for mb in self.fleet) or self._unlanded_silent:
             return "vehicles_lost"
-        if any(not mb.active and not mb.why_out.startswith("low battery") for mb in self.fleet) or self._unlanded:
+        handed_back = ("low battery", "handed over")
+        if any(not mb.active and not mb.why_out.startswith(handed_back) for mb in self.fleet) or self._unlanded:
             return "incomplete"
         return "completed"
 
@@ -306,6 +313,9 @@ class MissionManager:
             if t_now <= t_prev:
                 continue
             members = [mb for mb in self.fleet if mb.active]
+            now = clock()
+            self._last_tick_gap = 0.0 if self._last_tick_wall is None else now - self._last_tick_wall
+            self._last_tick_wall = now
             rec = self._tick(members, self.t_offset + t_now - self.t0, t_now - t_prev)
             t_prev = t_now
             if rec is None:
@@ -421,15 +431,30 @@ class MissionManager:
             if st.battery < self.s.battery_home:
                 self._drop(mb, f"low battery {100 * st.battery:.0f} %: returning home")
                 await self._try(mb.link.return_home())
-            elif st.mode != "OFFBOARD" and st.heartbeat_wall > mb.offboard_wall:
-                mb.offboard_failures += 1
-                self.event("offboard_lost", vehicle=st.sysid, mode=st.mode, attempt=mb.offboard_failures)
-                if mb.offboard_failures > self.s.offboard_retries:
-                    self._drop(mb, f"left offboard ({st.mode}) {mb.offboard_failures} times")
-                    await self._try(mb.link.land())
-                else:
-                    mb.offboard_wall = clock()
-                    await self._try(mb.link.start_offboard())
+            elif st.heartbeat_wall <= mb.offboard_wall:
+                continue                      # no heartbeat since offboard was requested: nothing to judge
+            elif st.mode == "OFFBOARD":
+                mb.offboard_seen = True
+            elif mb.offboard_seen:            # it was in OFFBOARD and left it without the bridge asking
+                self._hand_over(mb)
+            elif clock() - mb.offboard_wall > OFFBOARD_CONFIRM_S:
+                self._drop(mb, f"never confirmed OFFBOARD (mode {st.mode})")
+                await self._try(mb.link.land())
+
+    def _hand_over(self, mb: Member) -> None:
+        """A mode change the bridge did not command: the pilot (RC) or the autopilot's own failsafe has the
+        vehicle. PX4's rule for companion computers: never switch back, never command it again. The
+        bridge stops streaming to it (commanding no mode) and goes on with the others."""
+        st = mb.link.state
+        kind = "pilot_takeover" if st.mode in PILOT_MODES else "autopilot_failsafe"
+        stall = self._last_tick_gap > self.s.own_stall_s
+        mb.handed_over = True
+        mb.link.streaming = False
+        detail = (f"after a bridge stall of {self._last_tick_gap:.2f} s without setpoints: the autopilot's "
+                  "offboard-loss failsafe, caused by the bridge") if stall else \
+            "the vehicle left OFFBOARD without the bridge asking: it is no longer commanded"
+        self.event(kind, vehicle=st.sysid, mode=st.mode, bridge_stall=stall, detail=detail)
+        self._drop(mb, f"handed over: {kind} ({st.mode})")
 
     async def _try(self, coro: Awaitable[None]) -> bool:
         try:
@@ -441,7 +466,7 @@ class MissionManager:
 
     async def _come_home(self) -> None:
         """Hold everyone, then land or return (configurable); wait until landed and disarmed."""
-        flying = [mb for mb in self.fleet if mb.link.state.armed or not mb.link.state.landed]
+        flying = [mb for mb in self.fleet if (mb.link.state.armed or not mb.link.state.landed) and not mb.handed_over]
         if not flying:
             return
         for mb in flying:

@@ -173,7 +173,7 @@ class FlightConfig(_Model):
     battery_min: float = Field(0.5, ge=0, le=1)          # preflight
     battery_home: float = Field(0.2, ge=0, le=1)         # in flight: below this a vehicle goes home
     silent_after: float = Field(1.5, gt=0)               # s without positions: the vehicle leaves the partition
-    offboard_retries: int = Field(2, ge=0, le=20)
+    own_stall_s: float = Field(0.9, gt=0)               # s between ticks that count as the bridge's own stall
     climb_tolerance: float = Field(0.5, gt=0)            # m around z_c
     z_gain: float = Field(1.0, gt=0)                     # 1/s, vertical loop on the relative altitude
     vz_max: float = Field(1.0, gt=0)                     # m/s

@@ -42,6 +42,8 @@ class Faults:
     silent_at: float | None = None
     gps_loss_at: float | None = None
     low_battery_at: float | None = None
+    rc_takeover_at: float | None = None     # a pilot switches to Position on the RC and holds the vehicle
+
 
     def silent(self, t: float) -> bool:
         return self.silent_at is not None and t >= self.silent_at
@@ -53,6 +55,10 @@ class Faults:
             v.note("GPS lost")
             if not v.landed:
                 v.land()
+        if self.rc_takeover_at is not None and v.t >= self.rc_takeover_at:
+            v.rc = True
+            v.take_over()
+            self.rc_takeover_at = None
         if self.low_battery_at is not None and v.t >= self.low_battery_at:
             v.battery = min(v.battery, v.params["BAT_LOW_THR"] - 0.01)
             self.low_battery_at = None

@@ -157,6 +157,11 @@ class Vehicle:
         self._takeoff_t0 = self.t
         self._set_mode(Mode.TAKEOFF)
 
+    def take_over(self) -> None:
+        """A pilot's RC switch to Position: the vehicle holds where it is, as a pilot holding the sticks."""
+        if self.armed and not self.landed:
+            self._set_mode(Mode.POSCTL, "RC takeover")
+
     def land(self) -> None:
         self._set_mode(Mode.LAND)
 

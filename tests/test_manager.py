@@ -166,36 +166,54 @@ async def test_low_battery_sends_that_vehicle_home(tmp_path):
     assert json.loads((tmp_path / "summary.json").read_text())["outcome"] == "completed"   # sent home as asked
 
 
-async def test_offboard_lost_is_retried_then_that_vehicle_lands(tmp_path):
+async def test_rc_takeover_leaves_that_vehicle_with_the_pilot(tmp_path):
     m = small_mission()
     fleets = []
-    await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.2, time_limit=60,
-                                                                        offboard_retries=1),
-               on_fleet=fleets.append, on_manager=lambda mgr: _kick_out_of_offboard(mgr, fleets))
+
+    def takeover(fleet):
+        fleets.append(fleet)
+        fleet.vehicles[1].faults.rc_takeover_at = 20.0          # mid-coverage (take-off ends about 13 s)
+
+    s = await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.2, time_limit=60),
+                   on_fleet=takeover)
     ev = events(tmp_path)
-    lost = [e for e in ev if e["event"] == "offboard_lost"]
-    assert [e["attempt"] for e in lost] == [1, 2] and all(e["vehicle"] == 2 for e in lost)
-    out = next(e for e in ev if e["event"] == "vehicle_out")
-    assert out["vehicle"] == 2 and "left offboard" in out["reason"]
+    take = [e for e in ev if e["event"] == "pilot_takeover"]
+    assert len(take) == 1 and take[0]["vehicle"] == 2 and take[0]["mode"] == "POSCTL" and not take[0]["bridge_stall"]
+    assert "offboard" not in [e["event"] for e in ev[ev.index(take[0]):]]   # never asked back into offboard
+    v = fleets[0].vehicles[1].model
+    t_switch = next(t for t, what in v.events if "RC takeover" in what)
+    assert v.stats.last_t <= t_switch + 0.3                      # no setpoint after the switch (and its report)
+    assert v.mode.name == "POSCTL" and v.armed and not v.landed   # still with the pilot, in the air
+    assert not any(w.startswith(("mode LAND", "mode RTL")) for t, w in v.events if t > t_switch)
+    for other in (fleets[0].vehicles[0], fleets[0].vehicles[2]):
+        assert other.model.landed and not other.model.armed
+    assert "coverage_done" in [e["event"] for e in ev] and s["outcome"] == "completed"
+
+
+async def test_a_mode_switch_from_elsewhere_is_not_fought(tmp_path):
+    """A ground station switches vehicle 2 to HOLD: the bridge hands it over instead of re-entering offboard."""
+    m = small_mission()
+    fleets = []
+    await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.2, time_limit=60),
+               on_fleet=fleets.append, on_manager=lambda mgr: _switch_to_hold(fleets))
+    ev = events(tmp_path)
+    fs = [e for e in ev if e["event"] == "autopilot_failsafe"]
+    assert len(fs) == 1 and fs[0]["vehicle"] == 2 and fs[0]["mode"] == "HOLD"
+    v = fleets[0].vehicles[1].model
+    assert v.mode.name == "HOLD" and not v.landed                # left where the operator put it
     assert "coverage_done" in [e["event"] for e in ev]
-    assert all(v.model.landed and not v.model.armed for v in fleets[0].vehicles)
-    assert json.loads((tmp_path / "summary.json").read_text())["outcome"] == "incomplete"
 
 
-def _kick_out_of_offboard(mgr, fleets):
-    """Twice, a few seconds apart, something switches vehicle 2 to HOLD behind the bridge's back."""
+def _switch_to_hold(fleets):
     import asyncio
 
-    async def kick():
+    async def switch():
         v = fleets[0].vehicles[1].model
         while v.mode is not Mode.OFFBOARD:
             await asyncio.sleep(0.1)
-        for _ in range(2):
-            await asyncio.sleep(4.0)
-            v.request_mode(Mode.HOLD)
-            while v.mode is not Mode.OFFBOARD:
-                await asyncio.sleep(0.1)
-    mgr._kick = asyncio.get_running_loop().create_task(kick())
+        await asyncio.sleep(4.0)
+        v.request_mode(Mode.HOLD)
+    asyncio.get_running_loop().create_task(switch())
 
 
 async def test_lossy_link_still_completes(tmp_path):
