@@ -103,18 +103,38 @@ async def test_preflight_reads_the_real_parameters(px4, tmp_path):
     assert checks["vehicle 2 pre-arm checks"]["ok"]
 
 
+async def _operator_switches_to_hold(sysid: int, after_s: float) -> None:
+    """A second MAVLink sender (a ground station on PX4's GCS port) puts one vehicle in HOLD mid-mission."""
+    await asyncio.sleep(after_s)
+    gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{18570 + sysid - 1}", source_system=200)
+    for _ in range(3):
+        gcs.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        gcs.mav.command_long_send(sysid, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 4, 3, 0, 0, 0, 0)
+        await asyncio.sleep(0.3)
+    gcs.close()
+
+
 @pytest.mark.parametrize("backend", ["mavsdk", "pymavlink"])
 async def test_px4_flies_the_mission(px4, tmp_path, backend):
+    """Both backends fly PX4; with pymavlink a ground station also takes vehicle 3 mid-mission."""
     m = small_mission()
+    takeover = asyncio.get_running_loop().create_task(_operator_switches_to_hold(3, 35.0)) \
+        if backend == "pymavlink" else None
     s = await fly(m, [api_url(i) for i in range(3)], tmp_path, backend,
                   settings=FlightConfig(end_fraction=0.0, time_limit=25.0))
+    if takeover is not None:
+        await takeover
+        fs = [e for e in events(tmp_path) if e["event"] == "autopilot_failsafe"]
+        assert len(fs) == 1 and fs[0]["vehicle"] == 3 and fs[0]["mode"] == "HOLD", fs
+        ending = next(e for e in events(tmp_path) if e["event"] == "ending")
+        assert 3 not in ending["vehicles"]                 # not sent to land: it stays where the operator put it
     kinds = [e["event"] for e in events(tmp_path)]
     for k in ("preflight", "arming", "takeoff", "at_altitude", "offboard", "coverage_start", "time_limit",
               "ending", "landed", "end"):
         assert k in kinds, kinds
-    assert "vehicle_out" not in kinds
+    assert kinds.count("vehicle_out") == (1 if takeover is not None else 0)
     landed = next(e for e in events(tmp_path) if e["event"] == "landed")["vehicles"]
-    assert all(not v["armed"] for v in landed.values())
+    assert all(not v["armed"] for v in landed.values()) and len(landed) == (2 if takeover is not None else 3)
     _, a = read_ts(tmp_path)
     P = np.stack([a[:, [3 + 4 * i, 4 + 4 * i]] for i in range(3)], 1)
     assert min(min_separation(p) for p in P) >= m.controller.d_ca
