@@ -64,8 +64,7 @@ def test_simulate_reports_bad_input_clearly(tmp_path):
 
 def test_bench_prints_one_json_object():
     r = fb("bench", "--json", "--scenario", "ifac2022")
-    lines = [l for l in r.stdout.splitlines() if l.strip()]
-    res = json.loads(lines[-1])
+    res = json.loads(r.stdout)            # exactly one JSON object, whatever the solver prints
     for key in ("tick_ms_median", "compression_s", "compression_peak_mb", "sim_wall_s"):
         assert isinstance(res[key], (int, float)) and res[key] > 0
     assert res["virtual_cells"] == 19_500_000
