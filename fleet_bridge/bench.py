@@ -1,8 +1,11 @@
 """`fleet-bridge bench`: controller tick, compression and whole-mission timings as one JSON object."""
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import gc
+import os
+import sys
 import time
 import tracemalloc
 
@@ -17,6 +20,21 @@ from sim.simulator import simulate
 from sim.sources import scenario_for
 
 SCENARIOS = ("ifac2022", "large")
+
+
+@contextlib.contextmanager
+def stdout_to_stderr():
+    """Native code (OSQP's C core) may print on file descriptor 1: send it to stderr meanwhile,
+    so that a benchmark's stdout carries only its JSON."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
 
 
 def bench_mission(name: str) -> Mission:

@@ -2,9 +2,7 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
-import os
 import signal
 import sys
 import time
@@ -72,24 +70,10 @@ def cmd_report(args) -> int:
     return 0
 
 
-@contextlib.contextmanager
-def _stdout_to_stderr():
-    """Native code (OSQP's C core) may print on file descriptor 1: send it to stderr meanwhile."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    os.dup2(2, 1)
-    try:
-        yield
-    finally:
-        sys.stdout.flush()
-        os.dup2(saved, 1)
-        os.close(saved)
-
-
 def cmd_bench(args) -> int:
-    from .bench import run
+    from .bench import run, stdout_to_stderr
 
-    with _stdout_to_stderr():      # stdout carries exactly one JSON object
+    with stdout_to_stderr():       # stdout carries exactly one JSON object
         res = run(args.scenario)
     print(json.dumps(res) if args.json else json.dumps(res, indent=2))
     return 0

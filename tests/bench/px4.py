@@ -18,6 +18,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
+from fleet_bridge.bench import stdout_to_stderr  # noqa: E402
 from fleet_bridge.flight import demo, demo_px4, start_homes  # noqa: E402
 from fleet_bridge.px4_sitl import Px4Fleet, api_url  # noqa: E402
 from fleet_bridge.rundir import RunRecorder, read_timeseries  # noqa: E402
@@ -82,8 +83,8 @@ if __name__ == "__main__":
     package = os.environ.get("FLEET_BRIDGE_PX4_SITL")
     if not package:
         sys.exit("set FLEET_BRIDGE_PX4_SITL to a PX4 SITL tree or its .tar.gz")
-    if sys.argv[1:] == ["conformance"]:
-        print(json.dumps(asyncio.run(conformance_run(package))), flush=True)
-    else:
-        for row in asyncio.run(three_way(package)):
-            print(json.dumps({"bench": "px4-three-way", **row}), flush=True)
+    with stdout_to_stderr():
+        out = [asyncio.run(conformance_run(package))] if sys.argv[1:] == ["conformance"] else \
+            [{"bench": "px4-three-way", **row} for row in asyncio.run(three_way(package))]
+    for row in out:
+        print(json.dumps(row), flush=True)
