@@ -18,9 +18,9 @@ from sim.telemetry import Faults, Streams, message
 from sim.vehicle import FRAME_LOCAL_NED, Refused, Vehicle
 
 from .link import SETPOINT_STREAM_HZ, LinkError, VehicleLink, clock
+from .mavlink_link import VELOCITY_ONLY
 
 PHYSICS_HZ = 50.0
-VELOCITY_ONLY = 0xDC7
 
 
 class MemoryVehicle:

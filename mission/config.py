@@ -222,11 +222,6 @@ class Mission(_Model):
         return self
 
     @property
-    def time_limit(self) -> float:
-        """Mission time a flight may spend covering: flight.time_limit, else run.duration."""
-        return self.flight.time_limit if self.flight.time_limit is not None else self.run.duration
-
-    @property
     def flight_margin(self) -> float:
         """Margin around the field the drones may use; 'auto' = the viewpoint reach."""
         if self.field.flight_margin != "auto":

@@ -83,7 +83,7 @@ async def session(url: str) -> dict:
             await _sample(link, 1.5, samples, [])
         modes.append(link.state.mode)
         # the bridge asks for 20 Hz positions at connect; count what arrives
-        p0, h0, t0 = link.state.positions, link.state.heartbeat_wall, clock()
+        p0, t0 = link.state.positions, clock()
         beats = 0
         end = t0 + 3.0
         while clock() < end:
@@ -92,7 +92,6 @@ async def session(url: str) -> dict:
             beats += link.state.heartbeat_wall != hb
         out["position_hz"] = round((link.state.positions - p0) / (clock() - t0), 1)
         out["heartbeat_hz"] = round(beats / (clock() - t0), 1)
-        del h0
         out["COM_OF_LOSS_T"] = await link.get_param("COM_OF_LOSS_T", False)
         out["COM_OBL_RC_ACT"] = await link.get_param("COM_OBL_RC_ACT", True)
         out["ready_s"] = await _until(link, lambda: link.state.prearm_ok, 20, samples, modes)
