@@ -482,8 +482,8 @@ class MissionManager:
                     < self.s.silent_after]
         await self._until(lambda: not waiting(), self.s.land_timeout)
         self._unlanded = [mb.link.state.sysid for mb in flying if mb.link.state.armed]
-        self._unlanded_silent = bool(self._unlanded) and any(mb.link.state.armed and mb not in waiting()
-                                                             for mb in flying)
+        watched = waiting()
+        self._unlanded_silent = any(mb.link.state.armed and mb not in watched for mb in flying)
         self.event("landed", vehicles={mb.link.state.sysid: {"armed": mb.link.state.armed,
                                                              "alt": round(mb.link.state.alt_rel, 2)}
                                        for mb in flying})
