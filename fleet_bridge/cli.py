@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import signal
 import sys
 import time
@@ -35,6 +36,8 @@ def cmd_simulate(args) -> int:
         sc = planner_scenario(m, args.planner, args.priority, spacing)
     else:
         sc = scenario_for(m, args.priority)
+    for w in sc.warnings:
+        print(f"warning: {w}", file=sys.stderr)
     broker = _broker(args, m)
     with RunRecorder(args.out, sc) as rec:
         observers = [rec]
@@ -147,6 +150,13 @@ def cmd_fly(args) -> int:
     return _exit_for(res)
 
 
+def _positive_or_zero(text: str) -> float:
+    v = float(text)
+    if not math.isfinite(v) or v < 0:
+        raise argparse.ArgumentTypeError(f"{text}: a length in metres, >= 0")
+    return v
+
+
 def _home(spec: str) -> tuple[float, float, float]:
     try:
         lat, lon, alt = (float(v) for v in spec.split(","))
@@ -225,51 +235,59 @@ def cmd_emulate(args) -> int:
 
 def cmd_priority_map(args) -> int:
     from mission import prioritymap as pmap
+    from mission.ortho import Ortho, parse_bands
+    from mission.vegetation import INDEX_BANDS, IndexSegmenter
 
     out = Path(args.out)
+    radii = pmap.Radii(args.closing_m, args.opening_m, args.average_m)
     if args.mask:
-        r = pmap.read_raster(args.mask)
-        canopy = pmap.mask_canopy(r)
+        src, segment = Ortho(args.mask, nodata=args.nodata), pmap.mask_canopy
     elif args.ortho:
-        bands = _bands(args.bands)
-        need = {"R", "NIR"} | ({"RE"} if args.index == "ndre" else set())
+        bands = parse_bands(args.bands)
+        need = set(INDEX_BANDS[args.index]) if args.segmenter == "ndvi-otsu" else set()
         if not need <= set(bands):
-            raise PriorityError(f"--bands {args.bands}: {args.index} needs {', '.join(sorted(need))}")
-        r = pmap.read_raster(args.ortho, bands)
+            raise PriorityError(f"--bands {args.bands}: index {args.index} needs {', '.join(sorted(need))}")
+        src = Ortho(args.ortho, bands, nodata=args.nodata)
         if args.segmenter == "unet":
             from mission.unet import segment_unet
             if not args.model:
                 raise PriorityError("--segmenter unet needs --model MODEL.onnx (fleet-bridge train-segmenter)")
-            canopy = segment_unet(r, args.model)
+            segment = lambda r: segment_unet(r, args.model)
         else:
-            canopy = pmap.segment_ndvi_otsu(r, args.index)
+            segment = IndexSegmenter.fit(src.sample(pmap.SAMPLE_SIDE), args.index)
     else:
         raise PriorityError("give an orthomosaic (ORTHO.tif --bands ...) or --mask CANOPY.tif")
-    res = pmap.build_priority(r, canopy, args.cell, args.close_radius, args.open_radius, args.mean_radius)
+    with src:
+        h, w = src.shape
+        print(f"{src.path}: {w} x {h} px, {src.crs}; refinement: {radii.describe(src.pixel)}", flush=True)
+
+        def progress(done: int, total: int) -> None:
+            if total > 4 and (done == total or done % max(1, total // 10) == 0):
+                print(f"  windows {done}/{total}", file=sys.stderr, flush=True)
+
+        res = pmap.build_priority(src, segment, args.cell, radii, progress=progress)
     pmap.write_priority(out, res)
     fig = out.with_suffix(".png")
     pmap.figure(fig, res)
     g = res.grid
-    print(f"priority map: {out} ({g.shape[1]} x {g.shape[0]} cells of {args.cell} m, {r.crs}); "
+    print(f"priority map: {out} ({g.shape[1]} x {g.shape[0]} cells of {args.cell} m, {src.crs}); "
           f"rows at {g.heading:.1f} deg, field {g.extent[0]:.1f} m x {g.extent[1]:.1f} m, "
           f"origin {res.origin_latlon[0]:.7f}, {res.origin_latlon[1]:.7f}")
     print(f"figure: {fig}")
     return 0
 
 
-def _bands(spec: str) -> list[str]:
-    return ["NIR" if b.strip().upper() == "N" else b.strip().upper() for b in spec.split(",")]
-
-
 def cmd_train_segmenter(args) -> int:
     from mission import prioritymap as pmap
+    from mission.ortho import parse_bands, read_raster
     from mission.unet import train
+    from mission.vegetation import segment_index
 
-    r = pmap.read_raster(args.ortho, _bands(args.bands))
+    r = read_raster(args.ortho, parse_bands(args.bands))
     if args.labels:
-        labels, source = pmap.mask_canopy(pmap.read_raster(args.labels)), f"{args.ortho} with labels {args.labels}"
+        labels, source = pmap.mask_canopy(read_raster(args.labels)), f"{args.ortho} with labels {args.labels}"
     else:
-        labels, source = pmap.segment_ndvi_otsu(r), f"{args.ortho} with ndvi-otsu pseudo-labels"
+        labels, source = segment_index(r), f"{args.ortho} with ndvi-otsu pseudo-labels"
     info = train(r, labels, args.out, steps=args.steps, tile=args.tile, seed=args.seed, source=source)
     print(f"U-Net: {info['parameters']} parameters, loss {info['loss_first']:.3f} -> {info['loss_last']:.3f} "
           f"over {args.steps} steps; model: {args.out}")
@@ -425,14 +443,19 @@ def parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("priority-map", help="priority map (field frame GeoTIFF) from an orthomosaic or a mask")
     p.add_argument("ortho", nargs="?", help="multispectral orthomosaic GeoTIFF")
-    p.add_argument("--bands", default="B,G,R,RE,NIR", help="names of the bands in file order")
-    p.add_argument("--segmenter", choices=["ndvi-otsu", "unet"], default="ndvi-otsu")
-    p.add_argument("--index", choices=["ndvi", "ndre"], default="ndvi")
+    p.add_argument("--bands", default="B,G,R,RE,NIR",
+                   help="every band of the file, in order: B, G, R, RE, NIR (or N), A for alpha")
+    p.add_argument("--segmenter", choices=["ndvi-otsu", "unet"], default="ndvi-otsu",
+                   help="ndvi-otsu: the --index with Otsu's threshold")
+    p.add_argument("--index", choices=["ndvi", "ndre", "exg", "vari", "gli"], default="ndvi",
+                   help="ndvi/ndre need R/RE and NIR; exg, vari, gli work on RGB cameras")
+    p.add_argument("--nodata", type=float, help="a value marking nodata in every band (0: black borders)")
     p.add_argument("--mask", help="canopy mask GeoTIFF (0 ground, 1 canopy, nodata): skips segmentation")
     p.add_argument("--model", help="ONNX U-Net for --segmenter unet")
-    p.add_argument("--close-radius", type=int, default=5, help="px (seed: 5)")
-    p.add_argument("--open-radius", type=int, default=10, help="px (seed: 10)")
-    p.add_argument("--mean-radius", type=int, default=10, help="px, circular averaging filter")
+    p.add_argument("--closing-m", type=_positive_or_zero, default=0.0875,
+                   help="closing radius, m (seed: 5 px of 1.75 cm)")
+    p.add_argument("--opening-m", type=_positive_or_zero, default=0.175, help="opening radius, m (seed: 10 px)")
+    p.add_argument("--average-m", type=_positive_or_zero, default=0.175, help="averaging filter radius, m")
     p.add_argument("--cell", type=float, default=0.3, help="output cell, m (the mission's ground cell)")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_priority_map)

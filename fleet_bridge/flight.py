@@ -4,6 +4,7 @@ from __future__ import annotations
 import asyncio
 import json
 import signal
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -120,6 +121,9 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
     tlogs.mkdir(parents=True, exist_ok=True)
     links = _url_links(vehicles, backend, tlogs) if links is None else links
     rec = RunRecorder(out, sc, altitude=True, resume=resume)
+    for w in sc.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+        rec.event("warning", text=w)
     if latest is not None:
         rec.event("resume", t=latest["t"], J=sc.state.J, J_saved=latest["J"])
     pub = telemetry = None

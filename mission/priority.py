@@ -27,6 +27,20 @@ class PriorityMap:
     values: np.ndarray    # [ix, iy], >= 0
     origin: tuple[float, float] | None = None   # lat, lon of the field corner, when the raster says
     heading_deg: float | None = None            # bearing of the rows, when the raster says
+    nodata: np.ndarray | None = None            # [ix, iy] True where the raster had no data (importance 0)
+
+    def in_nodata(self, points: np.ndarray) -> np.ndarray:
+        """Which (x, y) points lie on a nodata cell inside the raster's extent."""
+        p = np.atleast_2d(np.asarray(points, dtype=float))
+        if self.nodata is None:
+            return np.zeros(len(p), bool)
+        g = self.grid
+        ix = np.floor((p[:, 0] - g.x0) / g.cx).astype(int)
+        iy = np.floor((p[:, 1] - g.y0) / g.cy).astype(int)
+        inside = (ix >= 0) & (ix < g.nx) & (iy >= 0) & (iy < g.ny)
+        out = np.zeros(len(p), bool)
+        out[inside] = self.nodata[ix[inside], iy[inside]]
+        return out
 
     @classmethod
     def from_image(cls, img: np.ndarray, cell: float, x0: float = 0.0, y0: float = 0.0) -> PriorityMap:
@@ -44,7 +58,9 @@ class PriorityMap:
         interp = cv2.INTER_AREA if cell > g.cx else cv2.INTER_LINEAR
         v = cv2.resize(self.values.astype(np.float32), (ny, nx), interpolation=interp).astype(float)
         grid = Grid(g.x0, g.y0, g.nx * g.cx / nx, g.ny * g.cy / ny, nx, ny)
-        return replace(self, grid=grid, values=np.maximum(v, 0.0))
+        nodata = None if self.nodata is None else cv2.resize(
+            self.nodata.astype(np.uint8), (ny, nx), interpolation=cv2.INTER_NEAREST) > 0
+        return replace(self, grid=grid, values=np.maximum(v, 0.0), nodata=nodata)
 
     def scaled(self, scale_max: float | None) -> PriorityMap:
         """Rescale so the maximum is ``scale_max`` (None keeps the values)."""
@@ -77,12 +93,13 @@ def load_priority(path: str | Path, cell: float | None = None) -> PriorityMap:
     v = pm.values
     if not np.any(np.isfinite(v)):
         raise PriorityError(f"{path}: no valid values (all nodata or NaN)")
-    v = np.where(np.isfinite(v), v, 0.0)
+    nodata = ~np.isfinite(v)
+    v = np.where(nodata, 0.0, v)
     if np.any(v < 0):
         raise PriorityError(f"{path}: negative priorities (min {v.min():g}); importance must be >= 0")
     if not np.any(v > 0):
         raise PriorityError(f"{path}: the priority map is zero everywhere")
-    return replace(pm, values=v)
+    return replace(pm, values=v, nodata=nodata if nodata.any() else None)
 
 
 def _need_cell(path: Path, cell: float | None) -> float:

@@ -1,14 +1,16 @@
-"""Priority map from a multispectral orthomosaic (seed section 3).
+"""Priority map from an orthomosaic (seed section 3).
 
-Chain: canopy segmentation -> closing (flat disk, r = 5 px) -> opening (r = 10 px)
--> averaging filter with a circular kernel -> rescale to 0..255 -> resample into
-the field frame at the mission cell size. Disks follow x^2 + y^2 <= r^2.
+Chain: canopy segmentation -> closing (flat disk) -> opening -> averaging filter
+with a circular kernel -> rescale to 0..255 -> the field frame at the mission
+cell size. Disks follow x^2 + y^2 <= r^2. The radii are ground distances (the
+seed's 5, 10 and 10 px at 1.75 cm), turned into pixels of each raster's own
+size, so a 3 cm or a 20 cm orthomosaic is refined as the seed's was.
 
 Nodata is carried through every step: morphology treats nodata as neutral
 (background for dilation, foreground for erosion) and the averaging filter is a
 normalised convolution over valid pixels only, so nothing bleeds in at the
 field edge. Pixel-radius steps run in a metric CRS; a geographic input is
-reprojected to its UTM zone first. The output raster's pixel grid *is* the
+warped to its UTM zone (``mission.ortho``). The output raster's pixel grid *is* the
 field frame: columns along x (across the rows), rows along y (along the crop
 rows, top = far end), stored with a rotated affine transform and tags
 FIELD_ORIGIN (lat, lon of the field corner) and FIELD_HEADING_DEG (bearing of
@@ -17,6 +19,7 @@ the rows, clockwise from grid north).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,116 +27,17 @@ from typing import Any
 import cv2
 import numpy as np
 
+from .ortho import Ortho, Raster
 from .priority import PriorityError
 
 NODATA_OUT = -9999.0
+SAMPLE_SIDE = 6144      # rasters up to this side are processed whole (the seed's 5,600 px); larger ones by windows
 
 
 def disk(radius: int) -> np.ndarray:
     """Flat disk structuring element: the pixels with x^2 + y^2 <= r^2."""
     y, x = np.ogrid[-radius:radius + 1, -radius:radius + 1]
     return (x * x + y * y <= radius * radius).astype(np.uint8)
-
-
-@dataclass
-class Raster:
-    """Bands (or a single layer) on a metric grid, with the valid-pixel mask."""
-
-    data: dict[str, np.ndarray]
-    valid: np.ndarray
-    crs: Any              # rasterio.crs.CRS
-    transform: Any        # affine.Affine
-    path: Path
-
-    @property
-    def pixel(self) -> float:
-        return math.hypot(self.transform.a, self.transform.d)
-
-
-def utm_crs(lat: float, lon: float) -> str:
-    """The UTM zone of a point, as an EPSG code."""
-    zone = int((lon + 180) // 6) + 1
-    return f"EPSG:{(32600 if lat >= 0 else 32700) + zone}"
-
-
-def utm_for(crs, transform, shape) -> str:
-    """The UTM zone of a raster's centre."""
-    from pyproj import Transformer
-
-    h, w = shape
-    x, y = transform @ (w / 2, h / 2)
-    lon, lat = Transformer.from_crs(crs, "EPSG:4326", always_xy=True).transform(x, y)
-    return utm_crs(lat, lon)
-
-
-def read_raster(path: str | Path, bands: list[str] | None = None) -> Raster:
-    """Read an orthomosaic (named bands) or a single-layer mask; reproject to UTM if geographic."""
-    import rasterio
-
-    path = Path(path)
-    if not path.exists():
-        raise PriorityError(f"{path}: file not found")
-    try:
-        ds = rasterio.open(path)
-    except rasterio.errors.RasterioIOError as e:
-        raise PriorityError(f"{path}: not a readable raster: {e}") from None
-    with ds:
-        if ds.crs is None:
-            raise PriorityError(f"{path}: the raster has no CRS")
-        names = bands or ["mask"]
-        if ds.count < len(names):
-            raise PriorityError(f"{path}: {ds.count} band(s), but --bands names {len(names)}: {','.join(names)}")
-        arr = ds.read(list(range(1, len(names) + 1)), masked=True)
-        valid = ~np.any(np.ma.getmaskarray(arr), axis=0)
-        data = arr.filled(np.nan).astype(np.float32) if bands else arr.filled(0).astype(np.float32)
-        valid &= np.all(np.isfinite(data), axis=0)
-        if not valid.any():
-            raise PriorityError(f"{path}: every pixel is nodata or NaN")
-        r = Raster({n: data[i] for i, n in enumerate(names)}, valid, ds.crs, ds.transform, path)
-    if not r.crs.is_projected:
-        r = _reproject(r, utm_for(r.crs, r.transform, valid.shape), nearest=not bands)
-    return r
-
-
-def _reproject(r: Raster, dst_crs: str, nearest: bool) -> Raster:
-    from rasterio.warp import Resampling, calculate_default_transform, reproject
-
-    h, w = r.valid.shape
-    left, top = r.transform @ (0, 0)
-    right, bottom = r.transform @ (w, h)
-    t, dw, dh = calculate_default_transform(r.crs, dst_crs, w, h, left=min(left, right), bottom=min(top, bottom),
-                                            right=max(left, right), top=max(top, bottom))
-    out = {}
-    kind = Resampling.nearest if nearest else Resampling.bilinear
-    for name, a in r.data.items():
-        src = np.where(r.valid, a, np.nan).astype(np.float32)
-        dst = np.full((dh, dw), np.nan, np.float32)
-        reproject(src, dst, src_transform=r.transform, src_crs=r.crs, dst_transform=t, dst_crs=dst_crs,
-                  src_nodata=np.nan, dst_nodata=np.nan, resampling=kind)
-        out[name] = dst
-    valid = np.all([np.isfinite(a) for a in out.values()], axis=0)
-    from rasterio.crs import CRS
-    return Raster({k: np.nan_to_num(v) for k, v in out.items()}, valid, CRS.from_user_input(dst_crs), t, r.path)
-
-
-def segment_ndvi_otsu(r: Raster, index: str = "ndvi") -> np.ndarray:
-    """Canopy where NDVI (Red, NIR) or NDRE (RedEdge, NIR) exceeds Otsu's threshold on valid pixels."""
-    red = r.data["RE"] if index == "ndre" else r.data["R"]
-    nir = r.data["NIR"]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        vi = (nir - red) / (nir + red)
-    ok = r.valid & np.isfinite(vi)
-    if ok.sum() < 16:
-        raise PriorityError(f"{r.path}: too few valid pixels for a vegetation index")
-    v = np.clip(vi[ok], -1, 1)
-    if np.percentile(v, 99) - np.percentile(v, 1) < 0.05:
-        raise PriorityError(f"{r.path}: no canopy found: the {index.upper()} is uniform "
-                            f"({np.median(v):.2f}), nothing to tell canopy from ground")
-    u8 = np.round((v + 1) * 127.5).astype(np.uint8).reshape(-1, 1)
-    th, _ = cv2.threshold(u8, 0, 1, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-    canopy = np.zeros(vi.shape, bool)
-    canopy[ok] = vi[ok] > th / 127.5 - 1
-    return canopy
 
 
 def _dilate(m: np.ndarray, valid: np.ndarray, k: np.ndarray) -> np.ndarray:
@@ -160,11 +64,6 @@ def mean_filter(mask: np.ndarray, valid: np.ndarray, radius: int) -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore"):
         out = num / den
     return np.where(valid, out, np.nan)
-
-
-def rescale(v: np.ndarray) -> np.ndarray:
-    lo, hi = np.nanmin(v), np.nanmax(v)
-    return (v - lo) / (hi - lo) * 255.0 if hi > lo else np.where(np.isfinite(v), 255.0, np.nan)
 
 
 def row_heading(mask: np.ndarray, valid: np.ndarray, transform, max_side: int = 512, pad: int = 4) -> float:
@@ -214,9 +113,14 @@ def field_grid(valid: np.ndarray, transform, heading: float, cell: float) -> Fie
     """The smallest field-frame grid of ``cell`` metres covering the valid pixels."""
     from affine import Affine
 
-    rows, cols = np.nonzero(valid)
-    # pixel corners of the valid pixels (enough: every corner of the bounding pixels)
-    E, N = transform @ (np.concatenate([cols, cols + 1]), np.concatenate([rows, rows + 1]))
+    # the extremes lie on the footprint's boundary: the corners of its edge pixels are enough
+    inner = cv2.erode(valid.astype(np.uint8), np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT,
+                      borderValue=0) > 0
+    rows, cols = np.nonzero(valid & ~inner)
+    cc = np.concatenate([cols, cols + 1, cols, cols + 1]).astype(np.float64)
+    rr = np.concatenate([rows, rows, rows + 1, rows + 1]).astype(np.float64)
+    t = transform
+    E, N = t.a * cc + t.b * rr + t.c, t.d * cc + t.e * rr + t.f
     th = math.radians(heading)
     c, s = math.cos(th), math.sin(th)
     x = E * c - N * s
@@ -232,14 +136,26 @@ def field_grid(valid: np.ndarray, transform, heading: float, cell: float) -> Fie
     return FieldGrid(t, (ny, nx), heading, (oE, oN), (nx * cell, ny * cell))
 
 
-def resample_to_field(values: np.ndarray, valid: np.ndarray, r: Raster, fg: FieldGrid) -> np.ndarray:
-    from rasterio.warp import Resampling, reproject
+@dataclass(frozen=True)
+class Radii:
+    """The refinement's radii on the ground, m: the seed's 5, 10 and 10 px at its 1.75 cm pixels."""
 
-    src = np.where(valid, values, np.nan).astype(np.float32)
-    dst = np.full(fg.shape, np.nan, np.float32)
-    reproject(src, dst, src_transform=r.transform, src_crs=r.crs, dst_transform=fg.transform, dst_crs=r.crs,
-              src_nodata=np.nan, dst_nodata=np.nan, resampling=Resampling.average)
-    return dst
+    closing_m: float = 0.0875
+    opening_m: float = 0.175
+    average_m: float = 0.175
+
+    def pixels(self, pixel: float) -> tuple[int, int, int]:
+        """Closing, opening and averaging radii in pixels of ``pixel`` metres (averaging at least 1)."""
+        px = lambda m: math.floor(m / pixel + 0.5 + 1e-9)       # half up, whatever the float error
+        return px(self.closing_m), px(self.opening_m), max(1, px(self.average_m))
+
+    def describe(self, pixel: float) -> str:
+        rc, ro, ra = self.pixels(pixel)
+        return (f"closing {100 * self.closing_m:.2f} cm ({rc} px), opening {100 * self.opening_m:.2f} cm ({ro} px), "
+                f"averaging {100 * self.average_m:.2f} cm ({ra} px) at {100 * pixel:.2f} cm per px")
+
+
+Segmenter = Callable[[Raster], np.ndarray]
 
 
 @dataclass
@@ -247,29 +163,100 @@ class PriorityResult:
     priority: np.ndarray       # field grid, NaN outside
     grid: FieldGrid
     origin_latlon: tuple[float, float]
-    raw: np.ndarray            # source grid stages, for the figure
+    sample: Raster             # the raster (or its decimated sample) and its stages, for the figure
+    raw: np.ndarray
     refined: np.ndarray
-    smooth: np.ndarray
-    source: Raster
+    radii: str                 # the refinement as applied, m and px
+    windows: int
 
 
-def build_priority(r: Raster, canopy: np.ndarray, cell: float = 0.3, close_radius: int = 5,
-                   open_radius: int = 10, mean_radius: int = 10) -> PriorityResult:
+def _field_mean(fg: FieldGrid, src_transform, values: np.ndarray, valid: np.ndarray, pixel: float,
+                acc: tuple[np.ndarray, np.ndarray], rows_per_chunk: int = 256) -> None:
+    """Accumulate valid pixels into the field cells their area falls in (k x k sub-points per pixel).
+
+    Sub-points keep the valid share of a cell exact when the pixels are not much
+    finer than the cells (a 20 cm raster into 30 cm cells). Rows go in chunks so
+    the coordinate arrays stay small.
+    """
+    ny, nx = fg.shape
+    cell = math.hypot(fg.transform.a, fg.transform.d)
+    k = max(1, math.ceil(2 * pixel / cell))
+    M = ~fg.transform @ src_transform           # source pixel -> field-grid pixel
+    for r0 in range(0, valid.shape[0], rows_per_chunk):
+        rows, cols = np.nonzero(valid[r0:r0 + rows_per_chunk])
+        v = values[r0 + rows, cols].astype(np.float64)
+        rows = rows + r0
+        for i in range(k):
+            for j in range(k):
+                c = cols + (j + 0.5) / k
+                r = rows + (i + 0.5) / k
+                fc = np.floor(M.a * c + M.b * r + M.c).astype(np.int64)
+                fr = np.floor(M.d * c + M.e * r + M.f).astype(np.int64)
+                ok = (fc >= 0) & (fc < nx) & (fr >= 0) & (fr < ny)
+                idx = fr[ok] * nx + fc[ok]
+                acc[0][:] += np.bincount(idx, weights=v[ok], minlength=nx * ny) / (k * k)
+                acc[1][:] += np.bincount(idx, minlength=nx * ny) / (k * k)
+
+
+def build_priority(src: Ortho, segment: Segmenter, cell: float = 0.3, radii: Radii = Radii(),
+                   tile: int = 2048, sample_side: int = SAMPLE_SIDE,
+                   progress: Callable[[int, int], None] | None = None) -> PriorityResult:
+    """The seed's chain, window by window; row heading and extent from one decimated sample.
+
+    Every step is local (morphology and averaging reach ``halo`` pixels), so windows
+    read with that halo give exactly what the whole raster would. A field cell is
+    valid when at least half of its ground area has valid source pixels.
+    """
     from pyproj import Transformer
 
-    valid = r.valid
-    if canopy[valid].mean() < 1e-3:
-        raise PriorityError(f"{r.path}: no canopy found ({100 * canopy[valid].mean():.3f} % of the valid pixels)")
-    refined = refine(canopy, valid, close_radius, open_radius)
+    sample = src.sample(sample_side)
+    if not sample.valid.any():
+        raise PriorityError(f"{src.path}: every pixel is nodata or NaN")
+    raw = segment(sample)
+    if raw[sample.valid].mean() < 1e-3:
+        raise PriorityError(f"{src.path}: no canopy found ({100 * raw[sample.valid].mean():.3f} % of the valid pixels)")
+    exact = sample.valid.shape == src.shape
+    s_rc, s_ro, _ = radii.pixels(sample.pixel)
+    refined = refine(raw, sample.valid, s_rc, s_ro)
     if not refined.any():
-        raise PriorityError(f"{r.path}: the canopy vanished under the opening (radius {open_radius} px); "
-                            "use a smaller --open-radius")
-    smooth = rescale(mean_filter(refined, valid, mean_radius))
-    heading = row_heading(refined, valid, r.transform)
-    fg = field_grid(valid, r.transform, heading, cell)
-    pr = resample_to_field(smooth, valid, r, fg)
-    lon, lat = Transformer.from_crs(r.crs, "EPSG:4326", always_xy=True).transform(*fg.origin_xy)
-    return PriorityResult(pr, fg, (lat, lon), canopy, refined, smooth, r)
+        raise PriorityError(f"{src.path}: the canopy vanished under the opening ({100 * radii.opening_m:.1f} cm); "
+                            "use a smaller --opening-m")
+    heading = row_heading(refined, sample.valid, sample.transform)
+    foot = sample.valid if exact else cv2.dilate(sample.valid.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    fg = field_grid(foot, sample.transform, heading, cell)
+    rc, ro, ra = radii.pixels(src.pixel)
+    ny, nx = fg.shape
+    acc = (np.zeros(nx * ny), np.zeros(nx * ny))
+    lo, hi = math.inf, -math.inf
+    if exact:       # the sample is the raster: one window, its refinement already done
+        sm = mean_filter(refined, sample.valid, ra)
+        lo, hi = float(np.nanmin(sm)), float(np.nanmax(sm))
+        _field_mean(fg, src.transform, sm, sample.valid, src.pixel, acc)
+        starts = [(0, 0)]
+        if progress:
+            progress(1, 1)
+    else:
+        halo = 2 * (rc + ro) + ra + 1
+        h, w = src.shape
+        starts = [(r0, c0) for r0 in range(0, h, tile) for c0 in range(0, w, tile)]
+        for n, (r0, c0) in enumerate(starts):
+            th, tw = min(tile, h - r0), min(tile, w - c0)
+            win = src.window(r0 - halo, c0 - halo, th + 2 * halo, tw + 2 * halo)
+            core = (slice(halo, halo + th), slice(halo, halo + tw))
+            if win.valid[core].any():
+                sm = mean_filter(refine(segment(win), win.valid, rc, ro), win.valid, ra)[core]
+                ok = win.valid[core]
+                lo, hi = min(lo, float(sm[ok].min())), max(hi, float(sm[ok].max()))
+                _field_mean(fg, src.transform @ src.transform.translation(c0, r0), sm, ok, src.pixel, acc)
+            if progress:
+                progress(n + 1, len(starts))
+    need = 0.5 * cell * cell / (src.pixel * src.pixel)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(acc[1] >= need, acc[0] / acc[1], np.nan)
+    scaled = (mean - lo) / (hi - lo) * 255.0 if hi > lo else np.where(np.isfinite(mean), 255.0, np.nan)
+    lon, lat = Transformer.from_crs(src.crs, "EPSG:4326", always_xy=True).transform(*fg.origin_xy)
+    return PriorityResult(scaled.reshape(ny, nx).astype(np.float32), fg, (lat, lon), sample, raw, refined,
+                          radii.describe(src.pixel), len(starts))
 
 
 def mask_canopy(r: Raster) -> np.ndarray:
@@ -289,7 +276,7 @@ def write_priority(path: str | Path, res: PriorityResult) -> None:
     fg = res.grid
     data = np.where(np.isfinite(res.priority), res.priority, NODATA_OUT).astype(np.float32)
     with rasterio.open(path, "w", driver="GTiff", width=fg.shape[1], height=fg.shape[0], count=1, dtype="float32",
-                       crs=res.source.crs, transform=fg.transform, nodata=NODATA_OUT, compress="deflate") as ds:
+                       crs=res.sample.crs, transform=fg.transform, nodata=NODATA_OUT, compress="deflate") as ds:
         ds.write(data, 1)
         ds.update_tags(FIELD_ORIGIN=f"{res.origin_latlon[0]:.8f},{res.origin_latlon[1]:.8f}",
                        FIELD_HEADING_DEG=f"{fg.heading:.3f}", FIELD_EXTENT_M=f"{fg.extent[0]:.3f},{fg.extent[1]:.3f}",
@@ -304,15 +291,16 @@ def figure(path: str | Path, res: PriorityResult) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    r = res.source
+    r = res.sample
     h, w = r.valid.shape
     zh, zw = slice(h // 4, h // 4 + max(h // 3, 1)), slice(w // 4, w // 4 + max(w // 3, 1))
     fig, ax = plt.subplots(1, 4, figsize=(14, 4))
-    if {"NIR", "R", "G"} <= set(r.data):
-        rgb = np.stack([r.data["NIR"], r.data["R"], r.data["G"]], -1)[zh, zw]
+    shown = next((c for c in (("NIR", "R", "G"), ("R", "G", "B")) if set(c) <= set(r.data)), None)
+    if shown:
+        rgb = np.stack([r.data[b] for b in shown], -1)[zh, zw]
         rgb = np.clip(rgb / np.nanpercentile(rgb, 99, axis=(0, 1)), 0, 1)
         ax[0].imshow(np.where(r.valid[zh, zw, None], rgb, 1.0))
-        ax[0].set_title("(a) orthomosaic zoom (NIR-R-G)")
+        ax[0].set_title(f"(a) orthomosaic zoom ({'-'.join(shown)})")
     else:
         ax[0].imshow(np.where(r.valid[zh, zw], res.raw[zh, zw], np.nan), cmap="Greens")
         ax[0].set_title("(a) canopy mask zoom")

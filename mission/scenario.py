@@ -8,6 +8,7 @@ of the mass of a uniform field; the cell size is kept, the grid is padded.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -40,6 +41,7 @@ class Scenario:
     stencil: Stencil
     controller: CoverageController
     planner: Planner | None = None      # what flies the mission: the controller unless, e.g., a survey
+    warnings: list[str] = dataclasses.field(default_factory=list)   # what the user should hear before flying
 
     @property
     def start(self) -> np.ndarray:
@@ -88,10 +90,15 @@ def build(m: Mission, priority: PriorityMap | None = None,
     if (priority is None) == (psi0 is None):
         raise ValueError("give exactly one of priority or psi0")
     vfield = None
+    warnings = []
     if priority is not None:
+        start = np.asarray(m.fleet.start, dtype=float)
+        for i in np.flatnonzero(priority.in_nodata(start[:, :2])):
+            warnings.append(f"fleet.start: drone {i + 1} at ({start[i, 0]:g}, {start[i, 1]:g}) m starts in nodata "
+                            "of the priority map (no imagery there); check the start positions and the field frame")
         pm = priority.resampled(m.virtual_field.ground_cell).scaled(m.importance.scale_max)
-        field = pm.grid.box
-        flight_box = _flight_box(m) or field.expanded(m.flight_margin)
+        field_box = pm.grid.box
+        flight_box = _flight_box(m) or field_box.expanded(m.flight_margin)
         grid = Grid.covering(flight_box, *m.grid.cell)
         vfield = VirtualField(pm.grid, pm.values, angle_bins(m), m.fleet.z_c, m.virtual_field.target_z)
         comp = vfield.compress(grid)
@@ -101,13 +108,14 @@ def build(m: Mission, priority: PriorityMap | None = None,
         if values.shape != grid.shape:
             raise MissionError(f"importance.psi0: array shape {values.shape} does not match the "
                                f"grid from x, y, cell {grid.shape}")
-        field = Box(m.field.x[0], m.field.x[1], m.field.y[0], m.field.y[1])
+        field_box = Box(m.field.x[0], m.field.x[1], m.field.y[0], m.field.y[1])
         explicit = _flight_box(m)
-        flight_box = explicit or (grid.box if m.field.flight_margin == "auto" else field.expanded(m.flight_margin))
+        flight_box = explicit or (grid.box if m.field.flight_margin == "auto" else field_box.expanded(m.flight_margin))
         comp = Compression(psi0=np.asarray(values, dtype=float).ravel().copy(),
                            total=float(values.sum()), dropped=0.0)
     check_start(m, flight_box)
     state = ImportanceState(grid, comp.psi0, m.sensing.delta, m.importance.update)
     nominal = CentroidNominal(grid, m.controller.nominal_max) if m.controller.nominal == "centroid" else None
     ctrl = CoverageController(m.controller, m.sensing, m.fleet.u_max, flight_box, m.fleet.n, nominal)
-    return Scenario(m, field, flight_box, grid, vfield, comp, state, Stencil(grid, m.sensing.sigma), ctrl)
+    return Scenario(m, field_box, flight_box, grid, vfield, comp, state, Stencil(grid, m.sensing.sigma), ctrl,
+                    warnings=warnings)

@@ -13,8 +13,9 @@ import cv2
 import numpy as np
 
 from mission.grid import Box, Grid
+from mission.ortho import utm_crs
 from mission.priority import PriorityMap
-from mission.prioritymap import disk, utm_crs
+from mission.prioritymap import disk
 
 ROW_SPACING = 3.5
 TREE_SPACING = 0.9
@@ -167,3 +168,19 @@ def _to_wgs84(bands, mask, profile):
     reproject(mask, m, src_transform=t, src_crs=src_crs, dst_transform=dst_t, dst_crs="EPSG:4326",
               src_nodata=255, dst_nodata=255, resampling=Resampling.nearest)
     return out, m, dict(profile, crs="EPSG:4326", transform=dst_t, width=dw, height=dh)
+
+
+def rgb_orthophoto(bands: np.ndarray, profile: dict, alpha: bool = False) -> tuple[np.ndarray, dict]:
+    """An 8-bit RGB(A) orthophoto of a synthetic orthomosaic, as OpenDroneMap writes them.
+
+    Without ``alpha`` the outside of the survey is plain black (0, 0, 0) and the
+    file has no nodata tag; with it, a fourth band is 255 inside and 0 outside.
+    """
+    inside = bands[0] != profile["nodata"]
+    rgb = np.clip(bands[[2, 1, 0]] * (255 / 0.25), 1, 255).astype(np.uint8)
+    rgb = np.where(inside[None], rgb, 0).astype(np.uint8)
+    out = np.concatenate([rgb, np.where(inside, 255, 0).astype(np.uint8)[None]]) if alpha else rgb
+    prof = dict(profile, count=out.shape[0], dtype="uint8", nodata=None, photometric="RGB")
+    if alpha:
+        prof["alpha"] = "YES"
+    return out, prof

@@ -8,6 +8,7 @@ import pytest
 import rasterio
 
 from mission import prioritymap as pm
+from mission.ortho import read_raster
 from sim.orchard import synth_orthomosaic
 
 torch = pytest.importorskip("torch", reason="the [unet] extra (torch) is not installed")
@@ -52,13 +53,13 @@ def test_unet_segments_an_unseen_orchard_without_torch(trained):
     ortho, mask = make(tmp, "b", 75.0, 7)
     # run inference in a process where torch cannot be imported
     code = ("import sys, numpy as np; sys.modules['torch'] = None\n"
-            "from mission import prioritymap as pm; from mission.unet import segment_unet\n"
-            f"r = pm.read_raster({str(ortho)!r}, {BANDS!r}); np.save({str(tmp / 'seg.npy')!r}, segment_unet(r, {str(tmp / 'unet.onnx')!r}))")
+            "from mission.ortho import read_raster; from mission.unet import segment_unet\n"
+            f"r = read_raster({str(ortho)!r}, {BANDS!r}); np.save({str(tmp / 'seg.npy')!r}, segment_unet(r, {str(tmp / 'unet.onnx')!r}))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     seg = np.load(tmp / "seg.npy")
-    rr = pm.read_raster(ortho, BANDS)
-    gt = pm.mask_canopy(pm.read_raster(mask))
+    rr = read_raster(ortho, BANDS)
+    gt = pm.mask_canopy(read_raster(mask))
     assert iou(seg, gt, rr.valid) >= 0.85
     assert not seg[~rr.valid].any()
     # and through the CLI, into a priority map
