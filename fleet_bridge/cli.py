@@ -88,12 +88,14 @@ def cmd_demo(args) -> int:
     from .flight import demo
     from .report import report
 
+    console = _console(args)
     if args.px4:
         from .flight import demo_px4
-        s = asyncio.run(demo_px4(args.vehicles, Path(args.out), args.px4, args.backend, broker=_broker(args)))
+        s = asyncio.run(demo_px4(args.vehicles, Path(args.out), args.px4, args.backend, broker=_broker(args),
+                                 console=console))
     else:
         s = asyncio.run(demo(args.vehicles, Path(args.out), args.backend, args.base_port, args.speed_factor,
-                             broker=_broker(args)))
+                             broker=_broker(args), console=console))
     figs = report(args.out)
     kind = "PX4 SITL" if args.px4 else "emulated"
     print(f"demo: {args.vehicles} {kind} vehicles, J {s['J0']:.4g} -> {s['J_final']:.4g} "
@@ -105,6 +107,23 @@ def cmd_demo(args) -> int:
 
 
 EXIT_NOT_COMPLETED = 4      # 2: bad input, 3: preflight refused
+
+
+def _console(args):
+    from .operator import OperatorOptions
+    from .web import parse_listen, read_token
+
+    web = parse_listen(args.web) if args.web else None
+    token = read_token(args.web_token_file) if args.web_token_file else None
+    return OperatorOptions(web=web, token=token, status=not args.no_status, verbose=args.verbose)
+
+
+def _console_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--web", metavar="HOST:PORT", help="serve the operator's live web view (e.g. 127.0.0.1:8080; "
+                   "loopback unless you name another address); the command token is printed at start")
+    p.add_argument("--web-token-file", metavar="FILE", help="read the web view's command token from this file")
+    p.add_argument("--no-status", action="store_true", help="no status line on the terminal")
+    p.add_argument("--verbose", action="store_true", help="show MAVSDK's own log lines")
 
 
 def _metres(v: float | None) -> str:
@@ -136,7 +155,8 @@ def cmd_fly(args) -> int:
     try:
         settings = m.flight.model_copy(update={"on_end": args.on_end}) if args.on_end else m.flight
         res = asyncio.run(fly(m, args.vehicle, out, args.backend, args.dry_run, settings=settings,
-                              priority=args.priority, broker=_broker(args, m), resume=bool(args.resume)))
+                              priority=args.priority, broker=_broker(args, m), resume=bool(args.resume),
+                              console=_console(args)))
     except PreflightError as e:
         for r in e.report:
             print(f"{'ok  ' if r['ok'] else 'FAIL'} {r['check']}: {r['detail']}")
@@ -350,7 +370,11 @@ def cmd_watch(args) -> int:
 
     from .watch import watch
 
-    asyncio.run(watch(_broker(args), args.mission, args.seconds))
+    web = None
+    if args.web:
+        from .web import parse_listen
+        web = parse_listen(args.web)
+    asyncio.run(watch(_broker(args), args.mission, args.seconds, web=web))
     return 0
 
 
@@ -399,6 +423,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--px4", metavar="PACKAGE", help="fly real PX4 SITL (SIH) instances from this package "
                    "(a PX4 SITL tree or its .tar.gz) instead of the emulator; real time")
     _broker_args(p)
+    _console_args(p)
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("px4-sitl", help="run N PX4 SITL (SIH) instances in the foreground; Ctrl-C stops them")
@@ -422,6 +447,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--on-end", choices=["land", "return"], default=None,
                    help="what the vehicles do at the end (default: the mission's flight.on_end, land)")
     _broker_args(p)
+    _console_args(p)
     p.set_defaults(func=cmd_fly)
 
     p = sub.add_parser("emulate", help="N PX4-like vehicles on UDP, like PX4 SITL instances")
@@ -485,6 +511,7 @@ def parser() -> argparse.ArgumentParser:
     _broker_args(p)
     p.add_argument("--mission", default="+", help="mission name (default: every mission)")
     p.add_argument("--seconds", type=float, default=None, help="stop after this long")
+    p.add_argument("--web", metavar="HOST:PORT", help="also serve the operator page, fed from MQTT (read-only)")
     p.set_defaults(func=cmd_watch)
 
     p = sub.add_parser("replay", help="recompute psi, phi and J from recorded positions")

@@ -14,7 +14,9 @@ from mission.frames import FieldFrame
 from sim.sources import scenario_for
 
 from .link import LinkError, VehicleLink
+from .live import LiveState
 from .manager import MissionManager, PreflightError
+from .operator import OperatorConsole, OperatorOptions
 from .rundir import RunRecorder
 
 DEMO_SPEED_FACTOR = 2.5     # the 4-minute ifac2022 mission in under 2 minutes of wall time
@@ -99,12 +101,13 @@ async def _run_with_signals(mgr: MissionManager, rec: RunRecorder) -> dict:
 
 async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = "mavsdk", dry_run: bool = False,
               settings: FlightConfig | None = None, priority=None, on_manager=None, broker=None,
-              resume: bool = False, links: list[VehicleLink] | None = None) -> dict:
+              resume: bool = False, links: list[VehicleLink] | None = None,
+              console: OperatorOptions | None = None) -> dict:
     """Connect, preflight and (unless dry_run) fly the mission; returns the summary or the preflight report.
 
     ``resume``: ``out`` is the run directory of an interrupted flight; its mission and its last psi
     (at most a second old) come back and the mission goes on from there. ``links``: ready links
-    (the in-memory fleet) instead of vehicle URLs.
+    (the in-memory fleet) instead of vehicle URLs. ``console``: the operator's web view and status line.
     """
     out = Path(out)
     latest = None
@@ -132,21 +135,18 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
         pub = Publisher(broker, m.name)
         pub.start()
         telemetry = Telemetry(pub)
-        rec.on_event = telemetry.event
+    f = sc.field
+    live = LiveState(m.name, (f.x0, f.x1, f.y0, f.y1), m.sensing.sigma)
+    sinks = [live.event] + ([telemetry.event] if telemetry is not None else [])
+
+    def on_event(r: dict) -> None:
+        for sink in sinks:
+            sink(r)
+    rec.on_event = on_event
     try:
-        await asyncio.gather(*(ln.connect() for ln in links))
-        _log_tlogs(links, tlogs, rec)
-        mgr = MissionManager(sc, links, frame, rec, settings)
-        mgr.telemetry = telemetry
-        if latest is not None:
-            mgr.resuming, mgr.t_offset = True, float(latest["t"])
-        if on_manager:
-            on_manager(mgr)
-        if dry_run:
-            rep = await mgr.preflight()
-            rec.close(completed=True, dry_run=True)
-            return {"preflight": rep}
-        return await _run_with_signals(mgr, rec)
+        async with OperatorConsole(console or OperatorOptions(status=False, verbose=True), live) as op:
+            return await _connect_and_fly(sc, links, frame, rec, settings, telemetry, latest, on_manager,
+                                          dry_run, tlogs, op)
     finally:
         await asyncio.gather(*(ln.close() for ln in links), return_exceptions=True)
         if not rec.closed:
@@ -155,10 +155,30 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
             await pub.close()
 
 
+async def _connect_and_fly(sc, links, frame, rec, settings, telemetry, latest, on_manager, dry_run, tlogs,
+                           op: OperatorConsole) -> dict:
+    await asyncio.gather(*(ln.connect() for ln in links))
+    _log_tlogs(links, tlogs, rec)
+    mgr = MissionManager(sc, links, frame, rec, settings)
+    mgr.telemetry = telemetry
+    op.attach(mgr)
+    if latest is not None:
+        mgr.resuming, mgr.t_offset = True, float(latest["t"])
+    if on_manager:
+        on_manager(mgr)
+    if dry_run:
+        rep = await mgr.preflight()
+        rec.close(completed=True, dry_run=True)
+        return {"preflight": rep}
+    s = await _run_with_signals(mgr, rec)
+    op.live.finished = s.get("outcome", "ended")
+    return s
+
+
 async def demo(n: int, out: Path, backend: str = "mavsdk", base_port: int = 14540,
                speed_factor: float = DEMO_SPEED_FACTOR, mission: Mission | None = None,
                settings: FlightConfig | None = None, fleet_options: dict | None = None,
-               on_fleet=None, on_manager=None, broker=None) -> dict:
+               on_fleet=None, on_manager=None, broker=None, console: OperatorOptions | None = None) -> dict:
     """N emulated vehicles at the mission's start positions, flown through real MAVLink.
 
     ``backend = "memory"``: the in-memory fleet and links instead (no sockets; the event loop's time).
@@ -174,20 +194,22 @@ async def demo(n: int, out: Path, backend: str = "mavsdk", base_port: int = 1454
             if on_fleet:
                 on_fleet(mem)
             return await fly(m, [], out, backend, settings=settings, on_manager=on_manager, broker=broker,
-                             links=list(mem.links()))
+                             links=list(mem.links()), console=console)
     async with EmulatedFleet(len(opts["homes"]), base_port=base_port, speed_factor=speed_factor, **opts) as fleet:
         if on_fleet:
             on_fleet(fleet)
         urls = [f"udpin://0.0.0.0:{base_port + i}" for i in range(fleet.n)]
-        return await fly(m, urls, out, backend, settings=settings, on_manager=on_manager, broker=broker)
+        return await fly(m, urls, out, backend, settings=settings, on_manager=on_manager, broker=broker,
+                         console=console)
 
 
 async def demo_px4(n: int, out: Path, package: str | Path, backend: str = "mavsdk", mission: Mission | None = None,
-                   settings: FlightConfig | None = None, on_manager=None, broker=None) -> dict:
+                   settings: FlightConfig | None = None, on_manager=None, broker=None,
+                   console: OperatorOptions | None = None) -> dict:
     """The demo mission flown by N real PX4 SITL (SIH) instances started from ``package``, in real time."""
     from .px4_sitl import Px4Fleet, api_url
 
     m = mission or demo_mission(n)
     with Px4Fleet(package, start_homes(m), Path(out) / "px4"):
         return await fly(m, [api_url(i) for i in range(m.fleet.n)], out, backend, settings=settings,
-                         on_manager=on_manager, broker=broker)
+                         on_manager=on_manager, broker=broker, console=console)

@@ -29,6 +29,7 @@ from .link import TIME_JUMP_S, LinkError, VehicleLink, VehicleState, clock
 from .rundir import RunRecorder
 
 if TYPE_CHECKING:
+    from .live import LiveState
     from .mqtt import Telemetry
 
 WAKE_S = 0.5       # s: waits on vehicle messages also wake this often (a silent fleet sends none)
@@ -36,6 +37,7 @@ TRUST_REPORT_S = 5.0   # s between reports of dropped or disbelieved messages, p
 PILOT_MODES = ("POSCTL", "ALTCTL", "MANUAL", "STABILIZED", "ACRO")   # modes only an RC pilot flies
 OFFBOARD_CONFIRM_S = 3.0   # s for a vehicle to report OFFBOARD after the request (heartbeats are 1 Hz)
 ACK_GRACE = 3.0    # s: how long a command without acknowledgement may take to show in telemetry
+HOLD_WAIT_S = 24 * 3600.0   # s: an operator's hold lasts until they land or return the fleet (or a pilot does)
 
 
 class PreflightError(FleetBridgeError):
@@ -88,6 +90,9 @@ class MissionManager:
         self.inject_fault_at: float | None = None     # tests: a controller fault at this mission time
         self.ticks = 0
         self.telemetry: Telemetry | None = None       # live MQTT telemetry when a broker is set
+        self.live: LiveState | None = None            # the operator's web view and status line
+        self._end_action: str | None = None           # the operator's hold / return / land, over flight.on_end
+        self._next_action = asyncio.Event()           # the operator spoke again (after a hold)
         self.t_offset = 0.0                           # mission time already flown (a resumed mission)
         self.resuming = False
 
@@ -104,6 +109,33 @@ class MissionManager:
             self.event("abort", reason=why)
             self._abort.set()
             self._changed.set()
+        elif self._end_action == "hold":      # a signal while the fleet holds: end as configured
+            self._end_action = self.s.on_end
+            self._next_action.set()
+
+    async def operator(self, action: str) -> str:
+        """The operator's fleet-wide command (web view): hold, rtl or land. The mission ends with it; after
+        a hold the fleet hovers in HOLD until the operator lands or returns it (or a pilot takes over)."""
+        end = {"hold": "hold", "rtl": "return", "land": "land"}[action]
+        armed = sum(mb.link.state.armed for mb in self.fleet if not mb.handed_over)
+        self.event("operator_command", action=action, vehicles=armed)
+        self._end_action = end
+        self._next_action.set()
+        self.abort(f"operator: {action} all")
+        return f"{action} all: {armed} armed vehicle(s)"
+
+    def vehicle_reports(self) -> list[dict]:
+        """Every vehicle as the operator sees it (field frame position, mode, battery)."""
+        out = []
+        for mb in self.fleet:
+            st = mb.link.state
+            if st.lat is not None:
+                self._read(mb)
+            out.append({"sysid": st.sysid, "lat": st.lat, "lon": st.lon, "alt_rel": st.alt_rel,
+                        "x": mb.p[0] if st.lat is not None else None, "y": mb.p[1] if st.lat is not None else None,
+                        "vx": mb.v[0], "vy": mb.v[1], "mode": st.mode, "armed": st.armed, "battery": st.battery,
+                        "active": mb.active})
+        return out
 
     async def _until(self, cond: Callable[[], bool], timeout: float) -> bool:
         """Wait until cond() holds, re-checked at every vehicle message (and every WAKE_S); False on timeout."""
@@ -384,6 +416,10 @@ class MissionManager:
         self.rec.record(full, z=z)
         if self.telemetry is not None:
             self._publish(full)
+        if self.live is not None:
+            imp = self.sc.state
+            self.live.coverage(full.t, imp.J, imp.J0)
+            self.live.psi(full.t, self.sc.grid, imp.psi, float(imp.psi0.max()))
         return rec
 
     def _finished(self, t_now: float) -> bool:
@@ -398,14 +434,7 @@ class MissionManager:
         return False
 
     def _publish(self, rec: TickRecord) -> None:
-        vehicles = []
-        for mb in self.fleet:
-            st = mb.link.state
-            if not mb.active:
-                self._read(mb)
-            vehicles.append({"sysid": st.sysid, "lat": st.lat, "lon": st.lon, "alt_rel": st.alt_rel,
-                             "x": mb.p[0], "y": mb.p[1], "vx": mb.v[0], "vy": mb.v[1], "mode": st.mode,
-                             "armed": st.armed, "battery": st.battery, "active": mb.active})
+        vehicles = self.vehicle_reports()
         imp, cmd, v = self.sc.state, rec.cmd, rec.v
         assert self.telemetry is not None
         self.telemetry.tick(rec.t, imp.J, imp.J0, vehicles, cmd.I, cmd.h, cmd.slack, np.hypot(v[:, 0], v[:, 1]))
@@ -471,7 +500,16 @@ class MissionManager:
             return
         for mb in flying:
             mb.link.set_velocity(0.0, 0.0, 0.0)
-        action = self.s.on_end
+        action = self._end_action or self.s.on_end
+        while action == "hold":       # the operator's hold: hover until told to land or return
+            self.event("ending", action=action, vehicles=[mb.link.state.sysid for mb in flying])
+            self._next_action.clear()
+            await asyncio.gather(*(self._try(mb.link.hold()) for mb in flying))
+            await self._until(lambda: self._next_action.is_set() or not any(mb.link.state.armed for mb in flying),
+                              HOLD_WAIT_S)
+            if not any(mb.link.state.armed for mb in flying):
+                break
+            action = self._end_action or self.s.on_end
         self.event("ending", action=action, vehicles=[mb.link.state.sysid for mb in flying])
         await asyncio.gather(*(self._try(mb.link.return_home() if action == "return" else mb.link.land())
                                for mb in flying))

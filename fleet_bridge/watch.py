@@ -8,6 +8,7 @@ import time
 
 from mission.errors import InputError
 
+from .live import LiveState
 from .mqtt import PREFIX, BrokerSettings
 
 
@@ -31,11 +32,27 @@ def render(missions: dict) -> str:
 
 
 async def watch(broker: BrokerSettings | None, mission: str = "+", seconds: float | None = None,
-                out=sys.stdout) -> dict:
-    import aiomqtt
-
+                out=sys.stdout, web: tuple[str, int] | None = None) -> dict:
+    """The terminal view; with ``web``, also the operator page fed from the same messages (read-only)."""
     if broker is None:
         raise InputError("watch needs --broker HOST[:PORT]")
+    if web is None:
+        return await _watch(broker, mission, seconds, out, None)
+    from .web import WebView, read_token
+
+    live = LiveState()
+    view = WebView(live, *web, read_token(None))
+    url = await view.start()
+    print(f"web view (read-only): {url}", file=sys.stderr, flush=True)
+    try:
+        return await _watch(broker, mission, seconds, out, live)
+    finally:
+        await view.stop()
+
+
+async def _watch(broker: BrokerSettings, mission: str, seconds: float | None, out, live: LiveState | None) -> dict:
+    import aiomqtt
+
     missions: dict = {}
     end = time.monotonic() + seconds if seconds else None
     async with aiomqtt.Client(broker.host, broker.port, username=broker.username, password=broker.password) as c:
@@ -51,6 +68,8 @@ async def watch(broker: BrokerSettings | None, mission: str = "+", seconds: floa
                 payload = json.loads(msg.payload)
             except (ValueError, TypeError):
                 continue
+            if live is not None and isinstance(payload, dict):
+                live.mqtt(str(msg.topic), payload)
             m = missions.setdefault(parts[2], {"vehicles": {}, "events": []})
             kind = parts[3]
             if kind == "status":

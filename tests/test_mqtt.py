@@ -1,5 +1,6 @@
 """Live MQTT telemetry against a real Mosquitto broker started by the tests."""
 import asyncio
+import io
 import json
 import shutil
 import signal
@@ -168,8 +169,6 @@ async def test_broker_down_mid_mission_never_stops_it(tmp_path, broker):
 
 
 async def test_simulate_publishes_and_watch_shows_it(tmp_path, broker):
-    import io
-
     from fleet_bridge.watch import watch
 
     p = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "simulate", "--duration", "60", "--quiet",
@@ -184,3 +183,42 @@ async def test_simulate_publishes_and_watch_shows_it(tmp_path, broker):
     assert m["status"] in ("online", "done")
     text = screen.getvalue()
     assert "mission ifac2022" in text and "J/J0" in text and "SIMULATED" in text
+
+
+async def test_watch_web_serves_the_page_fed_from_mqtt(tmp_path, broker):
+    import aiohttp
+
+    from fleet_bridge.watch import watch
+
+    port = free_tcp_port()
+    p = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "simulate", "--duration", "60", "--quiet",
+                          "--out", str(tmp_path / "run"), "--broker", f"127.0.0.1:{broker.port}"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen = {}
+
+    async def poll():
+        async with aiohttp.ClientSession() as s:
+            for _ in range(80):
+                await asyncio.sleep(0.1)
+                try:
+                    st = await (await s.get(f"http://127.0.0.1:{port}/api/state")).json()
+                except aiohttp.ClientError:
+                    continue
+                if len(st["vehicles"]) == 3 and st["J_fraction"] is not None and st["psi_extent"]:
+                    seen["state"] = st
+                    seen["psi"] = (await s.get(f"http://127.0.0.1:{port}/api/psi.png")).status
+                    r = await s.post(f"http://127.0.0.1:{port}/api/command", json={"action": "land"},
+                                     headers={"Authorization": "Bearer whatever-token-0123456789"})
+                    seen["command"] = r.status
+                    return
+
+    task = asyncio.create_task(poll())
+    await watch(BrokerSettings("127.0.0.1", broker.port), "+", seconds=8.0, out=io.StringIO(),
+                web=("127.0.0.1", port))
+    await task
+    p.communicate(timeout=60)
+    st = seen["state"]
+    assert st["mission"] == "ifac2022" and 0 < st["J_fraction"] < 1.0
+    assert [v["id"] for v in st["vehicles"]] == [1, 2, 3] and all(v["mode"] == "SIMULATED" for v in st["vehicles"])
+    assert seen["psi"] == 200
+    assert seen["command"] == 501          # read-only: commands go through the flight's own view
