@@ -65,6 +65,18 @@ def cmd_compare(args) -> int:
     return 0
 
 
+def cmd_coverage_quality(args) -> int:
+    from .images import quality
+
+    q = quality(args.run_dir)
+    print(f"{q['photos']} photos, {q['points']} canopy points: views median {q['views_median']:g} "
+          f"(p10 {q['views_p10']:g}), azimuth sectors median {q['azimuth_sectors_median']:g} of 8, "
+          f"{100 * q['share_ge3_sectors']:.1f} % of points seen from >= 3 sectors, max triangulation angle median "
+          f"{q['max_triangulation_deg_median']:.1f} deg")
+    print(f"{Path(args.run_dir) / 'coverage_quality.json'}, {Path(args.run_dir) / 'figures' / 'coverage_quality.png'}")
+    return 0
+
+
 def cmd_report(args) -> int:
     from .report import report
 
@@ -409,6 +421,11 @@ def parser() -> argparse.ArgumentParser:
                    help="comma-separated: aacc, survey, crosshatch (surveys sweep their lane spacing, 1-3.5 sigma)")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("coverage-quality", help="what the photos of a run give photogrammetry: views, "
+                       "directions, triangulation angles per canopy point")
+    p.add_argument("run_dir")
+    p.set_defaults(func=cmd_coverage_quality)
 
     p = sub.add_parser("report", help="draw the figures of a run directory")
     p.add_argument("run_dir")

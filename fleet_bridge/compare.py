@@ -18,6 +18,8 @@ from .rundir import RunRecorder, read_timeseries
 
 SURVEY_SPACINGS = (1.0, 1.5, 2.0, 2.5, 3.0, 3.5)     # x sigma: the sweep a fair comparison makes
 SURVEYS = ("survey", "crosshatch")
+PHOTO_COLUMNS = ("views_median", "views_p10", "azimuth_sectors_median", "share_ge3_sectors",
+                 "max_triangulation_deg_median")       # from the photos (when the mission has a camera)
 
 
 def planner_scenario(m: Mission, planner: str, priority=None, spacing: float | None = None):
@@ -80,8 +82,10 @@ def compare(m: Mission, planners: list[str], out: str | Path, priority=None, pro
         ts = read_timeseries(run_dir)
         t, J = ts["t"], ts["J"] / ts["J"][0]
         at = {f"J_{k}s": (float(J[np.argmin(np.abs(t - k))]) if t[-1] >= k else None) for k in (60, 120, 240)}
+        cq = s.get("coverage_quality", {})
         rows.append({"planner": label, **at, "t_10pct": s["t_10pct"], "t_1pct": s["t_1pct"],
                      "J_final": round(s["J_final_fraction"], 4), "distance_m": round(s["distance_flown"], 1),
+                     **{k: cq.get(k) for k in PHOTO_COLUMNS},
                      "run": run_dir.name, "best_of_sweep": False})
         curves.append((label, planner, t, J))
     _mark_best(rows)
@@ -110,8 +114,11 @@ def compare(m: Mission, planners: list[str], out: str | Path, priority=None, pro
 
 def table(rows: list[dict]) -> str:
     fmt = lambda v: "-" if v is None else (f"{v:.3f}" if isinstance(v, float) and v < 10 else f"{v:g}")
-    head = "| planner | J(60 s) | J(120 s) | J(240 s) | t 10 % | t 1 % | distance |\n|---|---|---|---|---|---|---|"
+    head = ("| planner | J(60 s) | J(120 s) | J(240 s) | t 10 % | t 1 % | distance | views (median, p10) | "
+            "sectors | >= 3 sectors | triangulation |\n|---|---|---|---|---|---|---|---|---|---|---|")
     body = [f"| {r['planner']}{' **(best)**' if r.get('best_of_sweep') else ''} | {fmt(r['J_60s'])} | "
             f"{fmt(r['J_120s'])} | {fmt(r['J_240s'])} | {fmt(r['t_10pct'])} | "
-            f"{fmt(r['t_1pct'])} | {r['distance_m']:g} m |" for r in rows]
+            f"{fmt(r['t_1pct'])} | {r['distance_m']:g} m | {fmt(r.get('views_median'))}, {fmt(r.get('views_p10'))} | "
+            f"{fmt(r.get('azimuth_sectors_median'))} | {fmt(r.get('share_ge3_sectors'))} | "
+            f"{fmt(r.get('max_triangulation_deg_median'))} deg |" for r in rows]
     return "\n".join([head, *body])

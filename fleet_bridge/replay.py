@@ -177,7 +177,7 @@ def replay(paths: list[str | Path], out: str | Path, mission: Mission | None = N
     m = m.model_copy(update={"fleet": m.fleet.model_copy(update={"start": [tuple(s) for s in starts]})})
     sc = scenario_for(m)
     home_alt = [tr.home_alt if tr.home_alt is not None else float(tr.alt[0]) for tr in tracks]
-    rec = RunRecorder(out, sc, altitude=True)
+    rec = RunRecorder(out, sc, altitude=True, virtual_camera=False)
     rec.event("replay", gated=gated, altitude_gate=ALTITUDE_GATE, climb_gate=CLIMB_GATE, max_gap=MAX_GAP)
     for tr in tracks:
         rec.event("track", name=tr.name, reports=len(tr.t), span_s=float(tr.t[-1] - tr.t[0]), gaps=tr.gaps)

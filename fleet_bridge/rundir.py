@@ -28,9 +28,14 @@ import numpy as np
 
 from mission.config import dump_mission
 from mission.errors import FleetBridgeError
+from mission.frames import FieldFrame
 from mission.metrics import RunningSummary
+from mission.photos import Photos, VirtualCamera
 from mission.scenario import Scenario
+from mission.sensing import ALTITUDE_GATE
 from mission.step import TickRecord
+
+from .images import QUALITY_KEYS, quality, virtual_name, write_images
 
 FLUSH_S = 1.0
 LATEST_S = 1.0      # s of mission time between resume states: a crash loses at most this much coverage
@@ -77,8 +82,12 @@ def timeseries_header(n: int, altitude: bool = False) -> list[str]:
 class RunRecorder:
     """Observer that writes a run directory incrementally."""
 
-    def __init__(self, out: str | Path, sc: Scenario, altitude: bool = False, resume: bool = False):
-        """A new run directory, or (``resume``) the one a crashed bridge left, appended to."""
+    def __init__(self, out: str | Path, sc: Scenario, altitude: bool = False, resume: bool = False,
+                 virtual_camera: bool = True):
+        """A new run directory, or (``resume``) the one a crashed bridge left, appended to.
+
+        ``virtual_camera``: trigger the mission's camera from the recorded positions where no real camera
+        reports (a replay keeps only the photos its log holds)."""
         self.dir = Path(out)
         self.dir.mkdir(parents=True, exist_ok=True)
         (self.dir / "psi").mkdir(exist_ok=True)
@@ -93,6 +102,13 @@ class RunRecorder:
         self.on_event: Callable[[dict], None] | None = None   # e.g. live telemetry: called with every event
         self._last_t: float | None = None
         self._snapped = False
+        m = sc.mission
+        self.frame = FieldFrame(m.field.origin, m.field.heading_deg)
+        # photos: the virtual camera for every vehicle whose own camera reports nothing
+        self.camera = VirtualCamera(m.camera, self.n, m.field.heading_deg) if m.camera is not None else None
+        self.virtual_camera = virtual_camera
+        self.captures: list[tuple[tuple, str, tuple[float, float, float]]] = []   # real ones: row, file, geo
+        self.real_camera: set[int] = set()         # vehicle ids whose camera reports captures
         mode = "a" if resume else "w"
         if resume:
             for name in ("timeseries.csv", "controller.csv", "psi/index.csv"):
@@ -156,6 +172,13 @@ class RunRecorder:
                                            for x in arr] + [int(cmd.solved)])
         self.summary.tick(t, rec.J, p, v)
         self.qp_failures += not cmd.solved
+        if self.camera is not None and self.virtual_camera:
+            z_c = self.sc.mission.fleet.z_c
+            zz = np.full(self.n, z_c) if z is None else np.asarray(z, float)
+            ids = list(range(1, self.n + 1))
+            obs = np.isfinite(p[:, 0]) & (np.abs(np.nan_to_num(zz, nan=-1e9) - z_c) <= ALTITUDE_GATE) \
+                & np.array([i not in self.real_camera for i in ids])
+            self.camera.update(t, np.nan_to_num(p), np.nan_to_num(v), zz, obs)
         self._last_t, self._snapped = t, rec.snapshot
         if rec.snapshot:
             self.snapshot(t, self.sc.state.psi)
@@ -201,10 +224,34 @@ class RunRecorder:
         tmp.replace(self.dir / "summary.json")
         return s
 
+    def capture(self, vehicle: int, index: int, t: float, lat: float, lon: float, alt: float, yaw_deg: float,
+                pitch_deg: float, roll_deg: float, file: str) -> None:
+        """A photo the vehicle's camera reported (CAMERA_IMAGE_CAPTURED): its pose goes into images.csv."""
+        x, y, z = self.frame.to_field(lat, lon, alt)
+        self.real_camera.add(vehicle)
+        self.captures.append(((vehicle, index, t, float(x), float(y), float(z), yaw_deg, pitch_deg, roll_deg),
+                              file, (lat, lon, alt)))
+
+    def _photos(self) -> dict:
+        """images.csv, geo.txt and the coverage quality, when the mission has a camera."""
+        if self.camera is None:
+            return {}
+        rows = [(r, virtual_name(r[0], r[1]), None) for r in self.camera.rows] + self.captures
+        rows.sort(key=lambda e: (e[0][0], e[0][2]))
+        ph = Photos.from_rows([r for r, _, _ in rows])
+        lat, lon, alt = self.frame.to_geodetic(ph.x, ph.y, ph.z) if len(ph) else ([], [], [])
+        geo = [g if g is not None else (float(a), float(b), float(c))
+               for (_r, _f, g), a, b, c in zip(rows, np.atleast_1d(lat), np.atleast_1d(lon), np.atleast_1d(alt))]
+        write_images(self.dir, ph, self.frame, [f for _, f, _ in rows], geo)
+        q = quality(self.dir)
+        self.event("photos", photos=len(ph), virtual=len(self.camera.rows), captured=len(self.captures),
+                   views_median=q["views_median"], azimuth_sectors_median=q["azimuth_sectors_median"])
+        return {"photos": len(ph), "coverage_quality": {k: q[k] for k in QUALITY_KEYS}}
+
     def close(self, **extra) -> dict:
         if self._last_t is not None and not self._snapped:     # the final psi is always on disk
             self.snapshot(self._last_t, self.sc.state.psi)
-        s = self.write_summary(**extra)
+        s = self.write_summary(**extra, **self._photos())
         self.event("end", t=s["t_final"], J_final_fraction=s["J_final_fraction"])
         for f in (self._ts_f, self._ctl_f, self._idx_f, self._log):
             f.close()

@@ -195,6 +195,25 @@ class MqttConfig(_Model):
     ca_file: str | None = None
 
 
+class CameraConfig(_Model):
+    """The camera the drones carry: what a photo sees (coverage quality) and how often one is taken."""
+
+    hfov_deg: float = Field(73.7, gt=0, lt=180)     # across the track
+    vfov_deg: float = Field(53.1, gt=0, lt=180)     # along the track
+    resolution: tuple[int, int] = (4000, 3000)       # [w, h] px
+    pitch_deg: float = Field(0.0, ge=0, le=80)      # gimbal tilt from nadir, forwards
+    interval_s: float | None = Field(None, gt=0)
+    distance_m: float | None = Field(None, gt=0)    # when set, triggers by distance (interval_s is ignored)
+
+    @model_validator(mode="after")
+    def _one_trigger(self):
+        if self.interval_s is None and self.distance_m is None:
+            raise ValueError("give camera.interval_s or camera.distance_m")
+        if min(self.resolution) < 1:
+            raise ValueError(f"camera.resolution {list(self.resolution)}: two positive pixel counts")
+        return self
+
+
 class Mission(_Model):
     name: str = "mission"
     field: FieldConfig = FieldConfig()
@@ -207,6 +226,7 @@ class Mission(_Model):
     run: RunConfig = RunConfig()
     flight: FlightConfig = FlightConfig()
     mqtt: MqttConfig | None = None
+    camera: CameraConfig | None = None      # photos and their coverage quality when set
 
     @model_validator(mode="after")
     def _consistent(self):

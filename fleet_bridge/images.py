@@ -1,0 +1,121 @@
+"""The photos of a run: images.csv, geo.txt for OpenDroneMap, and coverage_quality.json with its figure.
+
+``images.csv`` columns: vehicle,index,t,lat,lon,alt,x,y,z,yaw_deg,pitch_deg,roll_deg,file
+(alt above the ellipsoid origin's datum as the field frame's origin altitude plus z;
+yaw clockwise from north; pitch in the gimbal convention, -90 = nadir). ``geo.txt``
+is OpenDroneMap's image geolocation file: ``EPSG:4326``, then ``file lon lat alt
+yaw pitch roll`` per photo. Photos from a real camera carry its file name; photos
+of the virtual camera (simulation, or a vehicle without a camera) are named
+``vehicle<k>_<index>.jpg`` and have no image behind them.
+"""
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+from mission.config import Mission, load_mission
+from mission.errors import FleetBridgeError
+from mission.frames import FieldFrame
+from mission.grid import Grid
+from mission.photos import Photos, canopy_points, coverage_quality
+
+QUALITY_KEYS = ("points", "views_median", "views_p10", "azimuth_sectors_median", "share_ge3_sectors",
+                "max_triangulation_deg_median")
+COLUMNS = ["vehicle", "index", "t", "lat", "lon", "alt", "x", "y", "z", "yaw_deg", "pitch_deg", "roll_deg", "file"]
+
+
+def virtual_name(vehicle: int, index: int) -> str:
+    return f"vehicle{vehicle}_{index:05d}.jpg"
+
+
+def write_images(run: Path, ph: Photos, frame: FieldFrame, files: list[str] | None = None,
+                 geo: list[tuple[float, float, float]] | None = None) -> None:
+    """images.csv and geo.txt; ``geo`` (lat, lon, alt) where the camera reported it, else from the field frame."""
+    if geo is None:
+        lat, lon, alt = frame.to_geodetic(ph.x, ph.y, ph.z)
+        geo = list(zip(np.atleast_1d(lat), np.atleast_1d(lon), np.atleast_1d(alt)))
+    files = files or [virtual_name(int(v), int(k)) for v, k in zip(ph.vehicle, ph.index)]
+    with open(run / "images.csv", "w", newline="") as f, open(run / "geo.txt", "w") as g:
+        w = csv.writer(f)
+        w.writerow(COLUMNS)
+        g.write("EPSG:4326\n")
+        for i in range(len(ph)):
+            la, lo, al = geo[i]
+            w.writerow([int(ph.vehicle[i]), int(ph.index[i]), f"{ph.t[i]:.3f}", f"{la:.8f}", f"{lo:.8f}", f"{al:.3f}",
+                        f"{ph.x[i]:.3f}", f"{ph.y[i]:.3f}", f"{ph.z[i]:.3f}", f"{ph.yaw_deg[i]:.2f}",
+                        f"{ph.pitch_deg[i]:.2f}", f"{ph.roll_deg[i]:.2f}", files[i]])
+            g.write(f"{files[i]} {lo:.8f} {la:.8f} {al:.3f} {ph.yaw_deg[i]:.2f} {ph.pitch_deg[i]:.2f} "
+                    f"{ph.roll_deg[i]:.2f}\n")
+
+
+def read_images(run: Path) -> Photos:
+    path = Path(run) / "images.csv"
+    if not path.exists():
+        return Photos.empty()
+    rows = []
+    with open(path, newline="") as f:
+        for r in csv.DictReader(f):
+            rows.append((int(r["vehicle"]), int(r["index"]), float(r["t"]), float(r["x"]), float(r["y"]),
+                         float(r["z"]), float(r["yaw_deg"]), float(r["pitch_deg"]), float(r["roll_deg"])))
+    return Photos.from_rows(rows)
+
+
+def _grid(a: np.ndarray) -> Grid:
+    return Grid(float(a[0]), float(a[1]), float(a[2]), float(a[3]), int(a[4]), int(a[5]))
+
+
+def _canopy(run: Path, m: Mission) -> np.ndarray:
+    """Sample points of the run's priority (phi0 on the ground grid, or psi0 scaled to 0..255)."""
+    f = np.load(run / "field.npz")
+    z = m.virtual_field.target_z
+    if "phi0" in f:
+        g = _grid(f["ground"])
+        pri = np.asarray(f["phi0"], float)
+        pri = pri * (255.0 / pri.max()) if pri.max() > 0 else pri
+        return canopy_points(g, pri, z)
+    g = _grid(f["grid"])
+    psi0 = np.load(run / "psi" / "psi0.npy").astype(float)
+    return canopy_points(g, psi0 * (255.0 / max(psi0.max(), 1e-12)), z)
+
+
+def quality(run: str | Path, figure: bool = True) -> dict:
+    """`fleet-bridge coverage-quality RUN`: coverage_quality.json (and its figure) from images.csv."""
+    run = Path(run)
+    m = load_mission(path=run / "mission.toml")
+    if m.camera is None:
+        raise FleetBridgeError(f"{run}: the mission has no [camera]: no photos to judge")
+    pts = _canopy(run, m)
+    ph = read_images(run)
+    q = coverage_quality(pts, ph, m.camera, m.field.heading_deg)
+    per = q.pop("per_point")
+    q["camera"] = m.camera.model_dump()
+    (run / "coverage_quality.json").write_text(json.dumps(q, indent=2))
+    if figure and len(pts):
+        _figure(run, per, ph)
+    return q
+
+
+def _figure(run: Path, per: dict, ph: Photos) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    (run / "figures").mkdir(exist_ok=True)
+    fig, ax = plt.subplots(1, 2, figsize=(11, 6), sharey=True)
+    for a, key, title, cmap in ((ax[0], "views", "photos seeing each canopy point", "viridis"),
+                                (ax[1], "sectors", "azimuth sectors (of 8) seen from >= 10 deg off nadir", "magma")):
+        sc = a.scatter(per["x"], per["y"], c=per[key], s=4, cmap=cmap, vmin=0,
+                       vmax=8 if key == "sectors" else None)
+        a.plot(ph.x, ph.y, ".", ms=1, color="0.6", alpha=0.4)
+        a.set_title(title, fontsize=10)
+        a.set_aspect("equal")
+        a.set_xlabel("x (m)")
+        fig.colorbar(sc, ax=a, shrink=0.8)
+    ax[0].set_ylabel("y (m)")
+    fig.tight_layout()
+    fig.savefig(run / "figures" / "coverage_quality.png", dpi=110)
+    plt.close(fig)
