@@ -242,7 +242,7 @@ def cmd_emulate(args) -> int:
     async def run():
         async with EmulatedFleet(args.vehicles, base_port=args.base_port, home=home, spacing=args.spacing,
                                  speed_factor=args.speed_factor, loss=args.loss, latency=args.latency,
-                                 listen_base=args.listen_base) as fleet:
+                                 listen_base=args.listen_base, camera=not args.no_camera) as fleet:
             for spec, attr in ((args.silent_at, "silent_at"), (args.gps_loss_at, "gps_loss_at"),
                                (args.low_battery_at, "low_battery_at"), (args.rc_takeover_at, "rc_takeover_at")):
                 for item in spec or []:
@@ -481,6 +481,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--low-battery-at", action="append", metavar="I:T", help="vehicle I's battery drops at T")
     p.add_argument("--rc-takeover-at", action="append", metavar="I:T",
                    help="at time T a pilot switches vehicle I to Position on the RC and holds it there")
+    p.add_argument("--no-camera", action="store_true", help="vehicles without a camera component (id 100)")
     p.add_argument("--stats-json", help="write link and setpoint statistics here on exit")
     p.set_defaults(func=cmd_emulate)
 

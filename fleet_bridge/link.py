@@ -63,6 +63,7 @@ class VehicleState:
     updated: asyncio.Event = field(default_factory=asyncio.Event)
     rejected_positions: int = 0       # positions whose vehicle time jumped (a spoofer, a reboot): not believed
     texts: deque = field(default_factory=lambda: deque(maxlen=20))   # (severity, STATUSTEXT) of the autopilot
+    captures: deque = field(default_factory=lambda: deque(maxlen=10_000))  # CAMERA_IMAGE_CAPTURED, not yet taken
     listeners: set[Callable[[], None]] = field(default_factory=set)   # called after every message (wake-ups)
 
     @property
@@ -128,6 +129,17 @@ class VehicleState:
             self.texts.append((int(f["severity"]), text.split("\x00")[0].strip()))
         elif name == "HOME_POSITION":
             self.home = (f["latitude"] * 1e-7, f["longitude"] * 1e-7, f["altitude"] / 1000.0)
+        elif name == "CAMERA_IMAGE_CAPTURED" and f.get("capture_result") == 1:
+            self.captures.append(f)
+
+
+def euler_deg(q) -> tuple[float, float, float]:
+    """(yaw 0..360, pitch, roll) in degrees of a MAVLink (w, x, y, z) attitude quaternion (NED, ZYX order)."""
+    w, x, y, z = (float(v) for v in q)
+    yaw = math.degrees(math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))) % 360.0
+    pitch = math.degrees(math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x)))))
+    roll = math.degrees(math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)))
+    return yaw, pitch, roll
 
 
 class Tlog:
@@ -192,6 +204,13 @@ class VehicleLink(ABC):
             raise LinkError(f"{self}: timed out waiting for {what}") from None
         finally:
             self.state.listeners.discard(changed.set)
+
+    async def start_capture(self, interval_s: float) -> None:
+        """Photos every interval_s from the vehicle's camera component (MAV_CMD_IMAGE_START_CAPTURE)."""
+        raise LinkError(f"{self}: this link has no camera")
+
+    async def stop_capture(self) -> None:
+        raise LinkError(f"{self}: this link has no camera")
 
     # what each backend provides
     @abstractmethod

@@ -25,7 +25,7 @@ from mission.scenario import Scenario
 from mission.sensing import observing
 from mission.step import CoverageStep, TickRecord
 
-from .link import TIME_JUMP_S, LinkError, VehicleLink, VehicleState, clock
+from .link import TIME_JUMP_S, LinkError, VehicleLink, VehicleState, clock, euler_deg
 from .rundir import RunRecorder
 
 if TYPE_CHECKING:
@@ -61,6 +61,7 @@ class Member:
     seen_untrusted: int = 0             # dropped messages already reported ...
     seen_rejected: int = 0              # ... and positions not believed
     trust_wall: float = -1e9            # when those were last reported (rate limit)
+    camera: bool = False                # its camera component shoots (else the virtual camera stands in)
     p: np.ndarray = field(default_factory=lambda: np.zeros(2))
     z: float = 0.0
     v: np.ndarray = field(default_factory=lambda: np.zeros(2))
@@ -299,6 +300,45 @@ class MissionManager:
             mb.offboard_wall = clock()
         await self._all(lambda mb: mb.link.start_offboard(), what="offboard start")
         self.event("offboard")
+        await self._cameras_on()
+
+    async def _cameras_on(self) -> None:
+        """Each vehicle's camera shoots at the mission's interval; one without a camera gets the virtual one."""
+        cam = self.m.camera
+        if cam is None:
+            return
+        if cam.distance_m is not None:
+            self.event("camera_virtual", reason="camera.distance_m: photos by distance from the reported positions")
+            return
+
+        async def start(mb: Member) -> None:
+            try:
+                await mb.link.start_capture(cam.interval_s or 1.0)
+                mb.camera = True
+                self.rec.real_camera.add(mb.index + 1)     # its photos come from the camera, not the virtual one
+                self.event("camera_start", vehicle=mb.link.state.sysid, interval_s=cam.interval_s)
+            except LinkError as e:
+                self.event("camera_virtual", vehicle=mb.link.state.sysid,
+                           reason=f"{e}: photos from the virtual camera at the reported positions")
+        await asyncio.gather(*(start(mb) for mb in self.fleet if mb.active))
+
+    async def _cameras_off(self) -> None:
+        await asyncio.gather(*(self._try(mb.link.stop_capture()) for mb in self.fleet if mb.camera))
+        self._take_captures()
+
+    def _take_captures(self) -> None:
+        """Photos the cameras announced since the last tick: their poses into images.csv."""
+        for mb in self.fleet:
+            caps = mb.link.state.captures
+            while caps:
+                f = caps.popleft()
+                if self.t0 is None:
+                    continue                    # before the coverage started: not the mission's photos
+                yaw, pitch, roll = euler_deg(f["q"])
+                url = f["file_url"].decode(errors="replace") if isinstance(f["file_url"], bytes) else str(f["file_url"])
+                self.rec.capture(mb.index + 1, int(f["image_index"]) + 1,
+                                 self.t_offset + f["time_boot_ms"] / 1000.0 - self.t0, f["lat"] * 1e-7,
+                                 f["lon"] * 1e-7, f["alt"] / 1000.0, yaw, pitch, roll, url.split("\x00")[0])
 
     async def _rejoin(self) -> None:
         """Resume with the vehicles still in the air (their failsafe holds them): back to z_c, offboard."""
@@ -414,6 +454,7 @@ class MissionManager:
         # vehicles out of the partition are NaN: they no longer take part in the mission
         full = rec.expanded(index, len(self.fleet))
         self.rec.record(full, z=z)
+        self._take_captures()
         if self.telemetry is not None:
             self._publish(full)
         if self.live is not None:
@@ -495,6 +536,7 @@ class MissionManager:
 
     async def _come_home(self) -> None:
         """Hold everyone, then land or return (configurable); wait until landed and disarmed."""
+        await self._cameras_off()
         flying = [mb for mb in self.fleet if (mb.link.state.armed or not mb.link.state.landed) and not mb.handed_over]
         if not flying:
             return

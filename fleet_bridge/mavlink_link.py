@@ -10,6 +10,8 @@ from pymavlink.dialects.v20 import common as mav
 
 from .link import SETPOINT_STREAM_HZ, LinkError, VehicleLink, clock
 
+CAMERA_ID = mav.MAV_COMP_ID_CAMERA     # the camera component of a vehicle (100)
+CAMERA_MESSAGES = ("CAMERA_IMAGE_CAPTURED", "COMMAND_ACK")
 VELOCITY_ONLY = 0xDC7   # ignore position, acceleration, yaw and yaw rate
 RESULTS = {v: k for k, v in vars(mav).items() if k.startswith("MAV_RESULT_") and isinstance(v, int)}
 
@@ -32,7 +34,7 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
         self.rx = mav.MAVLink(None)
         self.rx.robust_parsing = True
         self.transport = None
-        self._acks: dict[int, asyncio.Future] = {}
+        self._acks: dict[tuple[int, int], asyncio.Future] = {}     # (component, command)
         self._params: dict[str, asyncio.Future] = {}
         self._tasks: list[asyncio.Task] = []
         self.streaming = False
@@ -59,7 +61,8 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
             autopilot_beat = m.get_type() == "HEARTBEAT" and m.autopilot != mav.MAV_AUTOPILOT_INVALID
             if self.want_sysid is None and autopilot_beat:
                 self.want_sysid = src
-            if src != self.want_sysid or m.get_srcComponent() != 1:
+            comp = m.get_srcComponent()
+            if src != self.want_sysid or (comp != 1 and not (comp == CAMERA_ID and m.get_type() in CAMERA_MESSAGES)):
                 continue
             if self.peer is None and autopilot_beat:
                 self.peer = addr             # pinned: anything else claiming this vehicle is dropped
@@ -75,7 +78,7 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
                 self.tlog.write_packet(m.get_msgbuf())
             name = m.get_type()
             if name == "COMMAND_ACK":
-                fut = self._acks.get(m.command)
+                fut = self._acks.get((comp, m.command))
                 if fut and not fut.done():
                     fut.set_result(m.result)
             elif name == "PARAM_VALUE":
@@ -136,13 +139,14 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
             self._send_setpoint()
 
     # -- commands -------------------------------------------------------------
-    async def command(self, cmd: int, *params: float, retries: int = 3, timeout: float = 0.5) -> None:
+    async def command(self, cmd: int, *params: float, retries: int = 3, timeout: float = 0.5,
+                      component: int = 1) -> None:
         p = list(params) + [math.nan] * (7 - len(params))
         loop = asyncio.get_running_loop()
         for _ in range(retries + 1):
             fut = loop.create_future()
-            self._acks[cmd] = fut
-            self.tx.command_long_send(self.state.sysid, 1, cmd, 0, *p)
+            self._acks[(component, cmd)] = fut
+            self.tx.command_long_send(self.state.sysid, component, cmd, 0, *p)
             try:
                 result = await asyncio.wait_for(fut, timeout)
             except TimeoutError:
@@ -186,6 +190,12 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
 
     async def stop_offboard(self):
         await self.hold()
+
+    async def start_capture(self, interval_s: float) -> None:
+        await self.command(mav.MAV_CMD_IMAGE_START_CAPTURE, 0, interval_s, 0, component=CAMERA_ID)
+
+    async def stop_capture(self) -> None:
+        await self.command(mav.MAV_CMD_IMAGE_STOP_CAPTURE, 0, component=CAMERA_ID)
 
     async def get_param(self, name: str, integer: bool) -> float:
         loop = asyncio.get_running_loop()

@@ -12,6 +12,7 @@ from typing import Any
 
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.camera import CameraAsync
 from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
 from mavsdk.asyncio.plugins.offboard import OffboardAsync
 from mavsdk.asyncio.plugins.param import ParamAsync
@@ -20,11 +21,13 @@ from mavsdk.plugins.offboard import VelocityNedYaw
 from pymavlink.dialects.v20 import common as mav
 
 from .link import SETPOINT_STREAM_HZ, LinkError, VehicleLink, clock
+from .mavlink_link import CAMERA_ID
 
 _SDKS: dict[str, Mavsdk] = {}
 _USERS: dict[str, int] = {}      # links per URL: the last one to close destroys the Mavsdk instance
+CAMERA_DISCOVERY_S = 3.0     # the camera heartbeats at 1 Hz; MAVSDK then asks for its information
 TLOGGED = ("HEARTBEAT", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "SYS_STATUS", "EXTENDED_SYS_STATE",
-           "HOME_POSITION", "GPS_RAW_INT", "BATTERY_STATUS", "ATTITUDE", "COMMAND_ACK")
+           "HOME_POSITION", "GPS_RAW_INT", "BATTERY_STATUS", "ATTITUDE", "COMMAND_ACK", "CAMERA_IMAGE_CAPTURED")
 
 
 def _packet(name: str, f: dict, sysid: int, encoder: mav.MAVLink) -> bytes | None:
@@ -54,6 +57,7 @@ class MavsdkLink(VehicleLink):
         self.param: Any = None
         self.telemetry: Any = None
         self.direct: Any = None
+        self.camera: Any = None
 
     async def connect(self, timeout: float = 15.0) -> None:
         sdk = _SDKS.get(self.url)
@@ -84,6 +88,7 @@ class MavsdkLink(VehicleLink):
         self.param = ParamAsync(self.system)
         self.telemetry = TelemetryAsync(self.system)
         self.direct = MavlinkDirectAsync(self.system)
+        self.camera = CameraAsync(self.system)
         self._tasks = [asyncio.create_task(self._listen()), asyncio.create_task(self._stream())]
         await self.telemetry.set_rate_position(20.0)
         await self.wait_for(lambda: self.state.heartbeat_wall > 0, timeout, "a heartbeat")
@@ -95,7 +100,8 @@ class MavsdkLink(VehicleLink):
     async def _listen(self):
         sysid = self.state.sysid
         async for m in self.direct.subscribe_message(""):
-            if m.system_id != sysid or m.component_id != 1:
+            if m.system_id != sysid or not (m.component_id == 1 or (
+                    m.component_id == CAMERA_ID and m.message_name == "CAMERA_IMAGE_CAPTURED")):
                 continue
             f = json.loads(m.fields_json)
             self.state.apply(m.message_name, f, clock())
@@ -158,6 +164,20 @@ class MavsdkLink(VehicleLink):
         self.set_velocity(0.0, 0.0, 0.0)
         await self._call("offboard stop", self.offboard.stop())
         self.streaming = False
+
+    async def start_capture(self, interval_s: float) -> None:
+        """Through MAVSDK's Camera plugin, once it has discovered the vehicle's camera component."""
+        try:
+            async with asyncio.timeout(CAMERA_DISCOVERY_S):
+                async for cams in self.camera.subscribe_camera_list():
+                    if any(c.component_id == CAMERA_ID for c in cams.cameras):
+                        break
+        except TimeoutError:
+            raise LinkError(f"{self}: no camera component answered") from None
+        await self._call("start photo interval", self.camera.start_photo_interval(CAMERA_ID, interval_s))
+
+    async def stop_capture(self) -> None:
+        await self._call("stop photo interval", self.camera.stop_photo_interval(CAMERA_ID))
 
     async def get_param(self, name: str, integer: bool) -> float:
         getter = self.param.get_param_int if integer else self.param.get_param_float

@@ -244,15 +244,16 @@ class RunRecorder:
                for (_r, _f, g), a, b, c in zip(rows, np.atleast_1d(lat), np.atleast_1d(lon), np.atleast_1d(alt))]
         write_images(self.dir, ph, self.frame, [f for _, f, _ in rows], geo)
         q = quality(self.dir)
-        self.event("photos", photos=len(ph), virtual=len(self.camera.rows), captured=len(self.captures),
-                   views_median=q["views_median"], azimuth_sectors_median=q["azimuth_sectors_median"])
-        return {"photos": len(ph), "coverage_quality": {k: q[k] for k in QUALITY_KEYS}}
+        return {"photos": len(ph), "photos_virtual": len(self.camera.rows), "photos_captured": len(self.captures),
+                "coverage_quality": {k: q[k] for k in QUALITY_KEYS}}
 
     def close(self, **extra) -> dict:
         if self._last_t is not None and not self._snapped:     # the final psi is always on disk
             self.snapshot(self._last_t, self.sc.state.psi)
-        s = self.write_summary(**extra, **self._photos())
-        self.event("end", t=s["t_final"], J_final_fraction=s["J_final_fraction"])
+        photos = self._photos()
+        s = self.write_summary(**extra, **photos)
+        self.event("end", t=s["t_final"], J_final_fraction=s["J_final_fraction"],
+                   **{k: v for k, v in photos.items() if k.startswith("photos")})
         for f in (self._ts_f, self._ctl_f, self._idx_f, self._log):
             f.close()
         return s

@@ -21,6 +21,8 @@ from pymavlink.dialects.v20 import common as mav
 
 from mission.errors import InputError
 
+from .camera import COMPONENT_ID as CAMERA_ID
+from .camera import EmulatedCamera
 from .px4 import INT, PARAMS, RANGES, Mode
 from .telemetry import DEFAULT_RATES, Faults, Streams, geodetic, message
 from .vehicle import Refused, Vehicle
@@ -67,6 +69,7 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
         self.target = (fleet.target_host, fleet.base_port + index)
         self._rng = random.Random(fleet.seed * 1000 + index)
         self.gcs_seen = False
+        self.camera = EmulatedCamera(self) if fleet.camera else None
         self._pending_sp: float | None = None
         self._position_sent: float | None = None
 
@@ -141,7 +144,7 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
         if kind == "HEARTBEAT":
             self.gcs_seen = True
         elif kind in ("COMMAND_LONG", "COMMAND_INT") and self._for_me(m):
-            self._command(m, kind == "COMMAND_INT")
+            self._route_command(m, kind == "COMMAND_INT")
         elif kind == "SET_POSITION_TARGET_LOCAL_NED" and self._for_me(m):
             self._setpoint(m)
         elif kind == "PARAM_REQUEST_LIST" and self._for_me(m):
@@ -167,6 +170,14 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
             self.tx.ping_send(m.time_usec, m.seq, m.get_srcSystem(), m.get_srcComponent())
         elif kind == "TIMESYNC" and m.tc1 == 0:
             self.tx.timesync_send(int(self.model.t * 1e9), m.ts1)
+
+    def _route_command(self, m, is_int: bool) -> None:
+        """Commands to the camera component go to it (or nowhere, without one); the rest to the autopilot."""
+        if getattr(m, "target_component", 0) != CAMERA_ID:
+            self._command(m, is_int)
+        elif self.camera is not None:
+            self.camera.command(m, [m.param1, m.param2, m.param3, m.param4, m.x if is_int else m.param5,
+                                    m.y if is_int else m.param6, m.z if is_int else m.param7])
 
     def _setpoint(self, m) -> None:
         now = time.monotonic()
@@ -258,6 +269,8 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
         f.apply(v)
         for msg_id in self.streams.due(v.t):
             self._send(msg_id)
+        if self.camera is not None:
+            self.camera.tick()
 
 
 def _factory(ev: EmulatedVehicle):
@@ -284,7 +297,8 @@ class EmulatedFleet:
     def __init__(self, n: int, base_port: int = 14540, home: tuple[float, float, float] = (47.397742, 8.545594, 488.0),
                  spacing: float = 2.5, speed_factor: float = 1.0, loss: float = 0.0, latency: float = 0.0,
                  listen_base: int = 0, target_host: str = "127.0.0.1", seed: int = 0,
-                 homes: list[tuple[float, float, float]] | None = None, sysids: list[int] | None = None):
+                 homes: list[tuple[float, float, float]] | None = None, sysids: list[int] | None = None,
+                 camera: bool = True):
         if n < 1 or n > 250:
             raise InputError(f"--vehicles {n}: allowed 1..250")
         if speed_factor <= 0:
@@ -298,6 +312,7 @@ class EmulatedFleet:
         if len(self.homes) != n:
             raise InputError(f"{len(self.homes)} home points for {n} vehicles")
         self.sysids = sysids or list(range(1, n + 1))
+        self.camera = camera              # each vehicle carries a camera component (id 100)
         self.vehicles: list[EmulatedVehicle] = []
         self.t = 0.0
         self._task: asyncio.Task | None = None

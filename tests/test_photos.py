@@ -1,5 +1,6 @@
 """Photos: the camera geometry, the coverage-quality measures on poses with known answers, and the files a run
 writes (images.csv, geo.txt, coverage_quality.json) checked against the flown track."""
+import asyncio
 import csv
 import json
 import math
@@ -148,3 +149,76 @@ def test_camera_config_is_validated():
     with pytest.raises(ValueError):
         CameraConfig(interval_s=1.0, hfov_deg=190.0)
     assert CameraConfig(interval_s=1.0, distance_m=3.0).distance_m == 3.0      # distance wins when both are set
+
+
+@pytest.mark.flaky(reruns=1)        # real-time UDP
+async def test_mavsdk_camera_plugin_takes_a_photo_from_the_emulator():
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.camera import CameraAsync
+
+    from sim.emulator import EmulatedFleet
+
+    async with EmulatedFleet(1, base_port=15610, speed_factor=2.0) as fleet:
+        sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+        await sdk.add_any_connection("udpin://0.0.0.0:15610")
+        systems = []
+        for _ in range(100):
+            systems = await sdk.get_systems()
+            if systems:
+                break
+            await asyncio.sleep(0.1)
+        cam = CameraAsync(systems[0])
+
+        async def listed():
+            async for cl in cam.subscribe_camera_list():
+                if cl.cameras:
+                    return cl.cameras
+
+        cameras = await asyncio.wait_for(listed(), 15)
+        assert [c.component_id for c in cameras] == [100]
+        assert cameras[0].horizontal_resolution_px == 4000 and cameras[0].model_name == "emulated mapping camera"
+
+        async def first_capture():
+            async for ci in cam.subscribe_capture_info():
+                return ci
+
+        got = asyncio.create_task(first_capture())
+        await asyncio.sleep(0.3)
+        await cam.take_photo(100)
+        ci = await asyncio.wait_for(got, 10)
+        assert ci.is_success and ci.index == 0 and ci.file_url == "IMG_01_00000.JPG"
+        assert ci.position.latitude_deg == pytest.approx(47.397742, abs=1e-6)
+        assert ci.attitude_euler_angle.pitch_deg == pytest.approx(-90.0, abs=0.1)      # nadir
+        assert len(fleet.vehicles[0].camera.captured) == 1
+
+
+@pytest.mark.flaky(reruns=1)        # real-time UDP
+@pytest.mark.parametrize("camera", [True, False])
+async def test_flight_records_what_the_cameras_report(tmp_path, camera):
+    """With a camera component the bridge starts it and records every CAMERA_IMAGE_CAPTURED on the flown track;
+    without one, the virtual camera takes its place and the events say so."""
+    from fleet_bridge.flight import demo
+
+    from .test_bridge import SMALL, events
+
+    m = load_mission(preset="ifac2022", overrides={**SMALL, "run": {"duration": 20.0}})
+    s = await demo(3, tmp_path, "pymavlink", base_port=15620 + 10 * camera, speed_factor=2.0, mission=m,
+                   fleet_options={"camera": camera})
+    assert s["outcome"] == "completed"
+    kinds = [e["event"] for e in events(tmp_path)]
+    assert kinds.count("camera_start" if camera else "camera_virtual") == 3
+    with open(tmp_path / "images.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert s["photos"] == len(rows) and s["photos_captured"] == (len(rows) if camera else 0)
+    assert all(r["file"].startswith("IMG_") == camera for r in rows)
+    for v in (1, 2, 3):
+        mine = [r for r in rows if int(r["vehicle"]) == v]
+        assert 19 <= len(mine) <= 23                               # one a second over 20 s of coverage
+        assert [int(r["index"]) for r in mine] == list(range(1, len(mine) + 1))
+    ts = np.genfromtxt(tmp_path / "timeseries.csv", delimiter=",", names=True)
+    for r in rows[::5]:
+        k = np.argmin(np.abs(ts["t"] - float(r["t"])))
+        v = int(r["vehicle"])
+        # on the track: within what the vehicle flies between a photo and the nearest recorded tick
+        assert math.hypot(ts[f"x{v}"][k] - float(r["x"]), ts[f"y{v}"][k] - float(r["y"])) < 0.6
+    assert json.loads((tmp_path / "coverage_quality.json").read_text())["photos"] == len(rows)
