@@ -207,8 +207,7 @@ async def test_flight_records_what_the_cameras_report(tmp_path, camera):
     assert s["outcome"] == "completed"
     kinds = [e["event"] for e in events(tmp_path)]
     assert kinds.count("camera_start" if camera else "camera_virtual") == 3
-    with open(tmp_path / "images.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
+    rows = list(csv.DictReader((tmp_path / "images.csv").read_text().splitlines()))
     assert s["photos"] == len(rows) and s["photos_captured"] == (len(rows) if camera else 0)
     assert all(r["file"].startswith("IMG_") == camera for r in rows)
     for v in (1, 2, 3):
