@@ -212,6 +212,10 @@ class VehicleLink(ABC):
     async def stop_capture(self) -> None:
         raise LinkError(f"{self}: this link has no camera")
 
+    async def trigger_distance(self, distance_m: float) -> None:
+        """A photo every distance_m flown, triggered by the autopilot (MAV_CMD_DO_SET_CAM_TRIGG_DIST; 0 stops)."""
+        raise LinkError(f"{self}: this link has no camera trigger")
+
     # what each backend provides
     @abstractmethod
     async def connect(self, timeout: float = 15.0) -> None: ...

@@ -307,23 +307,25 @@ class MissionManager:
         cam = self.m.camera
         if cam is None:
             return
-        if cam.distance_m is not None:
-            self.event("camera_virtual", reason="camera.distance_m: photos by distance from the reported positions")
-            return
-
         async def start(mb: Member) -> None:
             try:
-                await mb.link.start_capture(cam.interval_s or 1.0)
+                if cam.distance_m is not None:       # the autopilot triggers its camera by distance, as PX4 does
+                    await mb.link.trigger_distance(cam.distance_m)
+                else:
+                    await mb.link.start_capture(cam.interval_s or 1.0)
                 mb.camera = True
                 self.rec.real_camera.add(mb.index + 1)     # its photos come from the camera, not the virtual one
-                self.event("camera_start", vehicle=mb.link.state.sysid, interval_s=cam.interval_s)
+                self.event("camera_start", vehicle=mb.link.state.sysid, interval_s=cam.interval_s,
+                           distance_m=cam.distance_m)
             except LinkError as e:
                 self.event("camera_virtual", vehicle=mb.link.state.sysid,
                            reason=f"{e}: photos from the virtual camera at the reported positions")
         await asyncio.gather(*(start(mb) for mb in self.fleet if mb.active))
 
     async def _cameras_off(self) -> None:
-        await asyncio.gather(*(self._try(mb.link.stop_capture()) for mb in self.fleet if mb.camera))
+        by_distance = self.m.camera is not None and self.m.camera.distance_m is not None
+        await asyncio.gather(*(self._try(mb.link.trigger_distance(0.0) if by_distance else mb.link.stop_capture())
+                               for mb in self.fleet if mb.camera))
         self._take_captures()
 
     def _take_captures(self) -> None:

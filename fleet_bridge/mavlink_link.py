@@ -197,6 +197,9 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
     async def stop_capture(self) -> None:
         await self.command(mav.MAV_CMD_IMAGE_STOP_CAPTURE, 0, component=CAMERA_ID)
 
+    async def trigger_distance(self, distance_m: float) -> None:
+        await self.command(mav.MAV_CMD_DO_SET_CAM_TRIGG_DIST, distance_m, 0, 1 if distance_m > 0 else 0)
+
     async def get_param(self, name: str, integer: bool) -> float:
         loop = asyncio.get_running_loop()
         for _ in range(3):

@@ -17,6 +17,7 @@ from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
 from mavsdk.asyncio.plugins.offboard import OffboardAsync
 from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+from mavsdk.plugins.mavlink_direct import MavlinkMessage
 from mavsdk.plugins.offboard import VelocityNedYaw
 from pymavlink.dialects.v20 import common as mav
 
@@ -178,6 +179,18 @@ class MavsdkLink(VehicleLink):
 
     async def stop_capture(self) -> None:
         await self._call("stop photo interval", self.camera.stop_photo_interval(CAMERA_ID))
+
+    async def trigger_distance(self, distance_m: float) -> None:
+        """MAVSDK has no plugin call for it: a COMMAND_LONG through MavlinkDirect, waiting for its ack."""
+        fields = {"target_system": self.state.sysid, "target_component": 1,
+                  "command": mav.MAV_CMD_DO_SET_CAM_TRIGG_DIST, "confirmation": 0, "param1": distance_m,
+                  "param2": 0, "param3": 1 if distance_m > 0 else 0, "param4": 0, "param5": 0, "param6": 0,
+                  "param7": 0}
+        msg = MavlinkMessage("COMMAND_LONG", 255, 190, self.state.sysid, 1, json.dumps(fields))
+        ack = await self._call("camera trigger distance", self.direct.send_command(msg))
+        result = json.loads(ack.fields_json or "{}").get("result") if ack is not None else None
+        if result != mav.MAV_RESULT_ACCEPTED:
+            raise LinkError(f"{self}: camera trigger distance refused (result {result})")
 
     async def get_param(self, name: str, integer: bool) -> float:
         getter = self.param.get_param_int if integer else self.param.get_param_float

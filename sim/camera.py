@@ -5,7 +5,9 @@ MAV_TYPE_CAMERA; CAMERA_INFORMATION, CAMERA_SETTINGS, STORAGE_INFORMATION,
 CAMERA_CAPTURE_STATUS and a past CAMERA_IMAGE_CAPTURED on request
 (MAV_CMD_REQUEST_MESSAGE, and the older MAV_CMD_REQUEST_CAMERA_* commands);
 MAV_CMD_IMAGE_START_CAPTURE (a single photo, N photos, or every interval until
-stopped) and MAV_CMD_IMAGE_STOP_CAPTURE; MAV_CMD_SET_CAMERA_MODE (image mode).
+stopped) and MAV_CMD_IMAGE_STOP_CAPTURE; MAV_CMD_SET_CAMERA_MODE (image mode);
+and, through the autopilot as PX4's camera trigger does,
+MAV_CMD_DO_SET_CAM_TRIGG_DIST (a photo every N metres flown).
 Every photo is announced with CAMERA_IMAGE_CAPTURED: the vehicle's position
 and the camera's attitude at capture time, a zero-based image index, a file
 name. No image is made: the poses are what the mission records.
@@ -51,6 +53,15 @@ class EmulatedCamera:
         self.count = 0
         self.last_heartbeat = -math.inf
         self.captured: list[dict] = []     # what was announced, for re-requests and tests
+        self.distance = 0.0           # m between photos when the autopilot triggers by distance (0: off)
+        self._last_shot_at: tuple[float, float] | None = None
+
+    def trigger_distance(self, distance: float, now: bool) -> None:
+        """MAV_CMD_DO_SET_CAM_TRIGG_DIST on the autopilot: a photo every ``distance`` m flown (0 stops)."""
+        self.distance = max(0.0, distance)
+        self._last_shot_at = None
+        if now and self.distance > 0:
+            self._shoot()
 
     def _boot_ms(self) -> int:
         return int(self.v.model.t * 1000) & 0xFFFFFFFF
@@ -135,6 +146,13 @@ class EmulatedCamera:
     def tick(self) -> None:
         """Heartbeat at 1 Hz and the photos that are due, in the vehicle's time."""
         t = self.v.model.t
+        if self.distance > 0:
+            here = (float(self.v.model.pos[0]), float(self.v.model.pos[1]))
+            if self._last_shot_at is None:
+                self._last_shot_at = here
+            elif math.dist(here, self._last_shot_at) >= self.distance:
+                self._last_shot_at = here
+                self._shoot()
         if t - self.last_heartbeat >= 1.0:
             self.last_heartbeat = t
             self.tx.heartbeat_send(mav.MAV_TYPE_CAMERA, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE)

@@ -222,6 +222,10 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
                     raise Refused(mav.MAV_RESULT_UNSUPPORTED, "message not supported")
             elif cmd == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
                 follow = mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+            elif cmd == mav.MAV_CMD_DO_SET_CAM_TRIGG_DIST:
+                if self.camera is None or not math.isfinite(p[0]) or p[0] < 0:
+                    raise Refused(mav.MAV_RESULT_DENIED if self.camera else mav.MAV_RESULT_UNSUPPORTED, "no camera")
+                self.camera.trigger_distance(p[0], math.isfinite(p[2]) and p[2] > 0.5)
             else:
                 result = mav.MAV_RESULT_UNSUPPORTED
         except Refused as r:

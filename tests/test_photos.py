@@ -2,6 +2,7 @@
 writes (images.csv, geo.txt, coverage_quality.json) checked against the flown track."""
 import asyncio
 import csv
+import itertools
 import json
 import math
 import subprocess
@@ -193,17 +194,19 @@ async def test_mavsdk_camera_plugin_takes_a_photo_from_the_emulator():
 
 
 @pytest.mark.flaky(reruns=1)        # real-time UDP
-@pytest.mark.parametrize("camera", [True, False])
-async def test_flight_records_what_the_cameras_report(tmp_path, camera):
-    """With a camera component the bridge starts it and records every CAMERA_IMAGE_CAPTURED on the flown track;
-    without one, the virtual camera takes its place and the events say so."""
+@pytest.mark.parametrize("camera, distance", [(True, None), (False, None), (True, 3.0)])
+async def test_flight_records_what_the_cameras_report(tmp_path, camera, distance):
+    """With a camera component the bridge starts it (at the interval, or by distance through the autopilot)
+    and records every CAMERA_IMAGE_CAPTURED on the flown track; without one, the virtual camera takes its
+    place and the events say so."""
     from fleet_bridge.flight import demo
 
     from .test_bridge import SMALL, events
 
-    m = load_mission(preset="ifac2022", overrides={**SMALL, "run": {"duration": 20.0}})
-    s = await demo(3, tmp_path, "pymavlink", base_port=15620 + 10 * camera, speed_factor=2.0, mission=m,
-                   fleet_options={"camera": camera})
+    over = {**SMALL, "run": {"duration": 20.0}} | ({"camera": {"distance_m": distance}} if distance else {})
+    m = load_mission(preset="ifac2022", overrides=over)
+    s = await demo(3, tmp_path, "pymavlink", base_port=15620 + 10 * camera + 20 * bool(distance), speed_factor=2.0,
+                   mission=m, fleet_options={"camera": camera})
     assert s["outcome"] == "completed"
     kinds = [e["event"] for e in events(tmp_path)]
     assert kinds.count("camera_start" if camera else "camera_virtual") == 3
@@ -212,7 +215,12 @@ async def test_flight_records_what_the_cameras_report(tmp_path, camera):
     assert all(r["file"].startswith("IMG_") == camera for r in rows)
     for v in (1, 2, 3):
         mine = [r for r in rows if int(r["vehicle"]) == v]
-        assert 19 <= len(mine) <= 23                               # one a second over 20 s of coverage
+        if distance:        # at least 3 m between consecutive photos, and photos all along the track
+            gaps = [math.hypot(float(a["x"]) - float(b["x"]), float(a["y"]) - float(b["y"]))
+                    for a, b in itertools.pairwise(mine)]
+            assert len(mine) >= 8 and min(gaps) >= 3.0 - 0.3
+        else:
+            assert 19 <= len(mine) <= 23                           # one a second over 20 s of coverage
         assert [int(r["index"]) for r in mine] == list(range(1, len(mine) + 1))
     ts = np.genfromtxt(tmp_path / "timeseries.csv", delimiter=",", names=True)
     for r in rows[::5]:
