@@ -37,7 +37,7 @@ def _packet(name: str, f: dict, sysid: int, encoder: mav.MAVLink) -> bytes | Non
     if cls is None:
         return None
     try:
-        msg = cls(*[f[n] for n in cls.fieldnames])
+        msg = cls(*[f[n].encode() if isinstance(f[n], str) else f[n] for n in cls.fieldnames])   # char[] as bytes
         return msg.pack(encoder)
     except (KeyError, TypeError, ValueError, OverflowError):
         return None
@@ -52,6 +52,7 @@ class MavsdkLink(VehicleLink):
         self._tasks: list[asyncio.Task] = []
         self.streaming = False
         self._encoder: Any = None
+        self._camera_encoder: Any = None
         # MAVSDK plugins, made once the autopilot answered (connect)
         self.action: Any = None
         self.offboard: Any = None
@@ -84,6 +85,7 @@ class MavsdkLink(VehicleLink):
                 await asyncio.sleep(0.2)
         self.state.sysid = await self.system.get_system_id()
         self._encoder = mav.MAVLink(None, srcSystem=self.state.sysid, srcComponent=1)
+        self._camera_encoder = mav.MAVLink(None, srcSystem=self.state.sysid, srcComponent=CAMERA_ID)
         self.action = ActionAsync(self.system)
         self.offboard = OffboardAsync(self.system)
         self.param = ParamAsync(self.system)
@@ -107,7 +109,7 @@ class MavsdkLink(VehicleLink):
             f = json.loads(m.fields_json)
             self.state.apply(m.message_name, f, clock())
             if self.tlog and m.message_name in TLOGGED:
-                pkt = _packet(m.message_name, f, sysid, self._encoder)
+                pkt = _packet(m.message_name, f, sysid, self._encoder if m.component_id == 1 else self._camera_encoder)
                 if pkt:
                     self.tlog.write_packet(pkt)
 

@@ -1,10 +1,21 @@
 """Replay recorded positions to recompute psi, phi and J: run directories, PX4 ULog and MAVLink tlogs.
 
-Tracks are resampled onto the mission rate with the logs' own timestamps
-(linear interpolation inside a report gap of at most MAX_GAP seconds). Longer
-gaps are reported in events.jsonl and the vehicle counts as absent for them:
-nothing is interpolated across silently. psi integrates exactly as in a
-flight: the view of each tick's positions decays psi until the next tick.
+Only valid fixes are kept: lat = lon = 0 (before GPS lock) and out-of-range
+values are dropped, and in a tlog every position while GPS_RAW_INT reports
+no 3-D fix. A reboot (time_boot_ms falling back) is reported (event
+``reboot``) and never interleaves two segments: the new boot's times continue
+after the old one's, the pause measured on the tlog's own clock (the UTC
+stamp before every message). Altitude is relative to home
+(``relative_alt``), the field origin is HOME_POSITION when the log has one,
+else the first valid fix. A fix implying more than ``max_speed`` is reported
+(event ``position_jump``) and cut out, never interpolated through.
+
+Tracks are resampled onto the mission rate (linear interpolation inside a
+report gap of at most MAX_GAP seconds). Longer gaps are reported in
+events.jsonl and the vehicle counts as absent for them: nothing is
+interpolated across silently. psi integrates exactly as in a flight: the view
+of each tick's positions decays psi until the next tick. Photos the log
+holds (CAMERA_IMAGE_CAPTURED; ULog camera_capture) go into images.csv.
 """
 from __future__ import annotations
 
@@ -19,9 +30,12 @@ from mission.frames import FieldFrame
 from mission.sensing import ALTITUDE_GATE, CLIMB_GATE, observing
 from sim.sources import scenario_for
 
+from .link import euler_deg
 from .rundir import RunRecorder, read_timeseries
 
 MAX_GAP = 1.0
+MAX_SPEED = 30.0        # m/s: faster than any multirotor this product flies; a fix implying more is cut
+REBOOT_BACK_S = 1.0     # time_boot_ms falling back by more than this is a reboot
 
 
 class ReplayError(FleetBridgeError, ValueError):
@@ -39,6 +53,44 @@ class Track:
     alt: np.ndarray                 # AMSL
     home_alt: float | None = None
     gaps: list = field(default_factory=list)
+    rel: np.ndarray | None = None   # altitude above home where the log says (relative_alt)
+    home: tuple[float, float, float] | None = None
+    photos: list = field(default_factory=list)     # dicts: t, lat, lon, alt, q, index, file
+    notes: list = field(default_factory=list)      # (event, fields) to report
+
+    def cut_jumps(self, max_speed: float) -> None:
+        """Drop fixes that imply more than max_speed from the last kept one (a glitch, a spoofer)."""
+        if len(self.t) < 2:
+            return
+        import pymap3d
+
+        keep = np.ones(len(self.t), bool)
+        last = 0
+        cut = 0
+        for i in range(1, len(self.t)):
+            e, n, _ = pymap3d.geodetic2enu(self.lat[i], self.lon[i], 0.0, self.lat[last], self.lon[last], 0.0)
+            dt = max(self.t[i] - self.t[last], 1e-3)
+            if np.hypot(e, n) / dt > max_speed and dt < 5.0:
+                keep[i] = False
+                cut += 1
+            else:
+                last = i
+        if cut:
+            self.notes.append(("position_jump", {"track": self.name, "cut": int(cut), "max_speed": max_speed,
+                                                 "detail": "fixes implying more than max_speed were cut out"}))
+            self._keep(keep)
+
+    def _keep(self, keep: np.ndarray) -> None:
+        self.t, self.lat, self.lon, self.alt = self.t[keep], self.lat[keep], self.lon[keep], self.alt[keep]
+        if self.rel is not None:
+            self.rel = self.rel[keep]
+
+
+def valid_fix(lat, lon) -> np.ndarray:
+    """Not the (0, 0) of no lock, inside the globe, finite."""
+    lat, lon = np.asarray(lat, float), np.asarray(lon, float)
+    return np.isfinite(lat) & np.isfinite(lon) & (np.abs(lat) <= 90) & (np.abs(lon) <= 180) & \
+        ~((np.abs(lat) < 1e-7) & (np.abs(lon) < 1e-7))
 
 
 def _pick(data: dict, names: tuple[str, ...], path: Path, what: str) -> np.ndarray:
@@ -52,7 +104,7 @@ def read_ulog(path: Path) -> list[Track]:
     from pyulog import ULog
 
     try:
-        ulog = ULog(str(path), ["vehicle_global_position", "home_position"])
+        ulog = ULog(str(path), ["vehicle_global_position", "home_position", "camera_capture"])
     except Exception as e:
         raise ReplayError(f"{path}: not a readable ULog file: {e}") from None
     pos = [d for d in ulog.data_list if d.name == "vehicle_global_position"]
@@ -61,41 +113,120 @@ def read_ulog(path: Path) -> list[Track]:
     d = pos[0].data
     home = [h for h in ulog.data_list if h.name == "home_position"]
     home_alt = float(home[0].data["alt"][0]) if home and "alt" in home[0].data else None
-    return [Track(path.stem, d["timestamp"] / 1e6, _pick(d, ("lat", "latitude", "latitude_deg"), path, "latitude"),
-                  _pick(d, ("lon", "longitude", "longitude_deg"), path, "longitude"),
-                  _pick(d, ("alt", "altitude", "alt_amsl", "altitude_msl_m"), path, "altitude"), home_alt)]
+    lat = _pick(d, ("lat", "latitude", "latitude_deg"), path, "latitude")
+    lon = _pick(d, ("lon", "longitude", "longitude_deg"), path, "longitude")
+    ok = valid_fix(lat, lon)
+    if ok.sum() < 2:
+        raise ReplayError(f"{path}: no valid position fix (all at 0, 0 or out of range)")
+    alt = _pick(d, ("alt", "altitude", "alt_amsl", "altitude_msl_m"), path, "altitude")
+    tr = Track(path.stem, d["timestamp"][ok] / 1e6, lat[ok], lon[ok], alt[ok], home_alt)
+    if home and {"lat", "lon", "alt"} <= set(home[0].data):
+        h = home[0].data
+        tr.home = (float(h["lat"][0]), float(h["lon"][0]), float(h["alt"][0]))
+    for c in (c for c in ulog.data_list if c.name == "camera_capture"):
+        q = [c.data.get(f"q[{i}]", np.full(len(c.data["timestamp"]), np.nan)) for i in range(4)]
+        for i in range(len(c.data["timestamp"])):
+            if c.data.get("result", [1] * (i + 1))[i] and valid_fix([c.data["lat"][i]], [c.data["lon"][i]])[0]:
+                tr.photos.append({"t": c.data["timestamp"][i] / 1e6, "lat": float(c.data["lat"][i]),
+                                  "lon": float(c.data["lon"][i]), "alt": float(c.data["alt"][i]),
+                                  "q": [float(a[i]) for a in q], "index": int(c.data["seq"][i]) + 1, "file": ""})
+    return [tr]
+
+
+class _TlogReader:
+    """The per-system state of one tlog pass: fixes, home, photos, the reboot-continued clock."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.rows: dict[int, list] = {}
+        self.home: dict[int, tuple[float, float, float]] = {}
+        self.fix: dict[int, int] = {}
+        self.no_fix: dict[int, int] = {}
+        self.photos: dict[int, list] = {}
+        self.boot: dict[int, float] = {}           # last time_boot_ms seen, s
+        self.offset: dict[int, float] = {}         # added to time_boot_ms: 0 until a reboot
+        self.last_log: dict[int, float] = {}       # the log's clock at that message
+        self.reboots: dict[int, list] = {}
+
+    def take(self, m) -> None:
+        sid, kind = m.get_srcSystem(), m.get_type()
+        if kind == "HOME_POSITION":
+            if valid_fix([m.latitude * 1e-7], [m.longitude * 1e-7])[0]:
+                self.home[sid] = (m.latitude * 1e-7, m.longitude * 1e-7, m.altitude / 1000.0)
+        elif kind == "GPS_RAW_INT":
+            self.fix[sid] = m.fix_type
+        elif kind == "CAMERA_IMAGE_CAPTURED":
+            self._photo(sid, m)
+        else:
+            self._position(sid, m, float(getattr(m, "_timestamp", 0.0) or 0.0))
+
+    def _photo(self, sid: int, m) -> None:
+        if m.capture_result != 1 or not valid_fix([m.lat * 1e-7], [m.lon * 1e-7])[0]:
+            return
+        url = m.file_url.decode(errors="replace") if isinstance(m.file_url, bytes) else str(m.file_url)
+        self.photos.setdefault(sid, []).append({
+            "t": m.time_boot_ms / 1000.0 + self.offset.get(sid, 0.0), "lat": m.lat * 1e-7, "lon": m.lon * 1e-7,
+            "alt": m.alt / 1000.0, "q": list(m.q), "index": m.image_index + 1, "file": url.split("\x00")[0]})
+
+    def _position(self, sid: int, m, t_log: float) -> None:
+        tb = m.time_boot_ms / 1000.0
+        if sid in self.boot and tb < self.boot[sid] - REBOOT_BACK_S:
+            # a reboot: the new boot's clock continues after the old one, bridged by the log's own clock
+            before = self.boot[sid] + self.offset.get(sid, 0.0)
+            self.offset[sid] = before + max(t_log - self.last_log[sid], 0.0) - tb
+            self.reboots.setdefault(sid, []).append({"log_t": t_log, "boot_before_s": self.boot[sid],
+                                                     "boot_after_s": tb})
+        self.boot[sid], self.last_log[sid] = tb, t_log
+        if self.fix.get(sid, 3) < 3 or not valid_fix([m.lat * 1e-7], [m.lon * 1e-7])[0]:
+            self.no_fix[sid] = self.no_fix.get(sid, 0) + 1
+            return
+        self.rows.setdefault(sid, []).append((tb + self.offset.get(sid, 0.0), m.lat * 1e-7, m.lon * 1e-7,
+                                              m.alt / 1000.0, m.relative_alt / 1000.0))
+
+    def tracks(self) -> list[Track]:
+        if not self.rows:
+            why = f" ({sum(self.no_fix.values())} without a valid fix)" if self.no_fix else ""
+            raise ReplayError(f"{self.path}: no position data (GLOBAL_POSITION_INT){why}")
+        out = []
+        for sid in sorted(self.rows):
+            a = np.array(self.rows[sid])
+            a = a[np.argsort(a[:, 0], kind="stable")]
+            a = a[np.concatenate([[True], np.diff(a[:, 0]) > 0])]   # repeated reports dropped
+            home = self.home.get(sid)
+            tr = Track(f"{self.path.stem}#{sid}", a[:, 0], a[:, 1], a[:, 2], a[:, 3], home[2] if home else None,
+                       rel=a[:, 4], home=home, photos=self.photos.get(sid, []))
+            if self.no_fix.get(sid):
+                tr.notes.append(("no_fix_dropped", {"track": tr.name, "reports": self.no_fix[sid],
+                                                    "detail": "positions without a 3-D fix or at lat = lon = 0"}))
+            for r in self.reboots.get(sid, []):
+                tr.notes.append(("reboot", {"track": tr.name, **r,
+                                            "detail": "time_boot_ms fell back: the autopilot rebooted; its new "
+                                                      "times continue after the old ones"}))
+            out.append(tr)
+        return out
 
 
 def read_tlog(path: Path) -> list[Track]:
-    """GLOBAL_POSITION_INT per system id (several ids in one file, or one file per vehicle)."""
+    """GLOBAL_POSITION_INT per system id (several ids in one file, or one file per vehicle).
+
+    Times are the vehicle's time_boot_ms (right for an emulator running faster than real time); after a
+    reboot the new boot's times continue from the old ones, the pause measured on the log's own clock."""
     from pymavlink import mavutil
 
     try:
         log = mavutil.mavlink_connection(str(path), robust_parsing=True)
     except Exception as e:
         raise ReplayError(f"{path}: not a readable tlog: {e}") from None
-    rows: dict[int, list] = {}
-    home: dict[int, float] = {}
+    reader = _TlogReader(path)
     while True:
         try:
-            m = log.recv_match(type=["GLOBAL_POSITION_INT", "HOME_POSITION"])
+            m = log.recv_match(type=["GLOBAL_POSITION_INT", "HOME_POSITION", "GPS_RAW_INT", "CAMERA_IMAGE_CAPTURED"])
         except Exception:
             break
         if m is None:
             break
-        sid = m.get_srcSystem()
-        if m.get_type() == "HOME_POSITION":
-            home[sid] = m.altitude / 1000.0
-        else:
-            rows.setdefault(sid, []).append((m.time_boot_ms / 1000.0, m.lat * 1e-7, m.lon * 1e-7, m.alt / 1000.0))
-    if not rows:
-        raise ReplayError(f"{path}: no position data (GLOBAL_POSITION_INT)")
-    out = []
-    for sid in sorted(rows):
-        a = np.array(rows[sid])
-        a = a[np.concatenate([[True], np.diff(a[:, 0]) > 0])]   # repeated or reordered reports dropped
-        out.append(Track(f"{path.stem}#{sid}", a[:, 0], a[:, 1], a[:, 2], a[:, 3], home.get(sid)))
-    return out
+        reader.take(m)
+    return reader.tracks()
 
 
 def read_rundir(path: Path, m: Mission) -> list[Track]:
@@ -156,17 +287,26 @@ def resample(tracks: list[Track], dt: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def replay(paths: list[str | Path], out: str | Path, mission: Mission | None = None,
-           gated: bool = True) -> dict:
+           gated: bool = True, max_speed: float = MAX_SPEED) -> dict:
     """Recompute coverage; ``gated``: count observations only as mission.sensing.observing says."""
     logs = [Path(p) for p in paths]
     if mission is None and logs[0].is_dir() and (logs[0] / "mission.toml").exists():
         mission = load_mission(path=logs[0] / "mission.toml")      # a run directory brings its own
     tracks = read_logs(logs, mission)
+    for tr in tracks:
+        tr.cut_jumps(max_speed)
+    tracks = [tr for tr in tracks if len(tr.t) >= 2]
+    if not tracks:
+        raise ReplayError(f"{logs[0]}: no track with two valid fixes")
     if mission is None:
         first = tracks[0]
-        alt0 = first.home_alt if first.home_alt is not None else first.alt[0]
+        if first.home is not None:      # the autopilot's home; else the first valid fix at the ground
+            origin = first.home
+        else:
+            g0 = float(first.alt[0] - first.rel[0]) if first.rel is not None else float(first.alt[0])
+            origin = (float(first.lat[0]), float(first.lon[0]), g0)
         mission = load_mission(preset="ifac2022", overrides={
-            "name": "replay", "field": {"origin": [float(first.lat[0]), float(first.lon[0]), float(alt0)]}})
+            "name": "replay", "field": {"origin": [float(v) for v in origin]}})
     m = mission
     dt = m.run.dt
     t, geo = resample(tracks, dt)
@@ -176,11 +316,21 @@ def replay(paths: list[str | Path], out: str | Path, mission: Mission | None = N
     starts = [xyz[np.flatnonzero(np.isfinite(xyz[:, k, 0]))[0], k, :2].tolist() for k in range(n)]
     m = m.model_copy(update={"fleet": m.fleet.model_copy(update={"start": [tuple(s) for s in starts]})})
     sc = scenario_for(m)
-    home_alt = [tr.home_alt if tr.home_alt is not None else float(tr.alt[0]) for tr in tracks]
+    # the ground under each vehicle: AMSL minus relative_alt where the log has it, else home, else the first fix
+    home_alt = [float(np.median(tr.alt - tr.rel)) if tr.rel is not None else
+                (tr.home_alt if tr.home_alt is not None else float(tr.alt[0])) for tr in tracks]
     rec = RunRecorder(out, sc, altitude=True, virtual_camera=False)
-    rec.event("replay", gated=gated, altitude_gate=ALTITUDE_GATE, climb_gate=CLIMB_GATE, max_gap=MAX_GAP)
-    for tr in tracks:
+    rec.event("replay", gated=gated, altitude_gate=ALTITUDE_GATE, climb_gate=CLIMB_GATE, max_gap=MAX_GAP,
+              max_speed=max_speed)
+    t_first = min(tr.t[0] for tr in tracks)
+    for k, tr in enumerate(tracks):
         rec.event("track", name=tr.name, reports=len(tr.t), span_s=float(tr.t[-1] - tr.t[0]), gaps=tr.gaps)
+        for kind, fields in tr.notes:
+            rec.event(kind, **fields)
+        for ph in tr.photos:
+            yaw, pitch, roll = euler_deg(ph["q"]) if np.all(np.isfinite(ph["q"])) else (0.0, -90.0, 0.0)
+            rec.capture(k + 1, ph["index"], ph["t"] - t_first, ph["lat"], ph["lon"], ph["alt"], yaw, pitch, roll,
+                        ph["file"] or f"vehicle{k + 1}_{ph['index']:05d}.jpg")
     step = sc.step()
     vel = np.gradient(xyz, dt, axis=0) if len(t) > 1 else np.zeros_like(xyz)
     for k, tk in enumerate(t):

@@ -1,5 +1,7 @@
 """Replay: PX4 ULog, MAVLink tlogs and run directories back into the run-directory contract."""
 import csv
+import json
+import math
 
 import numpy as np
 import pytest
@@ -55,6 +57,10 @@ async def test_replay_of_a_flights_tlogs_reproduces_its_J(tmp_path):
     J0 = f[0, 1]
     assert abs(r[0, 1] - J0) < 1e-6 * J0
     assert abs(s["J_final"] - f[-1, 1]) <= 0.01 * J0, (s["J_final"] / J0, f[-1, 1] / J0)
+    # the camera captures the flight recorded are in its tlogs: the replay finds them (and the few taken
+    # between offboard and the start of coverage, which the flight leaves out)
+    fs = json.loads((flight / "summary.json").read_text())
+    assert fs["photos_captured"] > 100 and fs["photos_captured"] <= s["photos_captured"] <= fs["photos_captured"] + 15
     # and replaying the run directory itself gives its own J back
     s2 = replay([flight], tmp_path / "again")
     assert abs(s2["J_final"] - f[-1, 1]) <= 0.01 * J0
@@ -82,3 +88,77 @@ def test_bad_logs_get_clear_errors(tmp_path):
     with pytest.raises(ReplayError, match="takes run directories"):
         replay([tmp_path / "trunc.ulg".replace("ulg", "txt")] if False else [junk.with_suffix(".csv").touch() or
                                                                               junk.with_suffix(".csv")], tmp_path / "e")
+
+
+def ugly_tlog(path, sysid=1):
+    """A tlog as real ones are: 150 fixes at 0, 0 before GPS lock, no HOME_POSITION, AMSL 600 m at 10 m above
+    ground, a reboot mid-flight (time_boot_ms 279 s -> 19 s, 2 s of silence on the log's clock), one GPS spike,
+    and camera captures from the camera component. Written with pymavlink's encoder and the bridge's tlog writer."""
+    import pymap3d
+
+    log = Tlog(path)
+    ap = mav.MAVLink(None, srcSystem=sysid, srcComponent=1)
+    camera = mav.MAVLink(None, srcSystem=sysid, srcComponent=100)
+    lat0, lon0, ground = 44.5906, 7.4917, 590.0
+    wall = 1.7e9
+    boot = 189.2                                                  # so that it reboots at 279 s
+
+    def send(enc, msg):
+        log.write_packet(msg.pack(enc), wall=wall)
+
+    for _ in range(150):                                          # before lock: 0, 0 at 5 Hz
+        send(ap, mav.MAVLink_gps_raw_int_message(int(boot * 1e6), 0, 0, 0, 0, 9999, 9999, 0, 0, 0))
+        send(ap, mav.MAVLink_global_position_int_message(int(boot * 1000), 0, 0, 0, 0, 0, 0, 0, 65535))
+        boot += 0.2
+        wall += 0.2
+    send(ap, mav.MAVLink_gps_raw_int_message(int(boot * 1e6), 3, 0, 0, 0, 100, 100, 0, 0, 12))
+    photo = 0
+    for k in range(600):                                          # 120 s at 5 Hz flying north at 1.5 m/s
+        if k == 300:                                              # the reboot: 2 s of silence, then a new boot
+            wall += 2.0
+            boot = 19.0
+        n = 1.5 * k * 0.2
+        lat, lon, _ = pymap3d.enu2geodetic(20.0, 5.0 + n, 0.0, lat0, lon0, 0.0)
+        if k == 420:                                              # a 2 km GPS spike
+            lat += 0.018
+        send(ap, mav.MAVLink_global_position_int_message(int(boot * 1000), int(lat * 1e7), int(lon * 1e7),
+                                                          int((ground + 10.0) * 1000), 10_000, 0, 150, 0, 0))
+        if k % 5 == 0 and k != 420:
+            q = [math.cos(-math.pi / 4), 0.0, math.sin(-math.pi / 4), 0.0]       # nadir
+            send(camera, mav.MAVLink_camera_image_captured_message(
+                int(boot * 1000), 0, 0, int(lat * 1e7), int(lon * 1e7), int((ground + 10.0) * 1000), 10_000, q,
+                photo, 1, f"DSC{photo:05d}.JPG".encode()))
+            photo += 1
+        boot += 0.2
+        wall += 0.2
+    log.close()
+    return photo
+
+
+def test_an_ugly_tlog_replays_to_the_real_track(tmp_path):
+    path = tmp_path / "arducopter.tlog"
+    photos = ugly_tlog(path)
+    s = replay([path], tmp_path / "run")
+    ev = [json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
+    kinds = [e["event"] for e in ev]
+    assert "reboot" in kinds and "no_fix_dropped" in kinds and "position_jump" in kinds
+    reboot = next(e for e in ev if e["event"] == "reboot")
+    assert reboot["boot_before_s"] == pytest.approx(279.0, abs=0.3) and reboot["boot_after_s"] == pytest.approx(19.0)
+    assert next(e for e in ev if e["event"] == "no_fix_dropped")["reports"] == 150
+    assert next(e for e in ev if e["event"] == "position_jump")["cut"] == 1
+    _head, a = ts(tmp_path / "run")
+    x, y, z = a[:, 3], a[:, 4], a[:, 7]
+    ok = np.isfinite(x)
+    # the real track: a 180 m line north from the first valid fix, never the 5,967 km of (0, 0)
+    assert np.nanmax(np.hypot(x, y)) < 200 and np.nanmax(y) - np.nanmin(y) == pytest.approx(179.7, abs=1.0)
+    assert np.nanmax(np.abs(x - x[ok][0])) < 0.5
+    # never interleaved: through the reboot the vehicle moves on at its 1.5 m/s
+    v = np.hypot(np.diff(x[ok]), np.diff(y[ok])) / np.diff(a[ok, 0])
+    assert v.max() < 3.0
+    # altitude from relative_alt (10 m), not AMSL minus the first report: the flight observed
+    assert np.nanmedian(z) == pytest.approx(10.0, abs=0.01) and s["J_final"] < 0.99 * s["J0"]
+    # the photos the log holds, and only those
+    rows = list(csv.DictReader((tmp_path / "run" / "images.csv").read_text().splitlines()))
+    assert len(rows) == photos and rows[0]["file"] == "DSC00000.JPG"
+    assert float(rows[0]["pitch_deg"]) == pytest.approx(-90.0, abs=0.1)
+    assert all(abs(float(r["x"]) - x[ok][0]) < 0.5 for r in rows)
