@@ -182,6 +182,13 @@ def cmd_fly(args) -> int:
     return _exit_for(res)
 
 
+def _positive(text: str) -> float:
+    v = float(text)
+    if not math.isfinite(v) or v <= 0:
+        raise argparse.ArgumentTypeError(f"{text}: must be > 0")
+    return v
+
+
 def _positive_or_zero(text: str) -> float:
     v = float(text)
     if not math.isfinite(v) or v < 0:
@@ -350,7 +357,7 @@ def cmd_replay(args) -> int:
     from .replay import replay
 
     m = load_mission(path=args.mission) if args.mission else None
-    s = replay(args.logs, args.out, m, gated=not args.any_altitude)
+    s = replay(args.logs, args.out, m, gated=not args.any_altitude, max_speed=args.max_speed)
     print(f"replay: J {s['J0']:.4g} -> {s['J_final']:.4g} ({100 * s['J_final_fraction']:.1f} % of J0) over "
           f"{s['t_final']:.1f} s; run directory: {args.out}  (figures: fleet-bridge report {args.out})")
     return 0
@@ -536,6 +543,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("logs", nargs="+", help="run directories, PX4 .ulg or MAVLink .tlog files")
     p.add_argument("--mission", help="mission file (field frame, model); default: ifac2022 at the first position")
     p.add_argument("--any-altitude", action="store_true", help="count observations at any altitude, not only z_c")
+    p.add_argument("--max-speed", type=_positive, default=30.0,
+                   help="m/s: a fix implying more than this from the last one is cut out (reported)")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_replay)
 
