@@ -28,6 +28,10 @@ from .telemetry import DEFAULT_RATES, Faults, Streams, geodetic, message
 from .vehicle import Refused, Vehicle
 
 PHYSICS_HZ = 50.0
+# MAVLink FTP opcodes and errors (the answers of _ftp)
+FTP_TERMINATE, FTP_RESET, FTP_LIST, FTP_OPEN_RO, FTP_READ, FTP_OPEN_WO = 1, 2, 3, 4, 5, 11
+FTP_ACK, FTP_NAK = 128, 129
+FTP_INVALID_SESSION, FTP_UNKNOWN, FTP_FILE_NOT_FOUND = 4, 7, 10
 FORCE_MAGIC = 21196
 PX4_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255     # 1.15.0 official
 
@@ -59,6 +63,7 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
         self.sysid = fleet.sysids[index]
         self.home = home
         self.model = Vehicle(self.sysid)
+        self.model.home_amsl = home[2]
         self.faults = Faults(loss_in=fleet.loss, loss_out=fleet.loss, latency=fleet.latency)
         self.stats = LinkStats()
         self.streams = Streams()
@@ -143,33 +148,60 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
         kind = m.get_type()
         if kind == "HEARTBEAT":
             self.gcs_seen = True
-        elif kind in ("COMMAND_LONG", "COMMAND_INT") and self._for_me(m):
-            self._route_command(m, kind == "COMMAND_INT")
-        elif kind == "SET_POSITION_TARGET_LOCAL_NED" and self._for_me(m):
-            self._setpoint(m)
-        elif kind == "PARAM_REQUEST_LIST" and self._for_me(m):
-            for i, name in enumerate(PARAMS):
-                self._param_value(name, i)
-        elif kind == "PARAM_REQUEST_READ" and self._for_me(m):
-            names = list(PARAMS)
-            wanted = _param_name(m.param_id) if m.param_index < 0 else (
-                names[m.param_index] if m.param_index < len(names) else None)
-            if wanted in PARAMS:
-                self._param_value(wanted, names.index(wanted))
-        elif kind == "PARAM_SET" and self._for_me(m):
-            name = _param_name(m.param_id)
-            if name in PARAMS:
-                value = m.param_value
-                if PARAMS[name][1] == INT:
-                    value = struct.unpack("<i", struct.pack("<f", value))[0]
-                lo, hi = RANGES.get(name, (0.0, math.inf))
-                if math.isfinite(value) and lo <= value <= hi:
-                    self.model.params[name] = value
-                self._param_value(name, list(PARAMS).index(name))
         elif kind == "PING" and m.target_system == 0:
             self.tx.ping_send(m.time_usec, m.seq, m.get_srcSystem(), m.get_srcComponent())
         elif kind == "TIMESYNC" and m.tc1 == 0:
             self.tx.timesync_send(int(self.model.t * 1e9), m.ts1)
+        elif kind in _HANDLERS and self._for_me(m):
+            _HANDLERS[kind](self, m)
+
+    def _command_long(self, m) -> None:
+        self._route_command(m, False)
+
+    def _command_int(self, m) -> None:
+        self._route_command(m, True)
+
+    def _param_list(self, _m) -> None:
+        for i, name in enumerate(PARAMS):
+            self._param_value(name, i)
+
+    def _param_read(self, m) -> None:
+        names = list(PARAMS)
+        wanted = _param_name(m.param_id) if m.param_index < 0 else (
+            names[m.param_index] if m.param_index < len(names) else None)
+        if wanted in PARAMS:
+            self._param_value(wanted, names.index(wanted))
+
+    def _param_set(self, m) -> None:
+        name = _param_name(m.param_id)
+        if name in PARAMS:
+            value = m.param_value
+            if PARAMS[name][1] == INT:
+                value = struct.unpack("<i", struct.pack("<f", value))[0]
+            lo, hi = RANGES.get(name, (0.0, math.inf))
+            if math.isfinite(value) and lo <= value <= hi:
+                self.model.params[name] = value
+            self._param_value(name, list(PARAMS).index(name))
+
+    def _mission_list(self, m) -> None:
+        """No mission on board: an empty one of the type asked for, as PX4 answers a fresh vehicle."""
+        self.tx.mission_count_send(m.get_srcSystem(), m.get_srcComponent(), 0, getattr(m, "mission_type", 0))
+
+    def _ftp(self, m) -> None:
+        """MAVLink FTP as this PX4 build answers a ground station: no file system behind it, so every open is
+        NAK FileNotFound (MAVProxy then reads the parameters with PARAM_REQUEST_LIST) and a session that
+        was never opened is NAK InvalidSession; other requests are NAK UnknownCommand."""
+        if m.target_component not in (0, 1):
+            return
+        p = bytes(m.payload)
+        seq, session, opcode = struct.unpack_from("<HBB", p)
+        error = {FTP_OPEN_RO: FTP_FILE_NOT_FOUND, FTP_OPEN_WO: FTP_FILE_NOT_FOUND, FTP_LIST: FTP_FILE_NOT_FOUND,
+                 FTP_TERMINATE: FTP_INVALID_SESSION, FTP_READ: FTP_INVALID_SESSION}.get(opcode, FTP_UNKNOWN)
+        if opcode == FTP_RESET:
+            reply = struct.pack("<HBBBBBBI", (seq + 1) & 0xFFFF, session, FTP_ACK, 0, opcode, 0, 0, 0)
+        else:
+            reply = struct.pack("<HBBBBBBI", (seq + 1) & 0xFFFF, session, FTP_NAK, 1, opcode, 0, 0, 0) + bytes([error])
+        self.tx.file_transfer_protocol_send(0, m.get_srcSystem(), m.get_srcComponent(), list(reply.ljust(251, b"\0")))
 
     def _route_command(self, m, is_int: bool) -> None:
         """Commands to the camera component go to it (or nowhere, without one); the rest to the autopilot."""
@@ -267,6 +299,9 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
         """Advance physics by dt and send what is due."""
         f, v = self.faults, self.model
         v.step(dt)
+        while v.texts:
+            severity, text = v.texts.popleft()
+            self.tx.statustext_send(severity, text.encode()[:50])
         if self._pending_sp is not None:
             self.stats.motion_latency.append(time.monotonic() - self._pending_sp)
             self._pending_sp = None
@@ -275,6 +310,13 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
             self._send(msg_id)
         if self.camera is not None:
             self.camera.tick()
+
+
+_HANDLERS = {"COMMAND_LONG": EmulatedVehicle._command_long, "COMMAND_INT": EmulatedVehicle._command_int,
+             "SET_POSITION_TARGET_LOCAL_NED": EmulatedVehicle._setpoint,
+             "PARAM_REQUEST_LIST": EmulatedVehicle._param_list, "PARAM_REQUEST_READ": EmulatedVehicle._param_read,
+             "PARAM_SET": EmulatedVehicle._param_set, "MISSION_REQUEST_LIST": EmulatedVehicle._mission_list,
+             "FILE_TRANSFER_PROTOCOL": EmulatedVehicle._ftp}
 
 
 def _factory(ev: EmulatedVehicle):

@@ -72,6 +72,7 @@ PARAMS: dict[str, tuple[float, str]] = {
     "MPC_TKO_SPEED": (1.5, REAL),
     "MPC_LAND_SPEED": (0.7, REAL),
     "RTL_RETURN_ALT": (30.0, REAL),
+    "RTL_MIN_DIST": (10.0, REAL),
     "BAT_LOW_THR": (0.15, REAL),
     "BAT_CRIT_THR": (0.07, REAL),
 }

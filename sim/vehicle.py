@@ -63,6 +63,9 @@ class SetpointStats:
     recent: deque = field(default_factory=lambda: deque(maxlen=400))   # (t, vn, ve, vd) of the last ones
 
 
+CRITICAL, INFO = 2, 6      # MAV_SEVERITY of PX4's messages (measured: refusals 2, the rest 6)
+
+
 class Vehicle:
     def __init__(self, sysid: int, params: dict[str, float] | None = None):
         self.sysid = sysid
@@ -90,7 +93,11 @@ class Vehicle:
         self._armed_at = 0.0
         self._flew = False
         self._rtl_phase = 0
+        self._rtl_alt = 0.0
+        self._tko_climb = True
         self.events: list[tuple[float, str]] = []
+        self.texts: deque = deque(maxlen=50)     # (severity, text) for STATUSTEXT, worded as PX4 words them
+        self.home_amsl: float | None = None     # for the RTL message (the emulator sets it)
 
     # -- state -------------------------------------------------------------
     @property
@@ -111,11 +118,16 @@ class Vehicle:
     def note(self, what: str) -> None:
         self.events.append((self.t, what))
 
+    def say(self, severity: int, text: str) -> None:
+        """What PX4 tells the operator (STATUSTEXT), e.g. "Armed by external command"."""
+        self.texts.append((severity, text))
+
     def _set_mode(self, mode: Mode, why: str = "") -> None:
         if mode is not self.mode:
             self.mode = mode
             self.hold_point = self.pos.copy()
             self._rtl_phase = 0
+            self._rtl_alt = 0.0
             self.note(f"mode {mode.name}" + (f" ({why})" if why else ""))
 
     def armable(self) -> str | None:
@@ -134,26 +146,38 @@ class Vehicle:
             return
         why = None if force else self.armable()
         if why:
+            self.say(CRITICAL, f"Arming denied: {why}")
             raise Refused(DENIED, f"arming denied: {why}")
         self.armed = True
         self._armed_at = self.t
         self._flew = False
         self.note("armed")
+        self.say(INFO, "Armed by external command")
 
-    def disarm(self, force: bool = False) -> None:
+    def disarm(self, force: bool = False, why: str = "external command") -> None:
         if not self.landed and not force:
+            self.say(CRITICAL, "Disarming denied: not landed")
             raise Refused(DENIED, "disarming denied: in air")
         self.armed = False
         self.vel[:] = 0
         self._set_mode(Mode.HOLD)
         self.note("disarmed")
+        self.say(INFO, f"Disarmed by {why}")
 
     def takeoff(self, alt_rel: float | None = None) -> None:
+        """PX4's rules: no target (NaN) is MIS_TAKEOFF_ALT above the vehicle; a target at or below it climbs not."""
         if not self.armed:
             raise Refused(DENIED, "takeoff denied: disarmed")
         if not self.gps_ok:
             raise Refused(DENIED, "takeoff denied: no GPS")
-        self.takeoff_alt = alt_rel if alt_rel is not None and math.isfinite(alt_rel) else self.params["MIS_TAKEOFF_ALT"]
+        if alt_rel is None or not math.isfinite(alt_rel):
+            self.takeoff_alt = self.altitude + self.params["MIS_TAKEOFF_ALT"]
+            self.say(INFO, f"Using default takeoff altitude: {self.params['MIS_TAKEOFF_ALT']:.1f} m")
+        else:
+            self.takeoff_alt = alt_rel
+        self._tko_climb = self.takeoff_alt > self.altitude + 0.05
+        if not self._tko_climb:
+            self.say(CRITICAL, "Already higher than takeoff altitude")
         self._takeoff_t0 = self.t
         self._set_mode(Mode.TAKEOFF)
 
@@ -227,7 +251,7 @@ class Vehicle:
             self._set_mode(action, "offboard lost")
         if self.armed and self.landed and not self._flew and self.mode not in (Mode.TAKEOFF, Mode.OFFBOARD) \
                 and self.t - self._armed_at > P["COM_DISARM_PRFLT"]:
-            self.disarm()
+            self.disarm(why="auto preflight disarming")
             self.note("auto-disarm before takeoff")
         target = self._velocity_target() if self.armed else np.zeros(3)
         self._respond(target, dt)
@@ -247,6 +271,8 @@ class Vehicle:
         m = self.mode
         if m is Mode.TAKEOFF:
             v = self._hold(self.hold_point)
+            if not self._tko_climb:               # "Already higher than takeoff altitude": it stays put
+                return v
             since = self.t - self._takeoff_t0 - SPOOLUP_S
             v[2] = -P["MPC_TKO_SPEED"] * min(1.0, max(0.0, since) / TKO_RAMP_S)
             if self.altitude >= self.takeoff_alt - 0.05:
@@ -267,13 +293,26 @@ class Vehicle:
             return v
         return self._hold(self.hold_point)       # HOLD, POSCTL, ALTCTL, READY
 
+    def return_altitude(self) -> float:
+        """PX4's RTL: within RTL_MIN_DIST of home it returns at the altitude it has, else at RTL_RETURN_ALT or
+        higher (measured on PX4 SIH from a 2.5 m hover: "start return at 491 m (4 m above destination)")."""
+        P = self.params
+        if float(np.hypot(*self.pos[:2])) < P["RTL_MIN_DIST"]:
+            return self.altitude
+        return max(P["RTL_RETURN_ALT"], self.altitude)
+
     def _rtl(self) -> np.ndarray:
         P = self.params
-        ret = max(P["RTL_RETURN_ALT"], self.altitude)
         if self._rtl_phase == 0:                  # climb to the return altitude
+            if self._rtl_alt <= 0.0:
+                self._rtl_alt = self.return_altitude()
+                home_amsl = self.home_amsl if self.home_amsl is not None else 0.0
+                self.say(INFO, f"RTL: start return at {home_amsl + self._rtl_alt:.0f} m "
+                               f"({self._rtl_alt:.0f} m above destination)")
+            ret = self._rtl_alt
             v = self._hold(np.array([self.hold_point[0], self.hold_point[1], -ret]))
-            v[2] = -P["MPC_Z_VEL_MAX_UP"] if self.altitude < P["RTL_RETURN_ALT"] - 0.3 else 0.0
-            if self.altitude >= P["RTL_RETURN_ALT"] - 0.3:
+            v[2] = -P["MPC_Z_VEL_MAX_UP"] if self.altitude < ret - 0.3 else 0.0
+            if self.altitude >= ret - 0.3:
                 self._rtl_phase = 1
                 self.hold_point = self.pos.copy()
             return v
@@ -286,6 +325,7 @@ class Vehicle:
             if dist < 0.5:
                 self._rtl_phase = 2
                 self.hold_point = np.array([0.0, 0.0, self.pos[2]])
+                self.say(INFO, "RTL: land at destination")
             return v
         v = self._hold(self.hold_point)           # descend and land
         v[2] = P["MPC_LAND_SPEED"] if self.altitude < 5 else P["MPC_Z_VEL_MAX_DN"]
@@ -320,13 +360,15 @@ class Vehicle:
                 self._landed_since = self.t
                 self.vel[:] = 0
                 self.note("landed")
+                self.say(INFO, "Landing detected")
             if self.landed:
                 self.vel[:2] = 0
                 if self.armed and self.mode in (Mode.LAND, Mode.RTL) and \
                         self.t - (self._landed_since or self.t) >= self.params["COM_DISARM_LAND"]:
-                    self.disarm()
+                    self.disarm(why="landing")
         elif self.landed and self.pos[2] < -0.05:
             self.landed = False
             self._flew = True
             self._landed_since = None
             self.note("airborne")
+            self.say(INFO, "Takeoff detected")
