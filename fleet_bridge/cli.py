@@ -540,7 +540,7 @@ def parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_watch)
 
     p = sub.add_parser("replay", help="recompute psi, phi and J from recorded positions")
-    p.add_argument("logs", nargs="+", help="run directories, PX4 .ulg or MAVLink .tlog files")
+    p.add_argument("logs", nargs="+", help="run directories, PX4 .ulg, MAVLink .tlog or ArduPilot DataFlash .bin files")
     p.add_argument("--mission", help="mission file (field frame, model); default: ifac2022 at the first position")
     p.add_argument("--any-altitude", action="store_true", help="count observations at any altitude, not only z_c")
     p.add_argument("--max-speed", type=_positive, default=30.0,

@@ -15,7 +15,8 @@ report gap of at most MAX_GAP seconds). Longer gaps are reported in
 events.jsonl and the vehicle counts as absent for them: nothing is
 interpolated across silently. psi integrates exactly as in a flight: the view
 of each tick's positions decays psi until the next tick. Photos the log
-holds (CAMERA_IMAGE_CAPTURED; ULog camera_capture) go into images.csv.
+holds (CAMERA_IMAGE_CAPTURED; ULog camera_capture; DataFlash CAM) go into
+images.csv. DataFlash .bin logs give POS (or GPS with a 3-D fix) positions.
 """
 from __future__ import annotations
 
@@ -229,6 +230,67 @@ def read_tlog(path: Path) -> list[Track]:
     return reader.tracks()
 
 
+def read_dataflash(path: Path) -> list[Track]:
+    """An ArduPilot DataFlash .bin log (pymavlink's DFReader): POS (or GPS with a 3-D fix) and CAM."""
+    from pymavlink import DFReader
+
+    try:
+        log = DFReader.DFReader_binary(str(path), zero_time_base=True)
+    except Exception as e:
+        raise ReplayError(f"{path}: not a readable DataFlash log: {e}") from None
+    pos: list[tuple] = []
+    gps: list[tuple] = []
+    photos: list[dict] = []
+    status = -1                      # the last GPS status; -1: no GPS message yet
+    last = None
+    offset = 0.0
+    reboots = 0
+    dropped = 0
+    while True:
+        try:
+            m = log.recv_match(type=["POS", "GPS", "CAM"])
+        except Exception:
+            break
+        if m is None:
+            break
+        t = m.TimeUS / 1e6
+        if last is not None and t + offset < last - REBOOT_BACK_S:        # a new boot in the same file
+            offset = last - t
+            reboots += 1
+        t += offset
+        last = t
+        kind = m.get_type()
+        if kind == "GPS":
+            status = int(m.Status)
+            if status >= 3 and valid_fix([m.Lat], [m.Lng])[0]:
+                gps.append((t, m.Lat, m.Lng, m.Alt, np.nan))
+            else:
+                dropped += 1
+        elif kind == "POS":
+            if status in (-1, 3, 4, 5, 6) and valid_fix([m.Lat], [m.Lng])[0]:
+                pos.append((t, m.Lat, m.Lng, m.Alt, getattr(m, "RelHomeAlt", np.nan)))
+            else:
+                dropped += 1
+        elif valid_fix([m.Lat], [m.Lng])[0]:
+            photos.append({"t": t, "lat": m.Lat, "lon": m.Lng, "alt": m.Alt, "q": [np.nan] * 4,
+                           "euler": (float(m.Yaw) % 360, float(m.Pitch) - 90.0, float(m.Roll)),
+                           "index": int(m.Img), "file": ""})
+    rows = pos or gps
+    if len(rows) < 2:
+        raise ReplayError(f"{path}: no position data (POS or GPS with a 3-D fix)")
+    a = np.array(rows, float)
+    a = a[np.concatenate([[True], np.diff(a[:, 0]) > 0])]
+    rel = a[:, 4] if np.all(np.isfinite(a[:, 4])) else None
+    tr = Track(path.stem, a[:, 0], a[:, 1], a[:, 2], a[:, 3], rel=rel, photos=photos)
+    if dropped:
+        tr.notes.append(("no_fix_dropped", {"track": tr.name, "reports": dropped,
+                                            "detail": "positions before a 3-D fix or at lat = lon = 0"}))
+    if reboots:
+        tr.notes.append(("reboot", {"track": tr.name, "count": reboots,
+                                    "detail": "TimeUS fell back: times continue after the earlier boot"}))
+    return [tr]
+
+
 def read_rundir(path: Path, m: Mission) -> list[Track]:
     """A run directory's own positions (field frame) turned back into WGS84 tracks."""
     ts = read_timeseries(path)
@@ -259,10 +321,12 @@ def read_logs(paths: list[Path], m: Mission | None) -> list[Track]:
             tracks += read_rundir(p, m or load_mission(path=p / "mission.toml"))
         elif p.suffix.lower() == ".ulg":
             tracks += read_ulog(p)
-        elif p.suffix.lower() in (".tlog", ".bin", ".mavlink"):
+        elif p.suffix.lower() == ".bin":
+            tracks += read_dataflash(p)
+        elif p.suffix.lower() in (".tlog", ".mavlink"):
             tracks += read_tlog(p)
         else:
-            raise ReplayError(f"{p}: replay takes run directories, .ulg and .tlog files")
+            raise ReplayError(f"{p}: replay takes run directories, .ulg, .tlog and DataFlash .bin files")
     return tracks
 
 
@@ -328,7 +392,10 @@ def replay(paths: list[str | Path], out: str | Path, mission: Mission | None = N
         for kind, fields in tr.notes:
             rec.event(kind, **fields)
         for ph in tr.photos:
-            yaw, pitch, roll = euler_deg(ph["q"]) if np.all(np.isfinite(ph["q"])) else (0.0, -90.0, 0.0)
+            if "euler" in ph:        # DataFlash CAM: the vehicle's attitude; a nadir camera's pitch is -90 from it
+                yaw, pitch, roll = ph["euler"]
+            else:
+                yaw, pitch, roll = euler_deg(ph["q"]) if np.all(np.isfinite(ph["q"])) else (0.0, -90.0, 0.0)
             rec.capture(k + 1, ph["index"], ph["t"] - t_first, ph["lat"], ph["lon"], ph["alt"], yaw, pitch, roll,
                         ph["file"] or f"vehicle{k + 1}_{ph['index']:05d}.jpg")
     step = sc.step()

@@ -162,3 +162,61 @@ def test_an_ugly_tlog_replays_to_the_real_track(tmp_path):
     assert len(rows) == photos and rows[0]["file"] == "DSC00000.JPG"
     assert float(rows[0]["pitch_deg"]) == pytest.approx(-90.0, abs=0.1)
     assert all(abs(float(r["x"]) - x[ok][0]) < 0.5 for r in rows)
+
+
+def dataflash(path, messages):
+    """A DataFlash .bin as ArduPilot writes them: FMT records, then messages (HEAD 0xA3 0x95, type, payload).
+
+    ``messages``: (name, values) in the formats below, ArduPilot's field names (Lat/Lng in 1e-7 deg, Alt in
+    cm for 'e', RelHomeAlt in m)."""
+    import struct
+
+    formats = {"GPS": (130, "QBBLLe", "TimeUS,I,Status,Lat,Lng,Alt"),
+               "POS": (131, "QLLfff", "TimeUS,Lat,Lng,Alt,RelHomeAlt,RelOriginAlt"),
+               "CAM": (132, "QBHLLeeeccC", "TimeUS,I,Img,Lat,Lng,Alt,RelAlt,GPSAlt,Roll,Pitch,Yaw")}
+    codes = {"Q": "Q", "B": "B", "H": "H", "L": "i", "e": "i", "f": "f", "c": "h", "C": "H"}
+    out = bytearray()
+
+    def fmt_record(t, length, name, fmt, cols):
+        return struct.pack("<BBBBB4s16s64s", 0xA3, 0x95, 128, t, length, name.encode(), fmt.encode(), cols.encode())
+
+    out += fmt_record(128, 89, "FMT", "BBnNZ", "Type,Length,Name,Format,Columns")
+    for name, (t, fmt, cols) in formats.items():
+        out += fmt_record(t, 3 + struct.calcsize("<" + "".join(codes[c] for c in fmt)), name, fmt, cols)
+    for name, values in messages:
+        t, fmt, _ = formats[name]
+        out += struct.pack("<BBB", 0xA3, 0x95, t) + struct.pack("<" + "".join(codes[c] for c in fmt), *values)
+    path.write_bytes(bytes(out))
+    return path
+
+
+def test_a_dataflash_log_with_a_no_fix_start_and_camera_replays(tmp_path):
+    import pymap3d
+
+    lat0, lon0, ground = 44.5906, 7.4917, 590.0
+    msgs = []
+    for k in range(50):                                  # 10 s before the fix: status 1, 0/0
+        msgs.append(("GPS", (int(k * 0.2e6), 0, 1, 0, 0, 0)))
+        msgs.append(("POS", (int(k * 0.2e6), 0, 0, 0.0, 0.0, 0.0)))
+    photos = 0
+    for k in range(50, 450):                             # 80 s at 5 Hz, 10 m up, flying east at 1 m/s
+        t = int(k * 0.2e6)
+        lat, lon, _ = pymap3d.enu2geodetic((k - 50) * 0.2, 8.0, 0.0, lat0, lon0, 0.0)
+        la, lo = int(round(lat * 1e7)), int(round(lon * 1e7))
+        msgs.append(("GPS", (t, 0, 3, la, lo, int((ground + 10) * 100))))
+        msgs.append(("POS", (t, la, lo, ground + 10.0, 10.0, 10.0)))
+        if k % 10 == 0:
+            photos += 1
+            msgs.append(("CAM", (t, 0, photos, la, lo, int((ground + 10) * 100), 1000, int((ground + 10) * 100),
+                                 0, 0, 9000)))
+    path = dataflash(tmp_path / "00000042.BIN", msgs)
+    s = replay([path], tmp_path / "run")
+    ev = [json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
+    assert next(e for e in ev if e["event"] == "no_fix_dropped")["reports"] == 100
+    _head, a = ts(tmp_path / "run")
+    x, y, z = a[:, 3], a[:, 4], a[:, 7]
+    assert np.nanmax(x) - np.nanmin(x) == pytest.approx(79.8, abs=0.5) and np.nanmax(np.abs(y - y[0])) < 0.3
+    assert np.nanmedian(z) == pytest.approx(10.0, abs=0.05) and s["J_final"] < s["J0"]
+    rows = list(csv.DictReader((tmp_path / "run" / "images.csv").read_text().splitlines()))
+    assert len(rows) == photos and float(rows[0]["yaw_deg"]) == pytest.approx(90.0)
+    assert float(rows[0]["pitch_deg"]) == pytest.approx(-90.0)
