@@ -196,6 +196,21 @@ def _positive_or_zero(text: str) -> float:
     return v
 
 
+def _fault_spec(item: str, attr: str, n: int) -> tuple[int, float]:
+    """``I:T`` of --silent-at and its kin: a vehicle that exists and a finite time >= 0."""
+    flag = "--" + attr.replace("_", "-")
+    i, _, t = item.partition(":")
+    try:
+        k, when = int(i), float(t)
+    except ValueError:
+        raise InputError(f"{flag} {item}: give VEHICLE:TIME, e.g. 2:30") from None
+    if not 1 <= k <= n:
+        raise InputError(f"{flag} {item}: vehicle {k} does not exist (vehicles 1..{n})")
+    if not (math.isfinite(when) and when >= 0):
+        raise InputError(f"{flag} {item}: the time must be a finite number of seconds >= 0")
+    return k, when
+
+
 def _home(spec: str) -> tuple[float, float, float]:
     try:
         lat, lon, alt = (float(v) for v in spec.split(","))
@@ -253,8 +268,8 @@ def cmd_emulate(args) -> int:
             for spec, attr in ((args.silent_at, "silent_at"), (args.gps_loss_at, "gps_loss_at"),
                                (args.low_battery_at, "low_battery_at"), (args.rc_takeover_at, "rc_takeover_at")):
                 for item in spec or []:
-                    i, _, t = item.partition(":")
-                    setattr(fleet.vehicles[int(i) - 1].faults, attr, float(t))
+                    i, t = _fault_spec(item, attr, args.vehicles)
+                    setattr(fleet.vehicles[i - 1].faults, attr, t)
             for ev in fleet.vehicles:
                 print(f"vehicle {ev.sysid}: UDP {ev.port} -> {ev.target[0]}:{ev.target[1]}, home {ev.home}",
                       flush=True)
@@ -365,21 +380,23 @@ def cmd_replay(args) -> int:
 
 def _broker(args, m=None):
     """Broker settings from --broker and friends, else the mission file's [mqtt] (off without either)."""
-    from .mqtt import BrokerSettings
+    from .mqtt import BrokerSettings, read_password
 
     if getattr(args, "broker", None):
-        return BrokerSettings.parse(args.broker, username=args.mqtt_user, password=args.mqtt_password,
-                                    tls=args.mqtt_tls, ca_file=args.mqtt_ca)
+        return BrokerSettings.parse(args.broker, username=args.mqtt_user, password=read_password(
+            args.mqtt_password_file), tls=args.mqtt_tls, ca_file=args.mqtt_ca)
     if m is not None and m.mqtt is not None:
         q = m.mqtt
-        return BrokerSettings.parse(q.broker, username=q.username, password=q.password, tls=q.tls, ca_file=q.ca_file)
+        return BrokerSettings.parse(q.broker, username=q.username, password=read_password(q.password_file),
+                                    tls=q.tls, ca_file=q.ca_file)
     return None
 
 
 def _broker_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--broker", help="MQTT broker HOST[:PORT] for live telemetry (off when not given)")
     p.add_argument("--mqtt-user")
-    p.add_argument("--mqtt-password")
+    p.add_argument("--mqtt-password-file", metavar="FILE",
+                   help="read the broker password from this file (else $FLEET_BRIDGE_MQTT_PASSWORD; never on argv)")
     p.add_argument("--mqtt-tls", action="store_true")
     p.add_argument("--mqtt-ca", help="CA certificate file for TLS")
 

@@ -17,6 +17,8 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import os
+import re
 import ssl
 import time
 from dataclasses import dataclass, field
@@ -31,14 +33,44 @@ SCHEMA = Path(__file__).parent / "schema" / "mqtt-v1.json"
 PREFIX = "fleet-bridge/v1"
 
 
+PASSWORD_ENV = "FLEET_BRIDGE_MQTT_PASSWORD"
+TOPIC_BAD = re.compile(r"[+#/\x00-\x1f\x7f]")
+
+
+def check_mission_name(name: str, wildcard: bool = False) -> str:
+    """A topic level: no MQTT wildcards, separators or control characters (``+`` alone when watching)."""
+    if wildcard and name == "+":
+        return name
+    if not name or TOPIC_BAD.search(name) or len(name.encode()) > 200:
+        raise InputError(f"mission name {name!r}: a topic level needs 1..200 bytes without + # / or control "
+                         "characters")
+    return name
+
+
+def read_password(path: str | None) -> str | None:
+    """The broker password: from --mqtt-password-file (first line), else $FLEET_BRIDGE_MQTT_PASSWORD; never argv."""
+    if path:
+        try:
+            return Path(path).read_text().splitlines()[0]
+        except (OSError, IndexError):
+            raise InputError(f"--mqtt-password-file {path}: cannot read a password from it") from None
+    return os.environ.get(PASSWORD_ENV) or None
+
+
 @dataclass
 class BrokerSettings:
     host: str
     port: int = 1883
     username: str | None = None
-    password: str | None = None
+    password: str | None = field(default=None, repr=False)
     tls: bool = False
     ca_file: str | None = None
+
+    def client_args(self) -> dict:
+        """What aiomqtt.Client takes for this broker, TLS included (the publisher and watch alike)."""
+        tls = ssl.create_default_context(cafile=self.ca_file) if self.tls else None
+        return {"hostname": self.host, "port": self.port, "username": self.username, "password": self.password,
+                "tls_context": tls}
 
     @classmethod
     def parse(cls, spec: str, **kw) -> BrokerSettings:
@@ -49,6 +81,25 @@ class BrokerSettings:
             return cls(host, int(port) if port else (8883 if kw.get("tls") else 1883), **kw)
         except ValueError:
             raise InputError(f"--broker {spec!r}: port must be a number") from None
+
+
+_KINDS = {"status": "status", "coverage": "coverage", "events": "event", "psi": "psi", "vehicles": "state"}
+_VALIDATORS: dict = {}
+
+
+def valid_payload(topic: str, payload) -> bool:
+    """A received message against fleet_bridge/schema/mqtt-v1.json (for its topic kind)."""
+    import jsonschema
+
+    parts = topic.split("/")
+    kind = _KINDS.get(parts[3]) if len(parts) > 3 else None
+    if kind is None or (kind == "state" and (len(parts) != 6 or parts[5] != "state")):
+        return False
+    if not _VALIDATORS:
+        schema = json.loads(SCHEMA.read_text())
+        for k in set(_KINDS.values()):
+            _VALIDATORS[k] = jsonschema.Draft202012Validator({**schema["$defs"][k], "$defs": schema["$defs"]})
+    return _VALIDATORS[kind].is_valid(payload)
 
 
 def _clean(x):
@@ -78,6 +129,7 @@ class PublisherStats:
 
 class Publisher:
     def __init__(self, broker: BrokerSettings, mission: str, queue_size: int = 2000):
+        check_mission_name(mission)
         self.b = broker
         self.base = f"{PREFIX}/{mission}"
         self.q: asyncio.Queue = asyncio.Queue(maxsize=queue_size)
@@ -116,12 +168,8 @@ class Publisher:
     def _client(self):
         import aiomqtt
 
-        tls = None
-        if self.b.tls:
-            tls = ssl.create_default_context(cafile=self.b.ca_file)
         will = aiomqtt.Will(self.topic("status"), json.dumps({"v": 1, "state": "offline"}), qos=1, retain=True)
-        return aiomqtt.Client(self.b.host, self.b.port, username=self.b.username, password=self.b.password,
-                              will=will, keepalive=5, timeout=3, tls_context=tls)
+        return aiomqtt.Client(**self.b.client_args(), will=will, keepalive=5, timeout=3)
 
     async def _run(self) -> None:
         import aiomqtt

@@ -154,8 +154,8 @@ def fig_polar(run: Run, out: Path, times: int = 4) -> Path | None:
     if run.vfield is None:
         return None
     vf = run.vfield
-    box = vf.ground.box
-    pts = [c for c in CHECKPOINTS if box.contains(np.array(c[:2], float))]
+    # the seed's checkpoints that fall in a ground cell of this field (a 20 m field holds few, on its edge none)
+    pts = [c for c in CHECKPOINTS if bool(vf.ground.cell_of(np.array([c[0]]), np.array([c[1]]))[2][0])]
     if not pts:
         return None
     ks = _pick(len(run.snap_files), times)

@@ -3,18 +3,27 @@ from __future__ import annotations
 
 import asyncio
 import json
+import re
 import sys
 import time
 
-from mission.errors import InputError
+from mission.errors import FleetBridgeError, InputError
 
 from .live import LiveState
-from .mqtt import PREFIX, BrokerSettings
+from .mqtt import PREFIX, BrokerSettings, check_mission_name, valid_payload
+
+CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f]")
 
 
-def render(missions: dict) -> str:
-    lines = []
-    for name, m in sorted(missions.items()):
+def printable(x) -> str:
+    """Text from the broker as the terminal may show it: no escape sequences or other control characters."""
+    return CONTROL.sub("?", str(x))
+
+
+def render(missions: dict, invalid: int = 0) -> str:
+    lines = [f"{invalid} invalid message(s) skipped"] if invalid else []
+    for name, m in sorted((k, v) for k, v in missions.items() if not k.startswith("_")):
+        name = printable(name)
         cov = m.get("coverage", {})
         jf = cov.get("J_fraction")
         lines.append(f"mission {name}: {m.get('status', '?')}   t = {cov.get('t', 0):7.1f} s   "
@@ -23,11 +32,12 @@ def render(missions: dict) -> str:
         for sid, v in sorted(m.get("vehicles", {}).items()):
             sp = (v.get("vx") or 0) ** 2 + (v.get("vy") or 0) ** 2
             fmt = lambda x, f: (f"{x:{f}}" if isinstance(x, (int, float)) else "   -")
-            lines.append(f"  {sid:>3} {v.get('mode', '?'):>9} {v.get('armed')!s:>5} {fmt(v.get('x'), '7.1f')} "
+            mode = printable(v.get("mode", "?"))
+            lines.append(f"  {sid:>3} {mode:>9} {v.get('armed')!s:>5} {fmt(v.get('x'), '7.1f')} "
                          f"{fmt(v.get('y'), '7.1f')} {fmt(v.get('alt_rel'), '6.1f')} {sp ** 0.5:6.2f} "
                          f"{fmt((v.get('battery') or 0) * 100, '4.0f')}%" + ("" if v.get("active", True) else "  out"))
         for e in m.get("events", [])[-5:]:
-            lines.append(f"  event {e.get('event')} t={e.get('t')}")
+            lines.append(f"  event {printable(e.get('event'))} t={printable(e.get('t'))}")
     return "\n".join(lines)
 
 
@@ -53,9 +63,18 @@ async def watch(broker: BrokerSettings | None, mission: str = "+", seconds: floa
 async def _watch(broker: BrokerSettings, mission: str, seconds: float | None, out, live: LiveState | None) -> dict:
     import aiomqtt
 
+    check_mission_name(mission, wildcard=True)
+    try:
+        return await _listen(aiomqtt.Client(**broker.client_args()), mission, seconds, out, live)
+    except aiomqtt.MqttError as e:
+        raise FleetBridgeError(f"--broker {broker.host}:{broker.port}: cannot reach the broker: {e}") from None
+
+
+async def _listen(client, mission: str, seconds: float | None, out, live: LiveState | None) -> dict:
     missions: dict = {}
+    invalid = 0
     end = time.monotonic() + seconds if seconds else None
-    async with aiomqtt.Client(broker.host, broker.port, username=broker.username, password=broker.password) as c:
+    async with client as c:
         await c.subscribe(f"{PREFIX}/{mission}/#")
         last = 0.0
         while end is None or time.monotonic() < end:
@@ -67,13 +86,18 @@ async def _watch(broker: BrokerSettings, mission: str, seconds: float | None, ou
             try:
                 payload = json.loads(msg.payload)
             except (ValueError, TypeError):
+                payload = None
+            if payload is None or not valid_payload(str(msg.topic), payload):
+                invalid += 1                # malformed, or not what the schema says: skipped, counted
+                missions.setdefault("_invalid", 0)
+                missions["_invalid"] = invalid
                 continue
             if live is not None and isinstance(payload, dict):
                 live.mqtt(str(msg.topic), payload)
             m = missions.setdefault(parts[2], {"vehicles": {}, "events": []})
             kind = parts[3]
             if kind == "status":
-                m["status"] = payload.get("state")
+                m["status"] = printable(payload.get("state"))
             elif kind == "coverage":
                 m["coverage"] = payload
             elif kind == "events":
@@ -82,6 +106,6 @@ async def _watch(broker: BrokerSettings, mission: str, seconds: float | None, ou
                 m["vehicles"][int(parts[4])] = payload
             if time.monotonic() - last > 1.0:
                 last = time.monotonic()
-                out.write("\x1b[2J\x1b[H" + render(missions) + "\n")
+                out.write("\x1b[2J\x1b[H" + render(missions, invalid) + "\n")
                 out.flush()
     return missions

@@ -26,7 +26,8 @@ class MissionError(FleetBridgeError, ValueError):
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    # every number finite: nan and inf are refused in every numeric field (gamma, u_max, duration, origin, ...)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
 
 class FieldConfig(_Model):
@@ -190,7 +191,7 @@ class MqttConfig(_Model):
 
     broker: str
     username: str | None = None
-    password: str | None = None
+    password_file: str | None = None    # the password itself never sits in a mission (it is copied into runs)
     tls: bool = False
     ca_file: str | None = None
 
@@ -269,16 +270,33 @@ def parse_mission(data: dict, source: str = "mission") -> Mission:
         raise MissionError(_format(err, source)) from None
 
 
+MAX_MISSION_BYTES = 1 << 20     # a mission file is a page of settings, not data
+
+
+class _NoAliasLoader(yaml.SafeLoader):
+    """YAML without anchors and aliases: a mission needs none, and they make "billion laughs" files possible."""
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.AliasEvent):
+            raise yaml.YAMLError(f"aliases (*name) are not allowed in mission files, {self.peek_event().start_mark}")
+        return super().compose_node(parent, index)
+
+
 def read_mission_file(path: str | Path) -> dict:
     path = Path(path)
     if not path.exists():
         raise MissionError(f"{path}: mission file not found")
-    text = path.read_text()
+    if path.stat().st_size > MAX_MISSION_BYTES:
+        raise MissionError(f"{path}: {path.stat().st_size} bytes; a mission file is at most {MAX_MISSION_BYTES}")
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise MissionError(f"{path}: not a text file") from None
     try:
         if path.suffix.lower() == ".toml":
             return tomllib.loads(text)
         if path.suffix.lower() in (".yaml", ".yml"):
-            data = yaml.safe_load(text)
+            data = yaml.load(text, Loader=_NoAliasLoader)
             if not isinstance(data, dict):
                 raise MissionError(f"{path}: expected a mapping at the top level")
             return data

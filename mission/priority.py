@@ -112,7 +112,11 @@ def _load_geotiff(path: Path) -> PriorityMap:
     """A GeoTIFF whose pixel grid is the field frame: north-up, or rotated as `priority-map` writes it."""
     import rasterio
 
-    with rasterio.open(path) as ds:
+    try:
+        ds = rasterio.open(path)
+    except rasterio.errors.RasterioIOError as e:
+        raise PriorityError(f"{path}: not a readable GeoTIFF: {e}") from None
+    with ds:
         if ds.crs is None:
             raise PriorityError(f"{path}: the GeoTIFF has no CRS")
         if not ds.crs.is_projected:

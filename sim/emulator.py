@@ -347,10 +347,12 @@ class EmulatedFleet:
                  camera: bool = True):
         if n < 1 or n > 250:
             raise InputError(f"--vehicles {n}: allowed 1..250")
-        if speed_factor <= 0:
-            raise InputError(f"--speed-factor {speed_factor}: must be > 0")
+        if not (math.isfinite(speed_factor) and speed_factor > 0):
+            raise InputError(f"--speed-factor {speed_factor}: must be a finite number > 0")
         if not 0 <= loss < 1:
             raise InputError(f"--loss {loss}: allowed 0 <= P < 1")
+        if not (math.isfinite(latency) and latency >= 0):
+            raise InputError(f"--latency {latency}: must be a finite number >= 0")
         self.n, self.base_port, self.speed_factor = n, base_port, speed_factor
         self.loss, self.latency, self.seed = loss, latency, seed
         self.listen_base, self.target_host = listen_base, target_host

@@ -222,3 +222,31 @@ async def test_watch_web_serves_the_page_fed_from_mqtt(tmp_path, broker):
     assert [v["id"] for v in st["vehicles"]] == [1, 2, 3] and all(v["mode"] == "SIMULATED" for v in st["vehicles"])
     assert seen["psi"] == 200
     assert seen["command"] == 501          # read-only: commands go through the flight's own view
+
+
+async def test_watch_skips_what_the_schema_refuses_and_keeps_escapes_off_the_terminal(broker):
+    import aiomqtt
+
+    from fleet_bridge.watch import watch
+
+    evil = "\x1b[2J\x1b]0;pwned\x07OFFBOARD"
+
+    async def send():
+        await asyncio.sleep(1.0)
+        async with aiomqtt.Client("127.0.0.1", broker.port) as c:
+            for _ in range(3):
+                await c.publish("fleet-bridge/v1/m1/vehicles/1/state", b"{not json")
+                await c.publish("fleet-bridge/v1/m1/coverage", json.dumps({"v": 1, "t": "soon"}))   # wrong type
+                await c.publish("fleet-bridge/v1/m1/vehicles/1/state", json.dumps(
+                    {"v": 1, "t": 1.0, "sysid": 1, "lat": 44.0, "lon": 7.0, "alt_rel": 10.0, "x": 1.0, "y": 2.0,
+                     "vx": 0.0, "vy": 0.0, "mode": evil, "armed": True, "battery": 0.9, "active": True}))
+                await asyncio.sleep(0.5)
+
+    screen = io.StringIO()
+    task = asyncio.create_task(send())
+    missions = await watch(BrokerSettings("127.0.0.1", broker.port), "+", seconds=4.0, out=screen)
+    await task
+    text = screen.getvalue()
+    assert missions["_invalid"] == 6 and "invalid message(s) skipped" in text
+    assert "OFFBOARD" in text and "\x1b]0" not in text and "\x07" not in text
+    assert text.count("\x1b[2J") == text.count("\x1b[2J\x1b[H")     # only watch's own screen clears

@@ -1,0 +1,68 @@
+"""Bad input gets exit 2 and one clear line naming the key or flag: never a traceback, a hang or a wrong rc 0."""
+import socket
+import subprocess
+import sys
+
+import pytest
+
+BOMB = "\n".join(["a: &a [x, x, x, x, x, x, x, x, x]"] +
+                 [f"{c}: &{c} [{', '.join(['*' + p] * 9)}]" for p, c in zip("abcdef", "bcdefg")]) + "\n"
+
+# (name, files to write, argv after `fleet-bridge`, text the error line must hold)
+CASES = [
+    ("gamma nan", {"m.toml": 'preset = "ifac2022"\n[controller]\ngamma = nan\n'},
+     ["simulate", "--mission", "m.toml", "--duration", "1"], "controller.gamma"),
+    ("u_max inf", {"m.toml": 'preset = "ifac2022"\n[fleet]\nu_max = inf\n'},
+     ["simulate", "--mission", "m.toml", "--duration", "1"], "fleet.u_max = inf: Input should be a finite number"),
+    ("duration inf", {"m.toml": 'preset = "ifac2022"\n[run]\nduration = inf\n'},
+     ["simulate", "--mission", "m.toml"], "run.duration = inf"),
+    ("origin nan", {"m.toml": 'preset = "ifac2022"\n[field]\norigin = [nan, 7.49, 0.0]\n'},
+     ["simulate", "--mission", "m.toml", "--duration", "1"], "field.origin.0 = nan"),
+    ("duration flag nan", {}, ["simulate", "--duration", "nan"], "run.duration = nan"),
+    ("priority not a raster", {"p.tif": "not a raster\n"},
+     ["simulate", "--priority", "p.tif", "--duration", "1"], "p.tif: not a readable GeoTIFF"),
+    ("YAML alias bomb", {"m.yaml": BOMB}, ["simulate", "--mission", "m.yaml", "--duration", "1"],
+     "aliases (*name) are not allowed"),
+    ("mission file too large", {"m.toml": "# " + "x" * (1 << 20) + "\n"}, ["simulate", "--mission", "m.toml"],
+     "a mission file is at most"),
+    ("mission name with a wildcard", {"m.toml": 'preset = "ifac2022"\nname = "a+b"\n[mqtt]\nbroker = "127.0.0.1:1"\n'},
+     ["simulate", "--mission", "m.toml", "--duration", "1", "--broker", "127.0.0.1:1"], "mission name 'a+b'"),
+    ("silent-at a vehicle that does not exist", {}, ["emulate", "--vehicles", "2", "--silent-at", "5:10"],
+     "--silent-at 5:10: vehicle 5 does not exist"),
+    ("silent-at garbage", {}, ["emulate", "--vehicles", "2", "--silent-at", "two"], "give VEHICLE:TIME"),
+    ("speed factor nan", {}, ["emulate", "--vehicles", "1", "--speed-factor", "nan"], "--speed-factor nan"),
+    ("broker down", {}, ["watch", "--broker", "127.0.0.1:1", "--seconds", "2"], "cannot reach the broker"),
+    ("password file missing", {}, ["watch", "--broker", "127.0.0.1:1", "--mqtt-password-file", "nope.txt"],
+     "--mqtt-password-file nope.txt"),
+    ("web address", {}, ["demo", "--web", "localhost"], "--web localhost: give HOST:PORT"),
+    ("web token too short", {"tok": "short\n"}, ["demo", "--web", "127.0.0.1:0", "--web-token-file", "tok"],
+     "at least 16 characters"),
+    ("replay max speed", {}, ["replay", "x.tlog", "--max-speed", "0", "--out", "r"], "--max-speed"),
+    ("priority-map radius", {}, ["priority-map", "o.tif", "--opening-m", "-1", "--out", "p.tif"], "--opening-m"),
+    ("coverage-quality on nothing", {}, ["coverage-quality", "missing_run"], "missing_run"),
+]
+
+
+@pytest.mark.parametrize("name, files, argv, says", CASES, ids=[c[0] for c in CASES])
+def test_bad_input_exits_2_with_one_clear_line(tmp_path, name, files, argv, says):
+    for fname, text in files.items():
+        (tmp_path / fname).write_text(text)
+    if argv[0] in ("simulate",) and "--out" not in argv:
+        argv = [*argv, "--out", "run", "--quiet"]
+    r = subprocess.run([sys.executable, "-m", "fleet_bridge.cli", *argv], cwd=tmp_path, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    assert "Traceback" not in r.stderr
+    assert says in r.stderr, r.stderr[-2000:]
+    assert len(r.stderr) < 4000                   # a line or a short list, not a dump of the input
+
+
+def test_a_port_in_use_is_named(tmp_path):
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("0.0.0.0", 0))
+        port = s.getsockname()[1]
+        (tmp_path / "m.toml").write_text('preset = "ifac2022"\n')
+        r = subprocess.run([sys.executable, "-m", "fleet_bridge.cli", "fly", "m.toml", "--vehicle",
+                            f"udpin://0.0.0.0:{port}", "--backend", "pymavlink", "--dry-run", "--out", "f"],
+                           cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and f"udpin://0.0.0.0:{port}: cannot open" in r.stderr, r.stderr[-1000:]
