@@ -349,12 +349,39 @@ class MissionManager:
         await self._offboard()
 
     def _controller(self, alive: tuple[int, ...]) -> CoverageController:
-        """The controller for the vehicles still in the partition (rebuilt when one leaves)."""
+        """The controller for the vehicles still in the partition (rebuilt when one leaves); the others are
+        its obstacles while they may be in the air."""
         if alive not in self._controllers:
             ctrl = self.m.controller.model_copy(update={"d_ca": self.m.controller.d_ca + self.s.collision_margin})
             self._controllers[alive] = CoverageController(ctrl, self.m.sensing, self.m.fleet.u_max,
-                                                          self.sc.flight_box, len(alive), self.sc.controller.nominal)
-        return self._controllers[alive]
+                                                          self.sc.flight_box, len(alive), self.sc.controller.nominal,
+                                                          obstacles=len(self.fleet) - len(alive))
+        c = self._controllers[alive]
+        if c.n_obstacles:
+            c.set_obstacles(*self._obstacles())
+        return c
+
+    def _obstacles(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Vehicles out of the partition that may be airborne: where they are (or were last seen) and how far
+        to keep from them. A silent one's clearance grows with the drift it may have had since."""
+        base = self.m.controller.d_ca + self.s.collision_margin
+        cap = max(base, self.s.obstacle_radius_max)
+        pos, rad, rate = [], [], []
+        now = clock()
+        for mb in self.fleet:
+            st = mb.link.state
+            if mb.active or st.lat is None or (st.landed and not st.armed):
+                continue
+            age = now - st.position_wall
+            if age < self.s.silent_after:
+                self._read(mb)                  # still reporting (a pilot flies it, it returns home): live
+                grow = 0.0
+            else:
+                grow = self.s.obstacle_drift * age
+            pos.append(mb.p.copy())
+            rad.append(min(base + grow, cap))
+            rate.append(self.s.obstacle_drift if grow and base + grow < cap else 0.0)
+        return np.array(pos).reshape(-1, 2), np.array(rad), np.array(rate)
 
     def _setpoints(self, members: list[Member], u: np.ndarray) -> None:
         ne = self.frame.velocity_to_ned(u)

@@ -180,6 +180,8 @@ class FlightConfig(_Model):
     vz_max: float = Field(1.0, gt=0)                     # m/s
     tick_budget: float = Field(0.25, gt=0)               # s of compute per tick before it counts as an overrun
     collision_margin: float = Field(0.5, ge=0)           # m added to d_ca: real vehicles lag their setpoints ...
+    obstacle_drift: float = Field(0.5, ge=0)             # m/s a silent vehicle's clearance grows by (its drift) ...
+    obstacle_radius_max: float = Field(10.0, gt=0)       # ... up to this many metres
     lookahead: float = Field(0.3, ge=0)                  # s: ... so the controller steers on p + v * lookahead
     takeoff_timeout: float = Field(60.0, gt=0)           # s
     preflight_wait: float = Field(15.0, ge=0)            # s for every vehicle's telemetry before the gate judges

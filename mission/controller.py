@@ -53,6 +53,7 @@ _ROW_COVER, _ROW_BOX, _ROW_POLY = 0, 1, 3
 _VAL_COVER, _VAL_T, _VAL_BOX, _VAL_POLY = 0, 2, 3, 5
 _COLLISION_MARGIN = 1e-3
 _CONDITION = 1e3          # cap on the per-block curvature ratio (see command())
+_OBSTACLE_GAIN = 1.0      # 1/s: class-K gain of the rows for obstacles (vehicles out of the partition)
 _CLIP_CAP = 100.0         # speed_limit = "clip": the barrier's demand c capped at this many u_max
 
 
@@ -79,7 +80,7 @@ class CoverageController:
     """One object drives the offline simulator, the emulated mission and a real flight."""
 
     def __init__(self, ctrl: ControllerConfig, sensing: SensingConfig, u_max: float,
-                 flight_box: Box, n: int, nominal: CentroidNominal | None = None):
+                 flight_box: Box, n: int, nominal: CentroidNominal | None = None, obstacles: int = 0):
         self.c = ctrl
         self.sigma = sensing.sigma
         self.delta = sensing.delta
@@ -93,7 +94,13 @@ class CoverageController:
         # safety filter on it, or gradients of numerical dust (|g| ~ 1e-5, still pushed by the slack
         # at a * gamma) would outweigh a nominal weighted 1e-4
         self.weight = ctrl.eps if ctrl.nominal == "zero" else ctrl.nominal_weight
-        self.k = min(n - 1, ctrl.max_neighbours)
+        # collision rows: the nearest of the other drones and of the obstacles (vehicles that left the
+        # partition but may still be in the air), each with its own clearance
+        self.n_obstacles = obstacles
+        self.k = min(n - 1 + obstacles, ctrl.max_neighbours)
+        self.obstacles = np.zeros((0, 2))
+        self.obstacle_radius = np.zeros(0)
+        self.obstacle_growth = np.zeros(0)
         m = ctrl.polygon_sides
         self._poly_angles = 2 * np.pi * np.arange(m) / m
         self._poly_b = u_max * np.cos(np.pi / m)   # inscribed: vertices on the disc
@@ -222,15 +229,49 @@ class CoverageController:
         ax = (self._A @ x).reshape(self.n, self.rows)
         return np.all((ax >= self._lo - tol) & (ax <= self._hi + tol), axis=1)
 
+    def set_obstacles(self, positions: np.ndarray, radii: np.ndarray, growth: np.ndarray | None = None) -> None:
+        """Vehicles out of the partition (silent, handed over) to keep ``radii`` away from, the radii growing at
+        ``growth`` m/s (a silent vehicle's possible drift); at most n_obstacles."""
+        positions = np.asarray(positions, float).reshape(-1, 2)[:self.n_obstacles]
+        self.obstacles = positions
+        self.obstacle_radius = np.asarray(radii, float).reshape(-1)[:len(positions)]
+        g = np.zeros(len(positions)) if growth is None else np.asarray(growth, float).reshape(-1)[:len(positions)]
+        self.obstacle_growth = g
+
     def _collision_rows(self, p):
-        """For the k nearest neighbours j: n_ij . u_i >= -a_c (|p_i - p_j|^2 - d_ca^2) / (2 |p_i - p_j|)."""
+        """For the k nearest neighbours j (drones and obstacles):
+        n_ij . u_i >= -a_c (|p_i - p_j|^2 - D_j^2) / (2 |p_i - p_j|), D_j = d_ca for a drone, an obstacle's own."""
         n, m = self.n, self.c.polygon_sides
         diff, dist = pairwise(p)
-        nb = self._others if self.k == n - 1 else np.argsort(dist, axis=1)[:, :self.k]
+        clear = np.full((n, n), self.c.d_ca)
+        grow = np.zeros((n, n))
+        gain = np.full((n, n), self.c.collision_gain)
+        if self.n_obstacles:
+            far = np.full((self.n_obstacles, 2), 1e6)            # unused obstacle slots: out of reach
+            obs = np.vstack([self.obstacles, far[len(self.obstacles):]])
+            pad = np.zeros(self.n_obstacles - len(self.obstacles))
+            r = np.concatenate([self.obstacle_radius, pad])
+            od = p[:, None, :] - obs[None, :, :]
+            diff = np.concatenate([diff, od], axis=1)
+            dist = np.concatenate([dist, np.hypot(od[..., 0], od[..., 1])], axis=1)
+            clear = np.concatenate([clear, np.broadcast_to(r, (n, self.n_obstacles))], axis=1)
+            grow = np.concatenate([grow, np.broadcast_to(np.concatenate([self.obstacle_growth, pad]),
+                                                         (n, self.n_obstacles))], axis=1)
+            # an obstacle does not brake for us (a drone pair shares the braking): approach it gently
+            gain = np.concatenate([gain, np.full((n, self.n_obstacles), min(self.c.collision_gain, _OBSTACLE_GAIN))],
+                                  axis=1)
+        nb = self._others if self.k == n - 1 and not self.n_obstacles else np.argsort(dist, axis=1)[:, :self.k]
         d = np.maximum(np.take_along_axis(dist, nb, axis=1), 1e-9)
+        D = np.take_along_axis(clear, nb, axis=1)
+        Ddot = np.take_along_axis(grow, nb, axis=1)
+        a_c = np.take_along_axis(gain, nb, axis=1)
         unit = diff[np.arange(n)[:, None], nb] / d[..., None]      # (N, k, 2) (p_i - p_j) / |.|
         base = _VAL_POLY + 2 * m
         self._vals[:, base:base + 2 * self.k] = unit.reshape(n, 2 * self.k)
-        hij = d ** 2 - (self.c.d_ca ** 2) * (1 + _COLLISION_MARGIN)
+        hij = d ** 2 - (D ** 2) * (1 + _COLLISION_MARGIN)
         row = _ROW_POLY + m
-        self._lo[:, row:row + self.k] = -self.c.collision_gain * hij / (2 * d)
+        # inside a clearance (an obstacle's grows with its possible drift) the row asks to back out, at a
+        # speed the polygon allows, so the block stays feasible
+        # a growing clearance moves its boundary outwards at Ddot: the row keeps pace (d h / dt of D^2)
+        need = -a_c * hij / (2 * d) + D * Ddot * (1 + _COLLISION_MARGIN) / d
+        self._lo[:, row:row + self.k] = np.minimum(need, self._inner)

@@ -238,3 +238,31 @@ async def test_a_fleet_that_never_armed_is_not_called_completed(tmp_path):
     assert s["completed"] is False and s["outcome"] == "incomplete"
     outs = [e for e in events(tmp_path) if e["event"] == "vehicle_out"]
     assert len(outs) == 3 and all("arm" in e["reason"] for e in outs)
+
+
+async def test_a_silent_vehicle_stays_an_obstacle_with_a_growing_clearance(tmp_path):
+    """Vehicle 3 goes silent mid-coverage: the others keep away from where it was last seen, by d_ca plus the
+    margin at first and by more as the drift it may have had grows (0.5 m/s, up to 10 m)."""
+    m = small_mission()
+
+    def arm_fault(fleet):
+        fleet.vehicles[2].faults.silent_at = 25.0
+
+    s = FlightConfig(end_fraction=0.0, time_limit=110)
+    await demo(3, tmp_path, "memory", mission=m, settings=s, on_fleet=arm_fault)
+    _, a = read_ts(tmp_path)
+    x3 = a[:, 3 + 4 * 2]
+    last = int(np.flatnonzero(np.isfinite(x3))[-1])
+    seen = a[last, [3 + 4 * 2, 4 + 4 * 2]]
+    t_seen = a[last, 0]
+    base = m.controller.d_ca + s.collision_margin
+    closest = np.inf
+    for row in a[last + 1:]:
+        clearance = min(base + s.obstacle_drift * (row[0] - t_seen), s.obstacle_radius_max)
+        for i in (0, 1):
+            d = math.hypot(row[3 + 4 * i] - seen[0], row[4 + 4 * i] - seen[1])
+            closest = min(closest, d - clearance)
+            # never within d_ca + margin; the growing clearance kept up to the vehicles' velocity lag (PX4-like
+            # response: measured dips of up to 0.75 m at a 10 m boundary)
+            assert d >= base and d >= clearance - 1.0, (row[0], i, d, clearance)
+    assert closest < 1.0                      # they did come to the boundary: the rows were active
