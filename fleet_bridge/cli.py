@@ -168,7 +168,7 @@ def cmd_fly(args) -> int:
         settings = m.flight.model_copy(update={"on_end": args.on_end}) if args.on_end else m.flight
         res = asyncio.run(fly(m, args.vehicle, out, args.backend, args.dry_run, settings=settings,
                               priority=args.priority, broker=_broker(args, m), resume=bool(args.resume),
-                              console=_console(args)))
+                              console=_console(args), accept_risk=args.accept_risk))
     except PreflightError as e:
         for r in e.report:
             print(f"{'ok  ' if r['ok'] else 'FAIL'} {r['check']}: {r['detail']}")
@@ -485,6 +485,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/flight")
     p.add_argument("--dry-run", action="store_true", help="connect and run the preflight gate only")
     p.add_argument("--resume", metavar="RUN_DIR", help="go on with an interrupted flight from its last psi")
+    p.add_argument("--accept-risk", action="store_true",
+                   help="fly even with risky autopilot settings (offboard loss to Position, no geofence action, ...)")
     p.add_argument("--on-end", choices=["land", "return"], default=None,
                    help="what the vehicles do at the end (default: the mission's flight.on_end, land)")
     _broker_args(p)

@@ -102,12 +102,13 @@ async def _run_with_signals(mgr: MissionManager, rec: RunRecorder) -> dict:
 async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = "mavsdk", dry_run: bool = False,
               settings: FlightConfig | None = None, priority=None, on_manager=None, broker=None,
               resume: bool = False, links: list[VehicleLink] | None = None,
-              console: OperatorOptions | None = None) -> dict:
+              console: OperatorOptions | None = None, accept_risk: bool = True) -> dict:
     """Connect, preflight and (unless dry_run) fly the mission; returns the summary or the preflight report.
 
     ``resume``: ``out`` is the run directory of an interrupted flight; its mission and its last psi
     (at most a second old) come back and the mission goes on from there. ``links``: ready links
     (the in-memory fleet) instead of vehicle URLs. ``console``: the operator's web view and status line.
+    ``accept_risk``: risky autopilot settings warn instead of refusing (the fly command refuses by default).
     """
     out = Path(out)
     latest = None
@@ -146,7 +147,7 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
     try:
         async with OperatorConsole(console or OperatorOptions(status=False, verbose=True), live) as op:
             return await _connect_and_fly(sc, links, frame, rec, settings, telemetry, latest, on_manager,
-                                          dry_run, tlogs, op)
+                                          dry_run, tlogs, op, accept_risk)
     finally:
         await asyncio.gather(*(ln.close() for ln in links), return_exceptions=True)
         if not rec.closed:
@@ -156,11 +157,12 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
 
 
 async def _connect_and_fly(sc, links, frame, rec, settings, telemetry, latest, on_manager, dry_run, tlogs,
-                           op: OperatorConsole) -> dict:
+                           op: OperatorConsole, accept_risk: bool) -> dict:
     await asyncio.gather(*(ln.connect() for ln in links))
     _log_tlogs(links, tlogs, rec)
     mgr = MissionManager(sc, links, frame, rec, settings)
     mgr.telemetry = telemetry
+    mgr.accept_risk = accept_risk
     op.attach(mgr)
     if latest is not None:
         mgr.resuming, mgr.t_offset = True, float(latest["t"])

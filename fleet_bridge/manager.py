@@ -37,6 +37,25 @@ TRUST_REPORT_S = 5.0   # s between reports of dropped or disbelieved messages, p
 PILOT_MODES = ("POSCTL", "ALTCTL", "MANUAL", "STABILIZED", "ACRO")   # modes only an RC pilot flies
 OFFBOARD_CONFIRM_S = 3.0   # s for a vehicle to report OFFBOARD after the request (heartbeats are 1 Hz)
 ACK_GRACE = 3.0    # s: how long a command without acknowledgement may take to show in telemetry
+
+
+def _loss_to_rc(v: float, _u: float) -> str | None:
+    return ("a lost offboard link hands the vehicle to Position/Altitude/Manual (hovering where it is while an RC "
+            "link holds); over people set 3 (Return) or 4 (Land)") if int(v) in (0, 1, 2) else None
+
+
+# (parameter, integer, what makes it risky): read and reported by every preflight
+SETTINGS: tuple[tuple[str, bool, Callable[[float, float], str | None] | None], ...] = (
+    ("COM_OBL_RC_ACT", True, _loss_to_rc),
+    ("COM_OF_LOSS_T", False, lambda v, _u: f"offboard loss is noticed only after {v:g} s" if v > 2.0 else None),
+    ("NAV_DLL_ACT", True, None),
+    ("GF_ACTION", True, lambda v, _u: "no action on a geofence breach" if int(v) == 0 else None),
+    ("MPC_XY_VEL_MAX", False, lambda v, u: f"the autopilot caps speed at {v:g} m/s, below the mission's u_max "
+                                           f"{u:g} m/s" if v < u else None),
+    ("COM_LOW_BAT_ACT", True, lambda v, _u: "a low battery only warns" if int(v) == 0 else None),
+    ("BAT_LOW_THR", False, None),
+    ("BAT_CRIT_THR", False, None),
+)
 HOLD_WAIT_S = 24 * 3600.0   # s: an operator's hold lasts until they land or return the fleet (or a pilot does)
 
 
@@ -94,6 +113,7 @@ class MissionManager:
         self.live: LiveState | None = None            # the operator's web view and status line
         self._end_action: str | None = None           # the operator's hold / return / land, over flight.on_end
         self._next_action = asyncio.Event()           # the operator spoke again (after a hold)
+        self.accept_risk = True                       # risky autopilot settings warn (the fly command refuses)
         self.t_offset = 0.0                           # mission time already flown (a resumed mission)
         self.resuming = False
 
@@ -206,17 +226,29 @@ class MissionManager:
             check(f"vehicle {st.sysid} inside the flight box", box.contains(mb.p),
                   f"at ({mb.p[0]:.1f}, {mb.p[1]:.1f}) m, box x [{box.x0:.1f}, {box.x1:.1f}] y [{box.y0:.1f}, "
                   f"{box.y1:.1f}]")
-            for name, integer in (("COM_OF_LOSS_T", False), ("COM_OBL_RC_ACT", True)):
-                try:
-                    val = await mb.link.get_param(name, integer)
-                    check(f"vehicle {st.sysid} {name}", True, f"{val:g}")
-                except LinkError as e:
-                    check(f"vehicle {st.sysid} {name}", False, str(e))
+            await self._settings_checks(mb, check)
         if len(self.fleet) > 1:
             d = closest_pair(np.array([mb.p for mb in self.fleet]))[2]
             check("start separation", d > m.controller.d_ca, f"closest pair {d:.2f} m (d_ca = {m.controller.d_ca} m)")
         self.rec.event("preflight", report=rep)
         return rep
+
+    async def _settings_checks(self, mb: Member, check) -> None:
+        """The autopilot settings that decide what a lost or fleeing vehicle does (PX4 names). A risky value
+        fails the check unless the operator accepted the risk (fly --accept-risk); it is reported either way."""
+        sysid = mb.link.state.sysid
+        for name, integer, risk in SETTINGS:
+            try:
+                val = await mb.link.get_param(name, integer)
+            except LinkError as e:
+                check(f"vehicle {sysid} {name}", False, str(e))
+                continue
+            why = risk(val, self.m.fleet.u_max) if risk else None
+            detail = f"{val:g}"
+            if why:
+                detail += f"; RISK: {why}" + (" (accepted with --accept-risk)" if self.accept_risk
+                                               else " (fix it, or fly --accept-risk)")
+            check(f"vehicle {sysid} {name}", not why or self.accept_risk, detail)
 
     # -- the mission --------------------------------------------------------------
     async def run(self) -> dict:

@@ -52,7 +52,8 @@ OFFBOARD_LOSS_ACTIONS = {0: Mode.POSCTL, 1: Mode.ALTCTL, 2: Mode.POSCTL, 3: Mode
 INT, REAL = "INT32", "REAL32"
 
 # allowed ranges (PX4 rejects a PARAM_SET outside them); unlisted parameters take any value >= 0
-RANGES: dict[str, tuple[float, float]] = {"COM_OBL_RC_ACT": (0, 7), "MAV_SYS_ID": (1, 255),
+RANGES: dict[str, tuple[float, float]] = {"COM_OBL_RC_ACT": (0, 7), "MAV_SYS_ID": (1, 255), "GF_ACTION": (0, 5),
+                                         "NAV_DLL_ACT": (0, 6), "COM_LOW_BAT_ACT": (0, 3),
                                          "COM_OF_LOSS_T": (0, 60), "MIS_TAKEOFF_ALT": (0, 500)}
 
 # name: (default, type) -- a small realistic set; every one of them governs the emulator's behaviour
@@ -75,4 +76,9 @@ PARAMS: dict[str, tuple[float, str]] = {
     "RTL_MIN_DIST": (10.0, REAL),
     "BAT_LOW_THR": (0.15, REAL),
     "BAT_CRIT_THR": (0.07, REAL),
+    "BAT_EMERGEN_THR": (0.05, REAL),
+    "COM_LOW_BAT_ACT": (3, INT),      # the PX4 defaults of the SITL build (read from it)
+    "NAV_DLL_ACT": (0, INT),
+    "NAV_RCL_ACT": (2, INT),
+    "GF_ACTION": (2, INT),
 }

@@ -130,7 +130,8 @@ async def test_fly_dry_run_connects_and_streams_nothing(tmp_path):
         res = await fly(m, [f"udpin://0.0.0.0:{base + i}" for i in range(3)], tmp_path, "mavsdk", dry_run=True)
         assert all(r["ok"] for r in res["preflight"]), res
         checks = {r["check"]: r["detail"] for r in res["preflight"]}
-        assert checks["vehicle 2 COM_OBL_RC_ACT"] == "0" and checks["vehicle 1 COM_OF_LOSS_T"] == "1"
+        assert checks["vehicle 2 COM_OBL_RC_ACT"].startswith("0; RISK") and checks["vehicle 1 COM_OF_LOSS_T"] == "1"
+        assert checks["vehicle 3 GF_ACTION"] == "2" and checks["vehicle 1 MPC_XY_VEL_MAX"] == "12"
         assert all(v.model.stats.count == 0 and not v.model.armed for v in fleet.vehicles)
 
 
@@ -209,3 +210,32 @@ async def test_a_spoofer_on_the_bridges_port_steers_nothing(tmp_path, backend):
         assert fleets[0].vehicles[0].model.mode.name in ("RTL", "HOLD") or fleets[0].vehicles[0].model.landed
         for v in fleets[0].vehicles[1:]:
             assert v.model.landed and not v.model.armed
+
+
+def test_fly_refuses_risky_autopilot_settings_unless_accepted(tmp_path):
+    """PX4's default COM_OBL_RC_ACT = 0 leaves a vehicle whose offboard link is lost to the RC modes: `fly`
+    reports and refuses it (exit 3); `--accept-risk` flies with it reported."""
+    m = tmp_path / "m.toml"
+    m.write_text('preset = "ifac2022"\n')
+    base = free_udp_base(3)
+    emu = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "emulate", "--vehicles", "3", "--base-port",
+                            str(base), "--home", "44.590556,7.491717,0", "--spacing", "2.5"],
+                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        for _ in range(4):
+            emu.stdout.readline()
+        vehicles = [a for i in range(3) for a in ("--vehicle", f"udpin://0.0.0.0:{base + i}")]
+        refused = subprocess.run([sys.executable, "-m", "fleet_bridge.cli", "fly", str(m), *vehicles, "--backend",
+                                  "pymavlink", "--dry-run", "--out", str(tmp_path / "a")],
+                                 capture_output=True, text=True, timeout=90)
+        accepted = subprocess.run([sys.executable, "-m", "fleet_bridge.cli", "fly", str(m), *vehicles, "--backend",
+                                   "pymavlink", "--dry-run", "--accept-risk", "--out", str(tmp_path / "b")],
+                                  capture_output=True, text=True, timeout=90)
+    finally:
+        emu.send_signal(signal.SIGINT)
+        emu.wait(timeout=30)
+    assert refused.returncode == 3, refused.stdout + refused.stderr
+    assert "FAIL vehicle 1 COM_OBL_RC_ACT: 0; RISK: a lost offboard link" in refused.stdout
+    assert "fly --accept-risk" in refused.stdout
+    assert accepted.returncode == 0, accepted.stdout + accepted.stderr
+    assert "ok   vehicle 1 COM_OBL_RC_ACT: 0; RISK" in accepted.stdout and "accepted with --accept-risk" in accepted.stdout

@@ -98,7 +98,8 @@ async def test_preflight_reads_the_real_parameters(px4, tmp_path):
     res = await fly(m, [api_url(i) for i in range(3)], tmp_path, "pymavlink", dry_run=True)
     checks = {r["check"]: r for r in res["preflight"]}
     assert all(r["ok"] for r in res["preflight"]), res["preflight"]
-    assert checks["vehicle 1 COM_OBL_RC_ACT"]["detail"] == "0"
+    assert checks["vehicle 1 COM_OBL_RC_ACT"]["detail"].startswith("0; RISK")       # PX4's default, reported
+    assert checks["vehicle 2 GF_ACTION"]["detail"] == "2" and checks["vehicle 3 COM_LOW_BAT_ACT"]["detail"] == "3"
     assert checks["vehicle 3 COM_OF_LOSS_T"]["detail"] == "1"
     assert checks["vehicle 2 pre-arm checks"]["ok"]
 

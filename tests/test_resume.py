@@ -47,7 +47,7 @@ def test_resume_after_a_bridge_crash(tmp_path):
     vehicles = functools.reduce(operator.iadd, (["--vehicle", f"udpin://0.0.0.0:{base + i}"] for i in range(3)), [])
     try:
         first = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "fly", str(tmp_path / "mission.toml"),
-                                  *vehicles, "--backend", "pymavlink", "--out", str(out)],
+                                  *vehicles, "--backend", "pymavlink", "--out", str(out), "--accept-risk"],
                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         deadline = time.time() + 90
         while time.time() < deadline:
@@ -63,7 +63,7 @@ def test_resume_after_a_bridge_crash(tmp_path):
         assert before[-1, 0] - saved["t"] <= 1.1      # at most a second of coverage not in the resume state
         time.sleep(1.0)
         second = subprocess.run([sys.executable, "-m", "fleet_bridge.cli", "fly", "--resume", str(out), *vehicles,
-                                 "--backend", "pymavlink"], capture_output=True, text=True, timeout=240)
+                                 "--backend", "pymavlink", "--accept-risk"], capture_output=True, text=True, timeout=240)
         assert second.returncode == 0, second.stderr[-3000:]
     finally:
         emu.send_signal(signal.SIGINT)
