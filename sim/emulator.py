@@ -203,6 +203,16 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
             reply = struct.pack("<HBBBBBBI", (seq + 1) & 0xFFFF, session, FTP_NAK, 1, opcode, 0, 0, 0) + bytes([error])
         self.tx.file_transfer_protocol_send(0, m.get_srcSystem(), m.get_srcComponent(), list(reply.ljust(251, b"\0")))
 
+    def _takeoff(self, p: list[float]) -> None:
+        """MAV_CMD_NAV_TAKEOFF as PX4 reads it: param7 AMSL (NaN: MIS_TAKEOFF_ALT above the vehicle), and a
+        finite param5/param6 a latitude/longitude to fly to once at altitude."""
+        alt = p[6] - self.home[2] if math.isfinite(p[6]) else None
+        target = None
+        if math.isfinite(p[4]) and math.isfinite(p[5]) and (p[4], p[5]) != (0.0, 0.0):
+            n, e, _ = pymap3d.geodetic2ned(p[4], p[5], self.home[2], *self.home)
+            target = (float(n), float(e))
+        self.model.takeoff(alt, target)
+
     def _route_command(self, m, is_int: bool) -> None:
         """Commands to the camera component go to it (or nowhere, without one); the rest to the autopilot."""
         if getattr(m, "target_component", 0) != CAMERA_ID:
@@ -235,8 +245,7 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
                 force = math.isfinite(p[1]) and int(round(p[1])) == FORCE_MAGIC
                 v.arm(force) if p[0] > 0.5 else v.disarm(force)
             elif cmd == mav.MAV_CMD_NAV_TAKEOFF:
-                alt = p[6] - self.home[2] if math.isfinite(p[6]) else None
-                v.takeoff(alt)
+                self._takeoff(p)
             elif cmd == mav.MAV_CMD_NAV_LAND:
                 v.land()
             elif cmd == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH:

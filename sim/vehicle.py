@@ -95,6 +95,7 @@ class Vehicle:
         self._rtl_phase = 0
         self._rtl_alt = 0.0
         self._tko_climb = True
+        self._tko_target: tuple[float, float] | None = None
         self.events: list[tuple[float, str]] = []
         self.texts: deque = deque(maxlen=50)     # (severity, text) for STATUSTEXT, worded as PX4 words them
         self.home_amsl: float | None = None     # for the RTL message (the emulator sets it)
@@ -164,7 +165,7 @@ class Vehicle:
         self.note("disarmed")
         self.say(INFO, f"Disarmed by {why}")
 
-    def takeoff(self, alt_rel: float | None = None) -> None:
+    def takeoff(self, alt_rel: float | None = None, target_ne: tuple[float, float] | None = None) -> None:
         """PX4's rules: no target (NaN) is MIS_TAKEOFF_ALT above the vehicle; a target at or below it climbs not."""
         if not self.armed:
             raise Refused(DENIED, "takeoff denied: disarmed")
@@ -180,6 +181,7 @@ class Vehicle:
             self.say(CRITICAL, "Already higher than takeoff altitude")
         self._takeoff_t0 = self.t
         self._set_mode(Mode.TAKEOFF)
+        self._tko_target = target_ne
 
     def take_over(self) -> None:
         """A pilot's RC switch to Position: the vehicle holds where it is, as a pilot holding the sticks."""
@@ -277,6 +279,9 @@ class Vehicle:
             v[2] = -P["MPC_TKO_SPEED"] * min(1.0, max(0.0, since) / TKO_RAMP_S)
             if self.altitude >= self.takeoff_alt - 0.05:
                 self._set_mode(Mode.HOLD, "takeoff done")
+                if self._tko_target is not None:       # then to the take-off target's position, as PX4 does
+                    self.hold_point = np.array([self._tko_target[0], self._tko_target[1], self.pos[2]])
+                    self._tko_target = None
                 v = self._hold(self.hold_point)
             return v
         if m is Mode.LAND:

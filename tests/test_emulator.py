@@ -291,3 +291,38 @@ def test_position_and_mixed_setpoints_in_local_and_body_frames():
         v.offboard_setpoint(FRAME_LOCAL_NED, mixed, (v.pos[0], 10.0, -5.0), (0.0, 1.0, 0.0))
         v.step(0.02)
     assert v.pos[1] > 5.0 and abs(v.vel[0]) < 0.2
+
+
+def test_takeoff_targets_and_rtl_as_px4_reads_them():
+    """param7 AMSL below the vehicle: no climb ("Already higher than takeoff altitude"); NaN: MIS_TAKEOFF_ALT
+    above it; a latitude/longitude: climb, then fly there; RTL near home: no climb to RTL_RETURN_ALT."""
+    from sim.vehicle import Vehicle
+
+    def run(v, seconds):
+        for _ in range(int(seconds * 50)):
+            v.step(0.02)
+
+    v = Vehicle(1)
+    v.arm()
+    v.takeoff(-478.0)                                  # MAVProxy's `takeoff 10` on PX4: 10 m AMSL
+    run(v, 5)
+    assert v.mode is Mode.TAKEOFF and v.altitude < 0.01 and v.armed
+    assert [t for _, t in v.texts] == ["Armed by external command", "Already higher than takeoff altitude"]
+    v.texts.clear()
+    v.takeoff(None)
+    run(v, 12)
+    assert abs(v.altitude - 2.5) < 0.2 and v.mode is Mode.HOLD
+    assert [t for _, t in v.texts] == ["Using default takeoff altitude: 2.5 m", "Takeoff detected"]
+    v.texts.clear()
+    v.home_amsl = 488.0
+    v.return_home()
+    run(v, 30)
+    assert not v.armed and v.landed
+    texts = [t for _, t in v.texts]
+    assert texts[0] == "RTL: start return at 490 m (2 m above destination)"      # no climb near home
+    assert texts[1:] == ["RTL: land at destination", "Landing detected", "Disarmed by landing"]
+    w = Vehicle(2)
+    w.arm()
+    w.takeoff(5.0, (20.0, -10.0))                      # to 5 m, then to 20 m north, 10 m west
+    run(w, 25)
+    assert abs(w.altitude - 5.0) < 0.3 and abs(w.pos[0] - 20.0) < 0.5 and abs(w.pos[1] + 10.0) < 0.5
