@@ -115,7 +115,16 @@ def cmd_demo(args) -> int:
           f"max speed {s['max_speed']:.2f} m/s, min separation {_metres(s['min_separation'])}")
     print(f"run directory: {args.out}")
     print("figures: " + ", ".join(str(f) for f in figs))
+    _print_photos(s, Path(args.out))
     return _exit_for(s)
+
+
+def _print_photos(s: dict, out: Path) -> None:
+    q = s.get("coverage_quality")
+    if q:
+        print(f"photos: {s['photos']} ({s.get('photos_captured', 0)} from the cameras) in {out / 'images.csv'} and "
+              f"{out / 'geo.txt'}; views per canopy point median {q['views_median']:g}, azimuth sectors median "
+              f"{q['azimuth_sectors_median']:g} of 8 ({out / 'coverage_quality.json'})")
 
 
 EXIT_NOT_COMPLETED = 4      # 2: bad input, 3: preflight refused
