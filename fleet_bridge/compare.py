@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import csv
-import dataclasses
 import json
 from pathlib import Path
 
@@ -10,7 +9,7 @@ import numpy as np
 
 from mission.config import Mission
 from mission.errors import InputError
-from mission.survey import Pattern, SurveyPlanner
+from mission.survey import Pattern
 from sim.simulator import simulate
 from sim.sources import scenario_for
 
@@ -29,9 +28,7 @@ def planner_scenario(m: Mission, planner: str, priority=None, spacing: float | N
         if spacing is None:
             raise InputError(f"a {planner} needs a lane spacing")
         pattern: Pattern = "crosshatch" if planner == "crosshatch" else "lanes"
-        sc = dataclasses.replace(sc, planner=SurveyPlanner(sc.field, m.fleet.n, m.fleet.u_max, spacing,
-                                                           m.sensing.sigma, m.sensing.delta, pattern,
-                                                           sc.footprint(), dt=m.run.dt))
+        sc = sc.with_survey(pattern, spacing)
     return sc
 
 

@@ -23,7 +23,7 @@ from .neighbourhood import Stencil
 from .nominal import CentroidNominal
 from .priority import PriorityMap
 from .step import CoverageStep, Planner
-from .survey import Footprint
+from .survey import Footprint, Pattern, SurveyPlanner
 from .viewpoints import AngleBins, Compression, VirtualField
 
 DROP_WARN = 0.005
@@ -52,6 +52,13 @@ class Scenario:
         if self.vfield is not None:
             return Footprint(self.vfield.ground, self.vfield.phi0 > 0)
         return Footprint(self.grid, self.compression.psi0 > 0)
+
+    def with_survey(self, pattern: Pattern, spacing: float) -> Scenario:
+        """The same scenario flown by a survey over the field's footprint (lanes ``spacing`` apart)."""
+        m = self.mission
+        sp = SurveyPlanner(self.field, m.fleet.n, m.fleet.u_max, spacing, m.sensing.sigma, m.sensing.delta, pattern,
+                           self.footprint(), dt=m.run.dt)
+        return dataclasses.replace(self, planner=sp)
 
     def step(self) -> CoverageStep:
         """A fresh tick sequence over this scenario's psi (the state is shared, not copied)."""

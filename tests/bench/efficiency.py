@@ -26,7 +26,6 @@ from mission.config import Mission, Psi0Config, load_mission  # noqa: E402
 from mission.grid import Box, Grid  # noqa: E402
 from mission.priority import PriorityMap  # noqa: E402
 from mission.scenario import Scenario, build  # noqa: E402
-from mission.survey import SurveyPlanner  # noqa: E402
 from sim.orchard import synthetic_priority  # noqa: E402
 from sim.simulator import Trace, simulate  # noqa: E402
 
@@ -103,16 +102,18 @@ def runs(name: str, m: Mission, source) -> list[dict]:
     for label, mm in variants.items():
         out.append({"field": name, "planner": label, **fly(scenario(name, mm, source))})
         print(json.dumps(out[-1]), flush=True)
+    for label, sc in surveys(name, m, source):
+        out.append({"field": name, "planner": label, **fly(sc)})
+        print(json.dumps(out[-1]), flush=True)
+    return out
+
+
+def surveys(name: str, m: Mission, source):
+    """(label, scenario) of every fair survey of the field: lanes and crosshatch at each swept spacing."""
     for pattern in ("lanes", "crosshatch"):
         for k in SURVEY_SPACINGS:
-            sc = scenario(name, m, source)
-            sp = SurveyPlanner(sc.field, m.fleet.n, m.fleet.u_max, k * m.sensing.sigma, m.sensing.sigma,
-                               m.sensing.delta, pattern, sc.footprint(), dt=m.run.dt)
-            row = {"field": name, "planner": f"survey {pattern} {k * m.sensing.sigma:g} m",
-                   **fly(dataclasses.replace(sc, planner=sp))}
-            out.append(row)
-            print(json.dumps(row), flush=True)
-    return out
+            yield f"survey {pattern} {k * m.sensing.sigma:g} m", scenario(name, m, source).with_survey(
+                pattern, k * m.sensing.sigma)
 
 
 def summary(rows: list[dict]) -> dict:

@@ -9,7 +9,6 @@ the fastest survey needs to reach J <= 10 % J0 on that field. The mission's came
 nadir 4:3 camera, one photo a second) is triggered virtually along each track; for the canopy
 points (priority >= 128) the bench reports views, azimuth sectors and triangulation angle.
 """
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -19,11 +18,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from fleet_bridge.compare import SURVEY_SPACINGS  # noqa: E402
 from mission.photos import Photos, VirtualCamera, canopy_points, coverage_quality  # noqa: E402
-from mission.survey import SurveyPlanner  # noqa: E402
 from sim.simulator import Trace, simulate  # noqa: E402
-from tests.bench.efficiency import missions, scenario  # noqa: E402
+from tests.bench.efficiency import missions, scenario, surveys  # noqa: E402
 
 
 def fly(sc, duration: float) -> dict:
@@ -52,14 +49,9 @@ def runs(name: str, m, source, t10: dict[str, float]) -> list[dict]:
     for label, mm in variants.items():
         out.append({"field": name, "planner": label, "flight_s": duration, **fly(scenario(name, mm, source), duration)})
         print(json.dumps(out[-1]), flush=True)
-    for pattern in ("lanes", "crosshatch"):
-        for k in SURVEY_SPACINGS:
-            sc = scenario(name, m, source)
-            sp = SurveyPlanner(sc.field, m.fleet.n, m.fleet.u_max, k * m.sensing.sigma, m.sensing.sigma,
-                               m.sensing.delta, pattern, sc.footprint(), dt=m.run.dt)
-            out.append({"field": name, "planner": f"survey {pattern} {k * m.sensing.sigma:g} m", "flight_s": duration,
-                        **fly(dataclasses.replace(sc, planner=sp), duration)})
-            print(json.dumps(out[-1]), flush=True)
+    for label, sc in surveys(name, m, source):
+        out.append({"field": name, "planner": label, "flight_s": duration, **fly(sc, duration)})
+        print(json.dumps(out[-1]), flush=True)
     return out
 
 
