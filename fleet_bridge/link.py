@@ -125,12 +125,17 @@ class VehicleState:
         elif name == "GPS_RAW_INT":
             self.gps_fix = f["fix_type"]
         elif name == "STATUSTEXT":
-            text = f["text"].decode(errors="replace") if isinstance(f["text"], bytes) else str(f["text"])
-            self.texts.append((int(f["severity"]), text.split("\x00")[0].strip()))
+            self.texts.append((int(f["severity"]), mavlink_text(f["text"]).strip()))
         elif name == "HOME_POSITION":
             self.home = (f["latitude"] * 1e-7, f["longitude"] * 1e-7, f["altitude"] / 1000.0)
         elif name == "CAMERA_IMAGE_CAPTURED" and f.get("capture_result") == 1:
             self.captures.append(f)
+
+
+def mavlink_text(v) -> str:
+    """A MAVLink char[] field (bytes from pymavlink, str from MAVSDK's JSON) up to its first NUL."""
+    text = v.decode(errors="replace") if isinstance(v, bytes) else str(v)
+    return text.split("\x00")[0]
 
 
 def euler_deg(q) -> tuple[float, float, float]:

@@ -25,7 +25,7 @@ from mission.scenario import Scenario
 from mission.sensing import observing
 from mission.step import CoverageStep, TickRecord
 
-from .link import TIME_JUMP_S, LinkError, VehicleLink, VehicleState, clock, euler_deg
+from .link import TIME_JUMP_S, LinkError, VehicleLink, VehicleState, clock, euler_deg, mavlink_text
 from .rundir import RunRecorder
 
 if TYPE_CHECKING:
@@ -369,10 +369,9 @@ class MissionManager:
                 if self.t0 is None:
                     continue                    # before the coverage started: not the mission's photos
                 yaw, pitch, roll = euler_deg(f["q"])
-                url = f["file_url"].decode(errors="replace") if isinstance(f["file_url"], bytes) else str(f["file_url"])
                 self.rec.capture(mb.index + 1, int(f["image_index"]) + 1,
                                  self.t_offset + f["time_boot_ms"] / 1000.0 - self.t0, f["lat"] * 1e-7,
-                                 f["lon"] * 1e-7, f["alt"] / 1000.0, yaw, pitch, roll, url.split("\x00")[0])
+                                 f["lon"] * 1e-7, f["alt"] / 1000.0, yaw, pitch, roll, mavlink_text(f["file_url"]))
 
     async def _rejoin(self) -> None:
         """Resume with the vehicles still in the air (their failsafe holds them): back to z_c, offboard."""

@@ -31,7 +31,7 @@ from mission.frames import FieldFrame
 from mission.sensing import ALTITUDE_GATE, CLIMB_GATE, observing
 from sim.sources import scenario_for
 
-from .link import euler_deg
+from .link import euler_deg, mavlink_text
 from .rundir import RunRecorder, read_timeseries
 
 MAX_GAP = 1.0
@@ -164,10 +164,9 @@ class _TlogReader:
     def _photo(self, sid: int, m) -> None:
         if m.capture_result != 1 or not valid_fix([m.lat * 1e-7], [m.lon * 1e-7])[0]:
             return
-        url = m.file_url.decode(errors="replace") if isinstance(m.file_url, bytes) else str(m.file_url)
         self.photos.setdefault(sid, []).append({
             "t": m.time_boot_ms / 1000.0 + self.offset.get(sid, 0.0), "lat": m.lat * 1e-7, "lon": m.lon * 1e-7,
-            "alt": m.alt / 1000.0, "q": list(m.q), "index": m.image_index + 1, "file": url.split("\x00")[0]})
+            "alt": m.alt / 1000.0, "q": list(m.q), "index": m.image_index + 1, "file": mavlink_text(m.file_url)})
 
     def _position(self, sid: int, m, t_log: float) -> None:
         tb = m.time_boot_ms / 1000.0

@@ -32,7 +32,7 @@ from mission.frames import FieldFrame
 from mission.metrics import RunningSummary
 from mission.photos import Photos, VirtualCamera
 from mission.scenario import Scenario
-from mission.sensing import ALTITUDE_GATE
+from mission.sensing import observing
 from mission.step import TickRecord
 
 from .images import QUALITY_KEYS, quality, virtual_name, write_images
@@ -175,9 +175,9 @@ class RunRecorder:
         if self.camera is not None and self.virtual_camera:
             z_c = self.sc.mission.fleet.z_c
             zz = np.full(self.n, z_c) if z is None else np.asarray(z, float)
-            ids = list(range(1, self.n + 1))
-            obs = np.isfinite(p[:, 0]) & (np.abs(np.nan_to_num(zz, nan=-1e9) - z_c) <= ALTITUDE_GATE) \
-                & np.array([i not in self.real_camera for i in ids])
+            # observing at z_c (the sensing gate; the record carries no climb rate), and no camera of its own
+            obs = np.isfinite(p[:, 0]) & observing(zz, np.zeros(self.n), z_c) \
+                & np.array([i not in self.real_camera for i in range(1, self.n + 1)])
             self.camera.update(t, np.nan_to_num(p), np.nan_to_num(v), zz, obs)
         self._last_t, self._snapped = t, rec.snapshot
         if rec.snapshot:
