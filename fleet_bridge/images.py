@@ -68,17 +68,12 @@ def _grid(a: np.ndarray) -> Grid:
 
 
 def _canopy(run: Path, m: Mission) -> np.ndarray:
-    """Sample points of the run's priority (phi0 on the ground grid, or psi0 scaled to 0..255)."""
+    """Sample points of the run's priority (phi0 on the ground grid, or psi0 where there is no priority map)."""
     f = np.load(run / "field.npz")
     z = m.virtual_field.target_z
     if "phi0" in f:
-        g = _grid(f["ground"])
-        pri = np.asarray(f["phi0"], float)
-        pri = pri * (255.0 / pri.max()) if pri.max() > 0 else pri
-        return canopy_points(g, pri, z)
-    g = _grid(f["grid"])
-    psi0 = np.load(run / "psi" / "psi0.npy").astype(float)
-    return canopy_points(g, psi0 * (255.0 / max(psi0.max(), 1e-12)), z)
+        return canopy_points(_grid(f["ground"]), f["phi0"], z)
+    return canopy_points(_grid(f["grid"]), np.load(run / "psi" / "psi0.npy"), z)
 
 
 def quality(run: str | Path, figure: bool = True) -> dict:

@@ -102,10 +102,7 @@ class LiveState:
             t, J, frac = _num(payload.get("t")), _num(payload.get("J")), _num(payload.get("J_fraction"))
             if t is None or J is None or frac is None:
                 return
-            self.t, self.J = t, J
-            self.J0 = J / frac if frac > 0 else self.J0
-            if not self.j_history or t - self.j_history[-1][0] >= J_EVERY_S:
-                self.j_history.append((round(t, 2), frac))
+            self.coverage(t, J, J / frac if frac > 0 else (self.J0 or 0.0))
         elif kind == "vehicles" and len(parts) >= 6 and parts[5] == "state":
             try:
                 vid = int(parts[4])

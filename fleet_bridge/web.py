@@ -161,10 +161,7 @@ class WebView:
         except OSError as e:
             await self._runner.cleanup()
             raise InputError(f"--web {self.host}:{self.port}: cannot listen: {e.strerror or e}") from None
-        server = site._server
-        sockets = getattr(server, "sockets", None) or []
-        if sockets:
-            self.port = sockets[0].getsockname()[1]     # port 0: the one the system chose
+        self.port = self._runner.addresses[0][1]     # port 0: the one the system chose
         return f"http://{self.host if ':' not in self.host else f'[{self.host}]'}:{self.port}/"
 
     async def stop(self) -> None:

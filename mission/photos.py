@@ -110,8 +110,11 @@ class VirtualCamera:
 
 def canopy_points(grid: Grid, priority: np.ndarray, z: float, level: float = CANOPY_LEVEL,
                   max_points: int = MAX_POINTS) -> np.ndarray:
-    """(P, 3) sample points: centres of cells with priority >= level on a regular lattice of at most max_points."""
+    """(P, 3) sample points: centres of cells with priority >= level (on the 0..255 scale of the map's own
+    maximum, whatever its units) on a regular lattice of at most max_points."""
     pri = np.asarray(priority, float).reshape(grid.shape)
+    top = float(pri.max()) if pri.size else 0.0
+    pri = pri * (255.0 / top) if top > 0 else pri
     ix, iy = np.nonzero(pri >= level)
     stride = max(1, math.ceil(math.sqrt(len(ix) / max_points)))
     keep = (ix % stride == 0) & (iy % stride == 0)

@@ -33,7 +33,7 @@ def fly(sc, duration: float) -> dict:
     for t, p, v in zip(a["t"], a["p"], a["v"]):
         cam.update(float(t), p, v, z, np.ones(m.fleet.n, bool))
     g = sc.vfield.ground
-    pts = canopy_points(g, sc.vfield.phi0 * (255.0 / sc.vfield.phi0.max()), m.virtual_field.target_z)
+    pts = canopy_points(g, sc.vfield.phi0, m.virtual_field.target_z)
     q = coverage_quality(pts, Photos.from_rows(cam.rows), m.camera, m.field.heading_deg)
     q.pop("per_point")
     J = a["J"] / a["J"][0]
