@@ -18,7 +18,6 @@ import numpy as np
 
 from mission.config import Mission, load_mission
 from mission.errors import FleetBridgeError
-from mission.frames import FieldFrame
 from mission.grid import Grid
 from mission.photos import Photos, canopy_points, coverage_quality
 
@@ -31,13 +30,8 @@ def virtual_name(vehicle: int, index: int) -> str:
     return f"vehicle{vehicle}_{index:05d}.jpg"
 
 
-def write_images(run: Path, ph: Photos, frame: FieldFrame, files: list[str] | None = None,
-                 geo: list[tuple[float, float, float]] | None = None) -> None:
-    """images.csv and geo.txt; ``geo`` (lat, lon, alt) where the camera reported it, else from the field frame."""
-    if geo is None:
-        lat, lon, alt = frame.to_geodetic(ph.x, ph.y, ph.z)
-        geo = list(zip(np.atleast_1d(lat), np.atleast_1d(lon), np.atleast_1d(alt)))
-    files = files or [virtual_name(int(v), int(k)) for v, k in zip(ph.vehicle, ph.index)]
+def write_images(run: Path, ph: Photos, files: list[str], geo: list[tuple[float, float, float]]) -> None:
+    """images.csv and geo.txt: one row per photo, with its file name and (lat, lon, alt)."""
     with open(run / "images.csv", "w", newline="") as f, open(run / "geo.txt", "w") as g:
         w = csv.writer(f)
         w.writerow(COLUMNS)

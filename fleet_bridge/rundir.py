@@ -242,7 +242,7 @@ class RunRecorder:
         lat, lon, alt = self.frame.to_geodetic(ph.x, ph.y, ph.z) if len(ph) else ([], [], [])
         geo = [g if g is not None else (float(a), float(b), float(c))
                for (_r, _f, g), a, b, c in zip(rows, np.atleast_1d(lat), np.atleast_1d(lon), np.atleast_1d(alt))]
-        write_images(self.dir, ph, self.frame, [f for _, f, _ in rows], geo)
+        write_images(self.dir, ph, [f for _, f, _ in rows], geo)
         q = quality(self.dir)
         return {"photos": len(ph), "photos_virtual": len(self.camera.rows), "photos_captured": len(self.captures),
                 "coverage_quality": {k: q[k] for k in QUALITY_KEYS}}

@@ -48,8 +48,12 @@ class Raster:
 
     @property
     def pixel(self) -> float:
-        """Ground size of a pixel side, m (square pixels assumed)."""
-        return math.sqrt(abs(self.transform.a * self.transform.e - self.transform.b * self.transform.d))
+        return pixel_size(self.transform)
+
+
+def pixel_size(t) -> float:
+    """Ground size of a pixel side of an affine transform, m (square pixels assumed; rotation allowed)."""
+    return math.sqrt(abs(t.a * t.e - t.b * t.d))
 
 
 def utm_crs(lat: float, lon: float) -> str:
@@ -120,8 +124,7 @@ class Ortho:
 
     @property
     def pixel(self) -> float:
-        t = self.transform
-        return math.sqrt(abs(t.a * t.e - t.b * t.d))
+        return pixel_size(self.transform)
 
     def close(self) -> None:
         if getattr(self, "ds", None) is not None and self.ds is not self._file:
