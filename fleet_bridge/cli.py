@@ -128,6 +128,7 @@ def _print_photos(s: dict, out: Path) -> None:
 
 
 EXIT_NOT_COMPLETED = 4      # 2: bad input, 3: preflight refused
+EXIT_SORTIE_DONE = 5        # the batteries' sortie is flown; fly --continue goes on
 
 
 def _console(args):
@@ -155,6 +156,10 @@ def _exit_for(summary: dict) -> int:
     """0 only for a completed mission; otherwise say how it ended."""
     if summary.get("completed"):
         return 0
+    if summary.get("outcome") == "sortie_done":
+        print(f"fleet-bridge: sortie {summary.get('sortie')} of {summary.get('sorties_planned')} done, everyone "
+              "landed: swap the batteries, then fleet-bridge fly --continue RUN_DIR", file=sys.stderr)
+        return EXIT_SORTIE_DONE
     print(f"fleet-bridge: the mission did not complete: outcome {summary.get('outcome', 'unknown')} "
           "(events.jsonl says why)", file=sys.stderr)
     return EXIT_NOT_COMPLETED
@@ -166,18 +171,26 @@ def cmd_fly(args) -> int:
     from .flight import fly
     from .manager import PreflightError
 
-    if args.resume:
-        out = Path(args.resume)
+    run = args.resume or args.continue_run
+    if args.resume and args.continue_run:
+        raise InputError("--resume (a crashed flight) or --continue (the next sortie), not both")
+    if run:
+        out = Path(run)
         m = load_mission(path=args.mission) if args.mission else load_mission(path=out / "mission.toml")
     elif args.mission:
         out, m = Path(args.out), load_mission(path=args.mission)
     else:
-        raise MissionError("fly needs a MISSION file (or --resume RUN_DIR)")
+        raise MissionError("fly needs a MISSION file (or --resume / --continue RUN_DIR)")
     try:
-        settings = m.flight.model_copy(update={"on_end": args.on_end}) if args.on_end else m.flight
+        update = ({"on_end": args.on_end} if args.on_end else {}) | ({"fence": False} if args.no_fence else {})
+        settings = m.flight.model_copy(update=update)
+        if args.no_fence:
+            print("warning: --no-fence: the autopilots get no geofence; only the bridge keeps the vehicles inside "
+                  "the field", file=sys.stderr)
         res = asyncio.run(fly(m, args.vehicle, out, args.backend, args.dry_run, settings=settings,
-                              priority=args.priority, broker=_broker(args, m), resume=bool(args.resume),
-                              console=_console(args), accept_risk=args.accept_risk))
+                              priority=args.priority, broker=_broker(args, m), resume=bool(run),
+                              console=_console(args), accept_risk=args.accept_risk,
+                              next_sortie=bool(args.continue_run)))
     except PreflightError as e:
         for r in e.report:
             print(f"{'ok  ' if r['ok'] else 'FAIL'} {r['check']}: {r['detail']}")
@@ -494,10 +507,15 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/flight")
     p.add_argument("--dry-run", action="store_true", help="connect and run the preflight gate only")
     p.add_argument("--resume", metavar="RUN_DIR", help="go on with an interrupted flight from its last psi")
+    p.add_argument("--continue", dest="continue_run", metavar="RUN_DIR",
+                   help="the run's next sortie: take off again (fresh batteries) and go on from its psi")
     p.add_argument("--accept-risk", action="store_true",
                    help="fly even with risky autopilot settings (offboard loss to Position, no geofence action, ...)")
     p.add_argument("--on-end", choices=["land", "return"], default=None,
                    help="what the vehicles do at the end (default: the mission's flight.on_end, land)")
+    p.add_argument("--no-fence", action="store_true",
+                   help="do not upload the flight box as the autopilots' geofence (warned: if the bridge dies, "
+                        "nothing on board keeps them over the field)")
     _broker_args(p)
     _console_args(p)
     p.set_defaults(func=cmd_fly)

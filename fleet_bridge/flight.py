@@ -54,10 +54,13 @@ def demo_mission(n: int) -> Mission:
     return load_mission(preset="ifac2022", overrides=over)
 
 
-def _resume_point(out: Path, m: Mission | None) -> tuple[Mission, dict]:
-    """An interrupted flight's mission and its last saved state (t, J)."""
+def _resume_point(out: Path, m: Mission | None, next_sortie: bool) -> tuple[Mission, dict]:
+    """An interrupted flight's (or a finished sortie's) mission and its last saved state (t, J, sortie)."""
     if not (out / "psi" / "latest.npy").exists():
         raise LinkError(f"{out}: nothing to resume (no psi/latest.npy)")
+    summary = out / "summary.json"
+    if next_sortie and summary.exists() and json.loads(summary.read_text()).get("outcome") == "completed":
+        raise LinkError(f"{out}: the mission completed: nothing to continue")
     return m or load_mission(path=out / "mission.toml"), json.loads((out / "psi" / "latest.json").read_text())
 
 
@@ -102,18 +105,19 @@ async def _run_with_signals(mgr: MissionManager, rec: RunRecorder) -> dict:
 async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = "mavsdk", dry_run: bool = False,
               settings: FlightConfig | None = None, priority=None, on_manager=None, broker=None,
               resume: bool = False, links: list[VehicleLink] | None = None,
-              console: OperatorOptions | None = None, accept_risk: bool = True) -> dict:
+              console: OperatorOptions | None = None, accept_risk: bool = True, next_sortie: bool = False) -> dict:
     """Connect, preflight and (unless dry_run) fly the mission; returns the summary or the preflight report.
 
     ``resume``: ``out`` is the run directory of an interrupted flight; its mission and its last psi
-    (at most a second old) come back and the mission goes on from there. ``links``: ready links
+    (at most a second old) come back and the mission goes on from there. ``next_sortie`` (with resume):
+    the vehicles are on the ground with fresh batteries and the run's next sortie takes off. ``links``: ready links
     (the in-memory fleet) instead of vehicle URLs. ``console``: the operator's web view and status line.
     ``accept_risk``: risky autopilot settings warn instead of refusing (the fly command refuses by default).
     """
     out = Path(out)
     latest = None
     if resume:
-        m, latest = _resume_point(out, m)
+        m, latest = _resume_point(out, m, next_sortie)
     if m is None:
         raise LinkError("fly needs a mission (or resume=True with a run directory)")
     sc = scenario_for(m, priority)
@@ -129,7 +133,9 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
         print(f"warning: {w}", file=sys.stderr)
         rec.event("warning", text=w)
     if latest is not None:
-        rec.event("resume", t=latest["t"], J=sc.state.J, J_saved=latest["J"])
+        rec.sortie = int(latest.get("sortie", 1)) + (1 if next_sortie else 0)
+        rec.event("sortie_start" if next_sortie else "resume", t=latest["t"], J=sc.state.J, J_saved=latest["J"],
+                  sortie=rec.sortie)
     pub = telemetry = None
     if broker is not None:
         from .mqtt import Publisher, Telemetry
@@ -147,7 +153,7 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
     try:
         async with OperatorConsole(console or OperatorOptions(status=False, verbose=True), live) as op:
             return await _connect_and_fly(sc, links, frame, rec, settings, telemetry, latest, on_manager,
-                                          dry_run, tlogs, op, accept_risk)
+                                          dry_run, tlogs, op, accept_risk, next_sortie)
     finally:
         await asyncio.gather(*(ln.close() for ln in links), return_exceptions=True)
         if not rec.closed:
@@ -157,15 +163,15 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
 
 
 async def _connect_and_fly(sc, links, frame, rec, settings, telemetry, latest, on_manager, dry_run, tlogs,
-                           op: OperatorConsole, accept_risk: bool) -> dict:
+                           op: OperatorConsole, accept_risk: bool, next_sortie: bool) -> dict:
     await asyncio.gather(*(ln.connect() for ln in links))
     _log_tlogs(links, tlogs, rec)
     mgr = MissionManager(sc, links, frame, rec, settings)
     mgr.telemetry = telemetry
     mgr.accept_risk = accept_risk
     op.attach(mgr)
-    if latest is not None:
-        mgr.resuming, mgr.t_offset = True, float(latest["t"])
+    if latest is not None:     # a new sortie starts on the ground; a resumed flight may find its vehicles aloft
+        mgr.resuming, mgr.t_offset, mgr.sortie = not next_sortie, float(latest["t"]), rec.sortie
     if on_manager:
         on_manager(mgr)
     if dry_run:

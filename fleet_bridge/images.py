@@ -45,16 +45,23 @@ def write_images(run: Path, ph: Photos, files: list[str], geo: list[tuple[float,
                     f"{ph.roll_deg[i]:.2f}\n")
 
 
-def read_images(run: Path) -> Photos:
+def read_rows(run: Path) -> list[tuple[tuple, str, tuple[float, float, float]]]:
+    """images.csv as (Photos row, file, (lat, lon, alt)) per photo; none without the file."""
     path = Path(run) / "images.csv"
     if not path.exists():
-        return Photos.empty()
-    rows = []
+        return []
+    out = []
     with open(path, newline="") as f:
         for r in csv.DictReader(f):
-            rows.append((int(r["vehicle"]), int(r["index"]), float(r["t"]), float(r["x"]), float(r["y"]),
-                         float(r["z"]), float(r["yaw_deg"]), float(r["pitch_deg"]), float(r["roll_deg"])))
-    return Photos.from_rows(rows)
+            out.append(((int(r["vehicle"]), int(r["index"]), float(r["t"]), float(r["x"]), float(r["y"]),
+                         float(r["z"]), float(r["yaw_deg"]), float(r["pitch_deg"]), float(r["roll_deg"])),
+                        r["file"], (float(r["lat"]), float(r["lon"]), float(r["alt"]))))
+    return out
+
+
+def read_images(run: Path) -> Photos:
+    rows = read_rows(run)
+    return Photos.from_rows([r for r, _, _ in rows]) if rows else Photos.empty()
 
 
 def _grid(a: np.ndarray) -> Grid:

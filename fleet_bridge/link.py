@@ -54,6 +54,7 @@ class VehicleState:
     mode: str = "UNKNOWN"
     landed_state: int = 0             # MAV_LANDED_STATE
     battery: float = math.nan         # 0..1
+    battery_time_s: float = math.nan  # the autopilot's estimate of the flight time left (BATTERY_STATUS), if any
     gps_fix: int = 0
     sensors_healthy: int = 0
     sensors_present: int = 0
@@ -62,7 +63,7 @@ class VehicleState:
     positions: int = 0
     updated: asyncio.Event = field(default_factory=asyncio.Event)
     rejected_positions: int = 0       # positions whose vehicle time jumped (a spoofer, a reboot): not believed
-    texts: deque = field(default_factory=lambda: deque(maxlen=20))   # (severity, STATUSTEXT) of the autopilot
+    texts: deque = field(default_factory=lambda: deque(maxlen=20))   # (severity, STATUSTEXT, clock()) of the autopilot
     captures: deque = field(default_factory=lambda: deque(maxlen=10_000))  # CAMERA_IMAGE_CAPTURED, not yet taken
     listeners: set[Callable[[], None]] = field(default_factory=set)   # called after every message (wake-ups)
 
@@ -74,9 +75,14 @@ class VehicleState:
     def gps_ok(self) -> bool:
         return self.gps_fix >= 3 and bool(self.sensors_healthy & mav.MAV_SYS_STATUS_SENSOR_GPS)
 
+    def warnings(self, since: float = -math.inf) -> list[str]:
+        """The autopilot's warnings or worse (STATUSTEXT severity <= WARNING) since clock() ``since``, oldest first."""
+        return [t for sev, t, wall in self.texts if sev <= mav.MAV_SEVERITY_WARNING and wall >= since]
+
     def last_warning(self) -> str | None:
-        """The autopilot's most recent warning or worse (STATUSTEXT severity <= WARNING), if any."""
-        return next((t for sev, t in reversed(self.texts) if sev <= mav.MAV_SEVERITY_WARNING), None)
+        """The autopilot's most recent warning or worse, if any."""
+        said = self.warnings()
+        return said[-1] if said else None
 
     @property
     def prearm_ok(self) -> bool:
@@ -122,10 +128,13 @@ class VehicleState:
             self.sensors_present = f["onboard_control_sensors_present"]
             if f["battery_remaining"] >= 0:
                 self.battery = f["battery_remaining"] / 100.0
+        elif name == "BATTERY_STATUS":
+            left = f.get("time_remaining", 0)           # an extension field: 0 = no estimate
+            self.battery_time_s = float(left) if left and left > 0 else math.nan
         elif name == "GPS_RAW_INT":
             self.gps_fix = f["fix_type"]
         elif name == "STATUSTEXT":
-            self.texts.append((int(f["severity"]), mavlink_text(f["text"]).strip()))
+            self.texts.append((int(f["severity"]), mavlink_text(f["text"]).strip(), now))
         elif name == "HOME_POSITION":
             self.home = (f["latitude"] * 1e-7, f["longitude"] * 1e-7, f["altitude"] / 1000.0)
         elif name == "CAMERA_IMAGE_CAPTURED" and f.get("capture_result") == 1:
@@ -220,6 +229,15 @@ class VehicleLink(ABC):
     async def trigger_distance(self, distance_m: float) -> None:
         """A photo every distance_m flown, triggered by the autopilot (MAV_CMD_DO_SET_CAM_TRIGG_DIST; 0 stops)."""
         raise LinkError(f"{self}: this link has no camera trigger")
+
+    async def upload_fence(self, polygon: list[tuple[float, float]]) -> None:
+        """The autopilot's own geofence: one inclusion polygon (lat, lon degrees), replacing any fence on board
+        (the mission protocol's fence items; an empty list clears it)."""
+        raise LinkError(f"{self}: this link cannot upload a geofence")
+
+    async def download_fence(self) -> list[tuple[float, float]]:
+        """The inclusion polygon the autopilot holds (empty: none), read back from it."""
+        raise LinkError(f"{self}: this link cannot download a geofence")
 
     # what each backend provides
     @abstractmethod

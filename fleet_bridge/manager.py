@@ -9,6 +9,7 @@ faster than real time. Every decision and fault goes to events.jsonl.
 from __future__ import annotations
 
 import asyncio
+import math
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
@@ -23,6 +24,7 @@ from mission.frames import FieldFrame
 from mission.geometry import closest_pair
 from mission.scenario import Scenario
 from mission.sensing import observing
+from mission.sorties import SortiePlan, overhead_s, plan
 from mission.step import CoverageStep, TickRecord
 
 from .link import TIME_JUMP_S, LinkError, VehicleLink, VehicleState, clock, euler_deg, mavlink_text
@@ -49,13 +51,21 @@ SETTINGS: tuple[tuple[str, bool, Callable[[float, float], str | None] | None], .
     ("COM_OBL_RC_ACT", True, _loss_to_rc),
     ("COM_OF_LOSS_T", False, lambda v, _u: f"offboard loss is noticed only after {v:g} s" if v > 2.0 else None),
     ("NAV_DLL_ACT", True, None),
-    ("GF_ACTION", True, lambda v, _u: "no action on a geofence breach" if int(v) == 0 else None),
+    ("GF_ACTION", True, lambda v, _u: {0: "no action on a geofence breach",
+                                       1: "a geofence breach only warns"}.get(int(v))),
     ("MPC_XY_VEL_MAX", False, lambda v, u: f"the autopilot caps speed at {v:g} m/s, below the mission's u_max "
                                            f"{u:g} m/s" if v < u else None),
     ("COM_LOW_BAT_ACT", True, lambda v, _u: "a low battery only warns" if int(v) == 0 else None),
     ("BAT_LOW_THR", False, None),
     ("BAT_CRIT_THR", False, None),
+    ("MPC_TKO_SPEED", False, None),          # the sortie estimate's climb ...
+    ("MPC_LAND_SPEED", False, None),         # ... and landing speeds
 )
+RETURN_EXTRA_S = 30.0    # s a sortie ending in Return adds to the landing (PX4 climbs to RTL_RETURN_ALT first)
+STOP_SPEED = 0.5        # m/s: at the end, vehicles slow below this in offboard before they land ...
+STOP_WAIT_S = 5.0       # ... waiting at most this long
+FENCE_TOL_DEG = 2e-7     # deg: a fence vertex read back may differ by MISSION_ITEM_INT's rounding (1e-7)
+FAILSAFE_TEXT_S = 5.0    # s: the autopilot's warnings this recent name the failsafe that took a vehicle
 HOLD_WAIT_S = 24 * 3600.0   # s: an operator's hold lasts until they land or return the fleet (or a pilot does)
 
 
@@ -81,6 +91,7 @@ class Member:
     seen_rejected: int = 0              # ... and positions not believed
     trust_wall: float = -1e9            # when those were last reported (rate limit)
     camera: bool = False                # its camera component shoots (else the virtual camera stands in)
+    params: dict[str, float] = field(default_factory=dict)   # the settings preflight read
     p: np.ndarray = field(default_factory=lambda: np.zeros(2))
     z: float = 0.0
     v: np.ndarray = field(default_factory=lambda: np.zeros(2))
@@ -116,6 +127,9 @@ class MissionManager:
         self.accept_risk = True                       # risky autopilot settings warn (the fly command refuses)
         self.t_offset = 0.0                           # mission time already flown (a resumed mission)
         self.resuming = False
+        self.sortie = 1                               # which battery load of the mission this is (fly --continue)
+        self.plan: SortiePlan | None = None           # the sorties the batteries allow (preflight)
+        self._sortie_over = False                     # this sortie's coverage time ran out before the mission's
 
     # -- events --------------------------------------------------------------
     def event(self, kind: str, **f) -> None:
@@ -230,8 +244,34 @@ class MissionManager:
         if len(self.fleet) > 1:
             d = closest_pair(np.array([mb.p for mb in self.fleet]))[2]
             check("start separation", d > m.controller.d_ca, f"closest pair {d:.2f} m (d_ca = {m.controller.d_ca} m)")
+        self.plan = self._sortie_plan()
+        if self.plan is None:
+            check("sorties", True, "battery endurance unknown (set [fleet] battery_minutes): one sortie, the "
+                                   f"in-flight battery check (below {100 * self.s.battery_home:.0f} %) sends a "
+                                   "vehicle home")
+        else:
+            check("sorties", self.plan.sorties > 0, self.plan.describe())
         self.rec.event("preflight", report=rep)
         return rep
+
+    def _sortie_plan(self) -> SortiePlan | None:
+        """Coverage per battery from each vehicle's charge (and [fleet] battery_minutes, or the autopilot's own
+        estimate of its flight time), down to the battery_home reserve."""
+        endurance = {}
+        for mb in self.fleet:
+            st = mb.link.state
+            if not math.isfinite(st.battery):
+                continue
+            if self.m.fleet.battery_minutes is not None:
+                endurance[st.sysid] = 60.0 * self.m.fleet.battery_minutes * (st.battery - self.s.battery_home)
+            elif math.isfinite(st.battery_time_s) and st.battery > 0:
+                endurance[st.sysid] = st.battery_time_s * (st.battery - self.s.battery_home) / st.battery
+        p = self.fleet[0].params
+        extra = RETURN_EXTRA_S + float(np.hypot(self.sc.flight_box.x1 - self.sc.flight_box.x0,
+                                                self.sc.flight_box.y1 - self.sc.flight_box.y0)) / self.m.fleet.u_max
+        over = overhead_s(self.m.fleet.z_c, p.get("MPC_TKO_SPEED", 1.5) or 1.5, p.get("MPC_LAND_SPEED", 0.7) or 0.7) \
+            + (extra if self.s.on_end == "return" else 0.0)
+        return plan(max(0.0, self.time_limit - self.t_offset), endurance, over)
 
     async def _settings_checks(self, mb: Member, check) -> None:
         """The autopilot settings that decide what a lost or fleeing vehicle does (PX4 names). A risky value
@@ -243,6 +283,7 @@ class MissionManager:
             except LinkError as e:
                 check(f"vehicle {sysid} {name}", False, str(e))
                 continue
+            mb.params[name] = val
             why = risk(val, self.m.fleet.u_max) if risk else None
             detail = f"{val:g}"
             if why:
@@ -255,8 +296,10 @@ class MissionManager:
         rep = await self.preflight()
         if not all(r["ok"] for r in rep):
             raise PreflightError(rep)
+        rejoin = self.resuming and all(mb.link.state.armed and not mb.link.state.landed for mb in self.fleet)
         try:
-            if self.resuming and all(mb.link.state.armed and not mb.link.state.landed for mb in self.fleet):
+            await self._fences(required=not rejoin)
+            if rejoin:
                 await self._rejoin()
             else:
                 await self._take_off()
@@ -264,13 +307,15 @@ class MissionManager:
         finally:
             await self._come_home()
         outcome = self.outcome()
-        return self.rec.close(completed=outcome == "completed", outcome=outcome)
+        sorties = {} if self.plan is None else {"sorties_planned": self.sortie - 1 + self.plan.sorties}
+        return self.rec.close(completed=outcome == "completed", outcome=outcome, sortie=self.sortie, **sorties)
 
     def outcome(self) -> str:
         """completed: ran to its end, every vehicle down and disarmed or handed back (a low-battery return,
         a pilot's takeover);
         aborted: operator or signal; vehicles_lost: a link lost before the end; incomplete: a vehicle
-        refused, dropped out or not seen landed."""
+        refused, dropped out or not seen landed; sortie_done: this battery load's coverage is flown and everyone
+        is down, the mission goes on with fresh batteries (fly --continue)."""
         if self._abort.is_set():
             return "aborted"
         if any(mb.why_out.startswith("silent") for mb in self.fleet) or self._unlanded_silent:
@@ -278,7 +323,7 @@ class MissionManager:
         handed_back = ("low battery", "handed over")
         if any(not mb.active and not mb.why_out.startswith(handed_back) for mb in self.fleet) or self._unlanded:
             return "incomplete"
-        return "completed"
+        return "sortie_done" if self._sortie_over else "completed"
 
     async def _all(self, fn: Callable[[Member], Awaitable[None]], members: list[Member] | None = None,
                    what: str = "") -> None:
@@ -304,6 +349,37 @@ class MissionManager:
             mb.active = False
             mb.why_out = why
             self.event("vehicle_out", vehicle=mb.link.state.sysid, reason=why)
+
+    async def _fences(self, required: bool = True) -> None:
+        """The flight box (plus fence_margin) as every vehicle's own geofence, uploaded and read back before
+        it flies: if the bridge or its link dies, the autopilot still keeps it over the field (GF_ACTION).
+        Not ``required`` (rejoining vehicles in the air, whose fence from take-off stays on board), a failure
+        is reported and the mission goes on."""
+        if not self.s.fence:
+            self.event("warning", text="no autopilot geofence (--no-fence): only the bridge keeps the vehicles "
+                                       "inside the field")
+            return
+        box = self.sc.flight_box.expanded(self.s.fence_margin)
+        corners = [(box.x0, box.y0), (box.x1, box.y0), (box.x1, box.y1), (box.x0, box.y1)]
+        poly = [(float(lat), float(lon)) for lat, lon, _ in (self.frame.to_geodetic(x, y, 0.0) for x, y in corners)]
+        rep: list[dict] = []
+
+        async def one(mb: Member) -> None:
+            name = f"vehicle {mb.link.state.sysid} geofence"
+            try:
+                await mb.link.upload_fence(poly)
+                back = await mb.link.download_fence()
+            except LinkError as e:
+                rep.append({"check": name, "ok": False, "detail": f"{e} (fly --no-fence to fly without one)"})
+                return
+            err = np.abs(np.array(back) - np.array(poly)).max() if len(back) == len(poly) else np.inf
+            rep.append({"check": name, "ok": bool(err <= FENCE_TOL_DEG),
+                        "detail": f"{len(poly)} vertices, flight box + {self.s.fence_margin:g} m; read back "
+                                  + ("identical" if err <= FENCE_TOL_DEG else f"different: {back}")})
+        await asyncio.gather(*(one(mb) for mb in self.fleet))
+        self.event("fence", polygon=poly, margin=self.s.fence_margin, report=rep)
+        if not all(r["ok"] for r in rep) and required:
+            raise PreflightError(rep)
 
     async def _take_off(self) -> None:
         z_c = self.m.fleet.z_c
@@ -532,6 +608,12 @@ class MissionManager:
         if self.t_offset + t_now - self.t0 >= self.time_limit:
             self.event("time_limit", J_fraction=st.J / st.J0)
             return True
+        if self.plan is not None and self.plan.sorties > 1 and t_now - self.t0 >= self.plan.per_sortie_s:
+            self._sortie_over = True
+            self.event("sortie_end", sortie=self.sortie, sorties=self.sortie - 1 + self.plan.sorties,
+                       J_fraction=st.J / st.J0, detail="the batteries' coverage time is flown: everyone lands; swap "
+                       "the batteries, then fleet-bridge fly --continue RUN_DIR")
+            return True
         return False
 
     def _publish(self, rec: TickRecord) -> None:
@@ -578,12 +660,13 @@ class MissionManager:
         st = mb.link.state
         kind = "pilot_takeover" if st.mode in PILOT_MODES else "autopilot_failsafe"
         stall = self._last_tick_gap > self.s.own_stall_s
+        said = st.warnings(since=clock() - FAILSAFE_TEXT_S)    # e.g. "Geofence: approaching or outside geofence"
         mb.handed_over = True
         mb.link.streaming = False
         detail = (f"after a bridge stall of {self._last_tick_gap:.2f} s without setpoints: the autopilot's "
                   "offboard-loss failsafe, caused by the bridge") if stall else \
             "the vehicle left OFFBOARD without the bridge asking: it is no longer commanded"
-        self.event(kind, vehicle=st.sysid, mode=st.mode, bridge_stall=stall, detail=detail)
+        self.event(kind, vehicle=st.sysid, mode=st.mode, bridge_stall=stall, detail=detail, autopilot_says=said)
         self._drop(mb, f"handed over: {kind} ({st.mode})")
 
     async def _try(self, coro: Awaitable[None]) -> bool:
@@ -602,6 +685,10 @@ class MissionManager:
             return
         for mb in flying:
             mb.link.set_velocity(0.0, 0.0, 0.0)
+        # stop in offboard first, then land where they stopped: PX4's Land at speed runs on (6 m from 4.4 m/s,
+        # measured), towards the fence; a zero velocity setpoint stops it in about 2 m
+        await self._until(lambda: all(float(np.hypot(*mb.link.state.vel_ned[:2])) < STOP_SPEED
+                                      for mb in flying if mb.link.streaming), STOP_WAIT_S)
         action = self._end_action or self.s.on_end
         while action == "hold":       # the operator's hold: hover until told to land or return
             self.event("ending", action=action, vehicles=[mb.link.state.sysid for mb in flying])

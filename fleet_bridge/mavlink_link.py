@@ -4,6 +4,8 @@ from __future__ import annotations
 import asyncio
 import math
 import struct
+from collections.abc import Callable
+from functools import partial
 from urllib.parse import urlparse
 
 from pymavlink.dialects.v20 import common as mav
@@ -14,6 +16,13 @@ CAMERA_ID = mav.MAV_COMP_ID_CAMERA     # the camera component of a vehicle (100)
 CAMERA_MESSAGES = ("CAMERA_IMAGE_CAPTURED", "COMMAND_ACK")
 VELOCITY_ONLY = 0xDC7   # ignore position, acceleration, yaw and yaw rate
 RESULTS = {v: k for k, v in vars(mav).items() if k.startswith("MAV_RESULT_") and isinstance(v, int)}
+MISSION_RESULTS = {v: k for k, v in vars(mav).items() if k.startswith("MAV_MISSION_") and isinstance(v, int)
+                   and not k.startswith("MAV_MISSION_TYPE")}
+MISSION_MESSAGES = ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK", "MISSION_COUNT", "MISSION_ITEM_INT")
+FENCE = mav.MAV_MISSION_TYPE_FENCE
+VERTEX = mav.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION
+TRANSFER_TIMEOUT_S = 1.0     # s for the autopilot's next mission-protocol message ...
+TRANSFER_RETRIES = 5         # ... this many times, re-sending our last one, before the transfer fails
 
 
 def parse_udp(url: str) -> tuple[str, str, int]:
@@ -39,6 +48,7 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
         self._tasks: list[asyncio.Task] = []
         self.streaming = False
         self.peer: tuple | None = None      # the autopilot's address, pinned at its first heartbeat
+        self._mission: asyncio.Queue | None = None     # mission-protocol messages while a transfer runs
 
     # -- transport ---------------------------------------------------------
     def connection_made(self, transport):
@@ -76,18 +86,25 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
             self.state.sysid = src
             if self.tlog:
                 self.tlog.write_packet(m.get_msgbuf())
-            name = m.get_type()
-            if name == "COMMAND_ACK":
-                fut = self._acks.get((comp, m.command))
-                if fut and not fut.done():
-                    fut.set_result(m.result)
-            elif name == "PARAM_VALUE":
-                pid = m.param_id if isinstance(m.param_id, str) else m.param_id.decode()
-                fut = self._params.get(pid.split("\x00")[0])
-                if fut and not fut.done():
-                    fut.set_result((m.param_value, m.param_type))
-            else:
-                self.state.apply(name, m.to_dict(), now)
+            self._take(m, comp, now)
+
+    def _take(self, m, comp: int, now: float) -> None:
+        """A message believed to come from the vehicle: to the command, parameter or mission waiter, or the state."""
+        name = m.get_type()
+        if name == "COMMAND_ACK":
+            fut = self._acks.get((comp, m.command))
+            if fut and not fut.done():
+                fut.set_result(m.result)
+        elif name in MISSION_MESSAGES:
+            if self._mission is not None and getattr(m, "mission_type", 0) == FENCE:
+                self._mission.put_nowait(m)
+        elif name == "PARAM_VALUE":
+            pid = m.param_id if isinstance(m.param_id, str) else m.param_id.decode()
+            fut = self._params.get(pid.split("\x00")[0])
+            if fut and not fut.done():
+                fut.set_result((m.param_value, m.param_type))
+        else:
+            self.state.apply(name, m.to_dict(), now)
 
     # -- lifecycle -----------------------------------------------------------
     async def connect(self, timeout: float = 15.0) -> None:
@@ -199,6 +216,60 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
 
     async def trigger_distance(self, distance_m: float) -> None:
         await self.command(mav.MAV_CMD_DO_SET_CAM_TRIGG_DIST, distance_m, 0, 1 if distance_m > 0 else 0)
+
+    # -- the mission protocol, for the fence (MAV_MISSION_TYPE_FENCE) ------------------------------------------
+    async def _exchange(self, send, want: tuple[str, ...], seq: int | None = None):
+        """Send (and re-send on silence) until the autopilot answers with one of ``want`` (item ``seq``)."""
+        assert self._mission is not None
+        for _ in range(TRANSFER_RETRIES + 1):
+            send()
+            try:
+                async with asyncio.timeout(TRANSFER_TIMEOUT_S):
+                    while True:
+                        m = await self._mission.get()
+                        if m.get_type() in want and (seq is None or m.seq == seq):
+                            return m
+            except TimeoutError:
+                continue
+        raise LinkError(f"{self}: geofence transfer: no answer (waiting for {' or '.join(want)})")
+
+    async def upload_fence(self, polygon: list[tuple[float, float]]) -> None:
+        sid, n = self.state.sysid, len(polygon)
+
+        def item(seq: int) -> None:
+            lat, lon = polygon[seq]
+            self.tx.mission_item_int_send(sid, 1, seq, mav.MAV_FRAME_GLOBAL, VERTEX, 0, 0, n, 0, 0, 0,
+                                          round(lat * 1e7), round(lon * 1e7), 0, FENCE)
+        self._mission = asyncio.Queue()
+        try:
+            last: Callable[[], None] = partial(self.tx.mission_count_send, sid, 1, n, FENCE)   # re-sent on silence
+            while True:
+                m = await self._exchange(last, ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"))
+                if m.get_type() == "MISSION_ACK":
+                    if m.type != mav.MAV_MISSION_ACCEPTED:
+                        raise LinkError(f"{self}: geofence refused: {MISSION_RESULTS.get(m.type, m.type)}")
+                    return
+                if not 0 <= m.seq < n:
+                    raise LinkError(f"{self}: geofence upload: the autopilot asked for item {m.seq} of {n}")
+                last = partial(item, m.seq)
+        finally:
+            self._mission = None
+
+    async def download_fence(self) -> list[tuple[float, float]]:
+        sid = self.state.sysid
+        self._mission = asyncio.Queue()
+        try:
+            m = await self._exchange(partial(self.tx.mission_request_list_send, sid, 1, FENCE), ("MISSION_COUNT",))
+            points = []
+            for seq in range(m.count):
+                it = await self._exchange(partial(self.tx.mission_request_int_send, sid, 1, seq, FENCE),
+                                          ("MISSION_ITEM_INT",), seq)
+                if it.command == VERTEX:
+                    points.append((it.x * 1e-7, it.y * 1e-7))
+            self.tx.mission_ack_send(sid, 1, mav.MAV_MISSION_ACCEPTED, FENCE)
+            return points
+        finally:
+            self._mission = None
 
     async def get_param(self, name: str, integer: bool) -> float:
         loop = asyncio.get_running_loop()

@@ -13,6 +13,7 @@ from typing import Any
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.camera import CameraAsync
+from mavsdk.asyncio.plugins.geofence import FenceType, GeofenceAsync, GeofenceData, Point, Polygon
 from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
 from mavsdk.asyncio.plugins.offboard import OffboardAsync
 from mavsdk.asyncio.plugins.param import ParamAsync
@@ -60,6 +61,7 @@ class MavsdkLink(VehicleLink):
         self.telemetry: Any = None
         self.direct: Any = None
         self.camera: Any = None
+        self.geofence: Any = None
 
     async def connect(self, timeout: float = 15.0) -> None:
         sdk = _SDKS.get(self.url)
@@ -92,6 +94,7 @@ class MavsdkLink(VehicleLink):
         self.telemetry = TelemetryAsync(self.system)
         self.direct = MavlinkDirectAsync(self.system)
         self.camera = CameraAsync(self.system)
+        self.geofence = GeofenceAsync(self.system)
         self._tasks = [asyncio.create_task(self._listen()), asyncio.create_task(self._stream())]
         await self.telemetry.set_rate_position(20.0)
         await self.wait_for(lambda: self.state.heartbeat_wall > 0, timeout, "a heartbeat")
@@ -193,6 +196,18 @@ class MavsdkLink(VehicleLink):
         result = json.loads(ack.fields_json or "{}").get("result") if ack is not None else None
         if result != mav.MAV_RESULT_ACCEPTED:
             raise LinkError(f"{self}: camera trigger distance refused (result {result})")
+
+    async def upload_fence(self, polygon: list[tuple[float, float]]) -> None:
+        if not polygon:
+            await self._call("clear geofence", self.geofence.clear_geofence())
+            return
+        fence = GeofenceData([Polygon([Point(lat, lon) for lat, lon in polygon], FenceType.INCLUSION)], [])
+        await self._call("upload geofence", self.geofence.upload_geofence(fence))
+
+    async def download_fence(self) -> list[tuple[float, float]]:
+        fence = await self._call("download geofence", self.geofence.download_geofence())
+        return [(p.latitude_deg, p.longitude_deg) for poly in fence.polygons
+                if poly.fence_type == FenceType.INCLUSION for p in poly.points]
 
     async def get_param(self, name: str, integer: bool) -> float:
         getter = self.param.get_param_int if integer else self.param.get_param_float

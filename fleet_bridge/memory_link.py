@@ -13,6 +13,9 @@ from __future__ import annotations
 import asyncio
 import random
 
+import numpy as np
+import pymap3d
+
 from sim.px4 import Mode
 from sim.telemetry import Faults, Streams, message
 from sim.vehicle import FRAME_LOCAL_NED, Refused, Vehicle
@@ -35,6 +38,7 @@ class MemoryVehicle:
         self.link: MemoryLink | None = None
         self.rng = random.Random(seed)
         self.dropped_in = 0
+        self.fence: list[tuple[float, float]] = []     # as uploaded (lat, lon), for the download
 
 
 class MemoryFleet:
@@ -72,10 +76,18 @@ class MemoryFleet:
             for mv in self.vehicles:
                 v = mv.model
                 v.step(dt)
+                while v.texts:
+                    severity, text = v.texts.popleft()
+                    self._say(mv, severity, text)
                 mv.faults.apply(v)
                 for msg_id in mv.streams.due(v.t):
                     self._deliver(mv, msg_id)
             await asyncio.sleep(max(0.0, start + self.t - loop.time()))
+
+    def _say(self, mv: MemoryVehicle, severity: int, text: str) -> None:
+        """The vehicle's STATUSTEXT, as the UDP emulator sends it."""
+        if mv.link is not None and not mv.faults.silent(mv.model.t):
+            mv.link.receive("STATUSTEXT", {"severity": severity, "text": text[:50]})
 
     def _deliver(self, mv: MemoryVehicle, msg_id: int) -> None:
         link = mv.link
@@ -180,6 +192,21 @@ class MemoryLink(VehicleLink):
 
     async def stop_offboard(self) -> None:
         await self.hold()
+
+    async def upload_fence(self, polygon: list[tuple[float, float]]) -> None:
+        self._reachable()
+        mv = self.mv
+        mv.fence = [(round(lat, 7), round(lon, 7)) for lat, lon in polygon]    # MISSION_ITEM_INT's 1e-7 degrees
+        if mv.fence:
+            lat, lon = np.array(mv.fence).T
+            n, e, _ = pymap3d.geodetic2ned(lat, lon, mv.home[2], *mv.home)
+            mv.model.fence = np.column_stack([n, e])
+        else:
+            mv.model.fence = None
+
+    async def download_fence(self) -> list[tuple[float, float]]:
+        self._reachable()
+        return list(self.mv.fence)
 
     async def get_param(self, name: str, integer: bool) -> float:
         self._reachable()

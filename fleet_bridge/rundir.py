@@ -35,7 +35,7 @@ from mission.scenario import Scenario
 from mission.sensing import observing
 from mission.step import TickRecord
 
-from .images import QUALITY_KEYS, quality, virtual_name, write_images
+from .images import QUALITY_KEYS, quality, read_rows, virtual_name, write_images
 
 FLUSH_S = 1.0
 LATEST_S = 1.0      # s of mission time between resume states: a crash loses at most this much coverage
@@ -109,11 +109,18 @@ class RunRecorder:
         self.virtual_camera = virtual_camera
         self.captures: list[tuple[tuple, str, tuple[float, float, float]]] = []   # real ones: row, file, geo
         self.real_camera: set[int] = set()         # vehicle ids whose camera reports captures
+        self.sortie = 1                            # the battery load being flown (in the resume state)
+        self.earlier: list[tuple[tuple, str, tuple[float, float, float]]] = []   # photos of the run so far
         mode = "a" if resume else "w"
         if resume:
             for name in ("timeseries.csv", "controller.csv", "psi/index.csv"):
                 _trim_partial_line(self.dir / name)
             self.summary.resume_from(self.dir / "summary.json")
+            self.earlier = read_rows(self.dir)
+            if self.camera is not None:            # its numbering goes on where the earlier photos stopped
+                for (vehicle, index, *_), name, _geo in self.earlier:
+                    if name == virtual_name(vehicle, index) and 1 <= vehicle <= self.n:
+                        self.camera.count[vehicle - 1] = max(self.camera.count[vehicle - 1], index)
         self._snap = len(list((self.dir / "psi").glob("psi_*.npy"))) if resume else 0
         if not resume:
             (self.dir / "mission.toml").write_text(dump_mission(sc.mission))
@@ -194,7 +201,8 @@ class RunRecorder:
         tmp = self.dir / "psi" / "latest.tmp.npy"
         np.save(tmp, self.sc.state.psi.reshape(self.sc.grid.shape))
         tmp.replace(self.dir / "psi" / "latest.npy")
-        (self.dir / "psi" / "latest.json.tmp").write_text(json.dumps({"t": t, "J": self.sc.state.J}))
+        (self.dir / "psi" / "latest.json.tmp").write_text(json.dumps({"t": t, "J": self.sc.state.J,
+                                                                             "sortie": self.sortie}))
         (self.dir / "psi" / "latest.json.tmp").replace(self.dir / "psi" / "latest.json")
         self._last_latest = t
 
@@ -236,7 +244,7 @@ class RunRecorder:
         """images.csv, geo.txt and the coverage quality, when the mission has a camera."""
         if self.camera is None:
             return {}
-        rows = [(r, virtual_name(r[0], r[1]), None) for r in self.camera.rows] + self.captures
+        rows = self.earlier + [(r, virtual_name(r[0], r[1]), None) for r in self.camera.rows] + self.captures
         rows.sort(key=lambda e: (e[0][0], e[0][2]))
         ph = Photos.from_rows([r for r, _, _ in rows])
         lat, lon, alt = self.frame.to_geodetic(ph.x, ph.y, ph.z) if len(ph) else ([], [], [])

@@ -66,6 +66,7 @@ class FleetConfig(_Model):
     start: list[Pair] = Field(min_length=1)
     z_c: float = Field(10.0, gt=0)
     u_max: float = Field(5.0, gt=0)
+    battery_minutes: float | None = Field(None, gt=0)   # flight time of a full battery (None: the autopilot's estimate)
 
     @property
     def n(self) -> int:
@@ -186,6 +187,8 @@ class FlightConfig(_Model):
     takeoff_timeout: float = Field(60.0, gt=0)           # s
     preflight_wait: float = Field(15.0, ge=0)            # s for every vehicle's telemetry before the gate judges
     land_timeout: float = Field(120.0, gt=0)             # s
+    fence: bool = True                                   # upload the flight box as the autopilots' own geofence ...
+    fence_margin: float = Field(5.0, ge=0)               # ... this many metres outside it (PX4 stops 6 m on from 4.4 m/s)
 
 
 class MqttConfig(_Model):

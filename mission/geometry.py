@@ -25,3 +25,14 @@ def closest_pair(p: np.ndarray) -> tuple[int, int, float]:
     i, j = divmod(k, len(p))
     d = float(dist[i, j])
     return (i, j, d) if math.isfinite(d) else (-1, -1, math.inf)
+
+
+def inside_polygon(poly: np.ndarray, p: np.ndarray) -> bool:
+    """Whether point p lies inside the simple polygon poly (K, 2), by the even-odd rule (boundary: either)."""
+    poly = np.asarray(poly, dtype=float)
+    x, y = float(p[0]), float(p[1])
+    a, b = poly, np.roll(poly, -1, axis=0)
+    crosses = (a[:, 1] > y) != (b[:, 1] > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xs = a[:, 0] + (y - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
+    return bool(np.count_nonzero(crosses & (x < xs)) % 2)

@@ -23,6 +23,7 @@ from mission.errors import InputError
 
 from .camera import COMPONENT_ID as CAMERA_ID
 from .camera import EmulatedCamera
+from .fence import FenceStore
 from .px4 import INT, PARAMS, RANGES, Mode
 from .telemetry import DEFAULT_RATES, Faults, Streams, geodetic, message
 from .vehicle import Refused, Vehicle
@@ -75,6 +76,7 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
         self._rng = random.Random(fleet.seed * 1000 + index)
         self.gcs_seen = False
         self.camera = EmulatedCamera(self) if fleet.camera else None
+        self.fence = FenceStore(self.tx, self.model, home)
         self._pending_sp: float | None = None
         self._position_sent: float | None = None
 
@@ -182,10 +184,6 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
             if math.isfinite(value) and lo <= value <= hi:
                 self.model.params[name] = value
             self._param_value(name, list(PARAMS).index(name))
-
-    def _mission_list(self, m) -> None:
-        """No mission on board: an empty one of the type asked for, as PX4 answers a fresh vehicle."""
-        self.tx.mission_count_send(m.get_srcSystem(), m.get_srcComponent(), 0, getattr(m, "mission_type", 0))
 
     def _ftp(self, m) -> None:
         """MAVLink FTP as this PX4 build answers a ground station: no file system behind it, so every open is
@@ -317,6 +315,7 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
         f.apply(v)
         for msg_id in self.streams.due(v.t):
             self._send(msg_id)
+        self.fence.tick()
         if self.camera is not None:
             self.camera.tick()
 
@@ -324,8 +323,13 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
 _HANDLERS = {"COMMAND_LONG": EmulatedVehicle._command_long, "COMMAND_INT": EmulatedVehicle._command_int,
              "SET_POSITION_TARGET_LOCAL_NED": EmulatedVehicle._setpoint,
              "PARAM_REQUEST_LIST": EmulatedVehicle._param_list, "PARAM_REQUEST_READ": EmulatedVehicle._param_read,
-             "PARAM_SET": EmulatedVehicle._param_set, "MISSION_REQUEST_LIST": EmulatedVehicle._mission_list,
-             "FILE_TRANSFER_PROTOCOL": EmulatedVehicle._ftp}
+             "PARAM_SET": EmulatedVehicle._param_set, "FILE_TRANSFER_PROTOCOL": EmulatedVehicle._ftp,
+             # the mission protocol: geofences (sim.fence); no mission or rally items
+             "MISSION_COUNT": lambda ev, m: ev.fence.count(m), "MISSION_ITEM_INT": lambda ev, m: ev.fence.item(m),
+             "MISSION_REQUEST_LIST": lambda ev, m: ev.fence.request_list(m),
+             "MISSION_REQUEST_INT": lambda ev, m: ev.fence.request(m),
+             "MISSION_REQUEST": lambda ev, m: ev.fence.request(m),
+             "MISSION_CLEAR_ALL": lambda ev, m: ev.fence.clear(m)}
 
 
 def _factory(ev: EmulatedVehicle):

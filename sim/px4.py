@@ -49,6 +49,9 @@ def mode_name(custom_mode: int) -> str:
 # COM_OBL_RC_ACT: what PX4 does after COM_OF_LOSS_T without offboard setpoints
 OFFBOARD_LOSS_ACTIONS = {0: Mode.POSCTL, 1: Mode.ALTCTL, 2: Mode.POSCTL, 3: Mode.RTL, 4: Mode.LAND, 5: Mode.HOLD}
 
+# GF_ACTION: what PX4 does on a geofence breach (1 only warns, 4 is flight termination)
+FENCE_ACTIONS = {2: Mode.HOLD, 3: Mode.RTL, 5: Mode.LAND}
+
 INT, REAL = "INT32", "REAL32"
 
 # allowed ranges (PX4 rejects a PARAM_SET outside them); unlisted parameters take any value >= 0

@@ -15,7 +15,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .px4 import OFFBOARD_LOSS_ACTIONS, PARAMS, Mode
+from mission.geometry import inside_polygon
+
+from .px4 import FENCE_ACTIONS, OFFBOARD_LOSS_ACTIONS, PARAMS, Mode
 
 TAU = 0.35            # s, velocity response
 # Measured on the PX4 SITL (SIH) build with the same scripted session (tests/conformance.py):
@@ -24,6 +26,9 @@ VEL_TI = 15.0         # s ... and the rest is closed slowly (2.43 m/s after 5 s)
 SPOOLUP_S = 2.5       # s from the take-off command to leaving the ground
 TKO_RAMP_S = 4.0      # s over which the climb speed ramps up to MPC_TKO_SPEED
 POS_GAIN = 1.0        # 1/s, position hold and position setpoints
+BRAKE_DELAY_S = 0.6   # s: entering Hold, Land or Return at speed, PX4 stops where it comes to rest, v (this +
+                      # v / 2 MPC_ACC_HOR) ahead (measured: Hold 3.3 m past a geofence crossed at 3 m/s; Land from
+                      # 4.4 m/s lands 6.2 m on)
 HOVER_DRAIN = 1 / 1500.0   # battery fraction per second hovering (25 min)
 SPEED_DRAIN = 1 / 60000.0  # extra per (m/s)^2 per second
 
@@ -99,6 +104,8 @@ class Vehicle:
         self.events: list[tuple[float, str]] = []
         self.texts: deque = deque(maxlen=50)     # (severity, text) for STATUSTEXT, worded as PX4 words them
         self.home_amsl: float | None = None     # for the RTL message (the emulator sets it)
+        self.fence: np.ndarray | None = None    # inclusion polygon (K, 2), north/east metres from home
+        self._outside = False                   # breached and not back inside yet (one action per breach)
 
     # -- state -------------------------------------------------------------
     @property
@@ -127,6 +134,9 @@ class Vehicle:
         if mode is not self.mode:
             self.mode = mode
             self.hold_point = self.pos.copy()
+            if mode in (Mode.HOLD, Mode.LAND, Mode.RTL) and not self.landed:
+                vh = self.vel[:2]
+                self.hold_point[:2] += vh * (BRAKE_DELAY_S + float(np.hypot(*vh)) / (2 * self.params["MPC_ACC_HOR"]))
             self._rtl_phase = 0
             self._rtl_alt = 0.0
             self.note(f"mode {mode.name}" + (f" ({why})" if why else ""))
@@ -255,15 +265,44 @@ class Vehicle:
                 and self.t - self._armed_at > P["COM_DISARM_PRFLT"]:
             self.disarm(why="auto preflight disarming")
             self.note("auto-disarm before takeoff")
-        target = self._velocity_target() if self.armed else np.zeros(3)
+        if self.armed:
+            target = self._velocity_target()
+        else:                                    # motors off (flight termination): it comes down
+            target = np.array([0.0, 0.0, 0.0 if self.landed else P["MPC_Z_VEL_MAX_DN"]])
         self._respond(target, dt)
         self.pos += self.vel * dt
         self._ground(dt)
+        self._check_fence()
         speed2 = float(self.vel @ self.vel)
         if self.armed:
             self.battery = max(0.0, self.battery - dt * (HOVER_DRAIN + SPEED_DRAIN * speed2))
         if abs(self.vel[0]) + abs(self.vel[1]) > 0.3:
             self.yaw = math.atan2(self.vel[1], self.vel[0])
+
+    def _check_fence(self) -> None:
+        """PX4's geofence: leaving the uploaded inclusion polygon in flight triggers GF_ACTION once (none,
+        warning, Hold, Return, flight termination, Land); being back inside re-arms it. Measured on PX4 SIH
+        (GF_PREDICT 0): crossing the fence east at 3 m/s in offboard, it switches to Hold and stops 3.3 m past, saying
+        "Geofence: approaching or outside geofence" and "Failsafe activated" (severity 2)."""
+        if self.fence is None or not self.armed or self.landed:
+            return
+        if inside_polygon(self.fence, self.pos[:2]):
+            self._outside = False
+            return
+        if self._outside:
+            return
+        self._outside = True
+        action = int(self.params["GF_ACTION"])
+        if action == 0:
+            return
+        self.say(CRITICAL, "Geofence: approaching or outside geofence")
+        self.note("geofence breach")
+        if action == 4:
+            self.disarm(force=True, why="flight termination")
+        elif action in FENCE_ACTIONS:
+            self._set_mode(FENCE_ACTIONS[action], "geofence breach")
+        if action != 1:
+            self.say(CRITICAL, "Failsafe activated")        # PX4's words after the breach message (measured)
 
     def _hold(self, point: np.ndarray) -> np.ndarray:
         return POS_GAIN * (point - self.pos)
@@ -345,8 +384,8 @@ class Vehicle:
         sp = self.setpoint
         if self.landed or not (self.mode is Mode.OFFBOARD and sp is not None and sp.pos is None):
             self._vint[:] = 0.0          # position-controlled modes close their own error
-        else:                            # velocity-only offboard setpoints: the response measured on PX4 SIH
-            self._vint += (h - self.vel[:2]) * dt / VEL_TI
+        else:                            # velocity-only offboard setpoints: the response measured on PX4 SIH,
+            self._vint += (h - self.vel[:2]) * dt / VEL_TI      # the same slowing down (a slow tail) as speeding up
             h = VEL_FF * h + self._vint
         vz = min(max(target[2], -P["MPC_Z_VEL_MAX_UP"]), P["MPC_Z_VEL_MAX_DN"])
         dv = (np.array([h[0], h[1], vz]) - self.vel) * min(1.0, dt / TAU)

@@ -70,6 +70,11 @@ def step_response(samples: list, t0: float, target: float) -> dict:
             "overshoot": round(float(v.max()) / target - 1, 3), "top_speed": round(float(v.max()), 2)}
 
 
+def _north(link: MavlinkLink) -> float:
+    """Metres north of home (a flat-earth approximation, fine over a few tens of metres)."""
+    return (link.state.lat - link.state.home[0]) * 111_320.0
+
+
 async def session(url: str) -> dict:
     """The scripted session against the vehicle on ``url`` (pymavlink backend); the vehicle ends landed."""
     link = MavlinkLink(url)
@@ -123,9 +128,12 @@ async def session(url: str) -> dict:
             await _sample(link, 0.05, samples, modes)
         out.update(step_response(samples, t_step, STEP_SPEED))
         out["step_trace"] = [(round(t - t_step, 3), round(vn, 2)) for t, vn, *_ in samples if t >= t_step]
+        n0, north = _north(link), []
         while clock() - t_step < STEP_S + 3.0:
             link.set_velocity(0.0, 0.0, 0.0)
             await _sample(link, 0.05, samples, modes)
+            north.append(_north(link))
+        out["stop_m"] = round(max(north) - n0, 1)       # how far a zero velocity setpoint lets it run on
         link.streaming = False                     # the companion stops: the autopilot's own failsafe
         out["failsafe_s"] = await _until(link, lambda: link.state.mode != "OFFBOARD", 10, samples, modes)
         out["failsafe_mode"] = link.state.mode
@@ -163,6 +171,7 @@ TOLERANCES = {
     "hover_alt": ("abs", 1.2),        # PX4 SIH's relative altitude wanders by about a metre (3.9-5.6 m seen)
     "failsafe_s": ("abs", 1.1),       # both seen through 1 Hz heartbeats
     "top_speed": ("rel", 0.1),
+    "stop_m": ("abs", 1.3),          # PX4 runs on longer (a slow tail, 0.4 m/s after 1.5 s): 2.9 m vs 1.9 m
     "t63_s": ("abs", 0.4),
     "overshoot": ("abs", 0.1),
     "rtl_max_alt": ("abs", 3.0),
@@ -170,10 +179,10 @@ TOLERANCES = {
 }
 
 
-def compare(emulator: dict, px4: dict) -> list[dict]:
+def compare(emulator: dict, px4: dict, tolerances: dict | None = None) -> list[dict]:
     """One row per measured item: both values, the tolerance and whether the emulator is within it."""
     rows = []
-    for key, (how, tol) in TOLERANCES.items():
+    for key, (how, tol) in (tolerances or TOLERANCES).items():
         e, p = emulator.get(key), px4.get(key)
         if how == "same":
             ok = e == p
@@ -193,3 +202,78 @@ def table(rows: list[dict]) -> str:
     body = [f"| {r['item']} | {r['px4']} | {r['emulator']} | {r['tolerance']} | {'yes' if r['ok'] else 'NO'} |"
             for r in rows]
     return "\n".join([head, *body])
+
+
+FENCE_HALF_M = 8.0     # m: the fence session's square around the vehicle's home
+
+
+async def fence_session(url: str) -> dict:
+    """Upload a square geofence around the vehicle, read it back, fly east out of it in offboard, and see what
+    the autopilot does (GF_ACTION, the PX4 default 2: Hold); the vehicle ends landed."""
+    import pymap3d
+
+    link = MavlinkLink(url)
+    samples: list = []
+    modes: list = []
+    out: dict = {}
+    await link.connect(timeout=20)
+    try:
+        lat0, lon0, alt0 = link.state.home
+        corners = [(-FENCE_HALF_M, -FENCE_HALF_M), (-FENCE_HALF_M, FENCE_HALF_M), (FENCE_HALF_M, FENCE_HALF_M),
+                   (FENCE_HALF_M, -FENCE_HALF_M)]
+        poly = [tuple(float(v) for v in pymap3d.ned2geodetic(n, e, 0.0, lat0, lon0, alt0)[:2]) for n, e in corners]
+        out["fence_upload"] = await _result(link.upload_fence(poly))
+        back = await link.download_fence()
+        out["fence_read_back"] = len(back) == 4 and bool(np.abs(np.array(back) - np.array(poly)).max() < 2e-7)
+        out["GF_ACTION"] = await link.get_param("GF_ACTION", True)
+        await _until(link, lambda: link.state.prearm_ok, 20, samples, modes)
+        out["arm"] = await _result(link.arm())
+        t_arm = clock()
+        while out["arm"] != "ACCEPTED" and clock() - t_arm < 15:      # PX4 settles its heading after start
+            await _sample(link, 0.5, samples, modes)
+            out["arm"] = await _result(link.arm())
+        await _result(link.takeoff(TAKEOFF_ALT))
+        await _until(link, lambda: link.state.alt_rel >= TAKEOFF_ALT - 0.3, 40, samples, modes)
+        await _sample(link, 2.0, samples, modes)
+        link.set_velocity(0.0, 0.0, 0.0)
+        out["offboard"] = await _result(link.start_offboard())
+        await _sample(link, 1.0, samples, modes)
+        east = []
+
+        def east_m() -> float:
+            e = float(pymap3d.geodetic2ned(link.state.lat, link.state.lon, alt0, lat0, lon0, alt0)[1])
+            east.append(e)
+            return e
+        t0 = clock()
+        while clock() - t0 < 15 and link.state.mode == "OFFBOARD":
+            link.set_velocity(0.0, STEP_SPEED, 0.0)
+            await _sample(link, 0.05, samples, modes)
+            east_m()
+        out["breach_mode"] = link.state.mode
+        link.streaming = False
+        await _sample(link, 4.0, samples, modes)        # it stops where the failsafe holds it
+        out["stopped_past_fence_m"] = round(east_m() - FENCE_HALF_M, 1)
+        out["geofence_said"] = any("Geofence" in t for _, t, _ in link.state.texts)
+        out["land"] = await _result(link.land())
+        await _until(link, lambda: not link.state.armed, 60, samples, modes)
+    finally:
+        if link.state.armed:
+            try:
+                await link.land()
+            except LinkError:
+                pass
+        await link.close()
+    return out
+
+
+FENCE_TOLERANCES = {
+    "fence_upload": ("same", None),
+    "fence_read_back": ("same", None),
+    "GF_ACTION": ("same", None),
+    "arm": ("same", None),
+    "offboard": ("same", None),
+    "breach_mode": ("same", None),
+    "geofence_said": ("same", None),
+    "stopped_past_fence_m": ("abs", 1.5),
+    "land": ("same", None),
+}

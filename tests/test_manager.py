@@ -35,7 +35,7 @@ async def test_mission_flies_lands_and_keeps_its_guarantees(tmp_path):
     await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.3, time_limit=120),
                on_fleet=fleets.append)
     kinds = [e["event"] for e in events(tmp_path)]
-    assert kinds[:6] == ["start", "preflight", "arming", "takeoff", "at_altitude", "offboard"]
+    assert kinds[:7] == ["start", "preflight", "fence", "arming", "takeoff", "at_altitude", "offboard"]
     assert "coverage_done" in kinds and kinds[-2:] == ["landed", "end"]
     _head, a = read_ts(tmp_path)
     assert a[-1, 1] <= 0.3 * a[0, 1]

@@ -93,6 +93,23 @@ async def test_emulator_holds_to_px4_in_the_same_scripted_session(px4, tmp_path)
     assert real["COM_OBL_RC_ACT"] == 0 and real["failsafe_mode"] == "RTL"
 
 
+async def test_the_emulators_geofence_holds_to_px4s(px4, tmp_path):
+    """Fence upload, read-back and a breach east at 3 m/s in offboard: PX4 (GF_ACTION 2) holds about 3 m past
+    the fence and says so; the emulator must do the same."""
+    base = free_udp_base(1)
+    home = px4.homes[0]
+
+    async def emulated():
+        async with EmulatedFleet(1, base_port=base, homes=[home]):
+            return await conformance.fence_session(f"udpin://0.0.0.0:{base}")
+    real, emu = await asyncio.gather(conformance.fence_session(api_url(0)), emulated())
+    rows = conformance.compare(emu, real, conformance.FENCE_TOLERANCES)
+    (tmp_path / "fence_conformance.md").write_text(conformance.table(rows))
+    bad = [r for r in rows if not r["ok"]]
+    assert not bad, conformance.table(bad)
+    assert real["breach_mode"] == "HOLD" and real["geofence_said"] and real["fence_read_back"]
+
+
 async def test_preflight_reads_the_real_parameters(px4, tmp_path):
     m = small_mission()
     res = await fly(m, [api_url(i) for i in range(3)], tmp_path, "pymavlink", dry_run=True)
@@ -129,8 +146,10 @@ async def test_px4_flies_the_mission(px4, tmp_path, backend):
         assert len(fs) == 1 and fs[0]["vehicle"] == 3 and fs[0]["mode"] == "HOLD", fs
         ending = next(e for e in events(tmp_path) if e["event"] == "ending")
         assert 3 not in ending["vehicles"]                 # not sent to land: it stays where the operator put it
+    fence = next(e for e in events(tmp_path) if e["event"] == "fence")      # PX4 keeps the flight box too
+    assert len(fence["report"]) == 3 and all(r["ok"] for r in fence["report"]), fence
     kinds = [e["event"] for e in events(tmp_path)]
-    for k in ("preflight", "arming", "takeoff", "at_altitude", "offboard", "coverage_start", "time_limit",
+    for k in ("preflight", "fence", "arming", "takeoff", "at_altitude", "offboard", "coverage_start", "time_limit",
               "ending", "landed", "end"):
         assert k in kinds, kinds
     assert kinds.count("vehicle_out") == (1 if takeover is not None else 0)

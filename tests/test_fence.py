@@ -1,0 +1,244 @@
+"""The autopilot's own geofence: the emulator's fence protocol and GF_ACTION, both backends' upload and
+read-back, and the manager that uploads the flight box before take-off (real PX4: test_px4.py)."""
+import asyncio
+import json
+
+import numpy as np
+import pymap3d
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mav
+
+from fleet_bridge.flight import demo
+from fleet_bridge.manager import PreflightError
+from fleet_bridge.mavlink_link import MavlinkLink
+from mission.config import FlightConfig
+from sim.emulator import EmulatedFleet
+from sim.px4 import Mode
+from sim.vehicle import Vehicle
+
+from .conftest import free_udp_base
+from .test_bridge import events
+from .test_manager import small_mission
+
+HOME = (47.397742, 8.545594, 488.0)
+
+
+def square(half: float, home=HOME) -> list[tuple[float, float]]:
+    return [tuple(float(v) for v in pymap3d.ned2geodetic(n, e, 0.0, *home)[:2])
+            for n, e in ((-half, -half), (-half, half), (half, half), (half, -half))]
+
+
+def flying(v: Vehicle, seconds: float = 12.0) -> None:
+    v.arm()
+    v.takeoff(5.0)
+    while v.t < seconds:
+        v.step(0.02)
+    assert v.altitude > 4.5
+
+
+@pytest.mark.parametrize("action, mode, armed", [(0, "HOLD", True), (1, "OFFBOARD", True), (2, "HOLD", True),
+                                                 (3, "RTL", True), (5, "LAND", True), (4, "HOLD", False)])
+def test_gf_action_decides_what_a_breach_does(action, mode, armed):
+    v = Vehicle(1)
+    v.params["GF_ACTION"] = action
+    v.fence = np.array([[-10.0, -10.0], [-10.0, 10.0], [10.0, 10.0], [10.0, -10.0]])
+    flying(v)
+    if action == 0:
+        v.request_mode(Mode.HOLD)        # stays in the mode it had, whatever it was
+    else:
+        v.offboard_setpoint(1, 0xDC7, (0, 0, 0), (0.0, 3.0, 0.0))
+        v.request_mode(Mode.OFFBOARD)
+    t_end = v.t + 10.0
+    while v.t < t_end:
+        if v.mode is Mode.OFFBOARD:
+            v.offboard_setpoint(1, 0xDC7, (0, 0, 0), (0.0, 3.0, 0.0))
+        v.step(0.02)
+    texts = [t for _, t in v.texts]
+    assert v.mode.name == mode and v.armed is armed
+    assert ("Geofence: approaching or outside geofence" in texts) is (action != 0)
+    assert ("Failsafe activated" in texts) is (action not in (0, 1))
+    if action == 4:                      # flight termination: motors off, it comes down
+        assert v.altitude < 5.0
+    if action in (2, 5):                 # held (or landing) a few metres past the fence, as PX4 measured
+        assert 10.0 < v.pos[1] < 15.0
+
+
+def test_a_vehicle_back_inside_is_watched_again():
+    v = Vehicle(1)
+    v.fence = np.array([[-10.0, -10.0], [-10.0, 10.0], [10.0, 10.0], [10.0, -10.0]])
+    flying(v)
+    v.pos[1] = 12.0
+    v.step(0.02)
+    assert v.mode is Mode.HOLD
+    v.pos[1] = 0.0
+    v.hold_point = v.pos.copy()
+    v.request_mode(Mode.POSCTL)
+    v.step(0.02)
+    v.pos[1] = 11.0
+    v.step(0.02)
+    assert v.mode is Mode.HOLD and sum("Failsafe" in t for _, t in v.texts) == 2
+
+
+async def _raw(base: int):
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{base}", source_system=255)
+    hb = None
+    while hb is None:
+        hb = gcs.recv_match(type="HEARTBEAT", blocking=False)
+        await asyncio.sleep(0.05)
+    return gcs
+
+
+async def _answer(gcs, types: list[str], timeout: float = 3.0):
+    end = asyncio.get_running_loop().time() + timeout
+    while asyncio.get_running_loop().time() < end:
+        m = gcs.recv_match(type=types, blocking=False)
+        if m is not None:
+            return m
+        await asyncio.sleep(0.01)
+    return None
+
+
+@pytest.mark.parametrize("command, count, why", [
+    (mav.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, 2, "Fence: too few vertices"),
+    (mav.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION, 4, "Fence: only one inclusion polygon is supported")])
+async def test_fences_the_emulator_cannot_keep_are_refused_not_ignored(command, count, why):
+    base = free_udp_base(1)
+    async with EmulatedFleet(1, base_port=base) as fleet:
+        gcs = await _raw(base)
+        gcs.mav.mission_count_send(1, 1, count, mav.MAV_MISSION_TYPE_FENCE)
+        for seq, (lat, lon) in enumerate(square(5.0)[:count]):
+            req = await _answer(gcs, ["MISSION_REQUEST_INT"])
+            assert req is not None and req.seq == seq and req.mission_type == mav.MAV_MISSION_TYPE_FENCE
+            gcs.mav.mission_item_int_send(1, 1, seq, 0, command, 0, 0, count, 0, 0, 0, int(lat * 1e7), int(lon * 1e7),
+                                          0, mav.MAV_MISSION_TYPE_FENCE)
+        ack = await _answer(gcs, ["MISSION_ACK"])
+        said = await _answer(gcs, ["STATUSTEXT"])          # what a ground station shows its operator
+        gcs.close()
+    assert ack is not None and ack.type == mav.MAV_MISSION_UNSUPPORTED
+    assert said is not None and said.text == why and said.severity == mav.MAV_SEVERITY_CRITICAL
+    assert fleet.vehicles[0].model.fence is None
+
+
+async def test_a_mission_upload_is_unsupported_and_the_fence_list_empty():
+    base = free_udp_base(1)
+    async with EmulatedFleet(1, base_port=base):
+        gcs = await _raw(base)
+        gcs.mav.mission_count_send(1, 1, 3, mav.MAV_MISSION_TYPE_MISSION)
+        ack = await _answer(gcs, ["MISSION_ACK"])
+        gcs.mav.mission_request_list_send(1, 1, mav.MAV_MISSION_TYPE_FENCE)
+        count = await _answer(gcs, ["MISSION_COUNT"])
+        gcs.close()
+    assert ack.type == mav.MAV_MISSION_UNSUPPORTED and ack.mission_type == mav.MAV_MISSION_TYPE_MISSION
+    assert count.count == 0 and count.mission_type == mav.MAV_MISSION_TYPE_FENCE
+
+
+@pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
+async def test_both_backends_upload_and_read_back_a_fence(backend):
+    from fleet_bridge.flight import make_link
+    base = free_udp_base(1)
+    async with EmulatedFleet(1, base_port=base, homes=[HOME]) as fleet:
+        ln = make_link(f"udpin://0.0.0.0:{base}", backend, None, None)
+        await ln.connect()
+        try:
+            await ln.upload_fence(square(20.0))
+            back = await ln.download_fence()
+            model_fence = fleet.vehicles[0].model.fence.copy()
+            await ln.upload_fence([])                 # cleared
+            cleared = await ln.download_fence()
+        finally:
+            await ln.close()
+    assert np.abs(np.array(back) - np.array(square(20.0))).max() < 2e-7
+    assert np.allclose(np.abs(model_fence), 20.0, atol=0.05) and cleared == []
+    assert fleet.vehicles[0].model.fence is None
+
+
+async def test_a_fence_goes_up_over_a_lossy_link():
+    """20 % loss each way: items and acknowledgements get lost; both sides ask again until it is through."""
+    base = free_udp_base(1)
+    async with EmulatedFleet(1, base_port=base, homes=[HOME], loss=0.2, seed=3) as fleet:
+        ln = MavlinkLink(f"udpin://0.0.0.0:{base}")
+        await ln.connect(timeout=30)
+        try:
+            for _ in range(3):
+                await ln.upload_fence(square(15.0))
+                back = await ln.download_fence()
+                assert np.abs(np.array(back) - np.array(square(15.0))).max() < 2e-7
+        finally:
+            await ln.close()
+    assert fleet.vehicles[0].stats.dropped_in > 0 and fleet.vehicles[0].stats.dropped_out > 0
+
+
+# -- the manager (in-memory vehicles, virtual time) -------------------------------------------------------------
+@pytest.mark.looptime
+async def test_the_flight_box_is_every_vehicles_fence_before_take_off(tmp_path):
+    m = small_mission()
+    fleets = []
+    await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.6, time_limit=30),
+               on_fleet=fleets.append)
+    ev = events(tmp_path)
+    kinds = [e["event"] for e in ev]
+    fence = ev[kinds.index("fence")]
+    assert kinds.index("fence") < kinds.index("arming")
+    assert all(r["ok"] and "read back identical" in r["detail"] for r in fence["report"]) and len(fence["report"]) == 3
+    for mv in fleets[0].vehicles:
+        ne = mv.model.fence
+        # the flight box plus 3 m, in each vehicle's own frame from its home: 4 corners, all vehicles alike
+        assert ne.shape == (4, 2)
+    spans = [np.ptp(mv.model.fence, axis=0) for mv in fleets[0].vehicles]
+    assert np.allclose(spans, spans[0], atol=0.01)
+
+
+@pytest.mark.looptime
+async def test_a_breach_hands_the_vehicle_to_its_autopilot_named(tmp_path):
+    """Vehicle 1 drifts out of its fence (a fence shrunk under it): PX4's Hold takes it; the bridge names the
+    geofence failsafe, never commands it again, and the others finish."""
+    m = small_mission()
+    fleets = []
+
+    def shrink_later(mgr):
+        async def shrink():
+            v = fleets[0].vehicles[0].model
+            while v.mode is not Mode.OFFBOARD:
+                await asyncio.sleep(0.1)
+            await asyncio.sleep(3.0)
+            n, e = v.pos[:2]
+            v.fence = np.array([[n + 50, e + 50], [n + 50, e + 60], [n + 60, e + 60], [n + 60, e + 50]])
+        asyncio.get_running_loop().create_task(shrink())
+    s = await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.3, time_limit=60),
+                   on_fleet=fleets.append, on_manager=shrink_later)
+    fs = [e for e in events(tmp_path) if e["event"] == "autopilot_failsafe"]
+    assert len(fs) == 1 and fs[0]["vehicle"] == 1 and fs[0]["mode"] == "HOLD"
+    assert fs[0]["autopilot_says"] == ["Geofence: approaching or outside geofence", "Failsafe activated"]
+    v = fleets[0].vehicles[0].model
+    assert v.mode is Mode.HOLD and v.armed and not v.landed
+    assert s["outcome"] == "completed"
+
+
+@pytest.mark.looptime
+async def test_no_fence_is_a_warning_and_uploads_nothing(tmp_path):
+    fleets = []
+    await demo(3, tmp_path, "memory", mission=small_mission(),
+               settings=FlightConfig(end_fraction=0.6, time_limit=20, fence=False), on_fleet=fleets.append)
+    ev = events(tmp_path)
+    assert "fence" not in [e["event"] for e in ev]
+    assert any(e["event"] == "warning" and "--no-fence" in e["text"] for e in ev)
+    assert all(mv.model.fence is None for mv in fleets[0].vehicles)
+
+
+@pytest.mark.looptime
+async def test_a_fence_read_back_different_arms_nobody(tmp_path):
+    """An autopilot that keeps another fence than the one sent (a stale one, a lossy store): refused."""
+    fleets = []
+
+    def corrupt(mgr):
+        ln = mgr.fleet[1].link
+
+        async def other():
+            return square(100.0)
+        ln.download_fence = other
+    with pytest.raises(PreflightError, match="vehicle 2 geofence"):
+        await demo(3, tmp_path, "memory", mission=small_mission(), on_fleet=fleets.append, on_manager=corrupt)
+    assert not any(mv.model.armed for mv in fleets[0].vehicles)
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["completed"] is False
