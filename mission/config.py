@@ -188,7 +188,7 @@ class FlightConfig(_Model):
     preflight_wait: float = Field(15.0, ge=0)            # s for every vehicle's telemetry before the gate judges
     land_timeout: float = Field(120.0, gt=0)             # s
     fence: bool = True                                   # upload the flight box as the autopilots' own geofence ...
-    fence_margin: float = Field(5.0, ge=0)               # ... this many metres outside it (PX4 stops 6 m on from 4.4 m/s)
+    fence_margin: float = Field(5.0, ge=0)               # ... this many metres outside it (PX4 runs 6 m on at 4.4 m/s)
 
 
 class MqttConfig(_Model):
