@@ -256,8 +256,10 @@ class RunRecorder:
                 "coverage_quality": {k: q[k] for k in QUALITY_KEYS}}
 
     def close(self, **extra) -> dict:
-        if self._last_t is not None and not self._snapped:     # the final psi is always on disk
-            self.snapshot(self._last_t, self.sc.state.psi)
+        if self._last_t is not None:
+            self.save_latest(self._last_t)     # the next sortie (fly --continue) starts from the last tick
+            if not self._snapped:              # the final psi is always on disk
+                self.snapshot(self._last_t, self.sc.state.psi)
         photos = self._photos()
         s = self.write_summary(**extra, **photos)
         self.event("end", t=s["t_final"], J_final_fraction=s["J_final_fraction"],

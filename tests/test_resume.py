@@ -82,3 +82,54 @@ def test_resume_after_a_bridge_crash(tmp_path):
     assert s["completed"] is True and s["J_final"] <= 0.1 * J0
     emu_report = json.loads(stats.read_text())
     assert all(not v["armed"] for v in emu_report["vehicles"])
+
+
+def _emulator(base: int, home: tuple[float, float, float], stats):
+    """`fleet-bridge emulate` for three vehicles at the small mission's start (fresh batteries each start)."""
+    lat, lon, alt = home
+    emu = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "emulate", "--vehicles", "3", "--base-port",
+                            str(base), "--listen-base", "0", "--home", f"{lat},{lon},{alt}", "--spacing", "4",
+                            "--speed-factor", "4", "--stats-json", str(stats)],
+                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    for _ in range(4):
+        emu.stdout.readline()
+    return emu
+
+
+def test_two_sorties_from_the_command_line_with_a_battery_swap(tmp_path):
+    """A 60 s mission on 1.4-minute batteries: `fly` flies the first sortie and exits 5; the emulator restarts
+    (the batteries swapped) and `fly --continue` flies the second from the same psi to the mission's end."""
+    m = small_mission()
+    m = m.model_copy(update={"fleet": m.fleet.model_copy(update={"battery_minutes": 1.4}),
+                             "flight": m.flight.model_copy(update={"end_fraction": 0.0, "time_limit": 60.0})})
+    (tmp_path / "mission.toml").write_text(dump_mission(m))
+    frame = FieldFrame(m.field.origin, m.field.heading_deg)
+    home = tuple(float(v) for v in frame.to_geodetic(4.0, 2.0, 0.0))
+    base = free_udp_base(3)
+    out = tmp_path / "run"
+    vehicles = functools.reduce(operator.iadd, (["--vehicle", f"udpin://0.0.0.0:{base + i}"] for i in range(3)), [])
+    runs = []
+    for args in (["fly", str(tmp_path / "mission.toml"), "--out", str(out)], ["fly", "--continue", str(out)]):
+        emu = _emulator(base, home, tmp_path / "emu.json")
+        try:
+            runs.append(subprocess.run([sys.executable, "-m", "fleet_bridge.cli", *args, *vehicles, "--backend",
+                                        "pymavlink", "--accept-risk", "--no-status"], capture_output=True, text=True,
+                                       timeout=240))
+        finally:
+            emu.send_signal(signal.SIGINT)
+            emu.wait(timeout=30)
+        assert all(not v["armed"] for v in json.loads((tmp_path / "emu.json").read_text())["vehicles"])
+        if len(runs) == 1:
+            _, first = rows(out)
+    assert runs[0].returncode == 5, runs[0].stderr[-2000:]
+    assert "swap the batteries" in runs[0].stderr
+    assert runs[1].returncode == 0, runs[1].stderr[-2000:]
+    ev = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+    end = next(e for e in ev if e["event"] == "sortie_end")
+    start = next(e for e in ev if e["event"] == "sortie_start")
+    assert end["sortie"] == 1 and start["sortie"] == 2 and start["t"] >= end["t"] - 1.1
+    _, after = rows(out)
+    second = after[len(first):]
+    assert second[0, 1] <= first[-1, 1] * (1 + 1e-5) and second[-1, 0] >= 59.8      # same psi, to the end
+    s = json.loads((out / "summary.json").read_text())
+    assert s["outcome"] == "completed" and s["sortie"] == 2 and s["sorties_planned"] == 2

@@ -69,7 +69,7 @@ async def test_two_sorties_cover_the_mission_with_a_battery_swap_between(tmp_pat
     _, a = read_ts(tmp_path)
     second = a[len(a1):]
     assert second[0, 0] >= a1[-1, 0] and second[-1, 0] == pytest.approx(60.0, abs=0.2)   # mission time goes on
-    assert second[0, 1] <= a1[-1, 1] * 1.001 and second[-1, 1] < second[0, 1]         # J goes on falling
+    assert second[0, 1] <= a1[-1, 1] * (1 + 1e-5) and second[-1, 1] < second[0, 1]    # J goes on falling
     assert all(v.model.landed and not v.model.armed for v in fleet2.vehicles)
     photos = list(csv.DictReader((tmp_path / "images.csv").read_text().splitlines()))
     names = [p["file"] for p in photos]
