@@ -42,3 +42,5 @@ def test_the_missions_coverage_curve_is_the_pinned_one():
     dev = np.abs(mean - np.array(ref["mean"]))
     assert dev.max() <= TOL, f"J/J0 off the pinned mean by {dev.max():.4f} at t = {t[dev.argmax()]:.0f} s"
     assert mean[-1] < 0.12 and np.all(np.diff(mean) <= 0)
+    # and no run strays far from the recorded ones
+    assert np.all(runs >= np.array(ref["min"]) - 0.02) and np.all(runs <= np.array(ref["max"]) + 0.02)
