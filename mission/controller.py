@@ -238,10 +238,10 @@ class CoverageController:
         g = np.zeros(len(positions)) if growth is None else np.asarray(growth, float).reshape(-1)[:len(positions)]
         self.obstacle_growth = g
 
-    def _collision_rows(self, p):
-        """For the k nearest neighbours j (drones and obstacles):
-        n_ij . u_i >= -a_c (|p_i - p_j|^2 - D_j^2) / (2 |p_i - p_j|), D_j = d_ca for a drone, an obstacle's own."""
-        n, m = self.n, self.c.polygon_sides
+    def _nearest_rows(self, p):
+        """The k nearest of the other drones and the obstacles: unit normals, distances, clearances, their
+        growth and the rows' gains, (N, k) each."""
+        n = self.n
         diff, dist = pairwise(p)
         clear = np.full((n, n), self.c.d_ca)
         grow = np.zeros((n, n))
@@ -260,12 +260,25 @@ class CoverageController:
             # an obstacle does not brake for us (a drone pair shares the braking): approach it gently
             gain = np.concatenate([gain, np.full((n, self.n_obstacles), min(self.c.collision_gain, _OBSTACLE_GAIN))],
                                   axis=1)
-        nb = self._others if self.k == n - 1 and not self.n_obstacles else np.argsort(dist, axis=1)[:, :self.k]
+        nb = np.argsort(dist, axis=1)[:, :self.k]
         d = np.maximum(np.take_along_axis(dist, nb, axis=1), 1e-9)
         D = np.take_along_axis(clear, nb, axis=1)
         Ddot = np.take_along_axis(grow, nb, axis=1)
         a_c = np.take_along_axis(gain, nb, axis=1)
         unit = diff[np.arange(n)[:, None], nb] / d[..., None]      # (N, k, 2) (p_i - p_j) / |.|
+        return unit, d, D, Ddot, a_c
+
+    def _collision_rows(self, p):
+        """For the k nearest neighbours j (drones and obstacles):
+        n_ij . u_i >= -a_c (|p_i - p_j|^2 - D_j^2) / (2 |p_i - p_j|), D_j = d_ca for a drone, an obstacle's own."""
+        n, m = self.n, self.c.polygon_sides
+        if self.n_obstacles or self.k < n - 1:
+            unit, d, D, Ddot, a_c = self._nearest_rows(p)
+        else:                            # every other drone, one clearance: no sorting, no per-pair tables
+            rel = p[:, None, :] - p[self._others]                  # (N, N-1, 2) p_i - p_j
+            d = np.maximum(np.hypot(rel[..., 0], rel[..., 1]), 1e-9)
+            unit = rel / d[..., None]
+            D, Ddot, a_c = self.c.d_ca, 0.0, self.c.collision_gain
         base = _VAL_POLY + 2 * m
         self._vals[:, base:base + 2 * self.k] = unit.reshape(n, 2 * self.k)
         hij = d ** 2 - (D ** 2) * (1 + _COLLISION_MARGIN)

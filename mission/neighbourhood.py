@@ -47,6 +47,7 @@ class Stencil:
         self._oxm = self.ox * grid.cx
         self._oym = self.oy * grid.cy
         self._neg_inv_2s2 = -1.0 / (2 * sigma ** 2)
+        self._lower: dict[int, np.ndarray] = {}    # [i, j]: j < i (a lower index wins a tie), per fleet size
 
     @property
     def size(self) -> int:
@@ -82,19 +83,23 @@ class Stencil:
         diff = p[None, :, :] - p[:, None, :]                         # p_j - p_i
         dist = np.hypot(diff[..., 0], diff[..., 1])
         reach = 2 * self.radius + 2 * np.hypot(self.grid.cx, self.grid.cy)
-        comp = (dist < reach) & ~np.eye(n, dtype=bool)
+        comp = dist < reach
+        np.fill_diagonal(comp, False)
         if n <= _ALL_PAIRS:
-            order = np.broadcast_to(np.arange(n), (n, n))
+            has, rel = comp, diff                                    # every j, in index order
+            lower = self._lower.get(n)
+            if lower is None:
+                lower = self._lower[n] = np.arange(n)[None, :] < np.arange(n)[:, None]
         else:
             m = int(comp.sum(axis=1).max())
             if m == 0:
                 return np.ones(d2.shape, dtype=bool)
             order = np.argsort(~comp, axis=1, kind="stable")[:, :m]  # competitors first
-        rows = np.arange(n)[:, None]
-        has = comp[rows, order]
-        rel = diff[rows, order]                                      # (N, m, 2)
+            rows = np.arange(n)[:, None]
+            has = comp[rows, order]
+            rel = diff[rows, order]                                  # (N, m, 2)
+            lower = order < rows                                     # a lower index wins ties
         # p_j - X_k = (p_j - p_i) + (p_i - X_k)
         e2 = (rel[:, :, 0, None] + dx[:, None, :]) ** 2 + (rel[:, :, 1, None] + dy[:, None, :]) ** 2
-        lower = order < rows                                         # a lower index wins ties
         beaten = (e2 < d2[:, None, :]) | ((e2 == d2[:, None, :]) & lower[:, :, None])
         return ~np.any(beaten & has[:, :, None], axis=1)
