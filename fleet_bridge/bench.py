@@ -5,6 +5,7 @@ import contextlib
 import dataclasses
 import gc
 import os
+import resource
 import sys
 import time
 import tracemalloc
@@ -73,6 +74,8 @@ def time_ticks(sc: Scenario, ticks: int) -> np.ndarray:
 
 
 def time_reference(sc: Scenario, ticks: int) -> np.ndarray:
+    """Wall time of each tick of the straightforward method (sim.reference) on the same grid, ms: one dense
+    pass over every cell (Voronoi owner, sensing, I, g, drift and the decay's max l), one CVXOPT QP per drone."""
     from sim.reference import dense_terms, reference_command
 
     X = sc.grid.centres()
@@ -81,9 +84,9 @@ def time_reference(sc: Scenario, ticks: int) -> np.ndarray:
     out = np.empty(ticks)
     for k in range(ticks):
         t0 = time.perf_counter()
-        u, _ = reference_command(sc.controller, p, sc.state, X)
-        lmax = dense_terms(p, X, sc.state.psi, sc.mission.sensing.sigma, sc.mission.sensing.delta)[3]
-        sc.state.psi *= np.exp(-sc.mission.sensing.delta * lmax * dt)
+        terms = dense_terms(p, X, sc.state.psi, sc.mission.sensing.sigma, sc.mission.sensing.delta)
+        u, _ = reference_command(sc.controller, p, sc.state, X, terms=terms)
+        sc.state.psi *= np.exp(-sc.mission.sensing.delta * terms[3] * dt)
         out[k] = (time.perf_counter() - t0) * 1e3
         p = p + u * dt
     return out
@@ -108,9 +111,11 @@ def run(name: str, ticks: int = 2000, reference_ticks: int = 40) -> dict:
     t0 = time.perf_counter()
     sc = scenario_for(m)
     build_s = time.perf_counter() - t0
+    build_peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024     # the process, imports included
     comp_s, comp_mb, m_cells = time_compression(sc)
     res = {"scenario": name, "drones": m.fleet.n, "cells": sc.grid.size, "virtual_cells": m_cells,
-           "build_s": round(build_s, 3), "compression_s": round(comp_s, 3), "compression_peak_mb": round(comp_mb, 1)}
+           "build_s": round(build_s, 3), "build_peak_mb": round(build_peak_mb, 1),
+           "compression_s": round(comp_s, 3), "compression_peak_mb": round(comp_mb, 1)}
     ticks = ticks if name == "ifac2022" else 400
     tk = time_ticks(fresh(sc), ticks)
     res.update(tick_ms_median=round(float(np.median(tk)), 4), tick_ms_p99=round(float(np.percentile(tk, 99)), 4),
@@ -124,7 +129,9 @@ def run(name: str, ticks: int = 2000, reference_ticks: int = 40) -> dict:
         try:
             ref = time_reference(fresh(sc), reference_ticks)
             res.update(reference_tick_ms_median=round(float(np.median(ref)), 3),
-                       speedup_vs_reference=round(float(np.median(ref) / np.median(tk)), 1))
+                       speedup_vs_reference=round(float(np.median(ref) / np.median(tk)), 1),
+                       reference="sim/reference.py: dense Voronoi and sensing over every cell, one CVXOPT QP per "
+                                 "drone", reference_grid=list(sc.grid.shape))
         except ImportError:
             res.update(reference_tick_ms_median=None, reference_note="cvxopt not installed")
     return res

@@ -15,26 +15,27 @@ from mission.importance import ImportanceState
 
 def dense_terms(p: np.ndarray, X: np.ndarray, psi: np.ndarray, sigma: float, delta: float):
     """I, g, drift and max_i l over all cells, with a dense (N, K) Voronoi mask."""
-    d2 = ((p[:, None, :] - X[None, :, :]) ** 2).sum(axis=2)
+    diff = p[:, None, :] - X[None, :, :]
+    d2 = (diff ** 2).sum(axis=2)
     owner = np.argmin(d2, axis=0)
     mask = owner[None, :] == np.arange(len(p))[:, None]
     l = np.exp(-d2 / (2 * sigma ** 2)) * mask
     w = l * psi[None, :]
     I = delta * w.sum(axis=1)
-    diff = p[:, None, :] - X[None, :, :]
     g = -(delta / sigma ** 2) * (w[:, :, None] * diff).sum(axis=1)
     drift = -delta ** 2 * (w * l).sum(axis=1)
     return I, g, drift, l.max(axis=0)
 
 
 def reference_command(ctrl: CoverageController, p: np.ndarray, state: ImportanceState, X: np.ndarray,
-                      u_nom: np.ndarray | None = None):
-    """Velocities (N, 2) and slacks (N,) from per-drone CVXOPT QPs."""
+                      u_nom: np.ndarray | None = None, terms: tuple | None = None):
+    """Velocities (N, 2) and slacks (N,) from per-drone CVXOPT QPs; ``terms``: this tick's dense_terms, when
+    the caller has them (a tick needs them once, for the QPs and the decay)."""
     from cvxopt import matrix, solvers
 
     solvers.options["show_progress"] = False
     c, n, m = ctrl.c, ctrl.n, ctrl.c.polygon_sides
-    I, g, drift, _ = dense_terms(p, X, state.psi, ctrl.sigma, ctrl.delta)
+    I, g, drift, _ = terms if terms is not None else dense_terms(p, X, state.psi, ctrl.sigma, ctrl.delta)
     b = -drift - c.a * (I - ctrl.gamma(state))
     u_nom = np.zeros((n, 2)) if u_nom is None else u_nom
     out = np.zeros((n, 2))

@@ -65,6 +65,7 @@ def test_simulate_reports_bad_input_clearly(tmp_path):
 def test_bench_prints_one_json_object():
     r = fb("bench", "--json", "--scenario", "ifac2022")
     res = json.loads(r.stdout)            # exactly one JSON object, whatever the solver prints
-    for key in ("tick_ms_median", "compression_s", "compression_peak_mb", "sim_wall_s"):
+    for key in ("tick_ms_median", "compression_s", "compression_peak_mb", "sim_wall_s", "build_peak_mb"):
         assert isinstance(res[key], (int, float)) and res[key] > 0
     assert res["virtual_cells"] == 19_500_000
+    assert res["reference_grid"] == [94, 140] and "CVXOPT" in res["reference"]

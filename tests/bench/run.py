@@ -11,7 +11,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from fleet_bridge.bench import SCENARIOS, run
+from fleet_bridge.bench import SCENARIOS, run, stdout_to_stderr
 from tests.bench.fleet import bridge_bench, emulator_bench
 
 if __name__ == "__main__":
@@ -21,5 +21,6 @@ if __name__ == "__main__":
         elif name == "bridge":
             res = asyncio.run(bridge_bench())
         else:
-            res = run(name)
+            with stdout_to_stderr():       # OSQP's C core prints on stdout: one JSON object per line here
+                res = run(name)
         print(json.dumps(res), flush=True)
