@@ -5,7 +5,6 @@ import contextlib
 import dataclasses
 import gc
 import os
-import resource
 import sys
 import time
 import tracemalloc
@@ -14,11 +13,12 @@ import numpy as np
 
 from mission.config import Mission, load_mission
 from mission.errors import InputError
+from mission.grid import Box
 from mission.importance import ImportanceState
-from mission.scenario import Scenario, angle_bins
+from mission.scenario import Scenario, angle_bins, build
 from mission.viewpoints import VirtualField
+from sim.orchard import synthetic_priority
 from sim.simulator import simulate
-from sim.sources import scenario_for
 
 SCENARIOS = ("ifac2022", "large")
 
@@ -108,13 +108,20 @@ def time_compression(sc: Scenario) -> tuple[float, float, int]:
 
 def run(name: str, ticks: int = 2000, reference_ticks: int = 40) -> dict:
     m = bench_mission(name)
-    t0 = time.perf_counter()
-    sc = scenario_for(m)
+    t0 = time.perf_counter()        # the input: the synthetic orchard's priority map (as reading a raster)
+    pm = synthetic_priority(Box(*m.field.x, *m.field.y), m.virtual_field.ground_cell, m.importance.seed)
+    input_s = time.perf_counter() - t0
+    t0 = time.perf_counter()        # the mission: compression, grids, neighbourhood stencil, controller
+    sc = build(m, priority=pm)
     build_s = time.perf_counter() - t0
-    build_peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024     # the process, imports included
+    gc.collect()
+    tracemalloc.start()             # again, traced (slower): the memory the build itself takes at its peak
+    build(m, priority=pm)
+    build_peak_mb = tracemalloc.get_traced_memory()[1] / 2 ** 20
+    tracemalloc.stop()
     comp_s, comp_mb, m_cells = time_compression(sc)
     res = {"scenario": name, "drones": m.fleet.n, "cells": sc.grid.size, "virtual_cells": m_cells,
-           "build_s": round(build_s, 3), "build_peak_mb": round(build_peak_mb, 1),
+           "input_s": round(input_s, 3), "build_s": round(build_s, 3), "build_peak_mb": round(build_peak_mb, 1),
            "compression_s": round(comp_s, 3), "compression_peak_mb": round(comp_mb, 1)}
     ticks = ticks if name == "ifac2022" else 400
     tk = time_ticks(fresh(sc), ticks)

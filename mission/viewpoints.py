@@ -63,6 +63,19 @@ def zeta(x, y, z, theta_h, theta_v, z_c: float):
     return x + r * np.cos(theta_h), y + r * np.sin(theta_h)
 
 
+def _run_sums(a: np.ndarray, index: np.ndarray, axis: int) -> tuple[np.ndarray, np.ndarray]:
+    """Sums of ``a`` along ``axis`` over the runs of equal values of the non-decreasing ``index``, and the
+    values; ground cells no larger than the drone cells make runs, equal ones make none to sum."""
+    starts = np.flatnonzero(np.r_[True, index[1:] != index[:-1]])
+    if len(starts) == len(index):
+        return a, index
+    return np.add.reduceat(a, starts, axis=axis), index[starts]
+
+
+def _consecutive(u: np.ndarray) -> bool:
+    return bool(u[-1] - u[0] + 1 == len(u))
+
+
 @dataclass
 class Compression:
     psi0: np.ndarray  # flat over the drone grid
@@ -115,9 +128,13 @@ class VirtualField:
     def compress(self, grid: Grid, chunk: int = 2_000_000) -> Compression:
         """psi_k(0) = A_phi * sum of phi_q(0) over q with zeta(q) in cell k: one scatter-add.
 
-        The virtual field is visited in chunks of whole angle bins (a loop over
-        a few hundred bins, never over cells) to bound the peak memory.
+        With one target height every ground cell is seen at a given angle from the same offset, so a bin
+        moves the whole ground grid by one shift (_compress_shifted). Otherwise the virtual field is visited
+        in chunks of whole angle bins (a loop over a few hundred bins, never over cells) to bound the peak
+        memory.
         """
+        if np.ndim(self.target_z) == 0:
+            return self._compress_shifted(grid)
         g = self.ground
         xg, yg = np.meshgrid(g.xc, g.yc, indexing="ij")
         xg, yg = xg.ravel(), yg.ravel()
@@ -138,6 +155,38 @@ class VirtualField:
         kept = float(psi0.sum())
         total = float(w.sum()) * self.bins.count
         return Compression(psi0=psi0, total=total, dropped=max(total - kept, 0.0))
+
+    def _compress_shifted(self, grid: Grid) -> Compression:
+        """compress() for one target height: per angle bin the ground grid shifts by one offset, so the
+        drone cell of ground cell (i, j) is (ix[i], iy[j]), both non-decreasing; each bin is then two
+        run-sums (np.add.reduceat) over the ground cells inside the drone grid, added to one block of psi0.
+        The cells are those of zeta() and Grid.cell_of, computed with the same arithmetic."""
+        g = self.ground
+        w = self.cell_volume * self.phi0
+        th, tv = np.meshgrid(self.bins.azimuth, self.bins.elevation, indexing="ij")
+        th, tv = th.ravel(), tv.ravel()
+        r = (self.z_c - np.asarray(self.target_z, dtype=float)) / np.tan(tv)
+        cos, sin = np.cos(th), np.sin(th)
+        psi0 = np.zeros(grid.shape)
+        for k in range(len(th)):
+            ix = np.floor((g.xc + r[k] * cos[k] - grid.x0) / grid.cx)
+            iy = np.floor((g.yc + r[k] * sin[k] - grid.y0) / grid.cy)
+            cols = np.flatnonzero((ix >= 0) & (ix < grid.nx))
+            rows = np.flatnonzero((iy >= 0) & (iy < grid.ny))
+            if not len(cols) or not len(rows):
+                continue
+            ix = ix[cols[0]:cols[-1] + 1].astype(np.int64)
+            iy = iy[rows[0]:rows[-1] + 1].astype(np.int64)
+            block = w[cols[0]:cols[-1] + 1, rows[0]:rows[-1] + 1]
+            block, ux = _run_sums(block, ix, 0)
+            block, uy = _run_sums(block, iy, 1)
+            if _consecutive(ux) and _consecutive(uy):       # a view: no fancy indexing
+                psi0[ux[0]:ux[-1] + 1, uy[0]:uy[-1] + 1] += block
+            else:
+                psi0[np.ix_(ux, uy)] += block
+        kept = float(psi0.sum())
+        total = float(w.sum()) * self.bins.count
+        return Compression(psi0=psi0.ravel(), total=total, dropped=max(total - kept, 0.0))
 
     def phi(self, points: np.ndarray, grid: Grid, psi0: np.ndarray, psi: np.ndarray) -> np.ndarray:
         """phi over (theta_h, theta_v) at target points, shape (P, n_azimuth, n_elevation).

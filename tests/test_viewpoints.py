@@ -2,6 +2,7 @@
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -39,7 +40,8 @@ def _brute_compress(vf: VirtualField, grid: Grid):
             for th in vf.bins.azimuth:
                 for tv in vf.bins.elevation:
                     m = vf.phi0[ix, iy] * vf.cell_volume
-                    zx, zy = zeta(g.xc[ix], g.yc[iy], vf.target_z, th, tv, vf.z_c)
+                    z = vf.target_z if np.ndim(vf.target_z) == 0 else vf.target_z[ix, iy]
+                    zx, zy = zeta(g.xc[ix], g.yc[iy], z, th, tv, vf.z_c)
                     kx = math.floor((zx - grid.x0) / grid.cx)
                     ky = math.floor((zy - grid.y0) / grid.cy)
                     if 0 <= kx < grid.nx and 0 <= ky < grid.ny:
@@ -49,11 +51,19 @@ def _brute_compress(vf: VirtualField, grid: Grid):
     return psi.ravel(), dropped
 
 
-def test_compression_equals_brute_force(rng):
+@pytest.mark.parametrize("cell, heights", [
+    ((0.7, 0.8), False),     # drone cells a little larger than the ground's: runs of one or two ground cells
+    ((0.2, 0.3), False),     # smaller: drone cells no ground cell lands in (not consecutive)
+    ((1.6, 1.1), False),     # much larger: long runs
+    ((0.7, 0.8), True),      # a height per target: the general path, in tiny chunks
+])
+def test_compression_equals_brute_force(rng, cell, heights):
     ground = Grid(0, 0, 0.5, 0.5, 6, 5)
-    vf = VirtualField(ground, rng.random((6, 5)) * 255, AngleBins(8, 3, math.radians(10)), z_c=4.0)
-    grid = Grid(-1.0, -0.5, 0.7, 0.8, 7, 6)     # too small on purpose: some mass drops
-    comp = vf.compress(grid, chunk=37)            # tiny chunks exercise the chunking
+    z = rng.random((6, 5)) * 2.0 if heights else 0.0
+    vf = VirtualField(ground, rng.random((6, 5)) * 255, AngleBins(8, 3, math.radians(10)), z_c=4.0, target_z=z)
+    cx, cy = cell
+    grid = Grid(-1.0, -0.5, cx, cy, int(4.9 / cx), int(4.4 / cy))     # too small on purpose: some mass drops
+    comp = vf.compress(grid, chunk=37)
     psi, dropped = _brute_compress(vf, grid)
     np.testing.assert_allclose(comp.psi0, psi, rtol=1e-12, atol=1e-12)
     assert dropped > 0
