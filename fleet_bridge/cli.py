@@ -190,7 +190,7 @@ def cmd_fly(args) -> int:
         res = asyncio.run(fly(m, args.vehicle, out, args.backend, args.dry_run, settings=settings,
                               priority=args.priority, broker=_broker(args, m), resume=bool(run),
                               console=_console(args), accept_risk=args.accept_risk,
-                              next_sortie=bool(args.continue_run)))
+                              next_sortie=bool(args.continue_run), signing_key=_signing_key(args)))
     except PreflightError as e:
         for r in e.report:
             print(f"{'ok  ' if r['ok'] else 'FAIL'} {r['check']}: {r['detail']}")
@@ -202,6 +202,11 @@ def cmd_fly(args) -> int:
         return 0 if all(r["ok"] for r in res["preflight"]) else 3
     print(json.dumps(res, indent=2))
     return _exit_for(res)
+
+
+def _signing_key(args) -> bytes | None:
+    from .signing import read_key
+    return read_key(args.signing_key_file) if args.signing_key_file else None
 
 
 def _positive(text: str) -> float:
@@ -286,7 +291,8 @@ def cmd_emulate(args) -> int:
     async def run():
         async with EmulatedFleet(args.vehicles, base_port=args.base_port, home=home, spacing=args.spacing,
                                  speed_factor=args.speed_factor, loss=args.loss, latency=args.latency,
-                                 listen_base=args.listen_base, camera=not args.no_camera) as fleet:
+                                 listen_base=args.listen_base, camera=not args.no_camera,
+                                 signing_key=_signing_key(args)) as fleet:
             for spec, attr in ((args.silent_at, "silent_at"), (args.gps_loss_at, "gps_loss_at"),
                                (args.low_battery_at, "low_battery_at"), (args.rc_takeover_at, "rc_takeover_at")):
                 for item in spec or []:
@@ -513,6 +519,9 @@ def parser() -> argparse.ArgumentParser:
                    help="fly even with risky autopilot settings (offboard loss to Position, no geofence action, ...)")
     p.add_argument("--on-end", choices=["land", "return"], default=None,
                    help="what the vehicles do at the end (default: the mission's flight.on_end, land)")
+    p.add_argument("--signing-key-file", metavar="FILE",
+                   help="MAVLink 2 signing with the key in FILE (64 hex digits or a passphrase, as MAVProxy's "
+                        "`signing setup`): everything sent signed, only signed messages believed (pymavlink backend)")
     p.add_argument("--no-fence", action="store_true",
                    help="do not upload the flight box as the autopilots' geofence (warned: if the bridge dies, "
                         "nothing on board keeps them over the field)")
@@ -535,6 +544,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--rc-takeover-at", action="append", metavar="I:T",
                    help="at time T a pilot switches vehicle I to Position on the RC and holds it there")
     p.add_argument("--no-camera", action="store_true", help="vehicles without a camera component (id 100)")
+    p.add_argument("--signing-key-file", metavar="FILE",
+                   help="accept only MAVLink 2 messages signed with the key in FILE, and sign everything sent")
     p.add_argument("--stats-json", help="write link and setpoint statistics here on exit")
     p.set_defaults(func=cmd_emulate)
 

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from mission.config import FlightConfig, Mission, load_mission
+from mission.errors import InputError
 from mission.frames import FieldFrame
 from sim.sources import scenario_for
 
@@ -22,13 +23,16 @@ from .rundir import RunRecorder
 DEMO_SPEED_FACTOR = 2.5     # the 4-minute ifac2022 mission in under 2 minutes of wall time
 
 
-def make_link(url: str, backend: str, sysid: int | None, tlog: Path | None) -> VehicleLink:
+def make_link(url: str, backend: str, sysid: int | None, tlog: Path | None,
+              signing_key: bytes | None = None) -> VehicleLink:
     if backend == "mavsdk":
+        if signing_key is not None:
+            raise InputError("--signing-key-file: MAVSDK has no MAVLink signing API; sign with --backend pymavlink")
         from .mavsdk_link import MavsdkLink
         return MavsdkLink(url, sysid, tlog)
     if backend == "pymavlink":
         from .mavlink_link import MavlinkLink
-        return MavlinkLink(url, sysid, tlog)
+        return MavlinkLink(url, sysid, tlog, signing_key)
     raise LinkError(f"backend {backend!r}: allowed mavsdk, pymavlink")
 
 
@@ -64,11 +68,11 @@ def _resume_point(out: Path, m: Mission | None, next_sortie: bool) -> tuple[Miss
     return m or load_mission(path=out / "mission.toml"), json.loads((out / "psi" / "latest.json").read_text())
 
 
-def _url_links(vehicles: list[str], backend: str, tlogs: Path) -> list[VehicleLink]:
+def _url_links(vehicles: list[str], backend: str, tlogs: Path, signing_key: bytes | None) -> list[VehicleLink]:
     links = []
     for i, spec in enumerate(vehicles):
         url, sid = parse_vehicle(spec)
-        links.append(make_link(url, backend, sid, tlogs / f"vehicle_{i + 1}.tlog"))
+        links.append(make_link(url, backend, sid, tlogs / f"vehicle_{i + 1}.tlog", signing_key))
     return links
 
 
@@ -105,12 +109,14 @@ async def _run_with_signals(mgr: MissionManager, rec: RunRecorder) -> dict:
 async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = "mavsdk", dry_run: bool = False,
               settings: FlightConfig | None = None, priority=None, on_manager=None, broker=None,
               resume: bool = False, links: list[VehicleLink] | None = None,
-              console: OperatorOptions | None = None, accept_risk: bool = True, next_sortie: bool = False) -> dict:
+              console: OperatorOptions | None = None, accept_risk: bool = True, next_sortie: bool = False,
+              signing_key: bytes | None = None) -> dict:
     """Connect, preflight and (unless dry_run) fly the mission; returns the summary or the preflight report.
 
     ``resume``: ``out`` is the run directory of an interrupted flight; its mission and its last psi
     (at most a second old) come back and the mission goes on from there. ``next_sortie`` (with resume):
-    the vehicles are on the ground with fresh batteries and the run's next sortie takes off. ``links``: ready links
+    the vehicles are on the ground with fresh batteries and the run's next sortie takes off.
+    ``signing_key``: MAVLink 2 signing on every link (pymavlink backend). ``links``: ready links
     (the in-memory fleet) instead of vehicle URLs. ``console``: the operator's web view and status line.
     ``accept_risk``: risky autopilot settings warn instead of refusing (the fly command refuses by default).
     """
@@ -127,7 +133,7 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
     frame = FieldFrame(m.field.origin, m.field.heading_deg)
     tlogs = out / "tlogs"
     tlogs.mkdir(parents=True, exist_ok=True)
-    links = _url_links(vehicles, backend, tlogs) if links is None else links
+    links = _url_links(vehicles, backend, tlogs, signing_key) if links is None else links
     rec = RunRecorder(out, sc, altitude=True, resume=resume)
     for w in sc.warnings:
         print(f"warning: {w}", file=sys.stderr)

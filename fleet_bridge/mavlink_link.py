@@ -11,6 +11,7 @@ from urllib.parse import urlparse
 from pymavlink.dialects.v20 import common as mav
 
 from .link import SETPOINT_STREAM_HZ, LinkError, VehicleLink, clock
+from .signing import refused, secure
 
 CAMERA_ID = mav.MAV_COMP_ID_CAMERA     # the camera component of a vehicle (100)
 CAMERA_MESSAGES = ("CAMERA_IMAGE_CAPTURED", "COMMAND_ACK")
@@ -35,13 +36,18 @@ def parse_udp(url: str) -> tuple[str, str, int]:
 class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
     backend = "pymavlink"
 
-    def __init__(self, url: str, sysid: int | None = None, tlog=None):
+    def __init__(self, url: str, sysid: int | None = None, tlog=None, signing_key: bytes | None = None):
+        """``signing_key``: MAVLink 2 signing, every message out signed and only messages signed with it in."""
         VehicleLink.__init__(self, url, sysid, tlog)
         self.scheme, self.host, self.port = parse_udp(url)
         self.remote = (self.host, self.port) if self.scheme == "udpout" else None
         self.tx = mav.MAVLink(self, srcSystem=255, srcComponent=190)
         self.rx = mav.MAVLink(None)
         self.rx.robust_parsing = True
+        self.signed = signing_key is not None
+        if signing_key is not None:
+            secure(self.tx, signing_key)
+            secure(self.rx, signing_key)
         self.transport = None
         self._acks: dict[tuple[int, int], asyncio.Future] = {}     # (component, command)
         self._params: dict[str, asyncio.Future] = {}
@@ -66,6 +72,7 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
         now = clock()
         for m in msgs:
             if m.get_type() == "BAD_DATA":
+                self.untrusted += refused(m)      # unsigned or signed with another key: reported as untrusted
                 continue
             src = m.get_srcSystem()
             autopilot_beat = m.get_type() == "HEARTBEAT" and m.autopilot != mav.MAV_AUTOPILOT_INVALID

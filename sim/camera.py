@@ -45,7 +45,7 @@ def attitude_quaternion(yaw: float, pitch: float) -> list[float]:
 class EmulatedCamera:
     def __init__(self, vehicle: EmulatedVehicle, pitch_deg: float = -90.0):
         self.v = vehicle
-        self.tx = mav.MAVLink(vehicle, srcSystem=vehicle.sysid, srcComponent=COMPONENT_ID)
+        self.tx = vehicle.codec(COMPONENT_ID)
         self.pitch = math.radians(pitch_deg)
         self.interval = 0.0           # s between photos while capturing (0: not capturing)
         self.remaining = 0            # photos still to take (0 with an interval: until stopped)

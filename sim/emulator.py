@@ -50,6 +50,7 @@ class LinkStats:
     tx_messages: int = 0
     dropped_in: int = 0
     dropped_out: int = 0
+    unsigned_refused: int = 0          # messages refused for their signature (with a signing key)
     commands: dict = field(default_factory=dict)
     motion_latency: deque = field(default_factory=lambda: deque(maxlen=20000))    # s wall: setpoint in -> applied
     response_latency: deque = field(default_factory=lambda: deque(maxlen=20000))  # s wall: position out -> setpoint in
@@ -68,9 +69,8 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
         self.faults = Faults(loss_in=fleet.loss, loss_out=fleet.loss, latency=fleet.latency)
         self.stats = LinkStats()
         self.streams = Streams()
-        self.tx = mav.MAVLink(self, srcSystem=self.sysid, srcComponent=1)
-        self.rx = mav.MAVLink(None)
-        self.rx.robust_parsing = True
+        self.tx = self.codec(1)
+        self.rx = self._parser()
         self.transport: asyncio.DatagramTransport | None = None
         self.target = (fleet.target_host, fleet.base_port + index)
         self._rng = random.Random(fleet.seed * 1000 + index)
@@ -81,6 +81,27 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
         self._position_sent: float | None = None
 
     # -- transport ---------------------------------------------------------
+    def codec(self, component: int) -> mav.MAVLink:
+        """The encoder of one of the vehicle's components; with the fleet's key it signs everything."""
+        tx = mav.MAVLink(self, srcSystem=self.sysid, srcComponent=component)
+        self._sign(tx)
+        return tx
+
+    def _parser(self) -> mav.MAVLink:
+        """The decoder; with the fleet's key it refuses (as BAD_DATA) whatever is not signed with it."""
+        rx = mav.MAVLink(None)
+        rx.robust_parsing = True
+        self._sign(rx)
+        return rx
+
+    def _sign(self, codec: mav.MAVLink) -> None:
+        """MAVLink 2 signing (timestamps in 10 us since 2015-01-01), as a PX4 or ArduPilot build with it does."""
+        key = self.fleet.signing_key
+        if key is not None:
+            codec.signing.secret_key = key
+            codec.signing.sign_outgoing = True
+            codec.signing.timestamp = int((time.time() - 1420070400) * 1e5)
+
     def connection_made(self, transport):
         self.transport = transport
 
@@ -129,12 +150,12 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
             msgs = self.rx.parse_buffer(data) or []
         except Exception:
             self.stats.rx_bad += 1
-            self.rx = mav.MAVLink(None)
-            self.rx.robust_parsing = True
+            self.rx = self._parser()
             return
         for m in msgs:
             if m.get_type() == "BAD_DATA":
                 self.stats.rx_bad += 1
+                self.stats.unsigned_refused += "signature" in str(m.reason)
                 continue
             self.stats.rx_messages += 1
             try:
@@ -357,7 +378,7 @@ class EmulatedFleet:
                  spacing: float = 2.5, speed_factor: float = 1.0, loss: float = 0.0, latency: float = 0.0,
                  listen_base: int = 0, target_host: str = "127.0.0.1", seed: int = 0,
                  homes: list[tuple[float, float, float]] | None = None, sysids: list[int] | None = None,
-                 camera: bool = True):
+                 camera: bool = True, signing_key: bytes | None = None):
         if n < 1 or n > 250:
             raise InputError(f"--vehicles {n}: allowed 1..250")
         if not (math.isfinite(speed_factor) and speed_factor > 0):
@@ -374,6 +395,7 @@ class EmulatedFleet:
             raise InputError(f"{len(self.homes)} home points for {n} vehicles")
         self.sysids = sysids or list(range(1, n + 1))
         self.camera = camera              # each vehicle carries a camera component (id 100)
+        self.signing_key = signing_key    # MAVLink 2 signing: only signed traffic in, everything out signed
         self.vehicles: list[EmulatedVehicle] = []
         self.t = 0.0
         self._task: asyncio.Task | None = None
@@ -437,6 +459,7 @@ class EmulatedFleet:
             vehicles.append({
                 "sysid": ev.sysid, "setpoints": st.count, "setpoint_gaps_offboard": list(st.gaps),
                 "motion_latency": list(ev.stats.motion_latency), "response_latency": list(ev.stats.response_latency),
-                "rx_bad": ev.stats.rx_bad, "tx_messages": ev.stats.tx_messages, "mode": ev.model.mode.name,
+                "rx_bad": ev.stats.rx_bad, "unsigned_refused": ev.stats.unsigned_refused,
+                "tx_messages": ev.stats.tx_messages, "mode": ev.model.mode.name,
                 "armed": ev.model.armed})
         return out
