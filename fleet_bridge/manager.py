@@ -318,7 +318,7 @@ class MissionManager:
         is down, the mission goes on with fresh batteries (fly --continue)."""
         if self._abort.is_set():
             return "aborted"
-        if any(mb.why_out.startswith("silent") for mb in self.fleet) or self._unlanded_silent:
+        if any(self._lost(mb) for mb in self.fleet) or self._unlanded_silent:
             return "vehicles_lost"
         handed_back = ("low battery", "handed over")
         if any(not mb.active and not mb.why_out.startswith(handed_back) for mb in self.fleet) or self._unlanded:
@@ -343,6 +343,10 @@ class MissionManager:
                 raise
             self.event("ack_lost", vehicle=mb.link.state.sysid, command=what,
                        detail="no acknowledgement, but the vehicle reports it done")
+
+    @staticmethod
+    def _lost(mb: Member) -> bool:
+        return mb.why_out.startswith("silent")
 
     def _drop(self, mb: Member, why: str) -> None:
         if mb.active:
@@ -433,7 +437,7 @@ class MissionManager:
     async def _cameras_off(self) -> None:
         by_distance = self.m.camera is not None and self.m.camera.distance_m is not None
         await asyncio.gather(*(self._try(mb.link.trigger_distance(0.0) if by_distance else mb.link.stop_capture())
-                               for mb in self.fleet if mb.camera))
+                               for mb in self.fleet if mb.camera and not self._lost(mb)))
         self._take_captures()
 
     def _take_captures(self) -> None:
@@ -548,10 +552,11 @@ class MissionManager:
         except TimeoutError:
             pass
         now = clock()
-        for mb in self.fleet:
-            if mb.active and now - mb.link.state.position_wall > self.s.silent_after:
-                self._drop(mb, "silent: no position reports")
-                await self._try(mb.link.land())
+        silent = [mb for mb in self.fleet if mb.active and now - mb.link.state.position_wall > self.s.silent_after]
+        for mb in silent:
+            self._drop(mb, "silent: no position reports")
+        # told to land all at once: a lost fleet ends in one command timeout, not one per vehicle in turn
+        await asyncio.gather(*(self._try(mb.link.land()) for mb in silent))
         ref = self._reference()
         return None if ref is None else ref.link.state.t
 
@@ -680,7 +685,14 @@ class MissionManager:
     async def _come_home(self) -> None:
         """Hold everyone, then land or return (configurable); wait until landed and disarmed."""
         await self._cameras_off()
-        flying = [mb for mb in self.fleet if (mb.link.state.armed or not mb.link.state.landed) and not mb.handed_over]
+        flying = [mb for mb in self.fleet if (mb.link.state.armed or not mb.link.state.landed) and not mb.handed_over
+                  and not self._lost(mb)]      # a silent one was told to land when it fell silent
+        lost = [mb for mb in self.fleet if self._lost(mb)]
+        if lost:                               # what the operator must go and find: as last seen
+            now = clock()
+            self.event("lost", vehicles={mb.link.state.sysid: {
+                "armed": mb.link.state.armed, "alt": round(mb.link.state.alt_rel, 2), "lat": mb.link.state.lat,
+                "lon": mb.link.state.lon, "silent_s": round(now - mb.link.state.position_wall, 1)} for mb in lost})
         if not flying:
             return
         for mb in flying:

@@ -239,3 +239,34 @@ def test_fly_refuses_risky_autopilot_settings_unless_accepted(tmp_path):
     assert "fly --accept-risk" in refused.stdout
     assert accepted.returncode == 0, accepted.stdout + accepted.stderr
     assert "ok   vehicle 1 COM_OBL_RC_ACT: 0; RISK" in accepted.stdout and "accepted with --accept-risk" in accepted.stdout
+
+
+@pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
+async def test_losing_every_link_ends_the_run_within_seconds(tmp_path, backend):
+    """The emulator dies mid-coverage (every socket closed): the run ends a few seconds later as
+    vehicles_lost, with where each vehicle was last seen, not after one command timeout per vehicle in turn."""
+    import asyncio
+    import time
+
+    m = small_mission()
+    base = free_udp_base(3)
+    died = {}
+
+    def kill_later(fleet):
+        async def kill():
+            while fleet.vehicles[0].model.mode.name != "OFFBOARD":
+                await asyncio.sleep(0.1)
+            await asyncio.sleep(2.0)
+            await fleet.stop()
+            died["wall"] = time.monotonic()
+        asyncio.get_running_loop().create_task(kill())
+
+    s = await demo(3, tmp_path, backend, base, speed_factor=2.0, mission=m,
+                   settings=FlightConfig(end_fraction=0.0, time_limit=60.0), on_fleet=kill_later)
+    took = time.monotonic() - died["wall"]
+    assert s["outcome"] == "vehicles_lost" and s["completed"] is False
+    assert took < 8.0, f"{took:.1f} s from the loss to the end"      # silent after 1.5 s, one land attempt
+    ev = events(tmp_path)
+    lost = next(e for e in ev if e["event"] == "lost")["vehicles"]
+    assert set(lost) == {"1", "2", "3"} and all(v["armed"] and v["alt"] > 5 for v in lost.values())
+    assert sum(e["event"] == "vehicle_out" for e in ev) == 3
