@@ -103,11 +103,11 @@ def cmd_demo(args) -> int:
     console = _console(args)
     if args.px4:
         from .flight import demo_px4
-        s = asyncio.run(demo_px4(args.vehicles, Path(args.out), args.px4, args.backend, broker=_broker(args),
-                                 console=console))
+        s = asyncio.run(demo_px4(args.vehicles, Path(args.out), args.px4, _backend(args.backend, args.vehicles),
+                                 broker=_broker(args), console=console))
     else:
-        s = asyncio.run(demo(args.vehicles, Path(args.out), args.backend, args.base_port, args.speed_factor,
-                             broker=_broker(args), console=console))
+        s = asyncio.run(demo(args.vehicles, Path(args.out), _backend(args.backend, args.vehicles), args.base_port,
+                             args.speed_factor, broker=_broker(args), console=console))
     figs = report(args.out)
     kind = "PX4 SITL" if args.px4 else "emulated"
     print(f"demo: {args.vehicles} {kind} vehicles, J {s['J0']:.4g} -> {s['J_final']:.4g} "
@@ -187,7 +187,8 @@ def cmd_fly(args) -> int:
         if args.no_fence:
             print("warning: --no-fence: the autopilots get no geofence; only the bridge keeps the vehicles inside "
                   "the field", file=sys.stderr)
-        res = asyncio.run(fly(m, args.vehicle, out, args.backend, args.dry_run, settings=settings,
+        res = asyncio.run(fly(m, args.vehicle, out, _backend(args.backend, len(args.vehicle)), args.dry_run,
+                              settings=settings,
                               priority=args.priority, broker=_broker(args, m), resume=bool(run),
                               console=_console(args), accept_risk=args.accept_risk,
                               next_sortie=bool(args.continue_run), signing_key=_signing_key(args)))
@@ -202,6 +203,18 @@ def cmd_fly(args) -> int:
         return 0 if all(r["ok"] for r in res["preflight"]) else 3
     print(json.dumps(res, indent=2))
     return _exit_for(res)
+
+
+MAVSDK_MAX_VEHICLES = 19   # libmavsdk 4.1 corrupts its heap with 20 or more instances (one per link)
+
+
+def _backend(backend: str, vehicles: int) -> str:
+    """The backend asked for, except MAVSDK for fleets it cannot hold: then pymavlink, said so."""
+    if backend == "mavsdk" and vehicles > MAVSDK_MAX_VEHICLES:
+        print(f"warning: {vehicles} vehicles: MAVSDK 4.1 fails with 20 or more links (a fence upload goes out "
+              "corrupted, the process aborts on exit); flying them with --backend pymavlink", file=sys.stderr)
+        return "pymavlink"
+    return backend
 
 
 def _signing_key(args) -> bytes | None:

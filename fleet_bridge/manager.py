@@ -64,6 +64,7 @@ SETTINGS: tuple[tuple[str, bool, Callable[[float, float], str | None] | None], .
 RETURN_EXTRA_S = 30.0    # s a sortie ending in Return adds to the landing (PX4 climbs to RTL_RETURN_ALT first)
 STOP_SPEED = 0.5        # m/s: at the end, vehicles slow below this in offboard before they land ...
 STOP_WAIT_S = 5.0       # ... waiting at most this long
+FENCE_ATTEMPTS = 3      # uploads (and read-backs) tried per vehicle
 FENCE_TOL_DEG = 2e-7     # deg: a fence vertex read back may differ by MISSION_ITEM_INT's rounding (1e-7)
 FAILSAFE_TEXT_S = 5.0    # s: the autopilot's warnings this recent name the failsafe that took a vehicle
 HOLD_WAIT_S = 24 * 3600.0   # s: an operator's hold lasts until they land or return the fleet (or a pilot does)
@@ -370,12 +371,15 @@ class MissionManager:
 
         async def one(mb: Member) -> None:
             name = f"vehicle {mb.link.state.sysid} geofence"
-            try:
-                await mb.link.upload_fence(poly)
-                back = await mb.link.download_fence()
-            except LinkError as e:
-                rep.append({"check": name, "ok": False, "detail": f"{e} (fly --no-fence to fly without one)"})
-                return
+            for attempt in range(FENCE_ATTEMPTS):       # a transfer lost on a lossy link is tried again
+                try:
+                    await mb.link.upload_fence(poly)
+                    back = await mb.link.download_fence()
+                    break
+                except LinkError as e:
+                    if attempt == FENCE_ATTEMPTS - 1:
+                        rep.append({"check": name, "ok": False, "detail": f"{e} (fly --no-fence to fly without one)"})
+                        return
             err = np.abs(np.array(back) - np.array(poly)).max() if len(back) == len(poly) else np.inf
             rep.append({"check": name, "ok": bool(err <= FENCE_TOL_DEG),
                         "detail": f"{len(poly)} vertices, flight box + {self.s.fence_margin:g} m; read back "

@@ -223,6 +223,13 @@ class MavsdkLink(VehicleLink):
         for t in self._tasks:
             t.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
+        # every plugin goes before the Mavsdk instance it lives in, not whenever the garbage collector runs
+        for plugin in (self.action, self.offboard, self.param, self.telemetry, self.direct, self.camera,
+                       self.geofence):
+            if plugin is not None:
+                plugin.destroy()
+        self.action = self.offboard = self.param = self.telemetry = self.direct = self.camera = None
+        self.geofence = None
         if self.tlog:
             self.tlog.close()
         if getattr(self, "_registered", False):

@@ -22,8 +22,8 @@ from .vehicle import Vehicle
 
 FENCE = mav.MAV_MISSION_TYPE_FENCE
 VERTEX = mav.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION
-REQUEST_RETRY_S = 0.5        # s (simulated) before the vehicle asks again for an item that did not come
-REQUEST_RETRIES = 5          # ... then the upload is cancelled, as PX4 does
+REQUEST_RETRY_S = 1.0        # s (simulated) before the vehicle asks again for an item that did not come
+REQUEST_RETRIES = 5          # ... this many times for one item, then the upload is cancelled, as PX4 does
 
 
 @dataclass
@@ -68,6 +68,7 @@ class FenceStore:
             self._ask()
             return
         up.items.append(m)
+        up.asks = 0                          # the retries count for each item anew
         if len(up.items) < up.count:
             self._ask()
             return

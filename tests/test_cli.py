@@ -7,6 +7,8 @@ import sys
 import numpy as np
 import pytest
 
+from .conftest import free_udp_base
+
 
 def fb(*args, check=True):
     r = subprocess.run([sys.executable, "-m", "fleet_bridge.cli", *args], capture_output=True, text=True)
@@ -69,3 +71,14 @@ def test_bench_prints_one_json_object():
         assert isinstance(res[key], (int, float)) and res[key] > 0
     assert res["virtual_cells"] == 19_500_000
     assert res["reference_grid"] == [94, 140] and "CVXOPT" in res["reference"]
+
+
+def test_a_20_vehicle_demo_completes_and_exits_0(tmp_path):
+    """20 vehicles: MAVSDK 4.1 fails with 20 or more links (a corrupted fence upload, an abort on exit: rc 134),
+    so the demo says so and flies them with pymavlink, to the end."""
+    r = fb("demo", "--vehicles", "20", "--out", str(tmp_path / "d20"), "--no-status", "--base-port",
+           str(free_udp_base(20)), check=False)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "flying them with --backend pymavlink" in r.stderr
+    s = json.loads((tmp_path / "d20" / "summary.json").read_text())
+    assert s["outcome"] == "completed" and s["drones"] == 20
