@@ -10,6 +10,7 @@ timings and the velocity response. ``compare`` states the tolerances.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mav
@@ -70,6 +71,32 @@ def step_response(samples: list, t0: float, target: float) -> dict:
             "overshoot": round(float(v.max()) / target - 1, 3), "top_speed": round(float(v.max()), 2)}
 
 
+async def _arm(link: MavlinkLink, samples: list, modes: list) -> tuple[str, float]:
+    """ARM, asked again for up to 15 s (PX4 settles its heading after start): the last answer and the wait."""
+    t_arm = clock()
+    result = await _result(link.arm())
+    while result != "ACCEPTED" and clock() - t_arm < 15:
+        await _sample(link, 0.5, samples, modes)
+        result = await _result(link.arm())
+    return result, round(clock() - t_arm, 1)
+
+
+@contextlib.asynccontextmanager
+async def _vehicle(url: str):
+    """The session's link to the vehicle, connected; whatever happens, the vehicle ends landed."""
+    link = MavlinkLink(url)
+    await link.connect(timeout=20)
+    try:
+        yield link
+    finally:
+        if link.state.armed:
+            try:
+                await link.land()
+            except LinkError:
+                pass
+        await link.close()
+
+
 def _north(link: MavlinkLink) -> float:
     """Metres north of home (a flat-earth approximation, fine over a few tens of metres)."""
     return (link.state.lat - link.state.home[0]) * 111_320.0
@@ -77,12 +104,10 @@ def _north(link: MavlinkLink) -> float:
 
 async def session(url: str) -> dict:
     """The scripted session against the vehicle on ``url`` (pymavlink backend); the vehicle ends landed."""
-    link = MavlinkLink(url)
     samples: list = []
     modes: list = []
     out: dict = {}
-    await link.connect(timeout=20)
-    try:
+    async with _vehicle(url) as link:
         if link.state.mode != "HOLD":      # a vehicle used before (PX4 restores the last chosen mode)
             await _result(link.hold())
             await _sample(link, 1.5, samples, [])
@@ -107,12 +132,7 @@ async def session(url: str) -> dict:
         if link.state.mode != "HOLD":
             await _result(link.hold())
             await _sample(link, 1.2, samples, modes)      # heartbeats are 1 Hz: let the mode show
-        t_arm = clock()
-        out["arm"] = await _result(link.arm())
-        while out["arm"] != "ACCEPTED" and clock() - t_arm < 15:      # PX4 settles its heading after start
-            await _sample(link, 0.5, samples, modes)
-            out["arm"] = await _result(link.arm())
-        out["arm_wait_s"] = round(clock() - t_arm, 1)
+        out["arm"], out["arm_wait_s"] = await _arm(link, samples, modes)
         out["takeoff"] = await _result(link.takeoff(TAKEOFF_ALT))
         t_climb = clock()
         out["climb_s"] = await _until(link, lambda: link.state.alt_rel >= TAKEOFF_ALT - 0.3, 40, samples, modes)
@@ -146,13 +166,6 @@ async def session(url: str) -> dict:
         seen = [m for m in modes if m != "UNKNOWN"]
         # up to the first RTL: after landing PX4 restores the mode the operator last chose, the emulator HOLD
         out["modes"] = seen[:seen.index("RTL") + 1] if "RTL" in seen else seen
-    finally:
-        if link.state.armed:
-            try:
-                await link.land()
-            except LinkError:
-                pass
-        await link.close()
     return out
 
 
@@ -212,12 +225,10 @@ async def fence_session(url: str) -> dict:
     the autopilot does (GF_ACTION, the PX4 default 2: Hold); the vehicle ends landed."""
     import pymap3d
 
-    link = MavlinkLink(url)
     samples: list = []
     modes: list = []
     out: dict = {}
-    await link.connect(timeout=20)
-    try:
+    async with _vehicle(url) as link:
         lat0, lon0, alt0 = link.state.home
         corners = [(-FENCE_HALF_M, -FENCE_HALF_M), (-FENCE_HALF_M, FENCE_HALF_M), (FENCE_HALF_M, FENCE_HALF_M),
                    (FENCE_HALF_M, -FENCE_HALF_M)]
@@ -227,11 +238,7 @@ async def fence_session(url: str) -> dict:
         out["fence_read_back"] = len(back) == 4 and bool(np.abs(np.array(back) - np.array(poly)).max() < 2e-7)
         out["GF_ACTION"] = await link.get_param("GF_ACTION", True)
         await _until(link, lambda: link.state.prearm_ok, 20, samples, modes)
-        out["arm"] = await _result(link.arm())
-        t_arm = clock()
-        while out["arm"] != "ACCEPTED" and clock() - t_arm < 15:      # PX4 settles its heading after start
-            await _sample(link, 0.5, samples, modes)
-            out["arm"] = await _result(link.arm())
+        out["arm"], _ = await _arm(link, samples, modes)
         await _result(link.takeoff(TAKEOFF_ALT))
         await _until(link, lambda: link.state.alt_rel >= TAKEOFF_ALT - 0.3, 40, samples, modes)
         await _sample(link, 2.0, samples, modes)
@@ -256,13 +263,6 @@ async def fence_session(url: str) -> dict:
         out["geofence_said"] = any("Geofence" in t for _, t, _ in link.state.texts)
         out["land"] = await _result(link.land())
         await _until(link, lambda: not link.state.armed, 60, samples, modes)
-    finally:
-        if link.state.armed:
-            try:
-                await link.land()
-            except LinkError:
-                pass
-        await link.close()
     return out
 
 

@@ -34,15 +34,10 @@ def test_resume_after_a_bridge_crash(tmp_path):
     m = m.model_copy(update={"run": m.run.model_copy(update={"end_fraction": 0.1, "duration": 150.0})})
     (tmp_path / "mission.toml").write_text(dump_mission(m))
     frame = FieldFrame(m.field.origin, m.field.heading_deg)
-    lat, lon, alt = (float(v) for v in frame.to_geodetic(4.0, 2.0, 0.0))
+    home = tuple(float(v) for v in frame.to_geodetic(4.0, 2.0, 0.0))
     base = free_udp_base(3)
     stats = tmp_path / "emu.json"
-    emu = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "emulate", "--vehicles", "3", "--base-port",
-                            str(base), "--listen-base", "0", "--home", f"{lat},{lon},{alt}", "--spacing", "4",
-                            "--speed-factor", "2", "--stats-json", str(stats)],
-                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    for _ in range(4):
-        emu.stdout.readline()
+    emu = _emulator(base, home, stats, speed_factor=2)
     out = tmp_path / "run"
     vehicles = functools.reduce(operator.iadd, (["--vehicle", f"udpin://0.0.0.0:{base + i}"] for i in range(3)), [])
     try:
@@ -84,12 +79,12 @@ def test_resume_after_a_bridge_crash(tmp_path):
     assert all(not v["armed"] for v in emu_report["vehicles"])
 
 
-def _emulator(base: int, home: tuple[float, float, float], stats):
+def _emulator(base: int, home: tuple[float, ...], stats, speed_factor: float = 4):
     """`fleet-bridge emulate` for three vehicles at the small mission's start (fresh batteries each start)."""
     lat, lon, alt = home
     emu = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "emulate", "--vehicles", "3", "--base-port",
                             str(base), "--listen-base", "0", "--home", f"{lat},{lon},{alt}", "--spacing", "4",
-                            "--speed-factor", "4", "--stats-json", str(stats)],
+                            "--speed-factor", str(speed_factor), "--stats-json", str(stats)],
                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     for _ in range(4):
         emu.stdout.readline()
