@@ -181,7 +181,7 @@ TOLERANCES = {
     "modes": ("same", None),
     "heartbeat_hz": ("abs", 0.5),
     "position_hz": ("rel", 0.3),
-    "hover_alt": ("abs", 1.2),        # PX4 SIH's relative altitude wanders by about a metre (3.9-5.6 m seen)
+    "hover_alt": ("abs", 1.5),        # PX4 SIH's relative altitude wanders by more than a metre (3.8-5.6 m seen)
     "failsafe_s": ("abs", 1.1),       # both seen through 1 Hz heartbeats
     "top_speed": ("rel", 0.1),
     "stop_m": ("abs", 1.3),          # PX4 runs on longer (a slow tail, 0.4 m/s after 1.5 s): 2.9 m vs 1.9 m
