@@ -13,9 +13,7 @@ from __future__ import annotations
 import asyncio
 import random
 
-import numpy as np
-import pymap3d
-
+from sim.fence import local_polygon
 from sim.px4 import Mode
 from sim.telemetry import Faults, Streams, message
 from sim.vehicle import FRAME_LOCAL_NED, Refused, Vehicle
@@ -197,12 +195,7 @@ class MemoryLink(VehicleLink):
         self._reachable()
         mv = self.mv
         mv.fence = [(round(lat, 7), round(lon, 7)) for lat, lon in polygon]    # MISSION_ITEM_INT's 1e-7 degrees
-        if mv.fence:
-            lat, lon = np.array(mv.fence).T
-            n, e, _ = pymap3d.geodetic2ned(lat, lon, mv.home[2], *mv.home)
-            mv.model.fence = np.column_stack([n, e])
-        else:
-            mv.model.fence = None
+        mv.model.fence = local_polygon(mv.fence, mv.home)
 
     async def download_fence(self) -> list[tuple[float, float]]:
         self._reachable()

@@ -26,6 +26,15 @@ REQUEST_RETRY_S = 1.0        # s (simulated) before the vehicle asks again for a
 REQUEST_RETRIES = 5          # ... this many times for one item, then the upload is cancelled, as PX4 does
 
 
+def local_polygon(points: list[tuple[float, float]], home: tuple[float, float, float]) -> np.ndarray | None:
+    """A fence's (lat, lon) vertices as the vehicle model keeps them: north/east metres from home (None: no fence)."""
+    if not points:
+        return None
+    lat, lon = np.array(points, dtype=float).T
+    n, e, _ = pymap3d.geodetic2ned(lat, lon, home[2], *home)
+    return np.column_stack([n, e])
+
+
 @dataclass
 class Upload:
     count: int
@@ -108,13 +117,7 @@ class FenceStore:
 
     def _accept(self, items: list[Any], peer: tuple[int, int]) -> None:
         self.items = items
-        if items:
-            lat = np.array([it.x for it in items]) * 1e-7
-            lon = np.array([it.y for it in items]) * 1e-7
-            n, e, _ = pymap3d.geodetic2ned(lat, lon, self.home[2], *self.home)
-            self.model.fence = np.column_stack([n, e])
-        else:
-            self.model.fence = None
+        self.model.fence = local_polygon([(it.x * 1e-7, it.y * 1e-7) for it in items], self.home)
         self._ack(peer, FENCE, mav.MAV_MISSION_ACCEPTED)
 
     def clear(self, m) -> None:
