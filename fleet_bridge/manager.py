@@ -308,8 +308,13 @@ class MissionManager:
         finally:
             await self._come_home()
         outcome = self.outcome()
-        sorties = {} if self.plan is None else {"sorties_planned": self.sortie - 1 + self.plan.sorties}
+        sorties = {} if self.plan is None else {"sorties_planned": self._sorties_planned()}
         return self.rec.close(completed=outcome == "completed", outcome=outcome, sortie=self.sortie, **sorties)
+
+    def _sorties_planned(self) -> int:
+        """The run's sorties: those flown before this one and what this one's plan still needs."""
+        assert self.plan is not None
+        return self.sortie - 1 + self.plan.sorties
 
     def outcome(self) -> str:
         """completed: ran to its end, every vehicle down and disarmed or handed back (a low-battery return,
@@ -619,7 +624,7 @@ class MissionManager:
             return True
         if self.plan is not None and self.plan.sorties > 1 and t_now - self.t0 >= self.plan.per_sortie_s:
             self._sortie_over = True
-            self.event("sortie_end", sortie=self.sortie, sorties=self.sortie - 1 + self.plan.sorties,
+            self.event("sortie_end", sortie=self.sortie, sorties=self._sorties_planned(),
                        J_fraction=st.J / st.J0, detail="the batteries' coverage time is flown: everyone lands; swap "
                        "the batteries, then fleet-bridge fly --continue RUN_DIR")
             return True

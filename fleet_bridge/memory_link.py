@@ -74,8 +74,7 @@ class MemoryFleet:
             for mv in self.vehicles:
                 v = mv.model
                 v.step(dt)
-                while v.texts:
-                    severity, text = v.texts.popleft()
+                for severity, text in v.said():
                     self._say(mv, severity, text)
                 mv.faults.apply(v)
                 for msg_id in mv.streams.due(v.t):

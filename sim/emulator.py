@@ -327,8 +327,7 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
         """Advance physics by dt and send what is due."""
         f, v = self.faults, self.model
         v.step(dt)
-        while v.texts:
-            severity, text = v.texts.popleft()
+        for severity, text in v.said():
             self.tx.statustext_send(severity, text.encode()[:50])
         if self._pending_sp is not None:
             self.stats.motion_latency.append(time.monotonic() - self._pending_sp)

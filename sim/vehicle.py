@@ -130,6 +130,12 @@ class Vehicle:
         """What PX4 tells the operator (STATUSTEXT), e.g. "Armed by external command"."""
         self.texts.append((severity, text))
 
+    def said(self) -> list[tuple[int, str]]:
+        """What was said since the last call, oldest first (for the link that sends it as STATUSTEXT)."""
+        out = list(self.texts)
+        self.texts.clear()
+        return out
+
     def _set_mode(self, mode: Mode, why: str = "") -> None:
         if mode is not self.mode:
             self.mode = mode
