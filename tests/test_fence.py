@@ -19,7 +19,7 @@ from sim.vehicle import Vehicle
 
 from .conftest import free_udp_base
 from .test_bridge import events
-from .test_manager import small_mission
+from .test_manager import once_in_offboard, small_mission
 
 HOME = (47.397742, 8.545594, 488.0)
 
@@ -196,17 +196,11 @@ async def test_a_breach_hands_the_vehicle_to_its_autopilot_named(tmp_path):
     m = small_mission()
     fleets = []
 
-    def shrink_later(mgr):
-        async def shrink():
-            v = fleets[0].vehicles[0].model
-            while v.mode is not Mode.OFFBOARD:
-                await asyncio.sleep(0.1)
-            await asyncio.sleep(3.0)
-            n, e = v.pos[:2]
-            v.fence = np.array([[n + 50, e + 50], [n + 50, e + 60], [n + 60, e + 60], [n + 60, e + 50]])
-        asyncio.get_running_loop().create_task(shrink())
+    def shrink(v):
+        n, e = v.pos[:2]
+        v.fence = np.array([[n + 50, e + 50], [n + 50, e + 60], [n + 60, e + 60], [n + 60, e + 50]])
     s = await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.3, time_limit=60),
-                   on_fleet=fleets.append, on_manager=shrink_later)
+                   on_fleet=fleets.append, on_manager=lambda mgr: once_in_offboard(fleets, 0, 3.0, shrink))
     fs = [e for e in events(tmp_path) if e["event"] == "autopilot_failsafe"]
     assert len(fs) == 1 and fs[0]["vehicle"] == 1 and fs[0]["mode"] == "HOLD"
     assert fs[0]["autopilot_says"] == ["Geofence: approaching or outside geofence", "Failsafe activated"]

@@ -204,16 +204,21 @@ async def test_a_mode_switch_from_elsewhere_is_not_fought(tmp_path):
     assert "coverage_done" in [e["event"] for e in ev]
 
 
-def _switch_to_hold(fleets):
+def once_in_offboard(fleets, index: int, after_s: float, act) -> None:
+    """Call act(model) on vehicle ``index`` of the (first) fleet after_s seconds after it entered OFFBOARD."""
     import asyncio
 
-    async def switch():
-        v = fleets[0].vehicles[1].model
+    async def later():
+        v = fleets[0].vehicles[index].model
         while v.mode is not Mode.OFFBOARD:
             await asyncio.sleep(0.1)
-        await asyncio.sleep(4.0)
-        v.request_mode(Mode.HOLD)
-    asyncio.get_running_loop().create_task(switch())
+        await asyncio.sleep(after_s)
+        act(v)
+    asyncio.get_running_loop().create_task(later())
+
+
+def _switch_to_hold(fleets):
+    once_in_offboard(fleets, 1, 4.0, lambda v: v.request_mode(Mode.HOLD))
 
 
 async def test_lossy_link_still_completes(tmp_path):
