@@ -153,42 +153,50 @@ async def test_tlogs_stay_with_their_link_when_ids_come_in_another_order(tmp_pat
     assert named == {"tlogs/vehicle_1.tlog": 2, "tlogs/vehicle_2.tlog": 1, "tlogs/vehicle_3.tlog": 3}
 
 
+class Wire:
+    """What pymavlink packs goes to one UDP port on loopback."""
+
+    def __init__(self, port: int):
+        import socket
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.port = port
+
+    def write(self, buf):
+        self.sock.sendto(bytes(buf), ("127.0.0.1", self.port))
+
+
+async def spoof_vehicle_1(fleet, port: int, count: int, after_s: float = 0.0) -> None:
+    """Once vehicle 1 is in OFFBOARD (and after_s more), a second sender on ``port`` claims to be it, unsigned:
+    ``count`` far positions 10,000 s ahead of its clock, each with a heartbeat saying LAND."""
+    import asyncio
+
+    from pymavlink.dialects.v20 import common as mav
+
+    while fleet.vehicles[0].model.mode.name != "OFFBOARD":
+        await asyncio.sleep(0.1)
+    await asyncio.sleep(after_s)
+    wire = Wire(port)
+    enc = mav.MAVLink(wire, srcSystem=1, srcComponent=1)
+    for k in range(count):
+        enc.global_position_int_send(10_000_000 + 50 * k, 0, 0, 500_000, 10_000, 0, 0, 0, 0)
+        enc.heartbeat_send(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, 129, (4 << 16) | (6 << 24), 4)
+        await asyncio.sleep(0.05)
+    wire.sock.close()
+
+
 @pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
 async def test_a_spoofer_on_the_bridges_port_steers_nothing(tmp_path, backend):
     """A second sender on the bridge's port claims vehicle 1: a far position 10,000 s ahead, and LAND mode.
 
     Before: the mission clock jumped to t = 9,967 s, time_limit fired and the run said completed."""
     import asyncio
-    import socket
-
-    from pymavlink.dialects.v20 import common as mav
 
     m = small_mission()
     base = free_udp_base(3)
     tasks = []
 
-    class Wire:
-        def __init__(self):
-            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-
-        def write(self, buf):
-            self.sock.sendto(bytes(buf), ("127.0.0.1", base))
-
-    async def spoof(fleet):
-        v = fleet.vehicles[0].model
-        while v.mode.name != "OFFBOARD":
-            await asyncio.sleep(0.1)
-        await asyncio.sleep(1.0)
-        wire = Wire()
-        enc = mav.MAVLink(wire, srcSystem=1, srcComponent=1)
-        for k in range(60):
-            enc.global_position_int_send(10_000_000 + 50 * k, 0, 0, 500_000, 10_000, 0, 0, 0, 0)
-            enc.heartbeat_send(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, 129, (4 << 16) | (6 << 24), 4)
-            await asyncio.sleep(0.05)
-        wire.sock.close()
-
     def start(fleet):
-        tasks.append(asyncio.get_running_loop().create_task(spoof(fleet)))
+        tasks.append(asyncio.get_running_loop().create_task(spoof_vehicle_1(fleet, base, 60, after_s=1.0)))
 
     fleets = []
     s = await demo(3, tmp_path, backend, base, speed_factor=2.0, mission=m,

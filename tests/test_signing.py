@@ -2,7 +2,6 @@
 flight that a spoofer (unsigned, or with another key, even from the vehicle's own address) cannot touch."""
 import asyncio
 import hashlib
-import socket
 
 import pytest
 from pymavlink.dialects.v20 import common as mav
@@ -15,7 +14,7 @@ from mission.errors import InputError
 from sim.emulator import EmulatedFleet
 
 from .conftest import free_udp_base
-from .test_bridge import events, small_mission
+from .test_bridge import Wire, events, small_mission, spoof_vehicle_1
 
 KEY = bytes(range(32))
 
@@ -39,17 +38,6 @@ def test_a_key_file_holds_hex_or_a_passphrase(tmp_path, capsys):
 def test_mavsdk_says_it_cannot_sign():
     with pytest.raises(InputError, match="MAVSDK has no MAVLink signing"):
         make_link("udpin://0.0.0.0:14540", "mavsdk", None, None, KEY)
-
-
-class Wire:
-    """What pymavlink packs goes to one UDP port."""
-
-    def __init__(self, port: int):
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.port = port
-
-    def write(self, buf):
-        self.sock.sendto(bytes(buf), ("127.0.0.1", self.port))
 
 
 async def test_a_signed_vehicle_obeys_only_signed_commands():
@@ -102,17 +90,7 @@ async def test_a_signed_flight_completes_while_a_spoofer_sends_unsigned(tmp_path
     m = small_mission()
     base = free_udp_base(3)
     async with EmulatedFleet(3, base_port=base, homes=start_homes(m), speed_factor=2.0, signing_key=KEY) as fleet:
-        async def spoof():
-            while fleet.vehicles[0].model.mode.name != "OFFBOARD":
-                await asyncio.sleep(0.1)
-            wire = Wire(base)                               # the bridge's port for vehicle 1
-            enc = mav.MAVLink(wire, srcSystem=1, srcComponent=1)
-            for k in range(40):
-                enc.global_position_int_send(10_000_000 + 50 * k, 0, 0, 500_000, 10_000, 0, 0, 0, 0)
-                enc.heartbeat_send(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, 129, (4 << 16) | (6 << 24), 4)
-                await asyncio.sleep(0.05)
-            wire.sock.close()
-        task = asyncio.get_running_loop().create_task(spoof())
+        task = asyncio.get_running_loop().create_task(spoof_vehicle_1(fleet, base, 40))   # the bridge's port
         s = await fly(m, [f"udpin://0.0.0.0:{base + i}" for i in range(3)], tmp_path, "pymavlink",
                       settings=FlightConfig(end_fraction=0.0, time_limit=15.0), signing_key=KEY)
         await task
