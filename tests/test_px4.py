@@ -76,19 +76,25 @@ def px4(tmp_path):
     assert not fleet.procs
 
 
-async def test_emulator_holds_to_px4_in_the_same_scripted_session(px4, tmp_path):
+async def _beside_px4(px4, session, tolerances, table) -> tuple[dict, dict]:
+    """The same scripted session against PX4 instance 0 and an emulated vehicle at its home, at the same time;
+    the comparison table is written to ``table`` and every row must hold."""
     base = free_udp_base(1)
-    home = px4.homes[0]
 
     async def emulated():
-        async with EmulatedFleet(1, base_port=base, homes=[home]):
-            return await conformance.session(f"udpin://0.0.0.0:{base}")
-    real, emu = await asyncio.gather(conformance.session(api_url(0)), emulated())
-    rows = conformance.compare(emu, real)
-    (tmp_path / "conformance.md").write_text(conformance.table(rows))
-    (tmp_path / "sessions.json").write_text(json.dumps({"px4": real, "emulator": emu}))
+        async with EmulatedFleet(1, base_port=base, homes=[px4.homes[0]]):
+            return await session(f"udpin://0.0.0.0:{base}")
+    real, emu = await asyncio.gather(session(api_url(0)), emulated())
+    rows = conformance.compare(emu, real, tolerances)
+    table.write_text(conformance.table(rows))
+    table.with_suffix(".json").write_text(json.dumps({"px4": real, "emulator": emu}))
     bad = [r for r in rows if not r["ok"]]
     assert not bad, conformance.table(bad)
+    return real, emu
+
+
+async def test_emulator_holds_to_px4_in_the_same_scripted_session(px4, tmp_path):
+    real, _ = await _beside_px4(px4, conformance.session, conformance.TOLERANCES, tmp_path / "conformance.md")
     # PX4's own offboard-loss failsafe: COM_OBL_RC_ACT = 0 (Position) without RC means RTL
     assert real["COM_OBL_RC_ACT"] == 0 and real["failsafe_mode"] == "RTL"
 
@@ -96,17 +102,8 @@ async def test_emulator_holds_to_px4_in_the_same_scripted_session(px4, tmp_path)
 async def test_the_emulators_geofence_holds_to_px4s(px4, tmp_path):
     """Fence upload, read-back and a breach east at 3 m/s in offboard: PX4 (GF_ACTION 2) holds about 3 m past
     the fence and says so; the emulator must do the same."""
-    base = free_udp_base(1)
-    home = px4.homes[0]
-
-    async def emulated():
-        async with EmulatedFleet(1, base_port=base, homes=[home]):
-            return await conformance.fence_session(f"udpin://0.0.0.0:{base}")
-    real, emu = await asyncio.gather(conformance.fence_session(api_url(0)), emulated())
-    rows = conformance.compare(emu, real, conformance.FENCE_TOLERANCES)
-    (tmp_path / "fence_conformance.md").write_text(conformance.table(rows))
-    bad = [r for r in rows if not r["ok"]]
-    assert not bad, conformance.table(bad)
+    real, _ = await _beside_px4(px4, conformance.fence_session, conformance.FENCE_TOLERANCES,
+                                tmp_path / "fence_conformance.md")
     assert real["breach_mode"] == "HOLD" and real["geofence_said"] and real["fence_read_back"]
 
 
