@@ -13,12 +13,11 @@ import numpy as np
 
 from mission.config import Mission, load_mission
 from mission.errors import InputError
-from mission.grid import Box
 from mission.importance import ImportanceState
 from mission.scenario import Scenario, angle_bins, build
 from mission.viewpoints import VirtualField
-from sim.orchard import synthetic_priority
 from sim.simulator import simulate
+from sim.sources import synthetic_map
 
 SCENARIOS = ("ifac2022", "large")
 
@@ -109,7 +108,7 @@ def time_compression(sc: Scenario) -> tuple[float, float, int]:
 def run(name: str, ticks: int = 2000, reference_ticks: int = 40) -> dict:
     m = bench_mission(name)
     t0 = time.perf_counter()        # the input: the synthetic orchard's priority map (as reading a raster)
-    pm = synthetic_priority(Box(*m.field.x, *m.field.y), m.virtual_field.ground_cell, m.importance.seed)
+    pm = synthetic_map(m)
     input_s = time.perf_counter() - t0
     t0 = time.perf_counter()        # the mission: compression, grids, neighbourhood stencil, controller
     sc = build(m, priority=pm)

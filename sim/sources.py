@@ -7,7 +7,7 @@ import numpy as np
 
 from mission.config import Mission, MissionError
 from mission.grid import Box, Grid
-from mission.priority import load_priority
+from mission.priority import PriorityMap, load_priority
 from mission.scenario import Scenario, build
 
 from .orchard import synthetic_priority
@@ -43,5 +43,10 @@ def scenario_for(m: Mission, priority: str | Path | None = None) -> Scenario:
         return build(m, priority=pm)
     if imp.source == "psi0":
         return build(m, psi0=load_psi0(m))
+    return build(m, priority=synthetic_map(m))
+
+
+def synthetic_map(m: Mission) -> PriorityMap:
+    """The synthetic orchard's priority map over the mission's field (importance.source = "synthetic")."""
     field = Box(m.field.x[0], m.field.x[1], m.field.y[0], m.field.y[1])
-    return build(m, priority=synthetic_priority(field, m.virtual_field.ground_cell, imp.seed))
+    return synthetic_priority(field, m.virtual_field.ground_cell, m.importance.seed)
