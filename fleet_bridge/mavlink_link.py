@@ -10,7 +10,7 @@ from urllib.parse import urlparse
 
 from pymavlink.dialects.v20 import common as mav
 
-from .link import SETPOINT_STREAM_HZ, LinkError, VehicleLink, clock
+from .link import SETPOINT_STREAM_HZ, LinkError, VehicleLink, clock, mavlink_text
 from .signing import refused, secure
 
 CAMERA_ID = mav.MAV_COMP_ID_CAMERA     # the camera component of a vehicle (100)
@@ -44,7 +44,6 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
         self.tx = mav.MAVLink(self, srcSystem=255, srcComponent=190)
         self.rx = mav.MAVLink(None)
         self.rx.robust_parsing = True
-        self.signed = signing_key is not None
         if signing_key is not None:
             secure(self.tx, signing_key)
             secure(self.rx, signing_key)
@@ -106,8 +105,7 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
             if self._mission is not None and getattr(m, "mission_type", 0) == FENCE:
                 self._mission.put_nowait(m)
         elif name == "PARAM_VALUE":
-            pid = m.param_id if isinstance(m.param_id, str) else m.param_id.decode()
-            fut = self._params.get(pid.split("\x00")[0])
+            fut = self._params.get(mavlink_text(m.param_id))
             if fut and not fut.done():
                 fut.set_result((m.param_value, m.param_type))
         else:
