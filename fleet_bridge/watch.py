@@ -77,35 +77,44 @@ async def _listen(client, mission: str, seconds: float | None, out, live: LiveSt
     async with client as c:
         await c.subscribe(f"{PREFIX}/{mission}/#")
         last = 0.0
-        while end is None or time.monotonic() < end:
-            try:
-                msg = await asyncio.wait_for(anext(c.messages), 0.5)
-            except TimeoutError:
-                continue
-            parts = str(msg.topic).split("/")
-            try:
-                payload = json.loads(msg.payload)
-            except (ValueError, TypeError):
-                payload = None
-            if payload is None or not valid_payload(str(msg.topic), payload):
-                invalid += 1                # malformed, or not what the schema says: skipped, counted
-                missions.setdefault("_invalid", 0)
-                missions["_invalid"] = invalid
-                continue
-            if live is not None and isinstance(payload, dict):
-                live.mqtt(str(msg.topic), payload)
-            m = missions.setdefault(parts[2], {"vehicles": {}, "events": []})
-            kind = parts[3]
-            if kind == "status":
-                m["status"] = printable(payload.get("state"))
-            elif kind == "coverage":
-                m["coverage"] = payload
-            elif kind == "events":
-                m["events"].append(payload)
-            elif kind == "vehicles":
-                m["vehicles"][int(parts[4])] = payload
-            if time.monotonic() - last > 1.0:
-                last = time.monotonic()
-                out.write("\x1b[2J\x1b[H" + render(missions, invalid) + "\n")
-                out.flush()
+        # one receive kept pending across the half-second wake-ups: cancelling it on a timeout (wait_for)
+        # dropped a message aiomqtt had already taken from its queue
+        pending: asyncio.Future | None = None
+        try:
+            while end is None or time.monotonic() < end:
+                if pending is None:
+                    pending = asyncio.ensure_future(anext(c.messages))
+                done, _ = await asyncio.wait({pending}, timeout=0.5)
+                if not done:
+                    continue
+                msg, pending = pending.result(), None
+                parts = str(msg.topic).split("/")
+                try:
+                    payload = json.loads(msg.payload)
+                except (ValueError, TypeError):
+                    payload = None
+                if payload is None or not valid_payload(str(msg.topic), payload):
+                    invalid += 1                # malformed, or not what the schema says: skipped, counted
+                    missions.setdefault("_invalid", 0)
+                    missions["_invalid"] = invalid
+                    continue
+                if live is not None and isinstance(payload, dict):
+                    live.mqtt(str(msg.topic), payload)
+                m = missions.setdefault(parts[2], {"vehicles": {}, "events": []})
+                kind = parts[3]
+                if kind == "status":
+                    m["status"] = printable(payload.get("state"))
+                elif kind == "coverage":
+                    m["coverage"] = payload
+                elif kind == "events":
+                    m["events"].append(payload)
+                elif kind == "vehicles":
+                    m["vehicles"][int(parts[4])] = payload
+                if time.monotonic() - last > 1.0:
+                    last = time.monotonic()
+                    out.write("\x1b[2J\x1b[H" + render(missions, invalid) + "\n")
+                    out.flush()
+        finally:
+            if pending is not None:
+                pending.cancel()
     return missions
