@@ -404,7 +404,11 @@ class EmulatedFleet:
         for i in range(self.n):
             ev = EmulatedVehicle(self, i, self.homes[i])
             port = self.listen_base + i if self.listen_base else 0
-            await loop.create_datagram_endpoint(_factory(ev), local_addr=("127.0.0.1", port))
+            try:
+                await loop.create_datagram_endpoint(_factory(ev), local_addr=("127.0.0.1", port))
+            except OSError as e:
+                raise InputError(f"--listen-base {self.listen_base}: vehicle {i + 1} cannot listen on UDP {port} "
+                                 f"({e.strerror}): another emulator or PX4 SITL holds it") from None
             self.vehicles.append(ev)
         self._task = asyncio.create_task(self._run())
         return self
