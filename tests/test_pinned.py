@@ -5,6 +5,10 @@ any change in the order of floating-point operations (a faster kernel, another n
 trajectory. What is pinned is therefore the mean J(t) / J0 of a small seeded ensemble of start positions
 moved by about a micrometre: a faster implementation of the same controller keeps it, a changed
 controller (the solver's polishing off: J(240 s) 0.105 instead of 0.09) does not.
+
+The reference is the mean of 12 runs; the test flies 4 of them. On another CPU the floating-point work
+differs and so do the trajectories: the 4-run mean moved by up to 0.008 between two machines (runs spread
+by sd 0.005 at 240 s), hence the tolerance. ``python -m tests.test_pinned`` records the reference anew.
 """
 import json
 from pathlib import Path
@@ -17,8 +21,9 @@ from sim.sources import scenario_for
 
 DATA = Path(__file__).parent / "data" / "ifac2022_J.json"
 RUNS = 4
+RECORDED = 12               # runs behind the reference
 EVERY = 100                 # ticks: J every 5 s
-TOL = 0.008                 # of J0, on the ensemble mean (the runs spread by sd 0.0045 at 240 s)
+TOL = 0.012                 # of J0, on the 4-run mean
 
 
 def ensemble(runs: int = RUNS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -44,3 +49,12 @@ def test_the_missions_coverage_curve_is_the_pinned_one():
     assert mean[-1] < 0.12 and np.all(np.diff(mean) <= 0)
     # and no run strays far from the recorded ones
     assert np.all(runs >= np.array(ref["min"]) - 0.02) and np.all(runs <= np.array(ref["max"]) + 0.02)
+
+
+if __name__ == "__main__":
+    t, mean, runs = ensemble(RECORDED)
+    DATA.write_text(json.dumps({
+        "what": "ifac2022 preset, sim.simulator.simulate 240 s at 20 Hz; J/J0 every 5 s; mean, min and max over "
+                f"the runs of tests/test_pinned.ensemble (start positions moved by N(0, 1 um), seeds 0..{RECORDED - 1})",
+        "t": t.round(3).tolist(), "mean": mean.round(6).tolist(), "min": runs.min(0).round(6).tolist(),
+        "max": runs.max(0).round(6).tolist()}, indent=1))
