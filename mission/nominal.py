@@ -15,7 +15,7 @@ from .grid import Grid
 
 
 class CentroidNominal:
-    def __init__(self, grid: Grid, cap: float, max_cells: int = 16_000):
+    def __init__(self, grid: Grid, cap: float, max_cells: int = 50_000):
         self.grid = grid
         self.cap = cap
         self.block = max(1, int(np.ceil(np.sqrt(grid.size / max_cells))))

@@ -11,6 +11,8 @@ import numpy as np
 
 from mission.controller import CoverageController
 from mission.importance import ImportanceState
+from mission.nominal import CentroidNominal
+from mission.scenario import Scenario
 
 
 def dense_terms(p: np.ndarray, X: np.ndarray, psi: np.ndarray, sigma: float, delta: float):
@@ -65,11 +67,39 @@ def reference_command(ctrl: CoverageController, p: np.ndarray, state: Importance
             hij = dv @ dv - c.d_ca ** 2 * (1 + 1e-3)
             G.append([-2 * dv[0], -2 * dv[1], 0.0])
             h.append(c.collision_gain * hij)
-        P = matrix(np.diag([2 * c.eps, 2 * c.eps, 2 * c.slack_weight]))
-        q = matrix(np.array([-2 * c.eps * u_nom[i, 0], -2 * c.eps * u_nom[i, 1], 0.0]))
+        e = ctrl.weight          # eps, or nominal_weight with the centroid input (as the product's QP)
+        P = matrix(np.diag([2 * e, 2 * e, 2 * c.slack_weight]))
+        q = matrix(np.array([-2 * e * u_nom[i, 0], -2 * e * u_nom[i, 1], 0.0]))
         sol = solvers.qp(P, q, matrix(np.array(G, float)), matrix(np.array(h, float)))
         x = np.array(sol["x"]).ravel()
         speed = float(np.hypot(*x[:2]))
         out[i] = x[:2] * (min(1.0, ctrl.u_max / speed) if speed > 0 else 1.0)
         slack[i] = max(x[2], 0.0)
     return out, slack
+
+
+def reference_run(sc: Scenario, duration: float) -> tuple[np.ndarray, np.ndarray]:
+    """(t, J) of the scenario flown by the straightforward method for ``duration`` s: dense terms, the
+    centroid nominal over the full grid when the mission has it, one CVXOPT QP per drone, psi stepped
+    with max_i l as the mission says (exact or Euler), single integrators. On a copy of psi."""
+    m = sc.mission
+    ctrl = CoverageController(m.controller, m.sensing, m.fleet.u_max, sc.flight_box, m.fleet.n,
+                              CentroidNominal(sc.grid, m.controller.nominal_max, max_cells=sc.grid.size)
+                              if m.controller.nominal == "centroid" else None)
+    state = ImportanceState(sc.grid, sc.state.psi, m.sensing.delta, m.importance.update)
+    X = sc.grid.centres()
+    p = sc.start.copy()
+    dt, delta = m.run.dt, m.sensing.delta
+    ts, Js = [], []
+    for k in range(int(round(duration / dt)) + 1):
+        terms = dense_terms(p, X, state.psi, m.sensing.sigma, delta)
+        ts.append(k * dt)
+        Js.append(float(state.psi.sum()))
+        u_nom = ctrl.nominal.command(p, state) if ctrl.nominal is not None else None
+        u, _ = reference_command(ctrl, p, state, X, u_nom=u_nom, terms=terms)
+        if m.importance.update == "euler":
+            state.psi = np.maximum(state.psi * (1.0 - delta * terms[3] * dt), 0.0)
+        else:
+            state.psi = state.psi * np.exp(-delta * terms[3] * dt)
+        p = p + u * dt
+    return np.array(ts), np.array(Js)

@@ -164,3 +164,34 @@ def test_flight_box_is_set_explicitly_for_any_source():
     assert scenario_for(m).flight_box.x0 == -1.0
     with pytest.raises(MissionError, match="field.flight_box"):
         load_mission(preset="orchard", overrides={"field": {"flight_box": [3.0, 1.0, 0.0, 5.0]}})
+
+
+AUTHORS = {"sensing": {"sigma": 0.6, "delta": 10.0},
+           "controller": {"a": 1.0, "slack_weight": 1.0, "box_gain": 0.5, "collision_gain": 0.5, "d_ca": 0.8,
+                          "nominal": "centroid", "nominal_max": 1.0, "speed_limit": "clip"},
+           "importance": {"update": "euler"}, "plan": {"planner": "aacc"}}
+
+
+@pytest.mark.parametrize("gamma", [75.0, 300.0])
+def test_the_published_method_follows_the_dense_reference_for_a_minute(gamma, tmp_path):
+    """The authors' parameters (issue: sigma 0.6, delta 10, a 1, gains 0.5, d_ca 0.8, centroid nominal capped
+    at 1 m/s, Euler step, clip) on a 133 x 213 psi0 grid of 0.5 m: the product's J(t) stays within 2 % of
+    the straightforward method's (sim/reference.py: dense terms, full-grid centroid, one CVXOPT QP per
+    drone) over the first 60 s."""
+    from sim.reference import reference_run
+    from sim.simulator import Trace, simulate
+    from tests.bench.efficiency import with_source
+
+    base = load_mission(preset="orchard", overrides={**AUTHORS, "controller": {**AUTHORS["controller"],
+                                                                             "gamma": gamma}})
+    m = with_source(base, "psi0", tmp_path)
+    sc = scenario_for(m)
+    assert sc.grid.shape == (133, 213) and sc.controller.nominal.block == 1      # the centroid at full resolution
+    t_ref, J_ref = reference_run(sc, 60.0)
+    tr = Trace()
+    simulate(sc, [tr], duration=60.0)
+    t, J = np.array(tr.t), np.array(tr.J)
+    assert np.allclose(t, t_ref)
+    rel = np.abs(J - J_ref) / J_ref
+    assert rel.max() <= 0.02, f"J off the reference by {100 * rel.max():.2f} % at t = {t[rel.argmax()]:.1f} s"
+    assert J_ref[-1] < 0.95 * J_ref[0]                                 # and it did cover something
