@@ -35,9 +35,12 @@ def cmd_simulate(args) -> int:
         spacing = args.lane_spacing if args.lane_spacing else 2 * m.sensing.sigma
         sc = planner_scenario(m, args.planner, args.priority, spacing)
     else:
+        if args.planner:
+            m = m.model_copy(update={"plan": m.plan.model_copy(update={"planner": args.planner})})
         sc = scenario_for(m, args.priority)
     for w in sc.warnings:
         print(f"warning: {w}", file=sys.stderr)
+    _plan(sc, args.quiet)
     broker = _broker(args, m)
     with RunRecorder(args.out, sc) as rec:
         observers = [rec]
@@ -53,6 +56,16 @@ def cmd_simulate(args) -> int:
           f"min separation {s['min_separation']} m; dropped {100 * s['dropped_fraction']:.3f} %")
     print(f"run directory: {args.out}  (draw the figures with: fleet-bridge report {args.out})")
     return 0
+
+
+def _plan(sc, quiet: bool = False) -> None:
+    """Plan before take-off (plan.planner = "auto") and say what was chosen."""
+    say = None if quiet else (lambda text: print(text, file=sys.stderr, flush=True))
+    choice = sc.plan_flight(say)
+    if choice is not None and choice.candidates:
+        t = f"{choice.t_target:.1f} s" if choice.t_target is not None else "not within the duration"
+        print(f"plan: {choice.label} (to {100 * sc.mission.plan.target:g} % of J0 in {t} simulated; "
+              f"{len(choice.candidates)} candidates in {choice.wall_s:.1f} s)", file=sys.stderr)
 
 
 def cmd_compare(args) -> int:
@@ -471,9 +484,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="mission length in seconds")
     p.add_argument("--out", required=True, help="run directory to write")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--planner", choices=["aacc", "survey", "crosshatch"], default="aacc",
-                   help="the coverage controller, or a survey over the field (lanes along the rows; crosshatch adds "
-                        "lanes across)")
+    p.add_argument("--planner", choices=["auto", "aacc", "survey", "crosshatch"],
+                   help="default: the mission's plan.planner. auto: the fastest of AACC and lane plans, chosen by "
+                        "simulation before take-off; aacc: the coverage controller alone; or a survey over the field "
+                        "(lanes along the rows; crosshatch adds lanes across)")
     p.add_argument("--lane-spacing", type=float, help="survey lane spacing, m (default 2 sigma)")
     _broker_args(p)
     p.set_defaults(func=cmd_simulate)
@@ -482,8 +496,9 @@ def parser() -> argparse.ArgumentParser:
     _mission_args(p)
     p.add_argument("--priority", help="priority raster as phi(0)")
     p.add_argument("--duration", type=float, help="mission length in seconds")
-    p.add_argument("--planners", default="aacc,survey,crosshatch",
-                   help="comma-separated: aacc, survey, crosshatch (surveys sweep their lane spacing, 1-3.5 sigma)")
+    p.add_argument("--planners", default="auto,aacc,survey,crosshatch",
+                   help="comma-separated: auto (planned before take-off), aacc (the controller alone), survey, "
+                        "crosshatch (surveys sweep their lane spacing, 1-3.5 sigma)")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_compare)
 

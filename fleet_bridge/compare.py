@@ -21,14 +21,21 @@ PHOTO_COLUMNS = ("views_median", "views_p10", "azimuth_sectors_median", "share_g
                  "max_triangulation_deg_median")       # from the photos (when the mission has a camera)
 
 
+def with_planner(m: Mission, planner: str) -> Mission:
+    """The mission with plan.planner set ("auto" or "aacc")."""
+    return m.model_copy(update={"plan": m.plan.model_copy(update={"planner": planner})})
+
+
 def planner_scenario(m: Mission, planner: str, priority=None, spacing: float | None = None):
-    """The mission's scenario, flown by the coverage controller or by a survey over the field."""
+    """The mission's scenario, flown as planned (auto), by the coverage controller alone or by a survey."""
     sc = scenario_for(m, priority)
     if planner in SURVEYS:
         if spacing is None:
             raise InputError(f"a {planner} needs a lane spacing")
         pattern: Pattern = "crosshatch" if planner == "crosshatch" else "lanes"
         sc = sc.with_survey(pattern, spacing)
+    else:
+        sc.plan_flight()
     return sc
 
 
@@ -36,7 +43,10 @@ def runs_for(m: Mission, planners: list[str]) -> list[tuple[str, Mission, str, f
     """(label, mission, planner, lane spacing) for every run the comparison makes."""
     out: list[tuple[str, Mission, str, float | None]] = []
     for p in planners:
-        if p == "aacc":
+        if p == "auto":
+            out.append(("auto (planned)", with_planner(m, "auto"), "auto", None))
+        elif p == "aacc":
+            m = with_planner(m, "aacc")
             out.append((f"aacc gamma={m.controller.gamma}", m, "aacc", None))
             if m.controller.gamma != "auto":
                 auto = m.model_copy(update={"controller": m.controller.model_copy(update={"gamma": "auto"})})
@@ -45,7 +55,7 @@ def runs_for(m: Mission, planners: list[str]) -> list[tuple[str, Mission, str, f
             for k in SURVEY_SPACINGS:
                 out.append((f"{p} lanes {k * m.sensing.sigma:g} m", m, p, k * m.sensing.sigma))
         else:
-            raise InputError(f"--planners: unknown planner {p!r}; allowed aacc, survey, crosshatch")
+            raise InputError(f"--planners: unknown planner {p!r}; allowed auto, aacc, survey, crosshatch")
     return out
 
 
@@ -72,6 +82,8 @@ def compare(m: Mission, planners: list[str], out: str | Path, priority=None, pro
     fig, ax = plt.subplots(figsize=(7, 4))
     for i, (label, mm, planner, spacing) in enumerate(runs_for(m, planners)):
         sc = planner_scenario(mm, planner, priority, spacing)
+        if planner == "auto" and sc.plan is not None:
+            label = f"auto (plan: {sc.plan.label})"
         run_dir = out / f"run{i}_{planner}"
         with RunRecorder(run_dir, sc) as rec:
             simulate(sc, [rec], progress=progress)
@@ -87,9 +99,9 @@ def compare(m: Mission, planners: list[str], out: str | Path, priority=None, pro
         curves.append((label, planner, t, J))
     _mark_best(rows)
     for (label, planner, t, J), r in zip(curves, rows):
-        if planner == "aacc" or r["best_of_sweep"]:
-            ax.plot(t, J, label=label + (" (best)" if r["best_of_sweep"] else ""), lw=1.4 if planner == "aacc" else 1.0,
-                    ls="-" if planner == "aacc" else "--")
+        if planner in ("auto", "aacc") or r["best_of_sweep"]:
+            ax.plot(t, J, label=label + (" (best)" if r["best_of_sweep"] else ""),
+                    lw=1.4 if planner in ("auto", "aacc") else 1.0, ls="--" if r["best_of_sweep"] else "-")
         else:
             ax.plot(t, J, lw=0.5, color="0.7", ls=":")
     ax.set_xlabel("t [s]")

@@ -13,6 +13,7 @@ from mission.config import FlightConfig, Mission, load_mission
 from mission.errors import InputError
 from mission.frames import FieldFrame
 from sim.sources import scenario_for
+from sim.vehicle import OffboardResponse
 
 from .link import LinkError, VehicleLink
 from .live import LiveState
@@ -129,6 +130,14 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
     sc = scenario_for(m, priority)
     if latest is not None:
         sc.state.restore(np.load(out / "psi" / "latest.npy"))
+    else:       # before connecting (a resumed flight goes on with AACC from its saved psi)
+        n, look = sc.mission.fleet.n, (settings or sc.mission.flight).lookahead
+        # planned with PX4's response to velocity setpoints (the emulator's, fitted to SIH) and the look-ahead
+        choice = sc.plan_flight(lambda text: print(text, file=sys.stderr, flush=True),
+                                lambda: OffboardResponse(n), look)
+        if choice is not None:
+            print(f"plan: {choice.label} ({len(choice.candidates)} candidates simulated in {choice.wall_s:.1f} s)",
+                  file=sys.stderr)
     m = sc.mission                       # a priority raster may carry the field frame
     frame = FieldFrame(m.field.origin, m.field.heading_deg)
     tlogs = out / "tlogs"

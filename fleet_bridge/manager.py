@@ -477,6 +477,8 @@ class MissionManager:
                                                           self.sc.flight_box, len(alive), self.sc.controller.nominal,
                                                           obstacles=len(self.fleet) - len(alive))
         c = self._controllers[alive]
+        # the lane plan (this step's) is the whole fleet's: with a vehicle gone the others go on with AACC
+        c.plan = self.sc.controller.plan if len(alive) == len(self.fleet) else None
         if c.n_obstacles:
             c.set_obstacles(*self._obstacles())
         return c

@@ -8,6 +8,7 @@
                       (the resume state, rewritten every second)
     field.npz         drone grid, ground grid and phi(0) for phi on demand
     events.jsonl      structured log: every decision and fault, one JSON object per line
+    plan.json         the lane plan flown and (plan.planner = "auto") every candidate's figures
     tlogs/            one MAVLink tlog per vehicle (flights only)
     figures/          written by `fleet-bridge report`
 
@@ -141,6 +142,9 @@ class RunRecorder:
         comp = sc.compression
         self.event("start", mission=sc.mission.name, drones=self.n, grid=list(sc.grid.shape),
                    J0=sc.state.J0, dropped_fraction=comp.dropped_fraction)
+        if sc.plan is not None and not resume:
+            (self.dir / "plan.json").write_text(json.dumps(sc.plan.summary(), indent=2))
+            self.event("plan", chosen=sc.plan.label, t_target_s=sc.plan.t_target, wall_s=round(sc.plan.wall_s, 2))
         if comp.dropped_fraction > 0.005:
             self.event("warning", message=f"{100 * comp.dropped_fraction:.2f} % of the importance is seen from "
                                           "outside the drone grid and cannot be covered")
@@ -223,6 +227,7 @@ class RunRecorder:
         s.update(dropped_mass=comp.dropped, dropped_fraction=comp.dropped_fraction, mass_total=comp.total,
                  qp_failures=self.qp_failures, drones=self.n, grid=list(self.sc.grid.shape),
                  gamma_used=self.sc.controller.gamma(self.sc.state),
+                 plan=self.sc.plan.label if self.sc.plan is not None else "aacc",
                  flight_box=[self.sc.flight_box.x0, self.sc.flight_box.x1, self.sc.flight_box.y0,
                              self.sc.flight_box.y1],
                  wall_s=time.perf_counter() - self._started)

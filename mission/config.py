@@ -220,12 +220,23 @@ class CameraConfig(_Model):
         return self
 
 
+class PlanConfig(_Model):
+    """How the flight is planned before take-off (mission/planning.py)."""
+
+    planner: Literal["auto", "aacc", "survey", "crosshatch"] = "auto"   # auto: the fastest of AACC and lane
+    #                                              plans, by simulation; aacc: the controller alone; or a survey
+    spacing: float | None = Field(None, gt=0)      # a survey's lane spacing, m (default 2 sigma)
+    target: float = Field(0.1, gt=0, lt=1)         # ... to J <= target * J0
+    exact: int = Field(2, ge=1, le=50)             # lane plans flown exactly after the screening
+
+
 class Mission(_Model):
     name: str = "mission"
     field: FieldConfig = FieldConfig()
     fleet: FleetConfig
     sensing: SensingConfig = SensingConfig()
     controller: ControllerConfig = ControllerConfig()
+    plan: PlanConfig = PlanConfig()
     virtual_field: VirtualFieldConfig = VirtualFieldConfig()
     grid: GridConfig = GridConfig()
     importance: ImportanceConfig = ImportanceConfig()

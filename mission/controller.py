@@ -31,6 +31,7 @@ ADMM never meets the degenerate vertex optimum it converges on slowly.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import osqp
@@ -42,6 +43,10 @@ from .grid import Box
 from .importance import ImportanceState
 from .neighbourhood import LocalView
 from .nominal import CentroidNominal
+from .paths import PathFollower
+
+if TYPE_CHECKING:
+    from .planning import LanePlan
 
 _BIG = 1e30                # OSQP's infinity
 _SOLVED = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
@@ -88,6 +93,10 @@ class CoverageController:
         self.box = flight_box
         self.n = n
         self.nominal = nominal if ctrl.nominal == "centroid" else None
+        # a lane plan (mission/planning.py): while it lasts it is the nominal input, the barrier level is 0
+        # and the QP is the safety filter (box, collisions, speed); then AACC goes on, or a survey holds
+        self.plan: PathFollower | None = None
+        self.hold_after_plan = False
         if ctrl.nominal == "centroid" and nominal is None:
             raise ValueError("nominal = 'centroid' needs a CentroidNominal")
         # weight of |u - u_nom|^2: the seed's eps with u_nom = 0; with the centroid input the QP is a
@@ -149,21 +158,30 @@ class CoverageController:
         p = np.asarray(positions, dtype=float)
         n, c = self.n, self.c
         I, g, drift = coverage_terms(view, state.psi, self.sigma, self.delta)
-        h = I - self.gamma(state)
+        planned = self.plan is not None and not self.plan.done()
+        if self.plan is not None and not planned and self.hold_after_plan:       # a survey's end: hold
+            return Command(u=self._zero.copy(), I=I, h=I, slack=np.zeros(n), u_nom=self._zero.copy(), solved=True)
+        h = I - (0.0 if planned else self.gamma(state))
         b = -drift - c.a * h
         s = np.hypot(g[:, 0], g[:, 1])
         pos = s > 0
         inv = np.divide(1.0, s, out=np.zeros(n), where=pos)
-        u_nom = self.nominal.command(p, state) if self.nominal is not None else self._zero
+        if planned:
+            assert self.plan is not None
+            u_nom = self.plan.command(p)
+        else:
+            u_nom = self.nominal.command(p, state) if self.nominal is not None else self._zero
         # c = b / s, the speed along g_hat the barrier asks for; where s = 0 it has no weight below
         cclip = np.maximum(b * inv, -self.u_max)
         if self.c.speed_limit == "clip":      # unbounded QP: the scale of u is cut after it, keep ADMM in range
             cclip = np.minimum(cclip, _CLIP_CAP * self.u_max)
+        if planned:                           # on a plan the coverage row asks nothing
+            cclip = np.full(n, -self.u_max)
 
         self._vals[:, _VAL_COVER:_VAL_T] = g * inv[:, None]
-        # speed polygon turned so an edge faces g_hat (or u_nom): a saturated drone moves along the
-        # gradient, not towards the nearest vertex, and the solver meets no degenerate vertex
-        d = np.where(pos[:, None], g, u_nom)
+        # speed polygon turned so an edge faces g_hat (or u_nom; always u_nom on a plan): a saturated drone
+        # moves along the gradient, not towards the nearest vertex, and the solver meets no degenerate vertex
+        d = np.where(pos[:, None] & (not planned), g, u_nom)
         ang = np.arctan2(d[:, 1], d[:, 0])[:, None] + self._poly_angles[None, :]
         self._pv[:, 0::2] = np.cos(ang)
         self._pv[:, 1::2] = np.sin(ang)
@@ -173,15 +191,19 @@ class CoverageController:
         self._hi[:, box] = np.maximum(c.box_gain * (self._box_hi - p), -self._inner)
         if self.k:
             self._collision_rows(p)
+        if planned and self._admissible(u_nom):
+            # a safety filter passes an admissible nominal unchanged: the plan is flown as planned
+            return Command(u=u_nom, I=I, h=h, slack=np.zeros(n), u_nom=u_nom, solved=True)
         # cost: eps |u - u_nom|^2 + rho s^2 (c - t)^2, each block divided by its own (eps + rho s^2):
         # the blocks are independent, so no argmin changes, and every coefficient is <= 2 whatever
         # the scale of g. Where rho s^2 / eps exceeds _CONDITION the u-curvature is raised to keep
         # the first-order solver converging; that shortens u by a relative 1 / _CONDITION (3 mm/s
         # at 3 m/s).
         s2 = c.slack_weight * s * s
-        kappa = 1.0 / (self.weight + s2)
+        weight = c.nominal_weight if planned else self.weight
+        kappa = 1.0 / (weight + s2)
         ps = s2 * kappa
-        pe = np.maximum(self.weight * kappa, ps / _CONDITION)
+        pe = np.maximum(weight * kappa, ps / _CONDITION)
         Px, q = self._Px, self._q
         Px[:, 0] = Px[:, 1] = 2 * pe
         Px[:, 2] = 2 * ps + 1e-9
@@ -201,8 +223,13 @@ class CoverageController:
         speed = np.hypot(u[:, 0], u[:, 1])
         over = speed > self.u_max
         u[over] *= (self.u_max / speed[over])[:, None]
-        slack = np.maximum(b - s * x[:, 2], 0.0)        # w = s (c - t)
+        slack = np.zeros(n) if planned else np.maximum(b - s * x[:, 2], 0.0)        # w = s (c - t)
         return Command(u=u, I=I, h=h, slack=slack, u_nom=u_nom, solved=bool(ok.all()))
+
+    def follow(self, plan: LanePlan | None, dt: float) -> None:
+        """Fly ``plan`` (a planning.LanePlan: paths and what comes after them) from its first waypoint; None: AACC."""
+        self.plan = None if plan is None else PathFollower(plan.paths, self.u_max, dt)
+        self.hold_after_plan = plan is not None and plan.then == "hold"
 
     def gamma(self, state: ImportanceState) -> float:
         """The barrier level: the configured gamma, or the automatic rule.
@@ -218,6 +245,21 @@ class CoverageController:
         if self.c.gamma != "auto":
             return float(self.c.gamma)
         return self.c.auto_gamma_factor * self.delta * 2 * np.pi * self.sigma ** 2 * state.J0 / self.box.area
+
+    def _admissible(self, u: np.ndarray) -> bool:
+        """u meets this tick's hard rows (box, collisions) and the speed limit, for every drone."""
+        if np.any(np.hypot(u[:, 0], u[:, 1]) > self.u_max * (1 + 1e-9)):
+            return False
+        box = slice(_ROW_BOX, _ROW_POLY)
+        if np.any(u < self._lo[:, box]) or np.any(u > self._hi[:, box]):
+            return False
+        if not self.k:
+            return True
+        m = self.c.polygon_sides
+        base = _VAL_POLY + 2 * m
+        unit = self._vals[:, base:base + 2 * self.k].reshape(self.n, self.k, 2)
+        row = _ROW_POLY + m
+        return bool(np.all(np.einsum("nkd,nd->nk", unit, u) >= self._lo[:, row:row + self.k]))
 
     def _usable(self, res, tol: float = 1e-4) -> np.ndarray:
         """Per drone: solved, or stopped by the iteration limit at an iterate meeting its rows."""

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,9 +22,10 @@ from .grid import Box, Grid
 from .importance import ImportanceState
 from .neighbourhood import Stencil
 from .nominal import CentroidNominal
+from .planning import Choice, choose, survey
 from .priority import PriorityMap
-from .step import CoverageStep, Planner
-from .survey import Footprint, Pattern, SurveyPlanner
+from .step import CoverageStep, Dynamics
+from .survey import Footprint, Pattern
 from .viewpoints import AngleBins, Compression, VirtualField
 
 DROP_WARN = 0.005
@@ -40,7 +42,7 @@ class Scenario:
     state: ImportanceState
     stencil: Stencil
     controller: CoverageController
-    planner: Planner | None = None      # what flies the mission: the controller unless, e.g., a survey
+    plan: Choice | None = None          # the lane plan the controller follows: chosen, or a survey
     warnings: list[str] = dataclasses.field(default_factory=list)   # what the user should hear before flying
 
     @property
@@ -55,15 +57,27 @@ class Scenario:
 
     def with_survey(self, pattern: Pattern, spacing: float) -> Scenario:
         """The same scenario flown by a survey over the field's footprint (lanes ``spacing`` apart)."""
-        m = self.mission
-        sp = SurveyPlanner(self.field, m.fleet.n, m.fleet.u_max, spacing, m.sensing.sigma, m.sensing.delta, pattern,
-                           self.footprint(), dt=m.run.dt)
-        return dataclasses.replace(self, planner=sp)
+        return dataclasses.replace(self, plan=survey(self, pattern, spacing))
+
+    def plan_flight(self, progress: Callable[[str], None] | None = None,
+                    dynamics: Callable[[], Dynamics] | None = None, lookahead: float = 0.0) -> Choice | None:
+        """The plan before take-off, as the mission asks (plan.planner): chosen by simulation from the current
+        psi (auto; with the vehicles' ``dynamics`` and the flight's ``lookahead`` when given), a survey, or
+        none (AACC alone). Kept for every later step()."""
+        p = self.mission.plan
+        if self.plan is None and p.planner == "auto":
+            self.plan = choose(self, progress, dynamics, lookahead)
+        elif self.plan is None and p.planner in ("survey", "crosshatch"):
+            pattern: Pattern = "crosshatch" if p.planner == "crosshatch" else "lanes"
+            self.plan = survey(self, pattern, p.spacing or 2 * self.mission.sensing.sigma)
+        return self.plan
 
     def step(self) -> CoverageStep:
-        """A fresh tick sequence over this scenario's psi (the state is shared, not copied)."""
+        """A fresh tick sequence over this scenario's psi (the state is shared, not copied), the chosen
+        lane plan (if any) from its first waypoint."""
         m = self.mission
-        return CoverageStep(self.state, self.stencil, self.planner or self.controller, self.controller.gamma,
+        self.controller.follow(self.plan.plan if self.plan is not None else None, m.run.dt)
+        return CoverageStep(self.state, self.stencil, self.controller, self.controller.gamma,
                             m.sensing.sigma, m.sensing.delta, int(round(m.run.snapshot_every / m.run.dt)))
 
 

@@ -9,7 +9,9 @@ snapshots at the same ticks whatever produced them.
 """
 from __future__ import annotations
 
-from collections.abc import Callable
+import dataclasses
+import math
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -103,3 +105,25 @@ class CoverageStep:
         I = coverage_terms(view, self.state.psi, self.sigma, self.delta)[0]
         return Command(u=np.zeros((n, 2)), I=I, h=I - self._gamma(self.state), slack=np.full(n, np.nan),
                        u_nom=np.zeros((n, 2)), solved=True)
+
+
+class Dynamics(Protocol):
+    """How the drones' velocities answer the commanded ones: ``v = dynamics(v, u, dt)`` (e.g. a PX4's)."""
+
+    def __call__(self, v: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray: ...
+
+
+def kinematic_ticks(step: CoverageStep, start: np.ndarray, dt: float, n_ticks: int, lag: float = 0.0,
+                    dynamics: Dynamics | None = None, lookahead: float = 0.0) -> Iterator[TickRecord]:
+    """Ticks 0..n_ticks of drones that fly what they are commanded: single integrators with a first-order
+    velocity ``lag``, or the given ``dynamics``; ``lookahead`` s: the planner steers on p + v lookahead, as a
+    flight does. The simulator's loop and the planner's rollouts. Each record carries the velocity flown
+    from its tick on (what a vehicle would report next)."""
+    alpha = 1.0 - math.exp(-dt / lag) if lag > 0 else 1.0
+    p = np.asarray(start, dtype=float).copy()
+    v = np.zeros_like(p)
+    for k in range(n_ticks + 1):
+        rec = step(k * dt, dt, p, v, steer=p + lookahead * v if lookahead else None)
+        v = dynamics(v, rec.cmd.u, dt) if dynamics is not None else v + alpha * (rec.cmd.u - v)
+        yield dataclasses.replace(rec, v=v)
+        p = p + v * dt

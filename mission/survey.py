@@ -5,8 +5,8 @@ x into N strips, one per drone; each drone flies lanes along y (along the
 rows) spaced ``spacing`` apart in its strip, each lane only as long as the
 field is under it, turning at the ends. ``crosshatch`` adds the second pass
 of the usual 3-D mapping pattern: the field split across y into N strips, lanes
-along x. It answers like the coverage controller (``command(p, state, view)
--> Command``), so the same simulator, step and run directory serve both.
+along x. A survey is flown as a lane plan (mission/planning.py): the coverage
+controller follows it through its safety filter and the drones hold at its end.
 """
 from __future__ import annotations
 
@@ -14,11 +14,8 @@ from typing import Literal
 
 import numpy as np
 
-from .controller import Command, coverage_terms
 from .errors import InputError
 from .grid import Box, Grid
-from .importance import ImportanceState
-from .neighbourhood import LocalView
 
 Pattern = Literal["lanes", "crosshatch"]
 
@@ -80,30 +77,3 @@ def survey_paths(box: Box, n: int, spacing: float, pattern: Pattern = "lanes",
         cross = lanes(box, n, spacing, "x", footprint)
         paths = [np.vstack([a, b]) for a, b in zip(paths, cross)]
     return paths
-
-
-class SurveyPlanner:
-    def __init__(self, box: Box, n: int, u_max: float, spacing: float, sigma: float, delta: float,
-                 pattern: Pattern = "lanes", footprint: Footprint | None = None, dt: float = 0.05):
-        self.paths = survey_paths(box, n, spacing, pattern, footprint)
-        self.next = np.zeros(n, dtype=int)
-        self.u_max, self.sigma, self.delta, self.dt = u_max, sigma, delta, dt
-        self.n = n
-
-    def done(self) -> bool:
-        return all(k >= len(p) for k, p in zip(self.next, self.paths))
-
-    def command(self, positions: np.ndarray, state: ImportanceState, view: LocalView) -> Command:
-        p = np.asarray(positions, float)
-        u = np.zeros((self.n, 2))
-        for i in range(self.n):
-            path = self.paths[i]
-            while self.next[i] < len(path):
-                d = path[self.next[i]] - p[i]
-                dist = float(np.hypot(*d))
-                if dist > self.u_max * self.dt * 0.5:
-                    u[i] = d / dist * min(self.u_max, dist / self.dt)
-                    break
-                self.next[i] += 1
-        I, _, _ = coverage_terms(view, state.psi, self.sigma, self.delta)
-        return Command(u=u, I=I, h=np.full(self.n, np.nan), slack=np.zeros(self.n), u_nom=u.copy(), solved=True)

@@ -6,8 +6,6 @@ and run directories.
 """
 from __future__ import annotations
 
-import dataclasses
-import math
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -15,7 +13,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mission.scenario import Scenario
-from mission.step import TickRecord
+from mission.step import TickRecord, kinematic_ticks
 
 
 class Observer(Protocol):
@@ -56,24 +54,15 @@ def simulate(sc: Scenario, observers: list[Observer], duration: float | None = N
     dt = m.run.dt
     duration = m.run.duration if duration is None else duration
     n_ticks = int(round(duration / dt))
-    lag = m.run.velocity_lag
-    alpha = 1.0 - math.exp(-dt / lag) if lag > 0 else 1.0
     end_J = m.run.end_fraction * sc.state.J0
-    step = sc.step()
-    p = sc.start.copy()
-    v = np.zeros_like(p)
     bar = tqdm(total=n_ticks, unit="tick", disable=not progress, mininterval=0.5, desc=m.name)
     k = 0
-    for k in range(n_ticks + 1):
-        rec = step(k * dt, dt, p, v)
-        v = v + alpha * (rec.cmd.u - v)
-        # the record carries the velocity flown from this tick on (what a vehicle would report next)
-        rec = dataclasses.replace(rec, v=v)
+    for rec in kinematic_ticks(sc.step(), sc.start, dt, n_ticks, m.run.velocity_lag):
+        k = rec.k
         for o in observers:
             o.record(rec)
-        if k == n_ticks or end_J >= rec.J:
+        if end_J >= rec.J:
             break
-        p = p + v * dt
         if k % 20 == 0:
             bar.update(min(20, n_ticks - bar.n))
     bar.close()

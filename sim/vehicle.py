@@ -38,6 +38,39 @@ IGNORE_VEL = 0b000000111000
 FRAME_LOCAL_NED, FRAME_LOCAL_OFFSET_NED, FRAME_BODY_NED, FRAME_BODY_OFFSET_NED = 1, 7, 8, 9
 
 
+def horizontal_step(vel: np.ndarray, vint: np.ndarray, target: np.ndarray, dt: float, acc_max: float,
+                    vel_max: float, velocity_only: bool) -> tuple[np.ndarray, np.ndarray]:
+    """One step of the horizontal velocity response (arrays (..., 2)): the target cut to vel_max, first-order
+    towards it with the acceleration limit. To velocity-only offboard setpoints PX4 SIH (measured) first
+    reaches VEL_FF of the target and closes the rest slowly (the integral ``vint``, the same slowing down as
+    speeding up); position-controlled modes close their own error (vint is reset)."""
+    hs = np.hypot(target[..., 0], target[..., 1])[..., None]
+    h = target * np.where(hs > vel_max, vel_max / np.maximum(hs, 1e-300), 1.0)
+    if velocity_only:
+        vint = vint + (h - vel) * dt / VEL_TI
+        h = VEL_FF * h + vint
+    else:
+        vint = np.zeros_like(vint)
+    dv = (h - vel) * min(1.0, dt / TAU)
+    ah = np.hypot(dv[..., 0], dv[..., 1])[..., None]
+    lim = acc_max * dt
+    return vel + dv * np.where(ah > lim, lim / np.maximum(ah, 1e-300), 1.0), vint
+
+
+class OffboardResponse:
+    """N vehicles' horizontal response to velocity-only offboard setpoints (the emulator's, fitted to PX4
+    SIH): ``v = response(v, u, dt)``. A flight is planned with it (mission/planning.py)."""
+
+    def __init__(self, n: int, params: dict | None = None):
+        P = params or {k: v for k, (v, _t) in PARAMS.items()}
+        self.acc, self.vmax = float(P["MPC_ACC_HOR"]), float(P["MPC_XY_VEL_MAX"])
+        self.vint = np.zeros((n, 2))
+
+    def __call__(self, v: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        v, self.vint = horizontal_step(v, self.vint, u, dt, self.acc, self.vmax, True)
+        return v
+
+
 class Refused(Exception):
     """A command PX4 would refuse; ``result`` is the MAV_RESULT to answer with."""
 
@@ -383,23 +416,12 @@ class Vehicle:
 
     def _respond(self, target: np.ndarray, dt: float) -> None:
         P = self.params
-        h = target[:2]
-        hs = float(np.hypot(*h))
-        if hs > P["MPC_XY_VEL_MAX"]:
-            h = h * (P["MPC_XY_VEL_MAX"] / hs)
         sp = self.setpoint
-        if self.landed or not (self.mode is Mode.OFFBOARD and sp is not None and sp.pos is None):
-            self._vint[:] = 0.0          # position-controlled modes close their own error
-        else:                            # velocity-only offboard setpoints: the response measured on PX4 SIH,
-            self._vint += (h - self.vel[:2]) * dt / VEL_TI      # the same slowing down (a slow tail) as speeding up
-            h = VEL_FF * h + self._vint
+        velocity_only = not self.landed and self.mode is Mode.OFFBOARD and sp is not None and sp.pos is None
+        self.vel[:2], self._vint = horizontal_step(self.vel[:2], self._vint, target[:2], dt, P["MPC_ACC_HOR"],
+                                                   P["MPC_XY_VEL_MAX"], velocity_only)
         vz = min(max(target[2], -P["MPC_Z_VEL_MAX_UP"]), P["MPC_Z_VEL_MAX_DN"])
-        dv = (np.array([h[0], h[1], vz]) - self.vel) * min(1.0, dt / TAU)
-        ah = float(np.hypot(dv[0], dv[1]))
-        lim = P["MPC_ACC_HOR"] * dt
-        if ah > lim:
-            dv[:2] *= lim / ah
-        self.vel += dv
+        self.vel[2] += (vz - self.vel[2]) * min(1.0, dt / TAU)
 
     def _ground(self, dt: float) -> None:
         if self.pos[2] >= 0.0:

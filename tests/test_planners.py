@@ -3,7 +3,6 @@
 Whether the recommended planner beats the best survey is measured in tests/bench/efficiency.py (a
 benchmark, not a timed assert); these tests pin what makes that baseline fair.
 """
-import dataclasses
 import json
 import subprocess
 import sys
@@ -12,7 +11,7 @@ import numpy as np
 
 from mission.config import load_mission
 from mission.grid import Box, Grid
-from mission.survey import Footprint, SurveyPlanner, lanes, survey_paths
+from mission.survey import Footprint, lanes, survey_paths
 from sim.simulator import Trace, simulate
 from sim.sources import scenario_for
 
@@ -57,16 +56,16 @@ def test_survey_flies_the_field_at_the_speed_limit():
     m = load_mission(preset="orchard", overrides={"field": {"x": [0.0, 20.0], "y": [0.0, 30.0]},
                                                   "fleet": {"start": [[2.0, 1.0], [6.0, 1.0]]},
                                                   "run": {"duration": 120.0}})
-    sc = scenario_for(m)
-    sp = SurveyPlanner(sc.field, 2, m.fleet.u_max, 2.0, m.sensing.sigma, m.sensing.delta, "lanes", sc.footprint())
+    sc = scenario_for(m).with_survey("lanes", 2.0)
     tr = Trace()
-    simulate(dataclasses.replace(sc, planner=sp), [tr])
+    simulate(sc, [tr])
     a = tr.arrays()
     speed = np.hypot(a["v"][..., 0], a["v"][..., 1])
     assert speed.max() <= m.fleet.u_max + 1e-9 and np.median(speed[speed > 0.1]) > 0.95 * m.fleet.u_max
     inside = (a["p"][..., 0] >= -1e-6) & (a["p"][..., 0] <= 20 + 1e-6) & (a["p"][..., 1] <= 30 + 1e-6)
     assert inside[20:].all()                                      # over the field, not the padded flight box
-    assert sp.done() and a["J"][-1] < 0.5 * a["J"][0]
+    assert sc.controller.plan is not None and sc.controller.plan.done() and a["J"][-1] < 0.5 * a["J"][0]
+    assert np.all(a["v"][-20:] == 0)                              # a survey holds at its end
 
 
 def test_compare_sweeps_the_spacing_and_marks_the_best(tmp_path):
@@ -78,7 +77,7 @@ def test_compare_sweeps_the_spacing_and_marks_the_best(tmp_path):
     assert r.returncode == 0, r.stderr
     rows = json.loads((tmp_path / "cmp" / "compare.json").read_text())
     names = [row["planner"] for row in rows]
-    assert names[:2] == ["aacc gamma=5000.0", "aacc gamma=auto"]
+    assert names[0].startswith("auto (plan: ") and names[1:3] == ["aacc gamma=5000.0", "aacc gamma=auto"]
     spacings = [float(n.split()[2]) for n in names if n.startswith("survey ")]
     assert len(spacings) >= 4 and min(spacings) >= 1.0 and max(spacings) <= 3.5     # sigma = 1
     assert sum(n.startswith("crosshatch ") for n in names) >= 4
@@ -90,6 +89,7 @@ def test_compare_sweeps_the_spacing_and_marks_the_best(tmp_path):
         def key(row):
             return (row["t_10pct"] if row["t_10pct"] is not None else np.inf, row["J_final"])
         assert key(best[0]) == min(key(row) for row in mine)
+        assert key(rows[0]) <= key(best[0])                     # the planned flight is at or ahead of it
     assert all(row["J_60s"] is not None and 0 <= row["J_60s"] <= 1 and row["distance_m"] > 0 for row in rows)
     assert (tmp_path / "cmp" / "compare.png").stat().st_size > 10_000
     assert "| aacc gamma=auto |" in r.stdout and "**(best)**" in r.stdout

@@ -11,6 +11,7 @@ points (priority >= 128) the bench reports views, azimuth sectors and triangulat
 """
 import json
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +21,7 @@ sys.path.insert(0, str(ROOT))
 
 from mission.photos import Photos, VirtualCamera, canopy_points, coverage_quality  # noqa: E402
 from sim.simulator import Trace, simulate  # noqa: E402
-from tests.bench.efficiency import missions, scenario, surveys  # noqa: E402
+from tests.bench.efficiency import missions, scenario, surveys, variants, with_source  # noqa: E402
 
 
 def fly(sc, duration: float) -> dict:
@@ -40,17 +41,11 @@ def fly(sc, duration: float) -> dict:
     return {"J_end": round(float(J[-1]), 4), **{k: (round(v, 3) if isinstance(v, float) else v) for k, v in q.items()}}
 
 
-def runs(name: str, m, source, t10: dict[str, float]) -> list[dict]:
+def runs(name: str, m, t10: dict[str, float]) -> list[dict]:
     duration = t10[name]
     out = []
-    variants = {"recommended (gamma auto)": m,
-                "seed controller (gamma 5000)": m.model_copy(update={"controller": m.controller.model_copy(
-                    update={"gamma": 5000.0})})}
-    for label, mm in variants.items():
-        out.append({"field": name, "planner": label, "flight_s": duration, **fly(scenario(name, mm, source), duration)})
-        print(json.dumps(out[-1]), flush=True)
-    for label, sc in surveys(name, m, source):
-        out.append({"field": name, "planner": label, "flight_s": duration, **fly(sc, duration)})
+    for label, mm in [*list(variants(m).items())[:2], *surveys(m)]:
+        out.append({"field": name, "planner": label, "flight_s": duration, **fly(scenario(mm), duration)})
         print(json.dumps(out[-1]), flush=True)
     return out
 
@@ -60,6 +55,7 @@ BEST_SURVEY_T10 = {"orchard": 166.3, "irregular": 145.8}
 
 if __name__ == "__main__":
     todo = missions()
-    for name in sys.argv[1:] or list(BEST_SURVEY_T10):
-        m, source = todo[name]
-        runs(name, m, source, BEST_SURVEY_T10)
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in sys.argv[1:] or list(BEST_SURVEY_T10):
+            base, source = todo[name]
+            runs(name, with_source(base, source, Path(tmp)), BEST_SURVEY_T10)

@@ -1,0 +1,217 @@
+"""The plan a fleet flies, chosen before take-off by simulating the candidates on the mission's own psi0.
+
+On this J a drone removes exposure at a fixed rate whatever its speed (delta * 2 pi sigma^2 of
+exposure-area per second), so the time to a coverage target is set by where that exposure
+lands: lanes at the speed limit waste little, and the coverage controller's local ascent wins
+only where importance is concentrated. Rather than guess, the planner tries them:
+
+- candidates: AACC (the mission's controller) and lane plans over the field's footprint, lanes
+  along the rows and the crosshatch, at every distinct lane count whose spacing lies in
+  [1, 3.5] sigma (the surveys a user would fly: the sweep ``compare`` makes, and finer);
+- screening: each lane plan's path, flown at the speed limit, lays its exposure on psi in one
+  batch (summed per cell, no Voronoi split: slightly optimistic where two drones meet);
+- the best ``plan.exact`` of them, and AACC, are then flown exactly (the tick, controller and
+  safety filter a flight uses) on a copy of psi, each only as long as it could still win; the
+  first to J <= target J0 is chosen, else the lowest J at the horizon.
+
+A lane plan is flown by the coverage controller as its nominal input with the barrier off (the
+QP is the safety filter: box, collisions, speed); once a drone's lanes are flown AACC goes on.
+"""
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Literal
+
+import numpy as np
+
+from .controller import CoverageController
+from .grid import Box
+from .importance import ImportanceState
+from .neighbourhood import Stencil
+from .paths import PathFollower
+from .step import CoverageStep, Dynamics, kinematic_ticks
+from .survey import Footprint, Pattern, survey_paths
+
+if TYPE_CHECKING:
+    from .scenario import Scenario
+
+SPACING_RANGE = (1.0, 3.5)        # x sigma: the lane spacings tried
+_SCREEN_CUTOFF = 1e-5             # sensing below this is left out of the screening model
+_CLOSE = 0.02                     # screened this much behind the best: not flown exactly
+_CHUNK_S = 2.0                    # s of flight per batch of the screening model
+
+
+@dataclass(frozen=True)
+class LanePlan:
+    pattern: Pattern
+    spacing: float
+    paths: list[np.ndarray]
+    then: Literal["aacc", "hold"] = "aacc"     # once flown: AACC goes on, or the drones hold (a plain survey)
+
+    @property
+    def label(self) -> str:
+        return f"{self.pattern} {self.spacing:.3g} m"
+
+
+def survey(sc: Scenario, pattern: Pattern, spacing: float) -> Choice:
+    """The plain survey a user would fly (lanes ``spacing`` apart over the field's footprint), holding at its end."""
+    m = sc.mission
+    lp = LanePlan(pattern, spacing, survey_paths(sc.field, m.fleet.n, spacing, pattern, sc.footprint()), "hold")
+    return Choice(f"survey {lp.label}", lp, None)
+
+
+@dataclass
+class Choice:
+    """The chosen plan (None: AACC alone) and what every candidate did."""
+
+    label: str
+    plan: LanePlan | None
+    t_target: float | None          # s to J <= target J0 in the exact rollout (None: not within the horizon)
+    candidates: list[dict] = field(default_factory=list)
+    wall_s: float = 0.0
+
+    def summary(self) -> dict:
+        return {"chosen": self.label, "t_target_s": self.t_target, "wall_s": round(self.wall_s, 2),
+                "candidates": self.candidates}
+
+
+def spacings(width: float, sigma: float) -> list[float]:
+    """The spacing of each distinct lane count of a strip ``width`` wide within SPACING_RANGE sigma."""
+    lo, hi = SPACING_RANGE[0] * sigma, SPACING_RANGE[1] * sigma
+    ks = range(max(1, int(np.ceil(width / hi - 1e-9))), int(np.floor(width / lo + 1e-9)) + 1)
+    return [width / k for k in ks]
+
+
+def lane_plans(field_box: Box, footprint: Footprint, n: int, sigma: float) -> list[LanePlan]:
+    """Lanes and crosshatch at every distinct lane count (duplicates, same paths, kept once)."""
+    wx, wy = (field_box.x1 - field_box.x0) / n, (field_box.y1 - field_box.y0) / n
+    out: list[LanePlan] = []
+    seen: set[bytes] = set()
+    for pattern, widths in (("lanes", (wx,)), ("crosshatch", (wx, wy))):
+        for s in sorted(s for w in widths for s in spacings(w, sigma)):
+            paths = survey_paths(field_box, n, s, pattern, footprint)     # type: ignore[arg-type]
+            key = b"".join(p.tobytes() for p in paths) + pattern.encode()
+            if key not in seen:
+                seen.add(key)
+                out.append(LanePlan(pattern, s, paths))                     # type: ignore[arg-type]
+    return out
+
+
+def flown_track(plan: LanePlan, start: np.ndarray, u_max: float, dt: float, n_ticks: int,
+                dynamics: Dynamics, lookahead: float) -> tuple[np.ndarray, int]:
+    """The positions (n_ticks, N, 2) of vehicles with ``dynamics`` flying the plan, steered on p + v lookahead
+    (a flight's track, not the paths'), and the tick after which the plan is done."""
+    f = PathFollower(plan.paths, u_max, dt)
+    p = np.asarray(start, float).copy()
+    v = np.zeros_like(p)
+    track = np.empty((n_ticks, len(p), 2))
+    for k in range(n_ticks):
+        track[k] = p
+        u = f.command(p + lookahead * v)
+        if f.done():
+            return track[:k + 1], k + 1
+        v = dynamics(v, u, dt)
+        p = p + v * dt
+    return track, n_ticks
+
+
+def screen(plan: LanePlan, stencil: Stencil, psi: np.ndarray, start: np.ndarray, u_max: float, dt: float,
+           delta: float, horizon: float, target: float, dynamics: Callable[[], Dynamics] | None = None,
+           lookahead: float = 0.0) -> tuple[float | None, float]:
+    """(time to J <= target, J at the end of the screened flight) of a lane plan, by batch exposure; the
+    flight is screened up to ``horizon`` only."""
+    n_ticks = int(round(horizon / dt))
+    if dynamics is None:
+        track, last = PathFollower(plan.paths, u_max, dt).track(start, n_ticks)
+    else:
+        track, last = flown_track(plan, start, u_max, dt, n_ticks, dynamics(), lookahead)
+    left = psi.copy()
+    chunk = max(1, int(round(_CHUNK_S / dt)))
+    j_prev, t_prev = float(psi.sum()), 0.0
+    for k0 in range(0, last, chunk):
+        idx, l = stencil.footprint(track[k0:k0 + chunk].reshape(-1, 2))
+        dose = np.bincount(idx.ravel(), weights=l.ravel(), minlength=psi.size)
+        cells = np.flatnonzero(dose)
+        old = left[cells]
+        left[cells] = old * np.exp(-dose[cells] * (delta * dt))
+        j = j_prev - float(np.sum(old - left[cells]))
+        t = min(k0 + chunk, last) * dt
+        if j <= target:                    # linear within the chunk
+            return t_prev + (t - t_prev) * (j_prev - target) / max(j_prev - j, 1e-300), j
+        j_prev, t_prev = j, t
+    return None, j_prev
+
+
+def fly_exactly(sc: Scenario, plan: LanePlan | None, psi: np.ndarray, horizon: float, target: float,
+                dynamics: Callable[[], Dynamics] | None = None, lookahead: float = 0.0) -> tuple[float | None, float]:
+    """(time to J <= target, J at the end) of the mission flown with ``plan`` on a copy of psi, stopping at
+    ``horizon``: the tick, controller and safety filter of a flight (and its vehicles' dynamics)."""
+    m = sc.mission
+    ctrl = CoverageController(m.controller, m.sensing, m.fleet.u_max, sc.flight_box, m.fleet.n,
+                              sc.controller.nominal)
+    ctrl.follow(plan, m.run.dt)
+    state = ImportanceState(sc.grid, psi, m.sensing.delta, m.importance.update)
+    step = CoverageStep(state, sc.stencil, ctrl, ctrl.gamma, m.sensing.sigma, m.sensing.delta, 1 << 30)
+    j = state.J
+    for rec in kinematic_ticks(step, sc.start, m.run.dt, int(round(horizon / m.run.dt)), m.run.velocity_lag,
+                               None if dynamics is None else dynamics(), lookahead):
+        j = rec.J
+        if j <= target:
+            return rec.t, j
+    return None, j
+
+
+def choose(sc: Scenario, progress: Callable[[str], None] | None = None,
+           dynamics: Callable[[], Dynamics] | None = None, lookahead: float = 0.0) -> Choice:
+    """The fastest of AACC and the lane plans to J <= plan.target J0 within the mission's duration; for a
+    flight, with its vehicles' ``dynamics`` (a factory: each rollout gets fresh ones) and look-ahead."""
+    t0 = time.perf_counter()
+    m = sc.mission
+    psi = sc.state.psi.copy()
+    J0 = sc.state.J0
+    target = m.plan.target * J0
+    horizon = m.run.duration
+    say = progress or (lambda text: None)
+    plans = lane_plans(sc.field, sc.footprint(), m.fleet.n, m.sensing.sigma)
+    say(f"planning: screening {len(plans)} lane plans")
+    stencil = Stencil(sc.grid, m.sensing.sigma, cutoff=_SCREEN_CUTOFF)
+    rows: dict[str, dict] = {}
+    found: list[float] = []            # screened times so far: a plan slower than the exact-th best stops there
+    for lp in plans:
+        limit = sorted(found)[m.plan.exact - 1] if len(found) >= m.plan.exact else horizon
+        t, j = screen(lp, stencil, psi, sc.start, m.fleet.u_max, m.run.dt, m.sensing.delta, limit, target,
+                      dynamics, lookahead)
+        row: dict = {"plan": lp.label, "screened_t_s": None if t is None else round(t, 2)}
+        if t is not None:
+            found.append(t)
+        elif limit < horizon:
+            row["screened_to_s"] = round(limit, 2)
+        row["screened_J"] = round(j / J0, 4)
+        rows[lp.label] = row
+    ranked = sorted(plans, key=lambda lp: (rows[lp.label]["screened_t_s"] or np.inf, rows[lp.label]["screened_J"]))
+    first = rows[ranked[0].label]["screened_t_s"] if ranked else None
+    # a close second is flown too (the screening is approximate); one well behind is not
+    finalists: list[LanePlan | None] = [
+        lp for k, lp in enumerate(ranked[:m.plan.exact])
+        if k == 0 or first is None or (rows[lp.label]["screened_t_s"] or np.inf) <= first * (1 + _CLOSE)]
+    finalists.append(None)
+    say(f"planning: flying {len(finalists)} candidates exactly")
+    best: tuple[float, float] | None = None
+    chosen: LanePlan | None = None
+    for cand in finalists:
+        limit = horizon if best is None or not np.isfinite(best[0]) else best[0]
+        t, j = fly_exactly(sc, cand, psi, limit, target, dynamics, lookahead)
+        row = rows.setdefault("aacc" if cand is None else cand.label, {"plan": "aacc"})
+        row["t_target_s"] = None if t is None else round(t, 2)
+        if t is None and limit < horizon:
+            row["stopped_at_s"] = round(limit, 2)     # could no longer win
+            continue
+        row["J_end"] = round(j / J0, 4)
+        key = (np.inf if t is None else t, j)
+        if best is None or key < best:
+            best, chosen = key, cand
+    assert best is not None
+    return Choice("aacc" if chosen is None else chosen.label, chosen, None if not np.isfinite(best[0]) else best[0],
+                  list(rows.values()), time.perf_counter() - t0)

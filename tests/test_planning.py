@@ -1,0 +1,128 @@
+"""Planning before take-off (mission/planning.py): the plan chosen is the one that flies, it is never slower
+than the surveys a user would fly, and it is flown through the safety filter."""
+import json
+
+import numpy as np
+import pytest
+
+from fleet_bridge.compare import SURVEY_SPACINGS
+from fleet_bridge.flight import demo
+from mission.config import FlightConfig, load_mission
+from mission.grid import Box
+from mission.metrics import min_separation
+from mission.paths import PathFollower
+from mission.planning import lane_plans, spacings
+from mission.survey import survey_paths
+from sim.simulator import Trace, simulate
+from sim.sources import scenario_for
+
+from .test_bridge import events, read_ts
+
+SMALL = {"name": "small-orchard", "field": {"x": [0.0, 24.0], "y": [0.0, 30.0]},
+         "fleet": {"start": [[4.0, 1.0], [8.0, 1.0], [12.0, 1.0]]}, "run": {"duration": 150.0}}
+
+
+def mission(**over):
+    return load_mission(preset="orchard", overrides={**SMALL, **over})
+
+
+def t10(sc) -> float:
+    tr = Trace()
+    simulate(sc, [tr])
+    J = np.array(tr.J) / sc.state.J0
+    hit = np.flatnonzero(J <= 0.1)
+    return float(np.array(tr.t)[hit[0]]) if hit.size else np.inf
+
+
+def test_the_plan_chosen_is_the_one_that_flies_and_no_survey_of_the_sweep_is_faster():
+    m = mission()
+    sc = scenario_for(m)
+    choice = sc.plan_flight()
+    assert choice is not None and choice.t_target is not None
+    flown = t10(sc)
+    assert flown == pytest.approx(choice.t_target, abs=1e-9)          # deterministic: planned is flown
+    surveys = [t10(scenario_for(m).with_survey(pattern, k * m.sensing.sigma))
+               for pattern in ("lanes", "crosshatch") for k in SURVEY_SPACINGS]
+    assert np.isfinite(min(surveys)) and flown <= min(surveys)
+    # AACC was flown too, and the candidates say what each did
+    labels = [r["plan"] for r in choice.candidates]
+    assert "aacc" in labels and len(labels) == len(set(labels)) > 10
+    exact = [r for r in choice.candidates if r.get("t_target_s") is not None]
+    assert min(r["t_target_s"] for r in exact) == pytest.approx(choice.t_target, abs=0.01)
+
+
+def test_screening_predicts_the_exact_rollout():
+    sc = scenario_for(mission())
+    choice = sc.plan_flight()
+    row = next(r for r in choice.candidates if r["plan"] == choice.label)
+    assert row["screened_t_s"] == pytest.approx(row["t_target_s"], rel=0.02)
+
+
+def test_aacc_missions_are_not_planned():
+    sc = scenario_for(mission(plan={"planner": "aacc"}))
+    assert sc.plan_flight() is None and sc.plan is None
+
+
+def test_lane_counts_cover_the_sweep():
+    """Every spacing of compare's sweep gives paths that one of the planner's candidates has."""
+    m = mission()
+    sc = scenario_for(m)
+    cands = {(lp.pattern, b"".join(p.tobytes() for p in lp.paths))
+             for lp in lane_plans(sc.field, sc.footprint(), m.fleet.n, m.sensing.sigma)}
+    for pattern in ("lanes", "crosshatch"):
+        for k in SURVEY_SPACINGS:
+            paths = survey_paths(sc.field, m.fleet.n, k * m.sensing.sigma, pattern, sc.footprint())
+            assert (pattern, b"".join(p.tobytes() for p in paths)) in cands
+    assert spacings(20.0, 1.0) == pytest.approx([20.0 / k for k in range(6, 21)])
+
+
+def test_the_followers_track_is_what_its_commands_fly():
+    paths = survey_paths(Box(0, 30, 0, 40), 2, 2.5, "crosshatch")
+    start = np.array([[3.0, 0.5], [7.0, 0.5]])
+    track, last = PathFollower(paths, 5.0, 0.05).track(start, 3000)
+    f = PathFollower(paths, 5.0, 0.05)
+    p, flown = start.copy(), []
+    for _ in range(3000):
+        flown.append(p.copy())
+        p = p + f.command(p) * 0.05
+    assert np.abs(track - np.array(flown)).max() < 1e-9
+    assert f.done() and 0 < last < 3000
+
+
+def test_crossing_lanes_are_flown_through_the_safety_filter():
+    """Two drones whose lanes cross head-on: the QP keeps them d_ca apart; the lanes are still flown."""
+    m = mission(fleet={"start": [[2.0, 10.0], [22.0, 10.4]]}, run={"duration": 20.0})
+    sc = scenario_for(m)
+    sc.controller.plan = None
+    follower = PathFollower([np.array([[22.0, 10.0]]), np.array([[2.0, 10.4]])], m.fleet.u_max, m.run.dt)
+    tr = Trace()
+    step = sc.step()
+    step.planner.plan = follower
+    from mission.step import kinematic_ticks
+    for rec in kinematic_ticks(step, sc.start, m.run.dt, 400):
+        tr.record(rec)
+        if follower.done():
+            break
+    P = np.array(tr.p)
+    assert follower.done()
+    assert min(min_separation(p) for p in P) >= m.controller.d_ca
+    assert np.abs(P[-1] - [[22.0, 10.0], [2.0, 10.4]]).max() < 0.5
+
+
+@pytest.mark.looptime
+async def test_a_planned_flight_flies_its_lanes_on_the_vehicles(tmp_path):
+    """Through the in-memory autopilots (their velocity lag, the look-ahead): the plan is announced, flown
+    at the speed limit, and the mission reaches the planner's target within a few seconds of the plan."""
+    m = mission()
+    await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.1, time_limit=150))
+    ev = events(tmp_path)
+    plan = next(e for e in ev if e["event"] == "plan")
+    assert plan["chosen"] != "aacc" and "coverage_done" in [e["event"] for e in ev]
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["plan"] == plan["chosen"] and s["outcome"] == "completed"
+    assert s["t_final"] <= 1.6 * plan["t_target_s"]          # the vehicles accelerate at 3 m/s2 (see the note)
+    _head, a = read_ts(tmp_path)
+    V = np.stack([a[:, [5 + 4 * i, 6 + 4 * i]] for i in range(3)], 1)
+    speed = np.hypot(V[..., 0], V[..., 1])
+    assert np.nanmedian(speed[speed > 0.5]) > 0.75 * m.fleet.u_max       # PX4's slow velocity tail on short lanes
+    assert (tmp_path / "plan.json").exists()
