@@ -16,6 +16,8 @@ from .signing import refused, secure
 CAMERA_ID = mav.MAV_COMP_ID_CAMERA     # the camera component of a vehicle (100)
 CAMERA_MESSAGES = ("CAMERA_IMAGE_CAPTURED", "COMMAND_ACK")
 VELOCITY_ONLY = 0xDC7   # ignore position, acceleration, yaw and yaw rate
+# what the bridge asks every autopilot to stream (message id, interval in us): positions at the 20 Hz tick
+POSITION_RATES = ((mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 50_000), (mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 200_000))
 RESULTS = {v: k for k, v in vars(mav).items() if k.startswith("MAV_RESULT_") and isinstance(v, int)}
 MISSION_RESULTS = {v: k for k, v in vars(mav).items() if k.startswith("MAV_MISSION_") and isinstance(v, int)
                    and not k.startswith("MAV_MISSION_TYPE")}
@@ -121,8 +123,8 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
             raise LinkError(f"{self.url}: cannot open: {e}") from None
         self._tasks = [asyncio.create_task(self._heartbeats()), asyncio.create_task(self._stream())]
         await self.wait_for(lambda: self.state.heartbeat_wall > 0, timeout, "a heartbeat")
-        await self.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 50_000)
-        await self.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 200_000)
+        for msg_id, interval_us in POSITION_RATES:
+            await self.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval_us)
         await self.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_HOME_POSITION)
         try:    # a vehicle without GPS has no position: the preflight gate reports it
             await self.wait_for(lambda: self.state.t is not None and self.state.home is not None, 3.0, "position")

@@ -19,7 +19,7 @@ from sim.telemetry import Faults, Streams, message
 from sim.vehicle import FRAME_LOCAL_NED, Refused, Vehicle
 
 from .link import SETPOINT_STREAM_HZ, LinkError, VehicleLink, clock
-from .mavlink_link import VELOCITY_ONLY
+from .mavlink_link import POSITION_RATES, VELOCITY_ONLY
 
 PHYSICS_HZ = 50.0
 
@@ -117,6 +117,9 @@ class MemoryLink(VehicleLink):
     async def connect(self, timeout: float = 15.0) -> None:
         self.mv.link = self
         self.state.sysid = self.mv.sysid
+        # the stream rates the real links ask for (mavlink_link.connect): positions at 20 Hz
+        for msg_id, interval_us in POSITION_RATES:
+            self.mv.streams.set_interval(msg_id, interval_us, self.mv.model.t)
         self._task = asyncio.create_task(self._stream())
         await self.wait_for(lambda: self.state.heartbeat_wall > 0, timeout, "a heartbeat")
         try:    # a vehicle without GPS has no position: the preflight gate reports it
