@@ -130,7 +130,7 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
     sc = scenario_for(m, priority)
     if latest is not None:
         sc.state.restore(np.load(out / "psi" / "latest.npy"))
-    else:       # before connecting (a resumed flight goes on with AACC from its saved psi)
+    elif not dry_run:   # before connecting (a resumed flight goes on with AACC from its saved psi)
         n, look = sc.mission.fleet.n, (settings or sc.mission.flight).lookahead
         # planned with PX4's response to velocity setpoints (the emulator's, fitted to SIH) and the look-ahead
         choice = sc.plan_flight(lambda text: print(text, file=sys.stderr, flush=True),

@@ -53,6 +53,9 @@ def test_orchard_preset_contract_and_the_gamma_it_used(tmp_path):
     grid = np.load(out / "field.npz")["grid"]
     assert grid.shape == (6,) and np.load(out / "psi" / "psi0.npy").shape == (int(grid[4]), int(grid[5]))
     assert 'gamma = "auto"' in (out / "mission.toml").read_text()
+    plan = json.loads((out / "plan.json").read_text())                     # planned before take-off
+    assert s["plan"] == plan["chosen"] and len(plan["candidates"]) > 10
+    assert 'planner = "auto"' in (out / "mission.toml").read_text()
 
 
 def test_simulate_reports_bad_input_clearly(tmp_path):

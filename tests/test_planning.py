@@ -7,7 +7,7 @@ import pytest
 
 from fleet_bridge.compare import SURVEY_SPACINGS
 from fleet_bridge.flight import demo
-from mission.config import FlightConfig, load_mission
+from mission.config import FlightConfig, MissionError, load_mission
 from mission.grid import Box
 from mission.metrics import min_separation
 from mission.paths import PathFollower
@@ -56,6 +56,29 @@ def test_screening_predicts_the_exact_rollout():
     choice = sc.plan_flight()
     row = next(r for r in choice.candidates if r["plan"] == choice.label)
     assert row["screened_t_s"] == pytest.approx(row["t_target_s"], rel=0.02)
+
+
+def test_the_planner_is_a_mission_key(tmp_path):
+    """A mission file naming no planner is planned (auto); ifac2022 keeps the seed's controller alone."""
+    f = tmp_path / "m.toml"
+    f.write_text("[fleet]\nstart = [[1.0, 1.0], [4.0, 1.0]]\n")
+    assert load_mission(path=f).plan.planner == "auto"
+    assert load_mission(preset="ifac2022").plan.planner == "aacc"
+    assert load_mission(preset="orchard").plan.planner == "auto"
+    f.write_text("[fleet]\nstart = [[1.0, 1.0]]\n[plan]\nplanner = \"fastest\"\n")
+    with pytest.raises(MissionError, match="plan.planner"):
+        load_mission(path=f)
+
+
+def test_a_survey_is_a_mission_key_and_holds_at_its_end():
+    m = mission(plan={"planner": "crosshatch", "spacing": 3.0}, run={"duration": 120.0})
+    sc = scenario_for(m)
+    choice = sc.plan_flight()
+    assert choice.label == "survey crosshatch 3 m" and not choice.candidates
+    tr = Trace()
+    simulate(sc, [tr])
+    v = np.array(tr.v)
+    assert sc.controller.plan.done() and np.all(v[-10:] == 0)
 
 
 def test_aacc_missions_are_not_planned():
