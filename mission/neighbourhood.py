@@ -53,9 +53,9 @@ class Stencil:
     def size(self) -> int:
         return len(self.ox)
 
-    def view(self, positions: np.ndarray) -> LocalView:
+    def _cells(self, p: np.ndarray):
+        """The stencil's cells around each position: flat indices, on-grid mask, p - X_k and its square."""
         g = self.grid
-        p = np.asarray(positions, dtype=float)
         cx = np.floor((p[:, 0] - g.x0) / g.cx).astype(np.int64)
         cy = np.floor((p[:, 1] - g.y0) / g.cy).astype(np.int64)
         ix = cx[:, None] + self.ox[None, :]
@@ -64,30 +64,23 @@ class Stencil:
         # p_i - X_k = (p_i - centre of the drone's cell) - offset
         dx = (p[:, 0] - g.x0 - (cx + 0.5) * g.cx)[:, None] - self._oxm[None, :]
         dy = (p[:, 1] - g.y0 - (cy + 0.5) * g.cy)[:, None] - self._oym[None, :]
-        d2 = dx * dx + dy * dy
+        return np.where(valid, ix * g.ny + iy, 0), valid, dx, dy, dx * dx + dy * dy
+
+    def view(self, positions: np.ndarray) -> LocalView:
+        p = np.asarray(positions, dtype=float)
+        idx, valid, dx, dy, d2 = self._cells(p)
         own = valid & (d2 <= self.radius ** 2)
         near = valid & (d2 < (2 * self.sigma) ** 2)
         if len(p) > 1:
             own &= self._nearest(p, dx, dy, d2)
-        idx = np.where(valid, ix * g.ny + iy, 0)
         l = np.where(own, np.exp(d2 * self._neg_inv_2s2), 0.0)
         return LocalView(idx=idx, own=own, l=l, dx=dx, dy=dy, near=near)
 
     def footprint(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Flat cell indices and sensing values (M, S) around each of M positions, with no Voronoi split:
         a batch of positions along a planned path, not one fleet (cells off the grid have l = 0)."""
-        g = self.grid
-        p = np.asarray(positions, dtype=float).reshape(-1, 2)
-        cx = np.floor((p[:, 0] - g.x0) / g.cx).astype(np.int64)
-        cy = np.floor((p[:, 1] - g.y0) / g.cy).astype(np.int64)
-        ix = cx[:, None] + self.ox[None, :]
-        iy = cy[:, None] + self.oy[None, :]
-        valid = (ix >= 0) & (ix < g.nx) & (iy >= 0) & (iy < g.ny)
-        dx = (p[:, 0] - g.x0 - (cx + 0.5) * g.cx)[:, None] - self._oxm[None, :]
-        dy = (p[:, 1] - g.y0 - (cy + 0.5) * g.cy)[:, None] - self._oym[None, :]
-        d2 = dx * dx + dy * dy
-        l = np.where(valid & (d2 <= self.radius ** 2), np.exp(d2 * self._neg_inv_2s2), 0.0)
-        return np.where(valid, ix * g.ny + iy, 0), l
+        idx, valid, _dx, _dy, d2 = self._cells(np.asarray(positions, dtype=float).reshape(-1, 2))
+        return idx, np.where(valid & (d2 <= self.radius ** 2), np.exp(d2 * self._neg_inv_2s2), 0.0)
 
     def _nearest(self, p, dx, dy, d2) -> np.ndarray:
         """Mask of stencil cells whose nearest drone is their own (ties to the lower index).
