@@ -177,7 +177,7 @@ def choose(sc: Scenario, progress: Callable[[str], None] | None = None,
     plans = lane_plans(sc.field, sc.footprint(), m.fleet.n, m.sensing.sigma)
     say(f"planning: screening {len(plans)} lane plans")
     stencil = Stencil(sc.grid, m.sensing.sigma, cutoff=_SCREEN_CUTOFF)
-    rows: dict[str, dict] = {}
+    rows: list[dict] = []              # one per plan, in order; AACC's last
     found: list[float] = []            # screened times so far: a plan slower than the exact-th best stops there
     for lp in plans:
         limit = sorted(found)[m.plan.exact - 1] if len(found) >= m.plan.exact else horizon
@@ -189,21 +189,22 @@ def choose(sc: Scenario, progress: Callable[[str], None] | None = None,
         elif limit < horizon:
             row["screened_to_s"] = round(limit, 2)
         row["screened_J"] = round(j / J0, 4)
-        rows[lp.label] = row
-    ranked = sorted(plans, key=lambda lp: (rows[lp.label]["screened_t_s"] or np.inf, rows[lp.label]["screened_J"]))
-    first = rows[ranked[0].label]["screened_t_s"] if ranked else None
+        rows.append(row)
+    rows.append({"plan": "aacc"})
+    ranked = sorted(range(len(plans)), key=lambda i: (rows[i]["screened_t_s"] or np.inf, rows[i]["screened_J"]))
+    first = rows[ranked[0]]["screened_t_s"] if ranked else None
     # a close second is flown too (the screening is approximate); one well behind is not
-    finalists: list[LanePlan | None] = [
-        lp for k, lp in enumerate(ranked[:m.plan.exact])
-        if k == 0 or first is None or (rows[lp.label]["screened_t_s"] or np.inf) <= first * (1 + _CLOSE)]
-    finalists.append(None)
+    finalists = [i for k, i in enumerate(ranked[:m.plan.exact])
+                 if k == 0 or first is None or (rows[i]["screened_t_s"] or np.inf) <= first * (1 + _CLOSE)]
+    finalists.append(len(plans))       # AACC
     say(f"planning: flying {len(finalists)} candidates exactly")
     best: tuple[float, float] | None = None
     chosen: LanePlan | None = None
-    for cand in finalists:
+    for i in finalists:
+        cand = plans[i] if i < len(plans) else None
         limit = horizon if best is None or not np.isfinite(best[0]) else best[0]
         t, j = fly_exactly(sc, cand, psi, limit, target, dynamics, lookahead)
-        row = rows.setdefault("aacc" if cand is None else cand.label, {"plan": "aacc"})
+        row = rows[i]
         row["t_target_s"] = None if t is None else round(t, 2)
         if t is None and limit < horizon:
             row["stopped_at_s"] = round(limit, 2)     # could no longer win
@@ -214,4 +215,4 @@ def choose(sc: Scenario, progress: Callable[[str], None] | None = None,
             best, chosen = key, cand
     assert best is not None
     return Choice("aacc" if chosen is None else chosen.label, chosen, None if not np.isfinite(best[0]) else best[0],
-                  list(rows.values()), time.perf_counter() - t0)
+                  rows, time.perf_counter() - t0)
