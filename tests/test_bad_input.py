@@ -66,3 +66,15 @@ def test_a_port_in_use_is_named(tmp_path):
                             f"udpin://0.0.0.0:{port}", "--backend", "pymavlink", "--dry-run", "--out", "f"],
                            cwd=tmp_path, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and f"udpin://0.0.0.0:{port}: cannot open" in r.stderr, r.stderr[-1000:]
+
+
+def test_an_emulator_port_in_use_is_named():
+    """Another emulator or a PX4 SITL holding the listen port: exit 2 naming it, not a traceback from bind."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        r = subprocess.run([sys.executable, "-m", "fleet_bridge.cli", "emulate", "--vehicles", "1",
+                            "--listen-base", str(port), "--base-port", str(port + 1)],
+                           capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-1000:]
+    assert f"--listen-base {port}: vehicle 1 cannot listen on UDP {port}" in r.stderr, r.stderr[-1000:]
