@@ -478,7 +478,9 @@ class MissionManager:
                                                           obstacles=len(self.fleet) - len(alive))
         c = self._controllers[alive]
         # the lane plan (this step's) is the whole fleet's: with a vehicle gone the others go on with AACC
-        c.plan = self.sc.controller.plan if len(alive) == len(self.fleet) else None
+        whole = len(alive) == len(self.fleet)
+        c.plan = self.sc.controller.plan if whole else None
+        c.hold_after_plan = whole and self.sc.controller.hold_after_plan
         if c.n_obstacles:
             c.set_obstacles(*self._obstacles())
         return c

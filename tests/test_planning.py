@@ -149,3 +149,15 @@ async def test_a_planned_flight_flies_its_lanes_on_the_vehicles(tmp_path):
     speed = np.hypot(V[..., 0], V[..., 1])
     assert np.nanmedian(speed[speed > 0.5]) > 0.75 * m.fleet.u_max       # PX4's slow velocity tail on short lanes
     assert (tmp_path / "plan.json").exists()
+
+
+@pytest.mark.looptime
+async def test_a_survey_flown_on_the_vehicles_holds_at_its_end(tmp_path):
+    m = mission(plan={"planner": "survey", "spacing": 3.0}, field={"x": [0.0, 12.0], "y": [0.0, 12.0]},
+                fleet={"start": [[2.0, 1.0], [6.0, 1.0], [10.0, 1.0]]})
+    await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.001, time_limit=60))
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["plan"] == "survey lanes 3 m"
+    _head, a = read_ts(tmp_path)
+    V = np.stack([a[:, [5 + 4 * i, 6 + 4 * i]] for i in range(3)], 1)
+    assert np.nanmax(np.hypot(V[-20:, :, 0], V[-20:, :, 1])) < 0.2        # hovering at the end, not AACC
