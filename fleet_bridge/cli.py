@@ -30,14 +30,10 @@ def cmd_simulate(args) -> int:
     from .rundir import RunRecorder
 
     m = _mission(args)
-    if args.planner in ("survey", "crosshatch"):
-        from .compare import planner_scenario
-        spacing = args.lane_spacing if args.lane_spacing else 2 * m.sensing.sigma
-        sc = planner_scenario(m, args.planner, args.priority, spacing)
-    else:
-        if args.planner:
-            m = m.model_copy(update={"plan": m.plan.model_copy(update={"planner": args.planner})})
-        sc = scenario_for(m, args.priority)
+    if args.planner:
+        from .compare import with_planner
+        m = with_planner(m, args.planner, args.lane_spacing)
+    sc = scenario_for(m, args.priority)
     for w in sc.warnings:
         print(f"warning: {w}", file=sys.stderr)
     _plan(sc, args.quiet)

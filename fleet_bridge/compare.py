@@ -9,7 +9,6 @@ import numpy as np
 
 from mission.config import Mission
 from mission.errors import InputError
-from mission.survey import Pattern
 from sim.simulator import simulate
 from sim.sources import scenario_for
 
@@ -21,21 +20,17 @@ PHOTO_COLUMNS = ("views_median", "views_p10", "azimuth_sectors_median", "share_g
                  "max_triangulation_deg_median")       # from the photos (when the mission has a camera)
 
 
-def with_planner(m: Mission, planner: str) -> Mission:
-    """The mission with plan.planner set ("auto" or "aacc")."""
-    return m.model_copy(update={"plan": m.plan.model_copy(update={"planner": planner})})
+def with_planner(m: Mission, planner: str, spacing: float | None = None) -> Mission:
+    """The mission with plan.planner (and a survey's plan.spacing) set."""
+    return m.model_copy(update={"plan": m.plan.model_copy(update={"planner": planner, "spacing": spacing})})
 
 
 def planner_scenario(m: Mission, planner: str, priority=None, spacing: float | None = None):
     """The mission's scenario, flown as planned (auto), by the coverage controller alone or by a survey."""
-    sc = scenario_for(m, priority)
-    if planner in SURVEYS:
-        if spacing is None:
-            raise InputError(f"a {planner} needs a lane spacing")
-        pattern: Pattern = "crosshatch" if planner == "crosshatch" else "lanes"
-        sc = sc.with_survey(pattern, spacing)
-    else:
-        sc.plan_flight()
+    if planner in SURVEYS and spacing is None:
+        raise InputError(f"a {planner} needs a lane spacing")
+    sc = scenario_for(with_planner(m, planner, spacing), priority)
+    sc.plan_flight()
     return sc
 
 

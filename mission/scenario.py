@@ -55,10 +55,6 @@ class Scenario:
             return Footprint(self.vfield.ground, self.vfield.phi0 > 0)
         return Footprint(self.grid, self.compression.psi0 > 0)
 
-    def with_survey(self, pattern: Pattern, spacing: float) -> Scenario:
-        """The same scenario flown by a survey over the field's footprint (lanes ``spacing`` apart)."""
-        return dataclasses.replace(self, plan=survey(self, pattern, spacing))
-
     def plan_flight(self, progress: Callable[[str], None] | None = None,
                     dynamics: Callable[[], Dynamics] | None = None, lookahead: float = 0.0) -> Choice | None:
         """The plan before take-off, as the mission asks (plan.planner): chosen by simulation from the current

@@ -9,11 +9,11 @@ import sys
 
 import numpy as np
 
+from fleet_bridge.compare import planner_scenario
 from mission.config import load_mission
 from mission.grid import Box, Grid
 from mission.survey import Footprint, lanes, survey_paths
 from sim.simulator import Trace, simulate
-from sim.sources import scenario_for
 
 
 def test_lanes_split_the_box_into_strips():
@@ -56,7 +56,7 @@ def test_survey_flies_the_field_at_the_speed_limit():
     m = load_mission(preset="orchard", overrides={"field": {"x": [0.0, 20.0], "y": [0.0, 30.0]},
                                                   "fleet": {"start": [[2.0, 1.0], [6.0, 1.0]]},
                                                   "run": {"duration": 120.0}})
-    sc = scenario_for(m).with_survey("lanes", 2.0)
+    sc = planner_scenario(m, "survey", spacing=2.0)
     tr = Trace()
     simulate(sc, [tr])
     a = tr.arrays()

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from fleet_bridge.compare import SURVEY_SPACINGS
+from fleet_bridge.compare import SURVEY_SPACINGS, planner_scenario
 from fleet_bridge.flight import demo
 from mission.config import FlightConfig, MissionError, load_mission
 from mission.grid import Box
@@ -41,8 +41,8 @@ def test_the_plan_chosen_is_the_one_that_flies_and_no_survey_of_the_sweep_is_fas
     assert choice is not None and choice.t_target is not None
     flown = t10(sc)
     assert flown == pytest.approx(choice.t_target, abs=1e-9)          # deterministic: planned is flown
-    surveys = [t10(scenario_for(m).with_survey(pattern, k * m.sensing.sigma))
-               for pattern in ("lanes", "crosshatch") for k in SURVEY_SPACINGS]
+    surveys = [t10(planner_scenario(m, pattern, spacing=k * m.sensing.sigma))
+               for pattern in ("survey", "crosshatch") for k in SURVEY_SPACINGS]
     assert np.isfinite(min(surveys)) and flown <= min(surveys)
     # AACC was flown too, and the candidates say what each did
     labels = [r["plan"] for r in choice.candidates]

@@ -25,7 +25,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from fleet_bridge.compare import SURVEY_SPACINGS  # noqa: E402
+from fleet_bridge.compare import SURVEY_SPACINGS, with_planner  # noqa: E402
 from mission.config import Mission, Psi0Config, load_mission  # noqa: E402
 from mission.grid import Box, Grid  # noqa: E402
 from mission.priority import PriorityMap  # noqa: E402
@@ -87,10 +87,6 @@ def with_source(m: Mission, source, tmp: Path) -> Mission:
         "source": "raster", "raster": str(path), "raster_cell": pm.grid.cx})})
 
 
-def planned(m: Mission, planner: str, spacing: float | None = None) -> Mission:
-    return m.model_copy(update={"plan": m.plan.model_copy(update={"planner": planner, "spacing": spacing})})
-
-
 def scenario(m: Mission) -> Scenario:
     sc = scenario_for(m)
     sc.plan_flight()
@@ -114,7 +110,7 @@ def figures(t: np.ndarray, J: np.ndarray, p: np.ndarray) -> dict:
 
 def variants(m: Mission) -> dict[str, Mission]:
     ctrl = m.controller
-    aacc = planned(m, "aacc")
+    aacc = with_planner(m, "aacc")
     return {"recommended (preset orchard)": m,
             "seed controller (gamma 5000)": aacc.model_copy(update={"controller": ctrl.model_copy(
                 update={"gamma": 5000.0})}),
@@ -125,7 +121,7 @@ def variants(m: Mission) -> dict[str, Mission]:
 def surveys(m: Mission) -> list[tuple[str, Mission]]:
     """(label, mission) of every fair survey of the field: lanes and crosshatch at each swept spacing."""
     return [(f"survey {pattern} {k * m.sensing.sigma:g} m",
-             planned(m, "survey" if pattern == "lanes" else "crosshatch", k * m.sensing.sigma))
+             with_planner(m, "survey" if pattern == "lanes" else "crosshatch", k * m.sensing.sigma))
             for pattern in ("lanes", "crosshatch") for k in SURVEY_SPACINGS]
 
 
