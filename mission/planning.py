@@ -89,13 +89,14 @@ def lane_plans(field_box: Box, footprint: Footprint, n: int, sigma: float) -> li
     wx, wy = (field_box.x1 - field_box.x0) / n, (field_box.y1 - field_box.y0) / n
     out: list[LanePlan] = []
     seen: set[bytes] = set()
-    for pattern, widths in (("lanes", (wx,)), ("crosshatch", (wx, wy))):
+    sweeps: list[tuple[Pattern, tuple[float, ...]]] = [("lanes", (wx,)), ("crosshatch", (wx, wy))]
+    for pattern, widths in sweeps:
         for s in sorted(s for w in widths for s in spacings(w, sigma)):
-            paths = survey_paths(field_box, n, s, pattern, footprint)     # type: ignore[arg-type]
+            paths = survey_paths(field_box, n, s, pattern, footprint)
             key = b"".join(p.tobytes() for p in paths) + pattern.encode()
             if key not in seen:
                 seen.add(key)
-                out.append(LanePlan(pattern, s, paths))                     # type: ignore[arg-type]
+                out.append(LanePlan(pattern, s, paths))
     return out
 
 

@@ -61,9 +61,8 @@ class OffboardResponse:
     """N vehicles' horizontal response to velocity-only offboard setpoints (the emulator's, fitted to PX4
     SIH): ``v = response(v, u, dt)``. A flight is planned with it (mission/planning.py)."""
 
-    def __init__(self, n: int, params: dict | None = None):
-        P = params or {k: v for k, (v, _t) in PARAMS.items()}
-        self.acc, self.vmax = float(P["MPC_ACC_HOR"]), float(P["MPC_XY_VEL_MAX"])
+    def __init__(self, n: int):
+        self.acc, self.vmax = float(PARAMS["MPC_ACC_HOR"][0]), float(PARAMS["MPC_XY_VEL_MAX"][0])   # PX4's defaults
         self.vint = np.zeros((n, 2))
 
     def __call__(self, v: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
