@@ -59,9 +59,7 @@ def _plan(sc, quiet: bool = False) -> None:
     say = None if quiet else (lambda text: print(text, file=sys.stderr, flush=True))
     choice = sc.plan_flight(say)
     if choice is not None and choice.candidates:
-        t = f"{choice.t_target:.1f} s" if choice.t_target is not None else "not within the duration"
-        print(f"plan: {choice.label} (to {100 * sc.mission.plan.target:g} % of J0 in {t} simulated; "
-              f"{len(choice.candidates)} candidates in {choice.wall_s:.1f} s)", file=sys.stderr)
+        print(choice.describe(sc.mission.plan.target), file=sys.stderr)
 
 
 def cmd_compare(args) -> int:

@@ -136,8 +136,7 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
         choice = sc.plan_flight(lambda text: print(text, file=sys.stderr, flush=True),
                                 lambda: OffboardResponse(n), look)
         if choice is not None:
-            print(f"plan: {choice.label} ({len(choice.candidates)} candidates simulated in {choice.wall_s:.1f} s)",
-                  file=sys.stderr)
+            print(choice.describe(sc.mission.plan.target), file=sys.stderr)
     m = sc.mission                       # a priority raster may carry the field frame
     frame = FieldFrame(m.field.origin, m.field.heading_deg)
     tlogs = out / "tlogs"

@@ -72,6 +72,14 @@ class Choice:
     candidates: list[dict] = field(default_factory=list)
     wall_s: float = 0.0
 
+    def describe(self, target: float) -> str:
+        """One line for the operator: what was chosen, how fast it simulated, how long the choice took."""
+        if not self.candidates:
+            return f"plan: {self.label}"
+        reach = (f"to {100 * target:g} % of J0 in {self.t_target:.1f} s simulated" if self.t_target is not None
+                 else f"no candidate reached {100 * target:g} % of J0 within the duration")
+        return f"plan: {self.label} ({reach}; {len(self.candidates)} candidates in {self.wall_s:.1f} s)"
+
     def summary(self) -> dict:
         return {"chosen": self.label, "t_target_s": self.t_target, "wall_s": round(self.wall_s, 2),
                 "candidates": self.candidates}
