@@ -9,8 +9,8 @@ Per drone i, inside its Voronoi cell V_i:
          s.t. g.u + drift + a (I - gamma) >= -w       (coverage, soft)
               box, collision and speed-polygon rows    (hard)
 
-All N QPs form one block-diagonal OSQP problem with fixed sparsity, updated
-in place each tick (values only) and warm-started.
+The N QPs are solved exactly, all at once (mission/planar_qp.py): each has
+one velocity in the plane once t below is eliminated.
 
 Numerical trap: far from unobserved cells ||g|| is exponentially small while
 b = -drift - a (I - gamma) is ~ a * gamma, so the coverage row spans 20+
@@ -25,18 +25,18 @@ which changes nothing (then g_hat.u >= c holds for every admissible u).
 
 The speed polygon (inscribed, so ||u|| <= u_max always holds) is turned each
 tick so that an edge faces g_hat: a saturated drone then flies along the
-gradient at u_max cos(pi/M) instead of snapping to a vertex direction, and
-ADMM never meets the degenerate vertex optimum it converges on slowly.
+gradient at u_max cos(pi/M) instead of snapping to a vertex direction.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-import osqp
-import scipy.sparse as sp
+from numba import njit
 
+from . import planar_qp
 from .config import ControllerConfig, SensingConfig
 from .geometry import pairwise
 from .grid import Box
@@ -48,14 +48,7 @@ from .paths import PathFollower
 if TYPE_CHECKING:
     from .planning import LanePlan
 
-_BIG = 1e30                # OSQP's infinity
-_SOLVED = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
-
-# Per drone block: rows (constraint index inside the block) and matrix entries (in _vals order).
-# rows: coverage | box x, box y | speed polygon (m) | collisions (k)
-_ROW_COVER, _ROW_BOX, _ROW_POLY = 0, 1, 3
-# entries: coverage (g_hat_x, g_hat_y, -t) | box (1, 1) | polygon (cos, sin) x m | collisions (n_x, n_y) x k
-_VAL_COVER, _VAL_T, _VAL_BOX, _VAL_POLY = 0, 2, 3, 5
+_ROWS_BOX = 4              # u_x >= .., -u_x >= .., u_y >= .., -u_y >= ..: the first rows of every drone
 _COLLISION_MARGIN = 1e-3
 _CONDITION = 1e3          # cap on the per-block curvature ratio (see command())
 _OBSTACLE_GAIN = 1.0      # 1/s: class-K gain of the rows for obstacles (vehicles out of the partition)
@@ -74,11 +67,86 @@ class Command:
 
 def coverage_terms(view: LocalView, psi: np.ndarray, sigma: float, delta: float):
     """I_i, g_i (N, 2) and drift_i from the drones' local views."""
-    w = view.l * psi[view.idx]
-    I = delta * w.sum(axis=1)
-    g = -(delta / sigma ** 2) * np.stack([(w * view.dx).sum(axis=1), (w * view.dy).sum(axis=1)], axis=1)
-    drift = -delta ** 2 * (w * view.l).sum(axis=1)
+    n = len(view.idx)
+    I, g, drift = np.empty(n), np.empty((n, 2)), np.empty(n)
+    psi = np.ascontiguousarray(psi, dtype=float)
+    _coverage_terms(view.idx, view.l, view.dx, view.dy, psi, sigma, delta, I, g, drift)
     return I, g, drift
+
+
+@njit("void(i8[:, ::1], f8[:, ::1], f8[:, ::1], f8[:, ::1], f8[::1], f8, f8, f8[::1], f8[:, ::1], f8[::1])", cache=True)
+def _coverage_terms(idx, l, dx, dy, psi, sigma, delta, I, g, drift):
+    n, size = idx.shape
+    for i in range(n):
+        sw = swx = swy = swl = 0.0
+        for s in range(size):
+            if l[i, s] != 0.0:
+                w = l[i, s] * psi[idx[i, s]]
+                sw += w
+                swx += w * dx[i, s]
+                swy += w * dy[i, s]
+                swl += w * l[i, s]
+        I[i] = delta * sw
+        g[i, 0] = -(delta / sigma ** 2) * swx
+        g[i, 1] = -(delta / sigma ** 2) * swy
+        drift[i] = -delta ** 2 * swl
+
+
+@njit("void(f8[:, ::1], f8[:, ::1], f8[::1], f8[::1], f8[:, ::1], f8, b1, f8, f8, f8, f8[::1], f8[::1], f8[::1], "
+       "f8, f8, f8[:, :, ::1], f8[:, ::1], i8, f8[:, ::1], f8[::1], f8[::1], f8[::1])", cache=True)
+def _barrier_rows(p, g, I, drift, u_nom, level, planned, a_gain, u_max, c_cap, cos_m, sin_m, box, box_gain, inner,
+                  a, rows, poly, ghat, cclip, s, b):
+    """Per drone: g_hat, s = |g|, the barrier's b = -drift - a (I - level) and its demand c = b / s along g_hat
+    (at least -u_max, which changes nothing, at most c_cap); the speed polygon's rows from ``poly`` on (none
+    when < 0), turned so that an edge faces g_hat (u_nom on a plan, or where g = 0): a saturated drone then
+    moves along the gradient, not towards the nearest vertex; the box rows u_x + a_b (x - x0) >= 0,
+    -u_x + a_b (x1 - x) >= 0 (and y), their demands kept inside the polygon."""
+    for i in range(len(p)):
+        s[i] = math.hypot(g[i, 0], g[i, 1])
+        b[i] = -drift[i] - a_gain * (I[i] - level)
+        inv = 1.0 / s[i] if s[i] > 0.0 else 0.0
+        ghat[i, 0], ghat[i, 1] = g[i, 0] * inv, g[i, 1] * inv
+        cclip[i] = -u_max if planned else min(max(b[i] * inv, -u_max), c_cap)
+        if poly >= 0:
+            dx, dy = (g[i, 0], g[i, 1]) if s[i] > 0.0 and not planned else (u_nom[i, 0], u_nom[i, 1])
+            r = math.hypot(dx, dy)
+            cx, cy = (dx / r, dy / r) if r > 0.0 else (1.0, 0.0)
+            for j in range(len(cos_m)):               # the normal at angle(d) + 2 pi j / m, outwards: -n . u >= -b
+                a[i, poly + j, 0] = -(cx * cos_m[j] - cy * sin_m[j])
+                a[i, poly + j, 1] = -(cy * cos_m[j] + cx * sin_m[j])
+        for k in range(2):
+            rows[i, 2 * k] = min(-box_gain * (p[i, k] - box[2 * k]), inner)
+            rows[i, 2 * k + 1] = min(-box_gain * (box[2 * k + 1] - p[i, k]), inner)
+
+
+@njit("void(f8[:, ::1], f8, f8, f8, f8[:, :, ::1], f8[:, ::1], i8)", cache=True)
+def _pair_rows(p, d_ca, gain, inner, a, rows, start):
+    """The collision rows against every other drone j, from column ``start``: n_ij . u_i >= -a_c h_ij / (2 d_ij),
+    h_ij = d_ij^2 - d_ca^2 (1 + margin), the demand kept inside the polygon (inside d_ca: back out)."""
+    n = len(p)
+    for i in range(n):
+        q = start
+        for j in range(n):
+            if j != i:
+                rx, ry = p[i, 0] - p[j, 0], p[i, 1] - p[j, 1]
+                d = max(math.hypot(rx, ry), 1e-9)
+                a[i, q, 0], a[i, q, 1] = rx / d, ry / d
+                rows[i, q] = min(-gain * (d * d - d_ca * d_ca * (1 + _COLLISION_MARGIN)) / (2 * d), inner)
+                q += 1
+
+
+@njit("void(f8[:, ::1], b1[::1], f8[:, ::1], f8[::1], f8[::1], f8[::1], f8, b1, f8[::1])", cache=True)
+def _limit_speed(u, ok, ghat, cclip, s, b, u_max, planned, slack):
+    """|u| <= u_max (the "clip" mode's cut; the polygon keeps it already), and the slack w = s (c - t) with
+    the barrier's speed t = min(c, g_hat . u) (a drone whose rows could not be met holds: t = 0)."""
+    for i in range(len(u)):
+        speed = math.hypot(u[i, 0], u[i, 1])
+        if speed > u_max:
+            u[i, 0] *= u_max / speed
+            u[i, 1] *= u_max / speed
+        if not planned:
+            t = min(cclip[i], ghat[i, 0] * u[i, 0] + ghat[i, 1] * u[i, 1]) if ok[i] else 0.0
+            slack[i] = max(b[i] - s[i] * t, 0.0)
 
 
 class CoverageController:
@@ -111,120 +179,66 @@ class CoverageController:
         self.obstacle_radius = np.zeros(0)
         self.obstacle_growth = np.zeros(0)
         m = ctrl.polygon_sides
-        self._poly_angles = 2 * np.pi * np.arange(m) / m
+        self._cos, self._sin = np.cos(2 * np.pi * np.arange(m) / m), np.sin(2 * np.pi * np.arange(m) / m)
         self._poly_b = u_max * np.cos(np.pi / m)   # inscribed: vertices on the disc
-        self.rows = _ROW_POLY + m + self.k
         self._build()
 
     # -- problem structure -------------------------------------------------
     def _build(self):
-        n, m, k, R = self.n, self.c.polygon_sides, self.k, self.rows
-        rows, cols = [], []
-        for i in range(n):
-            r, v = i * R, 3 * i
-            rows += [r + _ROW_COVER] * 3 + [r + _ROW_BOX, r + _ROW_BOX + 1]
-            cols += [v, v + 1, v + 2, v, v + 1]
-            for j in range(m + k):
-                rows += [r + _ROW_POLY + j] * 2
-                cols += [v, v + 1]
-        nnz = len(rows)
-        tag = sp.coo_matrix((np.arange(1, nnz + 1, dtype=float), (rows, cols)), shape=(n * R, 3 * n)).tocsc()
-        self._perm = tag.data.astype(np.int64) - 1   # CSC slot -> our entry order
-        self._A = sp.csc_matrix((np.ones(nnz), tag.indices, tag.indptr), shape=tag.shape)
-        self._vals = np.zeros((n, nnz // n))
-        self._vals[:, _VAL_T] = -1.0                      # -t in the coverage row
-        self._vals[:, _VAL_BOX:_VAL_POLY] = 1.0           # box rows
-        self._pv = self._vals[:, _VAL_POLY:_VAL_POLY + 2 * m]
-        self._lo = np.full((n, R), -_BIG)
-        self._hi = np.full((n, R), _BIG)
-        self._lo[:, _ROW_COVER] = 0.0
-        # "clip" (the authors' code): the QP has no speed bound and the result is scaled to u_max afterwards
-        self._hi[:, _ROW_POLY:_ROW_POLY + m] = self._poly_b if self.c.speed_limit == "polygon" else _BIG
-        self._Px = np.ones((n, 3))
-        self._q = np.zeros((n, 3))
+        """Each drone's rows a . u >= b: box (x0, x1, y0, y1) | speed polygon (m, "polygon" only) | collisions (k).
+        "clip" (the authors' code): the QP has no speed bound and the result is scaled to u_max afterwards."""
+        n, k = self.n, self.k
+        m = self.c.polygon_sides if self.c.speed_limit == "polygon" else 0
+        self._poly = slice(_ROWS_BOX, _ROWS_BOX + m)
+        self._coll = slice(_ROWS_BOX + m, _ROWS_BOX + m + k)
+        self._a = np.zeros((n, _ROWS_BOX + m + k, 2))
+        self._a[:, :_ROWS_BOX] = [[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]
+        self._b = np.zeros((n, _ROWS_BOX + m + k))
+        self._b[:, self._poly] = -self._poly_b
         self._zero = np.zeros((n, 2))
-        self._others = np.array([[j for j in range(n) if j != i] for i in range(n)], dtype=np.int64).reshape(n, n - 1)
-        self._box_lo = np.array([self.box.x0, self.box.y0])
-        self._box_hi = np.array([self.box.x1, self.box.y1])
+        self._box = np.array([self.box.x0, self.box.x1, self.box.y0, self.box.y1])
         self._inner = self._poly_b / np.sqrt(2)
-        P = sp.diags(np.ones(3 * n), format="csc")
-        self._prob = osqp.OSQP()
-        self._prob.setup(P, np.zeros(3 * n), self._A, self._lo.ravel(), self._hi.ravel(),
-                         verbose=False, eps_abs=1e-5, eps_rel=1e-5, polishing=True, max_iter=4000,
-                         warm_starting=True)
 
     # -- one tick ----------------------------------------------------------
     def command(self, positions: np.ndarray, state: ImportanceState, view: LocalView) -> Command:
-        p = np.asarray(positions, dtype=float)
+        p = np.ascontiguousarray(positions, dtype=float)
         n, c = self.n, self.c
         I, g, drift = coverage_terms(view, state.psi, self.sigma, self.delta)
         planned = self.plan is not None and not self.plan.done()
         if self.plan is not None and not planned and self.hold_after_plan:       # a survey's end: hold
             return Command(u=self._zero.copy(), I=I, h=I, slack=np.zeros(n), u_nom=self._zero.copy(), solved=True)
-        h = I - (0.0 if planned else self.gamma(state))
-        b = -drift - c.a * h
-        s = np.hypot(g[:, 0], g[:, 1])
-        pos = s > 0
-        inv = np.divide(1.0, s, out=np.zeros(n), where=pos)
+        level = 0.0 if planned else self.gamma(state)
         if planned:
             assert self.plan is not None
             u_nom = self.plan.command(p)
         else:
             u_nom = self.nominal.command(p, state) if self.nominal is not None else self._zero
-        # c = b / s, the speed along g_hat the barrier asks for; where s = 0 it has no weight below
-        cclip = np.maximum(b * inv, -self.u_max)
-        if self.c.speed_limit == "clip":      # unbounded QP: the scale of u is cut after it, keep ADMM in range
-            cclip = np.minimum(cclip, _CLIP_CAP * self.u_max)
-        if planned:                           # on a plan the coverage row asks nothing
-            cclip = np.full(n, -self.u_max)
-
-        self._vals[:, _VAL_COVER:_VAL_T] = g * inv[:, None]
-        # speed polygon turned so an edge faces g_hat (or u_nom; always u_nom on a plan): a saturated drone
-        # moves along the gradient, not towards the nearest vertex, and the solver meets no degenerate vertex
-        d = np.where(pos[:, None] & (not planned), g, u_nom)
-        ang = np.arctan2(d[:, 1], d[:, 0])[:, None] + self._poly_angles[None, :]
-        self._pv[:, 0::2] = np.cos(ang)
-        self._pv[:, 1::2] = np.sin(ang)
-        # field box: u_x + a_b (x - x0) >= 0 and -u_x + a_b (x1 - x) >= 0; demands kept inside the polygon
-        box = slice(_ROW_BOX, _ROW_POLY)
-        self._lo[:, box] = np.minimum(-c.box_gain * (p - self._box_lo), self._inner)
-        self._hi[:, box] = np.maximum(c.box_gain * (self._box_hi - p), -self._inner)
+        u_nom = np.ascontiguousarray(u_nom, dtype=float)
+        poly = self._poly.stop > self._poly.start
+        ghat, cclip, s, b = (np.empty((n, 2)), np.empty(n), np.empty(n), np.empty(n))
+        _barrier_rows(p, g, I, drift, u_nom, level, planned, c.a, self.u_max,
+                      _CLIP_CAP * self.u_max if c.speed_limit == "clip" else math.inf, self._cos, self._sin,
+                      self._box, c.box_gain, self._inner, self._a, self._b, self._poly.start if poly else -1,
+                      ghat, cclip, s, b)
         if self.k:
             self._collision_rows(p)
         if planned and self._admissible(u_nom):
             # a safety filter passes an admissible nominal unchanged: the plan is flown as planned
-            return Command(u=u_nom, I=I, h=h, slack=np.zeros(n), u_nom=u_nom, solved=True)
-        # cost: eps |u - u_nom|^2 + rho s^2 (c - t)^2, each block divided by its own (eps + rho s^2):
-        # the blocks are independent, so no argmin changes, and every coefficient is <= 2 whatever
-        # the scale of g. Where rho s^2 / eps exceeds _CONDITION the u-curvature is raised to keep
-        # the first-order solver converging; that shortens u by a relative 1 / _CONDITION (3 mm/s
-        # at 3 m/s).
+            return Command(u=u_nom, I=I, h=I - level, slack=np.zeros(n), u_nom=u_nom, solved=True)
+        # cost: eps |u - u_nom|^2 + rho s^2 (c - t)^2, each block divided by its own (eps + rho s^2).
+        # Where rho s^2 / eps exceeds _CONDITION the u-curvature is raised, which shortens u by a
+        # relative 1 / _CONDITION (3 mm/s at 3 m/s): the problem the product has flown since it
+        # was solved by ADMM, kept so that the coverage curve stays the pinned one
         s2 = c.slack_weight * s * s
         weight = c.nominal_weight if planned else self.weight
         kappa = 1.0 / (weight + s2)
         ps = s2 * kappa
         pe = np.maximum(weight * kappa, ps / _CONDITION)
-        Px, q = self._Px, self._q
-        Px[:, 0] = Px[:, 1] = 2 * pe
-        Px[:, 2] = 2 * ps + 1e-9
-        q[:, 0:2] = -2 * pe[:, None] * u_nom
-        q[:, 2] = -2 * ps * cclip
-        self._A.data[:] = self._vals.ravel()[self._perm]
-        self._prob.update(q=q.ravel(), l=self._lo.ravel(), u=self._hi.ravel(), Px=Px.ravel(), Ax=self._A.data)
-        res = self._prob.solve(raise_error=False)
-        ok = self._usable(res)
-        if not ok.all():    # a warm start from a distant optimum can stall ADMM: retry cold
-            self._prob.warm_start(x=np.zeros(3 * n), y=np.zeros(n * self.rows))
-            res = self._prob.solve(raise_error=False)
-            ok = self._usable(res)
-        x = res.x.reshape(n, 3) if res.x is not None else np.zeros((n, 3))
-        x = np.where(ok[:, None], x, 0.0)               # a drone whose block failed holds (u = 0 is safe)
-        u = x[:, :2].copy()
-        speed = np.hypot(u[:, 0], u[:, 1])
-        over = speed > self.u_max
-        u[over] *= (self.u_max / speed[over])[:, None]
-        slack = np.zeros(n) if planned else np.maximum(b - s * x[:, 2], 0.0)        # w = s (c - t)
-        return Command(u=u, I=I, h=h, slack=slack, u_nom=u_nom, solved=bool(ok.all()))
+        # with the speed polygon |u| <= u_max holds, and rows every such u meets are left out
+        u, ok = planar_qp.solve(pe, ps, u_nom, ghat, cclip, self._a, self._b, self.u_max if poly else math.inf)
+        slack = np.zeros(n)
+        _limit_speed(u, ok, ghat, cclip, s, b, self.u_max, planned, slack)
+        return Command(u=u, I=I, h=I - level, slack=slack, u_nom=u_nom, solved=bool(ok.all()))
 
     def follow(self, plan: LanePlan | None, dt: float) -> None:
         """Fly ``plan`` (a planning.LanePlan: paths and what comes after them) from its first waypoint; None: AACC."""
@@ -250,26 +264,8 @@ class CoverageController:
         """u meets this tick's hard rows (box, collisions) and the speed limit, for every drone."""
         if np.any(np.hypot(u[:, 0], u[:, 1]) > self.u_max * (1 + 1e-9)):
             return False
-        box = slice(_ROW_BOX, _ROW_POLY)
-        if np.any(u < self._lo[:, box]) or np.any(u > self._hi[:, box]):
-            return False
-        if not self.k:
-            return True
-        m = self.c.polygon_sides
-        base = _VAL_POLY + 2 * m
-        unit = self._vals[:, base:base + 2 * self.k].reshape(self.n, self.k, 2)
-        row = _ROW_POLY + m
-        return bool(np.all(np.einsum("nkd,nd->nk", unit, u) >= self._lo[:, row:row + self.k]))
-
-    def _usable(self, res, tol: float = 1e-4) -> np.ndarray:
-        """Per drone: solved, or stopped by the iteration limit at an iterate meeting its rows."""
-        x = res.x
-        if x is None or not np.all(np.isfinite(x)):
-            return np.zeros(self.n, dtype=bool)
-        if res.info.status_val in _SOLVED:
-            return np.ones(self.n, dtype=bool)
-        ax = (self._A @ x).reshape(self.n, self.rows)
-        return np.all((ax >= self._lo - tol) & (ax <= self._hi + tol), axis=1)
+        hard = np.r_[0:_ROWS_BOX, self._coll]
+        return bool(np.all(np.einsum("nrd,nd->nr", self._a[:, hard], u) >= self._b[:, hard]))
 
     def set_obstacles(self, positions: np.ndarray, radii: np.ndarray, growth: np.ndarray | None = None) -> None:
         """Vehicles out of the partition (silent, handed over) to keep ``radii`` away from, the radii growing at
@@ -313,20 +309,14 @@ class CoverageController:
     def _collision_rows(self, p):
         """For the k nearest neighbours j (drones and obstacles):
         n_ij . u_i >= -a_c (|p_i - p_j|^2 - D_j^2) / (2 |p_i - p_j|), D_j = d_ca for a drone, an obstacle's own."""
-        n, m = self.n, self.c.polygon_sides
-        if self.n_obstacles or self.k < n - 1:
-            unit, d, D, Ddot, a_c = self._nearest_rows(p)
-        else:                            # every other drone, one clearance: no sorting, no per-pair tables
-            rel = p[:, None, :] - p[self._others]                  # (N, N-1, 2) p_i - p_j
-            d = np.maximum(np.hypot(rel[..., 0], rel[..., 1]), 1e-9)
-            unit = rel / d[..., None]
-            D, Ddot, a_c = self.c.d_ca, 0.0, self.c.collision_gain
-        base = _VAL_POLY + 2 * m
-        self._vals[:, base:base + 2 * self.k] = unit.reshape(n, 2 * self.k)
+        if not self.n_obstacles and self.k == self.n - 1:    # every other drone, one clearance
+            _pair_rows(p, self.c.d_ca, self.c.collision_gain, self._inner, self._a, self._b, self._coll.start)
+            return
+        unit, d, D, Ddot, a_c = self._nearest_rows(p)
+        self._a[:, self._coll] = unit
         hij = d ** 2 - (D ** 2) * (1 + _COLLISION_MARGIN)
-        row = _ROW_POLY + m
         # inside a clearance (an obstacle's grows with its possible drift) the row asks to back out, at a
         # speed the polygon allows, so the block stays feasible
         # a growing clearance moves its boundary outwards at Ddot: the row keeps pace (d h / dt of D^2)
         need = -a_c * hij / (2 * d) + D * Ddot * (1 + _COLLISION_MARGIN) / d
-        self._lo[:, row:row + self.k] = np.minimum(need, self._inner)
+        self._b[:, self._coll] = np.minimum(need, self._inner)

@@ -1,14 +1,17 @@
 """The coverage a 4-minute ifac2022 mission achieves, pinned against a recorded curve (tests/data/ifac2022_J.json).
 
-The closed loop is chaotic: moving the start positions by 1e-9 m changes J(t) by up to 14 % later on, so
-any change in the order of floating-point operations (a faster kernel, another numpy) gives another
-trajectory. What is pinned is therefore the mean J(t) / J0 of a small seeded ensemble of start positions
-moved by about a micrometre: a faster implementation of the same controller keeps it, a changed
-controller (the solver's polishing off: J(240 s) 0.105 instead of 0.09) does not.
+What is pinned is the median J(t) / J0 of a small seeded ensemble of start positions moved by about a
+micrometre. With the QPs solved exactly (mission/planar_qp.py) those runs agree to 1e-4 of J0 until
+about 220 s; then the loop branches between two paths 0.0044 of J0 apart, which a run takes depends on
+the last bits of its arithmetic. So the median of 5 runs must stay within 0.1 % of J0 of the recorded
+median up to 220 s, and within 0.6 % to the end. A changed controller (the polygon faced another way,
+the curvature floor dropped: 0.02 off at 185 s) fails it; a faster implementation of the same one keeps it.
 
-The reference is the mean of 12 runs; the test flies 4 of them. On another CPU the floating-point work
-differs and so do the trajectories: the 4-run mean moved by up to 0.008 between two machines (runs spread
-by sd 0.005 at 240 s), hence the tolerance. ``python -m tests.test_pinned`` records the reference anew.
+(With OSQP the runs spread by sd 0.005 at 240 s and the 4-run mean moved by 0.008 between two machines:
+its stopping tolerance left up to 8 degrees of the optimum's direction open on the speed polygon. The
+curve recorded then is not this one: the two branch apart at 185 s, by 0.02.)
+
+The reference is the median of 12 runs. ``python -m tests.test_pinned`` records it anew.
 """
 import json
 from pathlib import Path
@@ -20,10 +23,12 @@ from sim.simulator import Trace, simulate
 from sim.sources import scenario_for
 
 DATA = Path(__file__).parent / "data" / "ifac2022_J.json"
-RUNS = 4
+RUNS = 5
 RECORDED = 12               # runs behind the reference
 EVERY = 100                 # ticks: J every 5 s
-TOL = 0.012                 # of J0, on the 4-run mean
+TOL = 0.001                 # of J0, on the 5-run median, up to BRANCH
+BRANCH = 220.0              # s: where the runs may take either of two paths
+TOL_LATE = 0.006            # of J0, after it
 
 
 def ensemble(runs: int = RUNS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -37,24 +42,27 @@ def ensemble(runs: int = RUNS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         simulate(sc, [tr])
         t = np.array(tr.t)[::EVERY]
         out.append(np.array(tr.J)[::EVERY] / sc.state.J0)
-    return t, np.array(out).mean(0), np.array(out)
+    return t, np.median(out, axis=0), np.array(out)
 
 
 def test_the_missions_coverage_curve_is_the_pinned_one():
     ref = json.loads(DATA.read_text())
-    t, mean, runs = ensemble()
+    t, median, runs = ensemble()
     assert np.allclose(t, ref["t"])
-    dev = np.abs(mean - np.array(ref["mean"]))
-    assert dev.max() <= TOL, f"J/J0 off the pinned mean by {dev.max():.4f} at t = {t[dev.argmax()]:.0f} s"
-    assert mean[-1] < 0.12 and np.all(np.diff(mean) <= 0)
-    # and no run strays far from the recorded ones
-    assert np.all(runs >= np.array(ref["min"]) - 0.02) and np.all(runs <= np.array(ref["max"]) + 0.02)
+    dev = np.abs(median - np.array(ref["median"]))
+    early = t <= BRANCH
+    assert dev[early].max() <= TOL, f"J/J0 off the pinned median by {dev[early].max():.5f} at t = " \
+                                    f"{t[early][dev[early].argmax()]:.0f} s"
+    assert dev.max() <= TOL_LATE, f"J/J0 off the pinned median by {dev.max():.5f} at t = {t[dev.argmax()]:.0f} s"
+    assert median[-1] < 0.12 and np.all(np.diff(median) <= 0)
+    # and no run strays from the recorded ones
+    assert np.all(runs >= np.array(ref["min"]) - TOL) and np.all(runs <= np.array(ref["max"]) + TOL)
 
 
 if __name__ == "__main__":
-    t, mean, runs = ensemble(RECORDED)
+    t, median, runs = ensemble(RECORDED)
     DATA.write_text(json.dumps({
-        "what": "ifac2022 preset, sim.simulator.simulate 240 s at 20 Hz; J/J0 every 5 s; mean, min and max over "
+        "what": "ifac2022 preset, sim.simulator.simulate 240 s at 20 Hz; J/J0 every 5 s; median, min and max over "
                 f"the runs of tests/test_pinned.ensemble (start positions moved by N(0, 1 um), seeds 0..{RECORDED - 1})",
-        "t": t.round(3).tolist(), "mean": mean.round(6).tolist(), "min": runs.min(0).round(6).tolist(),
+        "t": t.round(3).tolist(), "median": median.round(6).tolist(), "min": runs.min(0).round(6).tolist(),
         "max": runs.max(0).round(6).tolist()}, indent=1))
