@@ -8,7 +8,10 @@ J is kept by subtracting what each step removes, so it never increases.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from numba import njit
 
 from .grid import Grid
 from .neighbourhood import LocalView
@@ -35,21 +38,14 @@ class ImportanceState:
 
     def decay(self, view: LocalView, dt: float) -> None:
         """Apply dt seconds of observation by drones at the positions ``view`` was made for."""
-        if dt <= 0:
-            return
-        idx = view.idx[view.own]
-        l = view.l[view.own]
-        old = self.psi[idx]
-        if self.scheme == "exact":
-            new = old * np.exp(-self.delta * l * dt)
-        else:
-            new = np.maximum(old * (1.0 - self.delta * l * dt), 0.0)
-        self.psi[idx] = new
-        self.J -= float(np.sum(old - new))
+        if dt > 0:
+            self.J -= _decay(self.psi, view.idx, view.own, view.l, self.delta * dt, self.scheme == "exact")
 
     def j_near(self, view: LocalView) -> np.ndarray:
         """Importance within 2 sigma of each drone (the seed's J_near is drone 1's)."""
-        return np.where(view.near, self.psi[view.idx], 0.0).sum(axis=1)
+        out = np.empty(len(view.idx))
+        _j_near(self.psi, view.idx, view.near, out)
+        return out
 
     def restore(self, psi: np.ndarray) -> None:
         """Continue from a saved psi (a resumed mission); J follows it."""
@@ -58,3 +54,30 @@ class ImportanceState:
             raise ValueError(f"saved psi does not fit this mission's grid of {self.grid.size} cells")
         self.psi = np.minimum(psi, self.psi0)
         self.J = float(self.psi.sum())
+
+
+@njit("f8(f8[::1], i8[:, ::1], b1[:, ::1], f8[:, ::1], f8, b1)", cache=True)
+def _decay(psi, idx, own, l, delta_dt, exact):
+    """psi_k <- psi_k exp(-delta l dt) (or the Euler step) on each drone's own cells; what it removed."""
+    removed = 0.0
+    n, size = idx.shape
+    for i in range(n):
+        for s in range(size):
+            if own[i, s]:
+                k = idx[i, s]
+                old = psi[k]
+                new = old * math.exp(-delta_dt * l[i, s]) if exact else max(old * (1.0 - delta_dt * l[i, s]), 0.0)
+                psi[k] = new
+                removed += old - new
+    return removed
+
+
+@njit("void(f8[::1], i8[:, ::1], b1[:, ::1], f8[::1])", cache=True)
+def _j_near(psi, idx, near, out):
+    n, size = idx.shape
+    for i in range(n):
+        acc = 0.0
+        for s in range(size):
+            if near[i, s]:
+                acc += psi[idx[i, s]]
+        out[i] = acc

@@ -10,13 +10,13 @@ every cell where max_i l >= cutoff.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from .grid import Grid
-
-_ALL_PAIRS = 8   # up to this many drones, compare every pair
 
 
 @dataclass
@@ -47,68 +47,69 @@ class Stencil:
         self._oxm = self.ox * grid.cx
         self._oym = self.oy * grid.cy
         self._neg_inv_2s2 = -1.0 / (2 * sigma ** 2)
-        self._lower: dict[int, np.ndarray] = {}    # [i, j]: j < i (a lower index wins a tie), per fleet size
 
     @property
     def size(self) -> int:
         return len(self.ox)
 
-    def _cells(self, p: np.ndarray):
-        """The stencil's cells around each position: flat indices, on-grid mask, p - X_k and its square."""
+    def _cells(self, p: np.ndarray, split: bool) -> LocalView:
         g = self.grid
-        cx = np.floor((p[:, 0] - g.x0) / g.cx).astype(np.int64)
-        cy = np.floor((p[:, 1] - g.y0) / g.cy).astype(np.int64)
-        ix = cx[:, None] + self.ox[None, :]
-        iy = cy[:, None] + self.oy[None, :]
-        valid = (ix >= 0) & (ix < g.nx) & (iy >= 0) & (iy < g.ny)
-        # p_i - X_k = (p_i - centre of the drone's cell) - offset
-        dx = (p[:, 0] - g.x0 - (cx + 0.5) * g.cx)[:, None] - self._oxm[None, :]
-        dy = (p[:, 1] - g.y0 - (cy + 0.5) * g.cy)[:, None] - self._oym[None, :]
-        return np.where(valid, ix * g.ny + iy, 0), valid, dx, dy, dx * dx + dy * dy
+        n, size = len(p), self.size
+        out = LocalView(idx=np.empty((n, size), np.int64), own=np.empty((n, size), np.bool_),
+                        l=np.empty((n, size)), dx=np.empty((n, size)), dy=np.empty((n, size)),
+                        near=np.empty((n, size), np.bool_))
+        reach = 2 * self.radius + 2 * np.hypot(g.cx, g.cy)
+        _stencil_cells(np.ascontiguousarray(p, float), g.x0, g.y0, g.cx, g.cy, g.nx, g.ny, self.ox, self.oy,
+                       self._oxm, self._oym, self.radius ** 2, (2 * self.sigma) ** 2, self._neg_inv_2s2,
+                       reach if split else -1.0, out.idx, out.own, out.l, out.dx, out.dy, out.near)
+        return out
 
     def view(self, positions: np.ndarray) -> LocalView:
-        p = np.asarray(positions, dtype=float)
-        idx, valid, dx, dy, d2 = self._cells(p)
-        own = valid & (d2 <= self.radius ** 2)
-        near = valid & (d2 < (2 * self.sigma) ** 2)
-        if len(p) > 1:
-            own &= self._nearest(p, dx, dy, d2)
-        l = np.where(own, np.exp(d2 * self._neg_inv_2s2), 0.0)
-        return LocalView(idx=idx, own=own, l=l, dx=dx, dy=dy, near=near)
+        return self._cells(np.asarray(positions, dtype=float).reshape(-1, 2), split=True)
 
     def footprint(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Flat cell indices and sensing values (M, S) around each of M positions, with no Voronoi split:
         a batch of positions along a planned path, not one fleet (cells off the grid have l = 0)."""
-        idx, valid, _dx, _dy, d2 = self._cells(np.asarray(positions, dtype=float).reshape(-1, 2))
-        return idx, np.where(valid & (d2 <= self.radius ** 2), np.exp(d2 * self._neg_inv_2s2), 0.0)
+        v = self._cells(np.asarray(positions, dtype=float).reshape(-1, 2), split=False)
+        return v.idx, v.l
 
-    def _nearest(self, p, dx, dy, d2) -> np.ndarray:
-        """Mask of stencil cells whose nearest drone is their own (ties to the lower index).
 
-        Only drones within 2R plus a cell diagonal can be nearer to a cell within R of p_i;
-        with few drones all pairs are compared, with many only those competitors.
-        """
-        n = len(p)
-        diff = p[None, :, :] - p[:, None, :]                         # p_j - p_i
-        dist = np.hypot(diff[..., 0], diff[..., 1])
-        reach = 2 * self.radius + 2 * np.hypot(self.grid.cx, self.grid.cy)
-        comp = dist < reach
-        np.fill_diagonal(comp, False)
-        if n <= _ALL_PAIRS:
-            has, rel = comp, diff                                    # every j, in index order
-            lower = self._lower.get(n)
-            if lower is None:
-                lower = self._lower[n] = np.arange(n)[None, :] < np.arange(n)[:, None]
-        else:
-            m = int(comp.sum(axis=1).max())
-            if m == 0:
-                return np.ones(d2.shape, dtype=bool)
-            order = np.argsort(~comp, axis=1, kind="stable")[:, :m]  # competitors first
-            rows = np.arange(n)[:, None]
-            has = comp[rows, order]
-            rel = diff[rows, order]                                  # (N, m, 2)
-            lower = order < rows                                     # a lower index wins ties
-        # p_j - X_k = (p_j - p_i) + (p_i - X_k)
-        e2 = (rel[:, :, 0, None] + dx[:, None, :]) ** 2 + (rel[:, :, 1, None] + dy[:, None, :]) ** 2
-        beaten = (e2 < d2[:, None, :]) | ((e2 == d2[:, None, :]) & lower[:, :, None])
-        return ~np.any(beaten & has[:, :, None], axis=1)
+@njit("void(f8[:, ::1], f8, f8, f8, f8, i8, i8, i8[::1], i8[::1], f8[::1], f8[::1], f8, f8, f8, f8, "
+       "i8[:, ::1], b1[:, ::1], f8[:, ::1], f8[:, ::1], f8[:, ::1], b1[:, ::1])", cache=True)
+def _stencil_cells(p, x0, y0, cx, cy, nx, ny, ox, oy, oxm, oym, r2, near2, neg_inv_2s2, reach,
+                   idx, own, l, dx, dy, near):
+    """The stencil's cells around each position. A cell within R is the drone's own unless another drone
+    is nearer to it (ties to the lower index); only drones within ``reach`` (2R plus a cell diagonal) can
+    be, and reach < 0 splits nothing (a footprint)."""
+    n, size = idx.shape
+    comp = np.empty(n, np.int64)
+    for i in range(n):
+        kx = math.floor((p[i, 0] - x0) / cx)
+        ky = math.floor((p[i, 1] - y0) / cy)
+        # p_i - X_k = (p_i - centre of the drone's cell) - offset
+        bx = p[i, 0] - x0 - (kx + 0.5) * cx
+        by = p[i, 1] - y0 - (ky + 0.5) * cy
+        m = 0
+        for j in range(n):
+            if j != i and math.hypot(p[j, 0] - p[i, 0], p[j, 1] - p[i, 1]) < reach:
+                comp[m] = j
+                m += 1
+        for s in range(size):
+            ix, iy = kx + ox[s], ky + oy[s]
+            valid = 0 <= ix < nx and 0 <= iy < ny
+            ddx, ddy = bx - oxm[s], by - oym[s]
+            d2 = ddx * ddx + ddy * ddy
+            dx[i, s], dy[i, s] = ddx, ddy
+            idx[i, s] = ix * ny + iy if valid else 0
+            near[i, s] = valid and d2 < near2
+            mine = valid and d2 <= r2
+            for q in range(m if mine else 0):
+                j = comp[q]
+                # p_j - X_k = (p_j - p_i) + (p_i - X_k)
+                ex, ey = p[j, 0] - p[i, 0] + ddx, p[j, 1] - p[i, 1] + ddy
+                e2 = ex * ex + ey * ey
+                if e2 < d2 or (e2 == d2 and j < i):
+                    mine = False
+                    break
+            own[i, s] = mine
+            l[i, s] = math.exp(d2 * neg_inv_2s2) if mine else 0.0
