@@ -16,17 +16,21 @@ from mission.scenario import Scenario
 
 
 def dense_terms(p: np.ndarray, X: np.ndarray, psi: np.ndarray, sigma: float, delta: float):
-    """I, g, drift and max_i l over all cells, with a dense (N, K) Voronoi mask."""
-    diff = p[:, None, :] - X[None, :, :]
-    d2 = (diff ** 2).sum(axis=2)
+    """I, g, drift and max_i l over all cells: the distance of every cell to every drone, its Voronoi owner
+    by argmin, and the owner's sensing (the largest, all drones having one sigma) summed per owner."""
+    dx = p[:, 0, None] - X[None, :, 0]
+    dy = p[:, 1, None] - X[None, :, 1]
+    d2 = dx * dx + dy * dy
     owner = np.argmin(d2, axis=0)
-    mask = owner[None, :] == np.arange(len(p))[:, None]
-    l = np.exp(-d2 / (2 * sigma ** 2)) * mask
-    w = l * psi[None, :]
-    I = delta * w.sum(axis=1)
-    g = -(delta / sigma ** 2) * (w[:, :, None] * diff).sum(axis=1)
-    drift = -delta ** 2 * (w * l).sum(axis=1)
-    return I, g, drift, l.max(axis=0)
+    cells = np.arange(len(X))
+    l = np.exp(d2[owner, cells] / (-2 * sigma ** 2))
+    w = l * psi
+    n = len(p)
+    I = delta * np.bincount(owner, w, n)
+    g = -(delta / sigma ** 2) * np.stack([np.bincount(owner, w * dx[owner, cells], n),
+                                          np.bincount(owner, w * dy[owner, cells], n)], axis=1)
+    drift = -delta ** 2 * np.bincount(owner, w * l, n)
+    return I, g, drift, l
 
 
 def reference_command(ctrl: CoverageController, p: np.ndarray, state: ImportanceState, X: np.ndarray,
