@@ -24,7 +24,7 @@ SCENARIOS = ("ifac2022", "large")
 
 @contextlib.contextmanager
 def stdout_to_stderr():
-    """Native code (OSQP's C core) may print on file descriptor 1: send it to stderr meanwhile,
+    """Native code (CVXOPT's, numba's) may print on file descriptor 1: send it to stderr meanwhile,
     so that a benchmark's stdout carries only its JSON."""
     sys.stdout.flush()
     saved = os.dup(1)
@@ -136,8 +136,9 @@ def run(name: str, ticks: int = 2000, reference_ticks: int = 40) -> dict:
             ref = time_reference(fresh(sc), reference_ticks)
             res.update(reference_tick_ms_median=round(float(np.median(ref)), 3),
                        speedup_vs_reference=round(float(np.median(ref) / np.median(tk)), 1),
-                       reference="sim/reference.py: dense Voronoi and sensing over every cell, one CVXOPT QP per "
-                                 "drone", reference_grid=list(sc.grid.shape))
+                       reference="sim/reference.py: every cell's distance to every drone, Voronoi owner by argmin, "
+                                 "sensing summed per owner (numpy), one CVXOPT QP per drone in (u, w) as the "
+                                 "authors solved it", reference_grid=list(sc.grid.shape))
         except ImportError:
             res.update(reference_tick_ms_median=None, reference_note="cvxopt not installed")
     return res

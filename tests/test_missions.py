@@ -20,9 +20,11 @@ def _starts(r, n, box, d_ca):
     return np.round(pts, 3).tolist()
 
 
-# derandomized: the same 12 missions on every machine, so CI is repeatable. Random draws also find rare
-# missions where OSQP stops on more than 1 % of the ticks (seed 4900, n 4, gamma 10^u: 5 of 301); that is
-# an open solver-robustness item (see the session note), not a flake to retry.
+# derandomized: the same 12 missions on every machine, so CI is repeatable. With the QPs solved exactly a
+# drone holds only where its rows cannot all be met. Random draws with a velocity lag find rare missions
+# where that happens on more than 1 % of the ticks (a lagging drone beyond the box edge and inside a
+# neighbour's clearance; seeds 1302117711 n 3 and 1105128957 n 5, lag 0.3: 8 and 9 of 301 ticks, failing
+# with OSQP too); which row to give up first there is an open safety item, not a flake to retry.
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
 @given(seed=st.integers(0, 2 ** 31 - 1), n=st.integers(1, 5), nominal=st.sampled_from(["zero", "centroid"]),
        update=st.sampled_from(["exact", "euler"]), lag=st.sampled_from([0.0, 0.3]))

@@ -21,6 +21,6 @@ if __name__ == "__main__":
         elif name == "bridge":
             res = asyncio.run(bridge_bench())
         else:
-            with stdout_to_stderr():       # OSQP's C core prints on stdout: one JSON object per line here
+            with stdout_to_stderr():       # native code may print on stdout: one JSON object per line here
                 res = run(name)
         print(json.dumps(res), flush=True)
