@@ -472,7 +472,9 @@ class MissionManager:
         """The controller for the vehicles still in the partition (rebuilt when one leaves); the others are
         its obstacles while they may be in the air."""
         if alive not in self._controllers:
-            ctrl = self.m.controller.model_copy(update={"d_ca": self.m.controller.d_ca + self.s.collision_margin})
+            mc = self.m.controller
+            ctrl = mc.model_copy(update={"d_ca": mc.d_ca + self.s.collision_margin,
+                                         "brake_decel": mc.brake_decel or self.s.brake_decel})
             self._controllers[alive] = CoverageController(ctrl, self.m.sensing, self.m.fleet.u_max,
                                                           self.sc.flight_box, len(alive), self.sc.controller.nominal,
                                                           obstacles=len(self.fleet) - len(alive))

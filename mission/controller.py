@@ -119,19 +119,36 @@ def _barrier_rows(p, g, I, drift, u_nom, level, planned, a_gain, u_max, c_cap, c
             rows[i, 2 * k + 1] = min(-box_gain * (box[2 * k + 1] - p[i, k]), inner)
 
 
-@njit("void(f8[:, ::1], f8, f8, f8, f8[:, :, ::1], f8[:, ::1], i8)", cache=True)
-def _pair_rows(p, d_ca, gain, inner, a, rows, start):
+@njit(cache=True)
+def _least_distance(rx, ry, ax, ay):
+    """The least |r| on the segment from r to a (at least 1e-9)."""
+    ex, ey = ax - rx, ay - ry
+    ee = ex * ex + ey * ey
+    s = min(max(-(rx * ex + ry * ey) / ee, 0.0), 1.0) if ee > 0.0 else 0.0
+    return max(math.hypot(rx + s * ex, ry + s * ey), 1e-9)
+
+
+@njit("void(f8[:, ::1], f8[:, ::1], f8, f8, f8, f8, f8[:, :, ::1], f8[:, ::1], i8)", cache=True)
+def _pair_rows(p, now, d_ca, gain, brake, inner, a, rows, start):
     """The collision rows against every other drone j, from column ``start``: n_ij . u_i >= -a_c h_ij / (2 d_ij),
-    h_ij = d_ij^2 - d_ca^2 (1 + margin), the demand kept inside the polygon (inside d_ca: back out)."""
+    h_ij = d_ij^2 - d_ca^2 (1 + margin), the demand kept inside the polygon (inside d_ca: back out). n_ij is
+    the direction from j to i where they are (``now``); d_ij the least distance on the way to where the
+    command is aimed (``p``, a look-ahead): two drones closing head-on brake for where they will be, and a
+    look-ahead that has already passed them through each other cannot turn the row round. With a finite
+    ``brake`` (m/s2) each drone approaches no faster than it can stop in its half of the gap."""
     n = len(p)
     for i in range(n):
         q = start
         for j in range(n):
             if j != i:
-                rx, ry = p[i, 0] - p[j, 0], p[i, 1] - p[j, 1]
-                d = max(math.hypot(rx, ry), 1e-9)
-                a[i, q, 0], a[i, q, 1] = rx / d, ry / d
-                rows[i, q] = min(-gain * (d * d - d_ca * d_ca * (1 + _COLLISION_MARGIN)) / (2 * d), inner)
+                rx, ry = now[i, 0] - now[j, 0], now[i, 1] - now[j, 1]
+                d = _least_distance(rx, ry, p[i, 0] - p[j, 0], p[i, 1] - p[j, 1])
+                r = max(math.hypot(rx, ry), 1e-9)
+                a[i, q, 0], a[i, q, 1] = rx / r, ry / r
+                need = -gain * (d * d - d_ca * d_ca * (1 + _COLLISION_MARGIN)) / (2 * d)
+                if brake < math.inf:
+                    need = max(need, -math.sqrt(brake * max(d - d_ca, 0.0)))
+                rows[i, q] = min(need, inner)
                 q += 1
 
 
@@ -147,6 +164,15 @@ def _limit_speed(u, ok, ghat, cclip, s, b, u_max, planned, slack):
         if not planned:
             t = min(cclip[i], ghat[i, 0] * u[i, 0] + ghat[i, 1] * u[i, 1]) if ok[i] else 0.0
             slack[i] = max(b[i] - s[i] * t, 0.0)
+
+
+def _least_distances(r: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """_least_distance over arrays (..., 2)."""
+    e = a - r
+    ee = np.einsum("...d,...d->...", e, e)
+    s = np.clip(np.divide(-np.einsum("...d,...d->...", r, e), ee, out=np.zeros_like(ee), where=ee > 0), 0.0, 1.0)
+    q = r + s[..., None] * e
+    return np.maximum(np.hypot(q[..., 0], q[..., 1]), 1e-9)
 
 
 class CoverageController:
@@ -197,10 +223,14 @@ class CoverageController:
         self._b[:, self._poly] = -self._poly_b
         self._zero = np.zeros((n, 2))
         self._box = np.array([self.box.x0, self.box.x1, self.box.y0, self.box.y1])
+        self._brake = math.inf if self.c.brake_decel is None else float(self.c.brake_decel)
         self._inner = self._poly_b / np.sqrt(2)
 
     # -- one tick ----------------------------------------------------------
-    def command(self, positions: np.ndarray, state: ImportanceState, view: LocalView) -> Command:
+    def command(self, positions: np.ndarray, state: ImportanceState, view: LocalView,
+                now: np.ndarray | None = None) -> Command:
+        """Velocities for drones steered on ``positions`` (a flight's look-ahead) and, when it differs,
+        reported at ``now``: the collision rows keep the drones apart from where they are to there."""
         p = np.ascontiguousarray(positions, dtype=float)
         n, c = self.n, self.c
         I, g, drift = coverage_terms(view, state.psi, self.sigma, self.delta)
@@ -221,7 +251,7 @@ class CoverageController:
                       self._box, c.box_gain, self._inner, self._a, self._b, self._poly.start if poly else -1,
                       ghat, cclip, s, b)
         if self.k:
-            self._collision_rows(p)
+            self._collision_rows(p, p if now is None else np.ascontiguousarray(now, dtype=float))
         if planned and self._admissible(u_nom):
             # a safety filter passes an admissible nominal unchanged: the plan is flown as planned
             return Command(u=u_nom, I=I, h=I - level, slack=np.zeros(n), u_nom=u_nom, solved=True)
@@ -276,21 +306,25 @@ class CoverageController:
         g = np.zeros(len(positions)) if growth is None else np.asarray(growth, float).reshape(-1)[:len(positions)]
         self.obstacle_growth = g
 
-    def _nearest_rows(self, p):
-        """The k nearest of the other drones and the obstacles: unit normals, distances, clearances, their
-        growth and the rows' gains, (N, k) each."""
+    def _nearest_rows(self, p, now):
+        """The k nearest of the other drones and the obstacles where they are (``now``): unit normals, least
+        distances on the way to ``p`` (see _pair_rows), clearances, their growth, the rows' gains and whose
+        the gap is to brake in (1: shared with a drone, 2: ours alone), (N, k) each."""
         n = self.n
-        diff, dist = pairwise(p)
+        diff, dist = pairwise(now)
+        ahead = pairwise(p)[0]
         clear = np.full((n, n), self.c.d_ca)
         grow = np.zeros((n, n))
         gain = np.full((n, n), self.c.collision_gain)
+        alone = np.ones((n, n))          # 2 where the other does not brake: the whole gap is ours to stop in
         if self.n_obstacles:
             far = np.full((self.n_obstacles, 2), 1e6)            # unused obstacle slots: out of reach
             obs = np.vstack([self.obstacles, far[len(self.obstacles):]])
             pad = np.zeros(self.n_obstacles - len(self.obstacles))
             r = np.concatenate([self.obstacle_radius, pad])
-            od = p[:, None, :] - obs[None, :, :]
+            od = now[:, None, :] - obs[None, :, :]
             diff = np.concatenate([diff, od], axis=1)
+            ahead = np.concatenate([ahead, p[:, None, :] - obs[None, :, :]], axis=1)
             dist = np.concatenate([dist, np.hypot(od[..., 0], od[..., 1])], axis=1)
             clear = np.concatenate([clear, np.broadcast_to(r, (n, self.n_obstacles))], axis=1)
             grow = np.concatenate([grow, np.broadcast_to(np.concatenate([self.obstacle_growth, pad]),
@@ -298,25 +332,32 @@ class CoverageController:
             # an obstacle does not brake for us (a drone pair shares the braking): approach it gently
             gain = np.concatenate([gain, np.full((n, self.n_obstacles), min(self.c.collision_gain, _OBSTACLE_GAIN))],
                                   axis=1)
+            alone = np.concatenate([alone, np.full((n, self.n_obstacles), 2.0)], axis=1)
         nb = np.argsort(dist, axis=1)[:, :self.k]
-        d = np.maximum(np.take_along_axis(dist, nb, axis=1), 1e-9)
+        rows = np.arange(n)[:, None]
+        d = _least_distances(diff[rows, nb], ahead[rows, nb])
+        r = np.maximum(np.take_along_axis(dist, nb, axis=1), 1e-9)
         D = np.take_along_axis(clear, nb, axis=1)
         Ddot = np.take_along_axis(grow, nb, axis=1)
         a_c = np.take_along_axis(gain, nb, axis=1)
-        unit = diff[np.arange(n)[:, None], nb] / d[..., None]      # (N, k, 2) (p_i - p_j) / |.|
-        return unit, d, D, Ddot, a_c
+        unit = diff[rows, nb] / r[..., None]                       # (N, k, 2) (p_i - p_j) / |.|
+        return unit, d, D, Ddot, a_c, np.take_along_axis(alone, nb, axis=1)
 
-    def _collision_rows(self, p):
+    def _collision_rows(self, p, now):
         """For the k nearest neighbours j (drones and obstacles):
-        n_ij . u_i >= -a_c (|p_i - p_j|^2 - D_j^2) / (2 |p_i - p_j|), D_j = d_ca for a drone, an obstacle's own."""
+        n_ij . u_i >= -a_c (d_ij^2 - D_j^2) / (2 d_ij), D_j = d_ca for a drone, an obstacle's own, d_ij the
+        least distance from ``now`` to ``p`` (_pair_rows)."""
         if not self.n_obstacles and self.k == self.n - 1:    # every other drone, one clearance
-            _pair_rows(p, self.c.d_ca, self.c.collision_gain, self._inner, self._a, self._b, self._coll.start)
+            _pair_rows(p, now, self.c.d_ca, self.c.collision_gain, self._brake, self._inner, self._a, self._b,
+                       self._coll.start)
             return
-        unit, d, D, Ddot, a_c = self._nearest_rows(p)
+        unit, d, D, Ddot, a_c, alone = self._nearest_rows(p, now)
         self._a[:, self._coll] = unit
         hij = d ** 2 - (D ** 2) * (1 + _COLLISION_MARGIN)
         # inside a clearance (an obstacle's grows with its possible drift) the row asks to back out, at a
         # speed the polygon allows, so the block stays feasible
         # a growing clearance moves its boundary outwards at Ddot: the row keeps pace (d h / dt of D^2)
         need = -a_c * hij / (2 * d) + D * Ddot * (1 + _COLLISION_MARGIN) / d
+        if self._brake < math.inf:     # a drone pair brakes together, an obstacle does not brake for us
+            need = np.maximum(need, -np.sqrt(alone * self._brake * np.maximum(d - D, 0.0)))
         self._b[:, self._coll] = np.minimum(need, self._inner)

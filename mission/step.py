@@ -25,7 +25,8 @@ from .neighbourhood import LocalView, Stencil
 class Planner(Protocol):
     """What gives velocities for a tick: the coverage controller or a survey."""
 
-    def command(self, positions: np.ndarray, state: ImportanceState, view: LocalView) -> Command: ...
+    def command(self, positions: np.ndarray, state: ImportanceState, view: LocalView,
+                now: np.ndarray | None = None) -> Command: ...
 
 
 @dataclass(frozen=True)
@@ -88,7 +89,8 @@ class CoverageStep:
         view = self.stencil.view(p)
         if command:
             plan = planner or self.planner
-            cmd = plan.command(p if steer is None else steer, st, view if steer is None else self.stencil.view(steer))
+            cmd = (plan.command(p, st, view) if steer is None else
+                   plan.command(steer, st, self.stencil.view(steer), now=p))
         else:
             cmd = self._passive(view)
         if observing is None or observing.all():

@@ -132,6 +132,33 @@ def test_crossing_lanes_are_flown_through_the_safety_filter():
     assert np.abs(P[-1] - [[22.0, 10.0], [2.0, 10.4]]).max() < 0.5
 
 
+@pytest.mark.parametrize("offset", [0.4, 0.05])
+def test_head_on_lanes_on_the_vehicles_response_with_a_look_ahead_stay_apart(offset):
+    """As a flight flies them: PX4's velocity response (sim.vehicle.OffboardResponse) and the bridge's look-ahead.
+    The look-ahead positions of two drones closing at 10 m/s pass through each other 3 m before the drones do;
+    rows written on them let the drones through (the 3-vehicle demo met at 0.13 m, the 20-vehicle one at
+    0.05 m); and the single integrator's barrier brakes later than 3 m/s2 can stop. Written on where the
+    drones are, braking for where they are heading and no faster than they can stop, they keep d_ca."""
+    from mission.step import kinematic_ticks
+    from sim.vehicle import OffboardResponse
+
+    # the controller a flight makes (manager._controller): braking at flight.brake_decel
+    m = mission(fleet={"start": [[2.0, 10.0], [22.0, 10.0 + offset]]}, run={"duration": 20.0},
+                controller={"brake_decel": 3.0})
+    sc = scenario_for(m)
+    follower = PathFollower([np.array([[22.0, 10.0]]), np.array([[2.0, 10.0 + offset]])], m.fleet.u_max, m.run.dt)
+    step = sc.step()
+    step.planner.plan = follower
+    P = []
+    for rec in kinematic_ticks(step, sc.start, m.run.dt, 600, dynamics=OffboardResponse(2),
+                               lookahead=m.flight.lookahead):
+        P.append(rec.p)
+        if follower.done():
+            break
+    assert m.flight.lookahead > 0 and follower.done()
+    assert min(min_separation(p) for p in P) >= m.controller.d_ca
+
+
 @pytest.mark.looptime
 async def test_a_planned_flight_flies_its_lanes_on_the_vehicles(tmp_path):
     """Through the in-memory autopilots (their velocity lag, the look-ahead): the plan is announced, flown
