@@ -128,14 +128,37 @@ def _least_distance(rx, ry, ax, ay):
     return max(math.hypot(rx + s * ex, ry + s * ey), 1e-9)
 
 
+@njit(cache=True)
+def _demand(d, D, Ddot, gain, alone, brake, inner):
+    """What a collision row asks of n . u_i at least distance d: -a_c (d^2 - D^2 (1 + margin)) / (2 d), inside
+    the clearance D a speed to back out; a clearance growing at Ddot is kept pace with (d h / dt of D^2);
+    with a finite ``brake`` (m/s2) no faster approach than stops in the drone's share of the gap (``alone``
+    2: the other does not brake, 1: it does); kept inside the polygon (``inner``), so the block stays
+    feasible."""
+    need = -gain * (d * d - D * D * (1 + _COLLISION_MARGIN)) / (2 * d) + D * Ddot * (1 + _COLLISION_MARGIN) / d
+    if brake < math.inf:
+        need = max(need, -math.sqrt(alone * brake * max(d - D, 0.0)))
+    return min(need, inner)
+
+
+@njit("void(f8[:, :, ::1], f8[:, :, ::1], f8[:, ::1], f8[:, ::1], f8[:, ::1], f8[:, ::1], f8, f8, f8[:, ::1])",
+      cache=True)
+def _neighbour_demands(rel, ahead, D, Ddot, gain, alone, brake, inner, out):
+    """_demand for each drone's chosen neighbours (N, k): rel = p_i - p_j where they are, ahead the same at
+    the look-ahead."""
+    n, k = D.shape
+    for i in range(n):
+        for q in range(k):
+            d = _least_distance(rel[i, q, 0], rel[i, q, 1], ahead[i, q, 0], ahead[i, q, 1])
+            out[i, q] = _demand(d, D[i, q], Ddot[i, q], gain[i, q], alone[i, q], brake, inner)
+
+
 @njit("void(f8[:, ::1], f8[:, ::1], f8, f8, f8, f8, f8[:, :, ::1], f8[:, ::1], i8)", cache=True)
 def _pair_rows(p, now, d_ca, gain, brake, inner, a, rows, start):
-    """The collision rows against every other drone j, from column ``start``: n_ij . u_i >= -a_c h_ij / (2 d_ij),
-    h_ij = d_ij^2 - d_ca^2 (1 + margin), the demand kept inside the polygon (inside d_ca: back out). n_ij is
-    the direction from j to i where they are (``now``); d_ij the least distance on the way to where the
+    """The collision rows against every other drone j, from column ``start``: n_ij . u_i >= _demand(d_ij). n_ij
+    is the direction from j to i where they are (``now``); d_ij the least distance on the way to where the
     command is aimed (``p``, a look-ahead): two drones closing head-on brake for where they will be, and a
-    look-ahead that has already passed them through each other cannot turn the row round. With a finite
-    ``brake`` (m/s2) each drone approaches no faster than it can stop in its half of the gap."""
+    look-ahead that has already passed them through each other cannot turn the row round."""
     n = len(p)
     for i in range(n):
         q = start
@@ -145,10 +168,7 @@ def _pair_rows(p, now, d_ca, gain, brake, inner, a, rows, start):
                 d = _least_distance(rx, ry, p[i, 0] - p[j, 0], p[i, 1] - p[j, 1])
                 r = max(math.hypot(rx, ry), 1e-9)
                 a[i, q, 0], a[i, q, 1] = rx / r, ry / r
-                need = -gain * (d * d - d_ca * d_ca * (1 + _COLLISION_MARGIN)) / (2 * d)
-                if brake < math.inf:
-                    need = max(need, -math.sqrt(brake * max(d - d_ca, 0.0)))
-                rows[i, q] = min(need, inner)
+                rows[i, q] = _demand(d, d_ca, 0.0, gain, 1.0, brake, inner)
                 q += 1
 
 
@@ -164,15 +184,6 @@ def _limit_speed(u, ok, ghat, cclip, s, b, u_max, planned, slack):
         if not planned:
             t = min(cclip[i], ghat[i, 0] * u[i, 0] + ghat[i, 1] * u[i, 1]) if ok[i] else 0.0
             slack[i] = max(b[i] - s[i] * t, 0.0)
-
-
-def _least_distances(r: np.ndarray, a: np.ndarray) -> np.ndarray:
-    """_least_distance over arrays (..., 2)."""
-    e = a - r
-    ee = np.einsum("...d,...d->...", e, e)
-    s = np.clip(np.divide(-np.einsum("...d,...d->...", r, e), ee, out=np.zeros_like(ee), where=ee > 0), 0.0, 1.0)
-    q = r + s[..., None] * e
-    return np.maximum(np.hypot(q[..., 0], q[..., 1]), 1e-9)
 
 
 class CoverageController:
@@ -307,9 +318,9 @@ class CoverageController:
         self.obstacle_growth = g
 
     def _nearest_rows(self, p, now):
-        """The k nearest of the other drones and the obstacles where they are (``now``): unit normals, least
-        distances on the way to ``p`` (see _pair_rows), clearances, their growth, the rows' gains and whose
-        the gap is to brake in (1: shared with a drone, 2: ours alone), (N, k) each."""
+        """The k nearest of the other drones and the obstacles where they are (``now``): unit normals, p_i - p_j
+        there and at the look-ahead ``p`` (N, k, 2), clearances, their growth, the rows' gains and whose the
+        gap is to brake in (1: shared with a drone, 2: ours alone), (N, k) each."""
         n = self.n
         diff, dist = pairwise(now)
         ahead = pairwise(p)[0]
@@ -335,13 +346,12 @@ class CoverageController:
             alone = np.concatenate([alone, np.full((n, self.n_obstacles), 2.0)], axis=1)
         nb = np.argsort(dist, axis=1)[:, :self.k]
         rows = np.arange(n)[:, None]
-        d = _least_distances(diff[rows, nb], ahead[rows, nb])
         r = np.maximum(np.take_along_axis(dist, nb, axis=1), 1e-9)
         D = np.take_along_axis(clear, nb, axis=1)
         Ddot = np.take_along_axis(grow, nb, axis=1)
         a_c = np.take_along_axis(gain, nb, axis=1)
-        unit = diff[rows, nb] / r[..., None]                       # (N, k, 2) (p_i - p_j) / |.|
-        return unit, d, D, Ddot, a_c, np.take_along_axis(alone, nb, axis=1)
+        rel = diff[rows, nb]                                       # (N, k, 2) p_i - p_j
+        return rel / r[..., None], rel, ahead[rows, nb], D, Ddot, a_c, np.take_along_axis(alone, nb, axis=1)
 
     def _collision_rows(self, p, now):
         """For the k nearest neighbours j (drones and obstacles):
@@ -351,13 +361,10 @@ class CoverageController:
             _pair_rows(p, now, self.c.d_ca, self.c.collision_gain, self._brake, self._inner, self._a, self._b,
                        self._coll.start)
             return
-        unit, d, D, Ddot, a_c, alone = self._nearest_rows(p, now)
+        unit, rel, ahead, D, Ddot, a_c, alone = self._nearest_rows(p, now)
         self._a[:, self._coll] = unit
-        hij = d ** 2 - (D ** 2) * (1 + _COLLISION_MARGIN)
-        # inside a clearance (an obstacle's grows with its possible drift) the row asks to back out, at a
-        # speed the polygon allows, so the block stays feasible
-        # a growing clearance moves its boundary outwards at Ddot: the row keeps pace (d h / dt of D^2)
-        need = -a_c * hij / (2 * d) + D * Ddot * (1 + _COLLISION_MARGIN) / d
-        if self._brake < math.inf:     # a drone pair brakes together, an obstacle does not brake for us
-            need = np.maximum(need, -np.sqrt(alone * self._brake * np.maximum(d - D, 0.0)))
-        self._b[:, self._coll] = np.minimum(need, self._inner)
+        rel, ahead, D, Ddot, a_c, alone = (np.ascontiguousarray(x, dtype=float)
+                                           for x in (rel, ahead, D, Ddot, a_c, alone))
+        need = np.empty(D.shape)
+        _neighbour_demands(rel, ahead, D, Ddot, a_c, alone, self._brake, self._inner, need)
+        self._b[:, self._coll] = need

@@ -47,6 +47,7 @@ class Stencil:
         self._oxm = self.ox * grid.cx
         self._oym = self.oy * grid.cy
         self._neg_inv_2s2 = -1.0 / (2 * sigma ** 2)
+        self._reach = 2 * self.radius + 2 * np.hypot(grid.cx, grid.cy)   # farther drones cannot own our cells
 
     @property
     def size(self) -> int:
@@ -58,10 +59,9 @@ class Stencil:
         out = LocalView(idx=np.empty((n, size), np.int64), own=np.empty((n, size), np.bool_),
                         l=np.empty((n, size)), dx=np.empty((n, size)), dy=np.empty((n, size)),
                         near=np.empty((n, size), np.bool_))
-        reach = 2 * self.radius + 2 * np.hypot(g.cx, g.cy)
         _stencil_cells(np.ascontiguousarray(p, float), g.x0, g.y0, g.cx, g.cy, g.nx, g.ny, self.ox, self.oy,
                        self._oxm, self._oym, self.radius ** 2, (2 * self.sigma) ** 2, self._neg_inv_2s2,
-                       reach if split else -1.0, out.idx, out.own, out.l, out.dx, out.dy, out.near)
+                       self._reach if split else -1.0, out.idx, out.own, out.l, out.dx, out.dy, out.near)
         return out
 
     def view(self, positions: np.ndarray) -> LocalView:
