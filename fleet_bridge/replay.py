@@ -63,15 +63,16 @@ class Track:
         """Drop fixes that imply more than max_speed from the last kept one (a glitch, a spoofer)."""
         if len(self.t) < 2:
             return
-        import pymap3d
+        from pyproj import Geod
 
+        wgs84 = Geod(ellps="WGS84")
         keep = np.ones(len(self.t), bool)
         last = 0
         cut = 0
         for i in range(1, len(self.t)):
-            e, n, _ = pymap3d.geodetic2enu(self.lat[i], self.lon[i], 0.0, self.lat[last], self.lon[last], 0.0)
+            dist = wgs84.inv(self.lon[last], self.lat[last], self.lon[i], self.lat[i])[2]
             dt = max(self.t[i] - self.t[last], 1e-3)
-            if np.hypot(e, n) / dt > max_speed and dt < 5.0:
+            if dist / dt > max_speed and dt < 5.0:
                 keep[i] = False
                 cut += 1
             else:

@@ -16,10 +16,10 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 
-import pymap3d
 from pymavlink.dialects.v20 import common as mav
 
 from mission.errors import InputError
+from mission.frames import enu_to_geodetic, geodetic_to_enu
 
 from .camera import COMPONENT_ID as CAMERA_ID
 from .camera import EmulatedCamera
@@ -228,7 +228,7 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
         alt = p[6] - self.home[2] if math.isfinite(p[6]) else None
         target = None
         if math.isfinite(p[4]) and math.isfinite(p[5]) and (p[4], p[5]) != (0.0, 0.0):
-            n, e, _ = pymap3d.geodetic2ned(p[4], p[5], self.home[2], *self.home)
+            e, n, _ = geodetic_to_enu(p[4], p[5], self.home[2], self.home)
             target = (float(n), float(e))
         self.model.takeoff(alt, target)
 
@@ -365,8 +365,7 @@ def _param_name(raw) -> str:
 
 def spaced_homes(n: int, home: tuple[float, float, float], spacing: float) -> list[tuple[float, float, float]]:
     """Vehicle i's home ``i * spacing`` metres east of ``home`` (the emulator's and px4-sitl's layout)."""
-    lat, lon, alt = home
-    return [tuple(float(v) for v in pymap3d.ned2geodetic(0.0, i * spacing, 0.0, lat, lon, alt))  # type: ignore[misc]
+    return [tuple(float(v) for v in enu_to_geodetic(i * spacing, 0.0, 0.0, home))  # type: ignore[misc]
             for i in range(n)]
 
 

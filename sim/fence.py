@@ -15,8 +15,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import pymap3d
 from pymavlink.dialects.v20 import common as mav
+
+from mission.frames import geodetic_to_enu
 
 from .vehicle import Vehicle
 
@@ -31,7 +32,7 @@ def local_polygon(points: list[tuple[float, float]], home: tuple[float, float, f
     if not points:
         return None
     lat, lon = np.array(points, dtype=float).T
-    n, e, _ = pymap3d.geodetic2ned(lat, lon, home[2], *home)
+    e, n, _ = geodetic_to_enu(lat, lon, home[2], home)
     return np.column_stack([n, e])
 
 

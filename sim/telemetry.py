@@ -10,8 +10,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import pymap3d
 from pymavlink.dialects.v20 import common as mav
+
+from mission.frames import enu_to_geodetic
 
 from .vehicle import Vehicle
 
@@ -91,8 +92,8 @@ class Streams:
 
 def geodetic(v: Vehicle, home: tuple[float, float, float]) -> tuple[float, float, float]:
     n, e, d = v.pos
-    lat, lon, alt = pymap3d.ned2geodetic(n, e, d, *home)
-    return float(lat), float(lon), float(alt)
+    lat, lon, alt = enu_to_geodetic(float(e), float(n), -float(d), home)
+    return lat, lon, alt
 
 
 def message(v: Vehicle, home: tuple[float, float, float], msg_id: int) -> tuple[str, dict] | None:
