@@ -14,6 +14,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from mission.geometry import inside_polygon
 
@@ -38,23 +39,32 @@ IGNORE_VEL = 0b000000111000
 FRAME_LOCAL_NED, FRAME_LOCAL_OFFSET_NED, FRAME_BODY_NED, FRAME_BODY_OFFSET_NED = 1, 7, 8, 9
 
 
-def horizontal_step(vel: np.ndarray, vint: np.ndarray, target: np.ndarray, dt: float, acc_max: float,
-                    vel_max: float, velocity_only: bool) -> tuple[np.ndarray, np.ndarray]:
-    """One step of the horizontal velocity response (arrays (..., 2)): the target cut to vel_max, first-order
-    towards it with the acceleration limit. To velocity-only offboard setpoints PX4 SIH (measured) first
-    reaches VEL_FF of the target and closes the rest slowly (the integral ``vint``, the same slowing down as
-    speeding up); position-controlled modes close their own error (vint is reset)."""
-    hs = np.hypot(target[..., 0], target[..., 1])[..., None]
-    h = target * np.where(hs > vel_max, vel_max / np.maximum(hs, 1e-300), 1.0)
-    if velocity_only:
-        vint = vint + (h - vel) * dt / VEL_TI
-        h = VEL_FF * h + vint
-    else:
-        vint = np.zeros_like(vint)
-    dv = (h - vel) * min(1.0, dt / TAU)
-    ah = np.hypot(dv[..., 0], dv[..., 1])[..., None]
+@njit("void(f8[:, ::1], f8[:, ::1], f8[:, ::1], f8, f8, f8, b1)", cache=True)
+def horizontal_step(vel, vint, target, dt, acc_max, vel_max, velocity_only):
+    """One step of the horizontal velocity response of n vehicles, in place on vel and vint (n, 2): the
+    target cut to vel_max, first-order towards it with the acceleration limit. To velocity-only offboard
+    setpoints PX4 SIH (measured) first reaches VEL_FF of the target and closes the rest slowly (the integral
+    ``vint``, the same slowing down as speeding up); position-controlled modes close their own error (vint is
+    reset). Compiled: every emulated vehicle takes this step 50 times a simulated second."""
     lim = acc_max * dt
-    return vel + dv * np.where(ah > lim, lim / np.maximum(ah, 1e-300), 1.0), vint
+    gain = min(1.0, dt / TAU)
+    for i in range(vel.shape[0]):
+        hx, hy = target[i, 0], target[i, 1]
+        hs = math.hypot(hx, hy)
+        if hs > vel_max:
+            hx, hy = hx * vel_max / hs, hy * vel_max / hs
+        if velocity_only:
+            vint[i, 0] += (hx - vel[i, 0]) * dt / VEL_TI
+            vint[i, 1] += (hy - vel[i, 1]) * dt / VEL_TI
+            hx, hy = VEL_FF * hx + vint[i, 0], VEL_FF * hy + vint[i, 1]
+        else:
+            vint[i, 0] = vint[i, 1] = 0.0
+        dx, dy = (hx - vel[i, 0]) * gain, (hy - vel[i, 1]) * gain
+        ah = math.hypot(dx, dy)
+        if ah > lim:
+            dx, dy = dx * lim / ah, dy * lim / ah
+        vel[i, 0] += dx
+        vel[i, 1] += dy
 
 
 class OffboardResponse:
@@ -66,7 +76,8 @@ class OffboardResponse:
         self.vint = np.zeros((n, 2))
 
     def __call__(self, v: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
-        v, self.vint = horizontal_step(v, self.vint, u, dt, self.acc, self.vmax, True)
+        v = np.array(v, dtype=float)
+        horizontal_step(v, self.vint, np.ascontiguousarray(u, dtype=float), dt, self.acc, self.vmax, True)
         return v
 
 
@@ -124,7 +135,7 @@ class Vehicle:
         self.setpoint: Setpoint | None = None
         self.rc = False               # no RC transmitter: PX4 turns Position/Altitude fallbacks into RTL
         self._takeoff_t0 = 0.0
-        self._vint = np.zeros(2)      # the slow part of the horizontal velocity response
+        self._vint = np.zeros((1, 2))      # the slow part of the horizontal velocity response
         self.stats = SetpointStats()
         self._landed_since: float | None = 0.0
         self._armed_at = 0.0
@@ -417,8 +428,8 @@ class Vehicle:
         P = self.params
         sp = self.setpoint
         velocity_only = not self.landed and self.mode is Mode.OFFBOARD and sp is not None and sp.pos is None
-        self.vel[:2], self._vint = horizontal_step(self.vel[:2], self._vint, target[:2], dt, P["MPC_ACC_HOR"],
-                                                   P["MPC_XY_VEL_MAX"], velocity_only)
+        horizontal_step(self.vel[:2].reshape(1, 2), self._vint, np.ascontiguousarray(target[:2]).reshape(1, 2), dt,
+                        P["MPC_ACC_HOR"], P["MPC_XY_VEL_MAX"], velocity_only)
         vz = min(max(target[2], -P["MPC_Z_VEL_MAX_UP"]), P["MPC_Z_VEL_MAX_DN"])
         self.vel[2] += (vz - self.vel[2]) * min(1.0, dt / TAU)
 
