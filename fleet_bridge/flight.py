@@ -203,9 +203,12 @@ async def demo(n: int, out: Path, backend: str = "mavsdk", base_port: int = 1454
                on_fleet=None, on_manager=None, broker=None, console: OperatorOptions | None = None) -> dict:
     """N emulated vehicles at the mission's start positions, flown through real MAVLink.
 
-    ``backend = "memory"``: the in-memory fleet and links instead (no sockets; the event loop's time).
+    The vehicles run in a process of their own, as autopilots do, unless ``on_fleet`` wants the fleet object
+    here (tests that inject faults). ``backend = "memory"``: the in-memory fleet and links instead (no
+    sockets; the event loop's time).
     """
     from sim.emulator import EmulatedFleet
+    from sim.emulator_process import EmulatorProcess
 
     m = mission or demo_mission(n)
     opts = {"homes": start_homes(m), **(fleet_options or {})}
@@ -217,7 +220,8 @@ async def demo(n: int, out: Path, backend: str = "mavsdk", base_port: int = 1454
                 on_fleet(mem)
             return await fly(m, [], out, backend, settings=settings, on_manager=on_manager, broker=broker,
                              links=list(mem.links()), console=console)
-    async with EmulatedFleet(len(opts["homes"]), base_port=base_port, speed_factor=speed_factor, **opts) as fleet:
+    kind = EmulatedFleet if on_fleet else EmulatorProcess
+    async with kind(len(opts["homes"]), base_port=base_port, speed_factor=speed_factor, **opts) as fleet:
         if on_fleet:
             on_fleet(fleet)
         urls = [f"udpin://0.0.0.0:{base_port + i}" for i in range(fleet.n)]

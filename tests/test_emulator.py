@@ -1,5 +1,8 @@
 """The MAVLink emulator flown by real clients: MAVSDK 4.x and plain pymavlink."""
 import asyncio
+import os
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -326,3 +329,65 @@ def test_takeoff_targets_and_rtl_as_px4_reads_them():
     w.takeoff(5.0, (20.0, -10.0))                      # to 5 m, then to 20 m north, 10 m west
     run(w, 25)
     assert abs(w.altitude - 5.0) < 0.3 and abs(w.pos[0] - 20.0) < 0.5 and abs(w.pos[1] + 10.0) < 0.5
+
+
+async def test_the_fleet_in_a_process_of_its_own_flies_and_stops_with_the_bridge():
+    """demo's vehicles run in their own process (sim.emulator_process): a client flies them there, and they
+    are gone when the context ends."""
+    from sim.emulator_process import EmulatorProcess
+
+    base = free_udp_base(2)
+    async with EmulatorProcess(2, base_port=base, speed_factor=2.0) as fleet:
+        proc = fleet._proc
+        assert proc is not None and proc.is_alive() and proc.pid != os.getpid() and len(fleet.ports) == 2
+        link = MavlinkLink(f"udpin://0.0.0.0:{base + 1}")
+        await link.connect()
+        assert link.state.sysid == 2
+        await link.arm()
+        await link.takeoff(4.0)
+        for _ in range(200):
+            if link.state.alt_rel is not None and link.state.alt_rel > 3.5:
+                break
+            await asyncio.sleep(0.05)
+        assert link.state.alt_rel > 3.5
+    assert proc.exitcode is not None
+    heard = link.state.position_wall
+    await asyncio.sleep(0.5)
+    assert link.state.position_wall == heard                # nothing from it any more
+    await link.close()
+
+
+async def test_the_fleet_process_says_why_it_cannot_start():
+    from mission.errors import InputError
+    from sim.emulator_process import EmulatorProcess
+
+    with pytest.raises(InputError, match="speed-factor -1"):
+        async with EmulatorProcess(2, speed_factor=-1.0):
+            pass
+
+
+def test_the_fleet_process_ends_when_the_bridge_is_killed(tmp_path):
+    """SIGKILL leaves no cleanup to run in the bridge: the vehicles' process sees its pipe close and exits."""
+    script = ("import asyncio, os, sys\n"
+              "from sim.emulator_process import EmulatorProcess\n"
+              "async def main():\n"
+              f"    async with EmulatorProcess(1, base_port={free_udp_base(1)}) as f:\n"
+              "        print(f._proc.pid, flush=True)\n"
+              "        await asyncio.sleep(600)\n"
+              "asyncio.run(main())\n")
+    bridge = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        child = int(bridge.stdout.readline())
+        os.kill(child, 0)                                   # it runs
+        bridge.kill()
+        bridge.wait()
+        for _ in range(100):
+            try:
+                os.kill(child, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.1)
+        else:
+            pytest.fail(f"the emulator process {child} outlived the killed bridge")
+    finally:
+        bridge.kill()

@@ -81,8 +81,7 @@ async def emulator_bench(n: int = 50, seconds: float = 20.0) -> dict:
 
 async def bridge_bench(n: int = 20, seconds: float = 30.0) -> dict:
     from fleet_bridge.flight import fly
-    from fleet_bridge.manager import FlightSettings
-    from mission.config import load_mission
+    from mission.config import FlightConfig, load_mission
     from mission.frames import FieldFrame
 
     start = [[5.0 + 3.0 * i, 1.0] for i in range(n)]
@@ -97,7 +96,7 @@ async def bridge_bench(n: int = 20, seconds: float = 30.0) -> dict:
     c0, w0 = time.process_time(), time.monotonic()
     try:
         s = await fly(m, [f"udpin://0.0.0.0:{base + i}" for i in range(n)], out, "pymavlink",
-                      settings=FlightSettings(end_fraction=0.0, time_limit=seconds))
+                      settings=FlightConfig(end_fraction=0.0, time_limit=seconds))
     except Exception:
         p.kill()
         raise
