@@ -131,6 +131,7 @@ class MissionManager:
         self.sortie = 1                               # which battery load of the mission this is (fly --continue)
         self.plan: SortiePlan | None = None           # the sorties the batteries allow (preflight)
         self._sortie_over = False                     # this sortie's coverage time ran out before the mission's
+        self._no_vehicles = False                     # the coverage ended because no vehicle was left to fly it
 
     # -- events --------------------------------------------------------------
     def event(self, kind: str, **f) -> None:
@@ -320,14 +321,16 @@ class MissionManager:
         """completed: ran to its end, every vehicle down and disarmed or handed back (a low-battery return,
         a pilot's takeover);
         aborted: operator or signal; vehicles_lost: a link lost before the end; incomplete: a vehicle
-        refused, dropped out or not seen landed; sortie_done: this battery load's coverage is flown and everyone
+        refused, dropped out or not seen landed, or every vehicle left before the coverage's end (handed back
+        too: nobody flew it to its end); sortie_done: this battery load's coverage is flown and everyone
         is down, the mission goes on with fresh batteries (fly --continue)."""
         if self._abort.is_set():
             return "aborted"
         if any(self._lost(mb) for mb in self.fleet) or self._unlanded_silent:
             return "vehicles_lost"
         handed_back = ("low battery", "handed over")
-        if any(not mb.active and not mb.why_out.startswith(handed_back) for mb in self.fleet) or self._unlanded:
+        if any(not mb.active and not mb.why_out.startswith(handed_back) for mb in self.fleet) or self._unlanded \
+                or self._no_vehicles:
             return "incomplete"
         return "sortie_done" if self._sortie_over else "completed"
 
@@ -536,6 +539,7 @@ class MissionManager:
             t_now = await self._next_report()
             if t_now is None:
                 self.event("no_vehicles")
+                self._no_vehicles = True
                 return
             if t_now <= t_prev:
                 continue

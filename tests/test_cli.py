@@ -78,10 +78,16 @@ def test_bench_prints_one_json_object():
 
 def test_a_20_vehicle_demo_completes_and_exits_0(tmp_path):
     """20 vehicles: MAVSDK 4.1 fails with 20 or more links (a corrupted fence upload, an abort on exit: rc 134),
-    so the demo says so and flies them with pymavlink, to the end."""
+    so the demo says so and flies them with pymavlink, to the end: all 20 to the coverage goal, none lost or
+    handed to a failsafe, apart. (With the vehicles in the bridge's process they fell behind real time on one
+    saturated core: lost at once, or all in Return after an offboard loss, which was reported as completed.)"""
     r = fb("demo", "--vehicles", "20", "--out", str(tmp_path / "d20"), "--no-status", "--base-port",
            str(free_udp_base(20)), check=False)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "flying them with --backend pymavlink" in r.stderr
     s = json.loads((tmp_path / "d20" / "summary.json").read_text())
     assert s["outcome"] == "completed" and s["drones"] == 20
+    ev = [json.loads(line) for line in (tmp_path / "d20" / "events.jsonl").read_text().splitlines()]
+    names = [e["event"] for e in ev]
+    assert "coverage_done" in names and "vehicle_out" not in names, [e for e in ev if e["event"] == "vehicle_out"]
+    assert s["min_separation"] >= 0.5                   # d_ca of the ifac2022 preset
