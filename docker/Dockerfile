@@ -17,8 +17,9 @@ RUN pip install --no-cache-dir . \
     && useradd --create-home --uid 1000 bridge
 USER 1000
 WORKDIR /home/bridge
-# the tick's numba kernels, compiled once here into ~/.cache/numba (site-packages is not this user's to write)
-RUN python -c "import mission.controller"
+# the numba kernels (the tick's, the planner's vehicle response), compiled once here into ~/.cache/numba
+# (site-packages is not this user's to write)
+RUN python -c "import mission.controller, sim.vehicle"
 
 ENTRYPOINT ["fleet-bridge"]
 CMD ["demo", "--out", "/home/bridge/runs/demo"]
