@@ -92,8 +92,7 @@ class Streams:
 
 def geodetic(v: Vehicle, home: tuple[float, float, float]) -> tuple[float, float, float]:
     n, e, d = v.pos
-    lat, lon, alt = enu_to_geodetic(float(e), float(n), -float(d), home)
-    return lat, lon, alt
+    return enu_to_geodetic(float(e), float(n), -float(d), home)
 
 
 def message(v: Vehicle, home: tuple[float, float, float], msg_id: int) -> tuple[str, dict] | None:

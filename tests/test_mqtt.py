@@ -204,7 +204,9 @@ async def test_watch_web_serves_the_page_fed_from_mqtt(tmp_path, broker):
                     st = await (await s.get(f"http://127.0.0.1:{port}/api/state")).json()
                 except aiohttp.ClientError:
                     continue
-                if len(st["vehicles"]) == 3 and st["J_fraction"] is not None and st["psi_extent"]:
+                # the first coverage message may be the start's, J = J0 exactly: wait until J has fallen
+                if len(st["vehicles"]) == 3 and st["J_fraction"] is not None and st["J_fraction"] < 1.0 \
+                        and st["psi_extent"]:
                     seen["state"] = st
                     seen["psi"] = (await s.get(f"http://127.0.0.1:{port}/api/psi.png")).status
                     r = await s.post(f"http://127.0.0.1:{port}/api/command", json={"action": "land"},
