@@ -236,3 +236,19 @@ async def test_a_fence_read_back_different_arms_nobody(tmp_path):
     assert not any(mv.model.armed for mv in fleets[0].vehicles)
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["completed"] is False
+
+
+def test_inside_polygon_agrees_with_matplotlib_on_random_polygons():
+    """The vehicles' fence test (an edge loop, at every physics step) against matplotlib's point-in-polygon."""
+    from matplotlib.path import Path
+
+    from mission.geometry import inside_polygon
+
+    rng = np.random.default_rng(3)
+    for k in (3, 4, 7, 25):
+        ang = np.sort(rng.uniform(0, 2 * np.pi, k))
+        poly = np.c_[np.cos(ang), np.sin(ang)] * rng.uniform(20, 50, (k, 1))
+        pts = rng.uniform(-60, 60, (1000, 2))
+        ours = np.array([inside_polygon(poly, q) for q in pts])
+        assert 0 < ours.sum() < len(pts)
+        assert (ours == Path(poly).contains_points(pts)).all()
