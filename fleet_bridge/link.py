@@ -21,10 +21,12 @@ from pymavlink.dialects.v20 import common as mav
 from mission.errors import FleetBridgeError
 from sim.px4 import mode_name
 
-SETPOINT_TTL = 0.5        # s wall: a setpoint not refreshed within this is replaced by zero velocity
+SETPOINT_TTL = 0.5        # s wall: a setpoint not refreshed within this is replaced by a stop (zero velocity)
 SETPOINT_STREAM_HZ = 20.0
 TIME_JUMP_S = 2.0         # s: a position whose vehicle time jumps further than this (beyond the wall time
 TIME_RATE_MAX = 10.0      # elapsed, times this many: emulators run faster than real time) is not believed
+Z_RESET_STEP_M = 0.5      # m: a local z step this much beyond the reported climb between two messages ...
+Z_RESET_WINDOW_S = 0.5    # s: ... at most this far apart is an estimator height reset, not motion
 
 
 class LinkError(FleetBridgeError, RuntimeError):
@@ -46,7 +48,11 @@ class VehicleState:
     lat: float = math.nan
     lon: float = math.nan
     alt_amsl: float = math.nan
-    alt_rel: float = math.nan
+    alt_rel: float = math.nan         # GLOBAL_POSITION_INT relative_alt: PX4's global estimate less home (jumpy)
+    local_ned: tuple[float, float, float] | None = None    # LOCAL_POSITION_NED x, y, z (the estimator's frame)
+    home_local: tuple[float, float, float] | None = None   # HOME_POSITION x, y, z in that frame
+    z_resets: float = 0.0             # m: the local z's reset steps since (taken out of the height)
+    _local_t: float = 0.0             # vehicle time of the last LOCAL_POSITION_NED
     vel_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
     position_wall: float = 0.0        # loop time it arrived
     heartbeat_wall: float = 0.0
@@ -66,6 +72,16 @@ class VehicleState:
     texts: deque = field(default_factory=lambda: deque(maxlen=20))   # (severity, STATUSTEXT, clock()) of the autopilot
     captures: deque = field(default_factory=lambda: deque(maxlen=10_000))  # CAMERA_IMAGE_CAPTURED, not yet taken
     listeners: set[Callable[[], None]] = field(default_factory=set)   # called after every message (wake-ups)
+
+    @property
+    def height(self) -> float:
+        """m above home, from the smoothest estimate the autopilot gives: LOCAL_POSITION_NED z against home's
+        local z, less the estimator's height resets seen since (PX4 does not move home's local z with them).
+        GLOBAL_POSITION_INT relative_alt is the fallback only: on PX4 it is the global altitude estimate less
+        home's and jumps by up to 1.9 m between messages 50 ms apart while the local z moves 0.06 m."""
+        if self.local_ned is not None and self.home_local is not None:
+            return self.home_local[2] - (self.local_ned[2] - self.z_resets)
+        return self.alt_rel
 
     @property
     def landed(self) -> bool:
@@ -113,6 +129,8 @@ class VehicleState:
             self.position_wall = now
             self.positions += 1
             self.updated.set()
+        elif name == "LOCAL_POSITION_NED":
+            self._local(f)
         elif name == "HEARTBEAT":
             if f.get("autopilot") == mav.MAV_AUTOPILOT_INVALID:
                 return
@@ -137,8 +155,19 @@ class VehicleState:
             self.texts.append((int(f["severity"]), mavlink_text(f["text"]).strip(), now))
         elif name == "HOME_POSITION":
             self.home = (f["latitude"] * 1e-7, f["longitude"] * 1e-7, f["altitude"] / 1000.0)
+            self.home_local = (f["x"], f["y"], f["z"])
         elif name == "CAMERA_IMAGE_CAPTURED" and f.get("capture_result") == 1:
             self.captures.append(f)
+
+
+    def _local(self, f: dict) -> None:
+        t = f["time_boot_ms"] / 1000.0
+        if self.local_ned is not None and 0.0 < t - self._local_t <= Z_RESET_WINDOW_S:
+            # a step that the reported climb rate cannot explain is the estimator resetting its height
+            step = f["z"] - self.local_ned[2] - f["vz"] * (t - self._local_t)
+            if abs(step) > Z_RESET_STEP_M:
+                self.z_resets += step
+        self.local_ned, self._local_t = (f["x"], f["y"], f["z"]), t
 
 
 def mavlink_text(v) -> str:
@@ -170,6 +199,15 @@ class Tlog:
         self.f.close()
 
 
+@dataclass(frozen=True)
+class Target:
+    """One offboard setpoint: NED velocity (m/s) and, for a trajectory setpoint, the NED position in the
+    vehicle's own local frame (m) that the velocity feeds forward to; ``pos`` None is velocity only."""
+
+    vel: tuple[float, float, float]
+    pos: tuple[float, float, float] | None = None
+
+
 class VehicleLink(ABC):
     """Common part of the backends: state, setpoint time-to-live, key (link URL, system id)."""
 
@@ -180,9 +218,10 @@ class VehicleLink(ABC):
         self.want_sysid = sysid
         self.state = VehicleState(sysid or 0)
         self.tlog = Tlog(tlog) if tlog else None
-        self._sp = (0.0, 0.0, 0.0)
+        self._sp = Target((0.0, 0.0, 0.0))
         self._sp_wall = 0.0
-        self.setpoints_sent = 0
+        self.stream_faults = 0        # sends that raised (reported by the manager) ...
+        self.stream_error = ""        # ... and the last one's error
         self.untrusted = 0            # messages claiming this vehicle from another sender, dropped
         self.streaming = False        # the setpoint stream runs (offboard); False stops it commanding nothing
 
@@ -195,13 +234,39 @@ class VehicleLink(ABC):
 
     def set_velocity(self, vn: float, ve: float, vd: float) -> None:
         """Latest velocity setpoint (NED, m/s); the stream sends it until its time-to-live runs out."""
-        self._sp = (float(vn), float(ve), float(vd))
-        self._sp_wall = clock()
+        self.set_target(Target((float(vn), float(ve), float(vd))))
 
-    def current_setpoint(self) -> tuple[float, float, float]:
+    def set_target(self, target: Target) -> None:
+        """Latest setpoint, sent at once while streaming and then at SETPOINT_STREAM_HZ until its time-to-live
+        runs out."""
+        self._sp = target
+        self._sp_wall = clock()
+        if self.streaming:
+            self._send(target)
+
+    def current_setpoint(self) -> Target:
+        """What the stream sends now: a stale setpoint becomes a stop (zero velocity, at its position if it
+        had one, so the autopilot keeps the altitude too)."""
         if clock() - self._sp_wall > SETPOINT_TTL:
-            return (0.0, 0.0, 0.0)
+            return Target((0.0, 0.0, 0.0), self._sp.pos)
         return self._sp
+
+    def _send(self, target: Target) -> None:
+        """Put one setpoint on the link (the backends' offboard message)."""
+        raise LinkError(f"{self}: this link cannot stream setpoints")
+
+    async def _stream(self) -> None:
+        """The setpoint stream (while ``streaming``). A fault in one send is counted and kept in
+        ``stream_error`` for the manager to report; the stream goes on, since a silent stream would hand the
+        vehicle to its offboard-loss failsafe."""
+        while True:
+            if self.streaming:
+                try:
+                    self._send(self.current_setpoint())
+                except Exception as e:
+                    self.stream_faults += 1
+                    self.stream_error = repr(e)
+            await asyncio.sleep(1.0 / SETPOINT_STREAM_HZ)
 
     async def wait_for(self, cond: Callable[[], bool], timeout: float, what: str) -> None:
         """Until cond() holds (checked at every message from the vehicle), or LinkError after timeout."""

@@ -5,10 +5,12 @@ values are dropped, and in a tlog every position while GPS_RAW_INT reports
 no 3-D fix. A reboot (time_boot_ms falling back) is reported (event
 ``reboot``) and never interleaves two segments: the new boot's times continue
 after the old one's, the pause measured on the tlog's own clock (the UTC
-stamp before every message). Altitude is relative to home
-(``relative_alt``), the field origin is HOME_POSITION when the log has one,
-else the first valid fix. A fix implying more than ``max_speed`` is reported
-(event ``position_jump``) and cut out, never interpolated through.
+stamp before every message). Altitude is the height above home as a flight
+takes it (LOCAL_POSITION_NED z against HOME_POSITION z where the tlog has
+both, else ``relative_alt``: on PX4 the latter jumps by up to 2 m), the
+field origin is HOME_POSITION when the log has one, else the first valid fix.
+A fix implying more than ``max_speed`` is reported (event ``position_jump``)
+and cut out, never interpolated through.
 
 Tracks are resampled onto the mission rate (linear interpolation inside a
 report gap of at most MAX_GAP seconds). Longer gaps are reported in
@@ -149,12 +151,17 @@ class _TlogReader:
         self.offset: dict[int, float] = {}         # added to time_boot_ms: 0 until a reboot
         self.last_log: dict[int, float] = {}       # the log's clock at that message
         self.reboots: dict[int, list] = {}
+        self.local_z: dict[int, list] = {}         # (t, LOCAL_POSITION_NED z)
+        self.home_z: dict[int, float] = {}         # HOME_POSITION z, the same local frame
 
     def take(self, m) -> None:
         sid, kind = m.get_srcSystem(), m.get_type()
         if kind == "HOME_POSITION":
             if valid_fix([m.latitude * 1e-7], [m.longitude * 1e-7])[0]:
                 self.home[sid] = (m.latitude * 1e-7, m.longitude * 1e-7, m.altitude / 1000.0)
+                self.home_z[sid] = float(m.z)
+        elif kind == "LOCAL_POSITION_NED":
+            self.local_z.setdefault(sid, []).append((m.time_boot_ms / 1000.0 + self.offset.get(sid, 0.0), m.z))
         elif kind == "GPS_RAW_INT":
             self.fix[sid] = m.fix_type
         elif kind == "CAMERA_IMAGE_CAPTURED":
@@ -184,6 +191,16 @@ class _TlogReader:
         self.rows.setdefault(sid, []).append((tb + self.offset.get(sid, 0.0), m.lat * 1e-7, m.lon * 1e-7,
                                               m.alt / 1000.0, m.relative_alt / 1000.0))
 
+    def _height(self, sid: int, t: np.ndarray, rel: np.ndarray) -> np.ndarray:
+        """The height above home at times t: the local z against home's where the log has them (within
+        MAX_GAP of a local report), else relative_alt."""
+        if sid not in self.home_z or not self.local_z.get(sid):
+            return rel
+        lz = np.array(self.local_z[sid])
+        lz = lz[np.argsort(lz[:, 0], kind="stable")]
+        near = np.abs(lz[np.clip(np.searchsorted(lz[:, 0], t), 0, len(lz) - 1), 0] - t) <= MAX_GAP
+        return np.where(near, self.home_z[sid] - np.interp(t, lz[:, 0], lz[:, 1]), rel)
+
     def tracks(self) -> list[Track]:
         if not self.rows:
             why = f" ({sum(self.no_fix.values())} without a valid fix)" if self.no_fix else ""
@@ -195,7 +212,7 @@ class _TlogReader:
             a = a[np.concatenate([[True], np.diff(a[:, 0]) > 0])]   # repeated reports dropped
             home = self.home.get(sid)
             tr = Track(f"{self.path.stem}#{sid}", a[:, 0], a[:, 1], a[:, 2], a[:, 3], home[2] if home else None,
-                       rel=a[:, 4], home=home, photos=self.photos.get(sid, []))
+                       rel=self._height(sid, a[:, 0], a[:, 4]), home=home, photos=self.photos.get(sid, []))
             if self.no_fix.get(sid):
                 tr.notes.append(("no_fix_dropped", {"track": tr.name, "reports": self.no_fix[sid],
                                                     "detail": "positions without a 3-D fix or at lat = lon = 0"}))
@@ -221,7 +238,8 @@ def read_tlog(path: Path) -> list[Track]:
     reader = _TlogReader(path)
     while True:
         try:
-            m = log.recv_match(type=["GLOBAL_POSITION_INT", "HOME_POSITION", "GPS_RAW_INT", "CAMERA_IMAGE_CAPTURED"])
+            m = log.recv_match(type=["GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "HOME_POSITION", "GPS_RAW_INT",
+                                     "CAMERA_IMAGE_CAPTURED"])
         except Exception:
             break
         if m is None:

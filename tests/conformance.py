@@ -34,7 +34,7 @@ async def _sample(link: MavlinkLink, seconds: float, out: list, modes: list) -> 
         except TimeoutError:
             pass
         st = link.state
-        out.append((clock(), st.vel_ned[0], st.vel_ned[1], st.alt_rel, st.mode))
+        out.append((clock(), st.vel_ned[0], st.vel_ned[1], st.height, st.mode))
         if not modes or modes[-1] != st.mode:
             modes.append(st.mode)
 
@@ -135,9 +135,9 @@ async def session(url: str) -> dict:
         out["arm"], out["arm_wait_s"] = await _arm(link, samples, modes)
         out["takeoff"] = await _result(link.takeoff(TAKEOFF_ALT))
         t_climb = clock()
-        out["climb_s"] = await _until(link, lambda: link.state.alt_rel >= TAKEOFF_ALT - 0.3, 40, samples, modes)
+        out["climb_s"] = await _until(link, lambda: link.state.height >= TAKEOFF_ALT - 0.3, 40, samples, modes)
         await _sample(link, 2.0, samples, modes)
-        out["hover_alt"] = round(link.state.alt_rel, 2)
+        out["hover_alt"] = round(link.state.height, 2)
         out["climb_trace"] = [(round(t - t_climb, 2), round(a, 2)) for t, _, _, a, _ in samples if t >= t_climb][::5]
         link.set_velocity(0.0, 0.0, 0.0)
         out["offboard_with_stream"] = await _result(link.start_offboard())
@@ -159,8 +159,8 @@ async def session(url: str) -> dict:
         out["failsafe_mode"] = link.state.mode
         await _sample(link, 2.0, samples, modes)
         out["rtl"] = await _result(link.return_home())
-        top = [link.state.alt_rel]
-        out["rtl_disarmed_s"] = await _until(link, lambda: (top.append(link.state.alt_rel) or not link.state.armed),
+        top = [link.state.height]
+        out["rtl_disarmed_s"] = await _until(link, lambda: (top.append(link.state.height) or not link.state.armed),
                                              90, samples, modes)
         out["rtl_max_alt"] = round(max(top), 1)
         seen = [m for m in modes if m != "UNKNOWN"]
@@ -240,7 +240,7 @@ async def fence_session(url: str) -> dict:
         await _until(link, lambda: link.state.prearm_ok, 20, samples, modes)
         out["arm"], _ = await _arm(link, samples, modes)
         await _result(link.takeoff(TAKEOFF_ALT))
-        await _until(link, lambda: link.state.alt_rel >= TAKEOFF_ALT - 0.3, 40, samples, modes)
+        await _until(link, lambda: link.state.height >= TAKEOFF_ALT - 0.3, 40, samples, modes)
         await _sample(link, 2.0, samples, modes)
         link.set_velocity(0.0, 0.0, 0.0)
         out["offboard"] = await _result(link.start_offboard())

@@ -346,10 +346,10 @@ async def test_the_fleet_in_a_process_of_its_own_flies_and_stops_with_the_bridge
         await link.arm()
         await link.takeoff(4.0)
         for _ in range(200):
-            if link.state.alt_rel is not None and link.state.alt_rel > 3.5:
+            if link.state.height > 3.5:
                 break
             await asyncio.sleep(0.05)
-        assert link.state.alt_rel > 3.5
+        assert link.state.height > 3.5
     assert proc.exitcode is not None
     heard = link.state.position_wall
     await asyncio.sleep(0.5)

@@ -1,0 +1,58 @@
+"""The height a flight takes: LOCAL_POSITION_NED z against home's local z, not PX4's jumpy relative_alt, with
+the estimator's height resets taken out; and the emulator reports both as PX4 SIH does."""
+import numpy as np
+
+from fleet_bridge.link import VehicleState
+from sim.telemetry import message
+from sim.vehicle import Vehicle
+
+HOME = (44.59, 7.49, 300.0)
+
+
+def feed(st: VehicleState, name: str, f: dict) -> None:
+    st.apply(name, f, 0.0)
+
+
+def test_height_is_the_local_z_against_home_not_relative_alt():
+    st = VehicleState(1)
+    feed(st, "GLOBAL_POSITION_INT", {"time_boot_ms": 1000, "lat": 0, "lon": 0, "alt": 311_900, "relative_alt": 11_900,
+                                     "vx": 0, "vy": 0, "vz": 0})
+    assert st.height == 11.9                      # nothing better yet: relative_alt
+    feed(st, "HOME_POSITION", {"latitude": 0, "longitude": 0, "altitude": 300_000, "x": 1.0, "y": 2.0, "z": -0.2})
+    feed(st, "LOCAL_POSITION_NED", {"time_boot_ms": 1000, "x": 0.0, "y": 0.0, "z": -10.1, "vx": 0, "vy": 0, "vz": 0})
+    assert abs(st.height - 9.9) < 1e-9 and st.alt_rel == 11.9
+
+
+def test_an_estimator_height_reset_is_taken_out_and_a_climb_is_not():
+    st = VehicleState(1)
+    feed(st, "HOME_POSITION", {"latitude": 0, "longitude": 0, "altitude": 0, "x": 0.0, "y": 0.0, "z": 0.0})
+    z = -10.0
+    for k in range(40):                            # a climb at 1 m/s (z falls 0.05 m a message) ...
+        z -= 0.05
+        feed(st, "LOCAL_POSITION_NED", {"time_boot_ms": 1000 + 50 * k, "x": 0, "y": 0, "z": z, "vx": 0, "vy": 0,
+                                        "vz": -1.0})
+    assert abs(st.height - 12.0) < 1e-9 and st.z_resets == 0.0
+    # ... then the estimator moves its origin by 1.5 m at once: the vehicle did not move
+    feed(st, "LOCAL_POSITION_NED", {"time_boot_ms": 3050, "x": 0, "y": 0, "z": z + 1.5, "vx": 0, "vy": 0, "vz": 0.0})
+    assert abs(st.height - 12.0) < 1e-9 and abs(st.z_resets - 1.5) < 1e-9
+
+
+def test_the_emulator_reports_a_smooth_local_height_and_a_jumpy_relative_alt():
+    v = Vehicle(1)
+    v.armed, v.landed = True, False
+    v.pos[:] = (0.0, 0.0, -10.0)
+    v.vel[:] = (5.0, 0.0, 0.0)
+    rel, local = [], []
+    for k in range(2000):                          # 40 s at 50 Hz, at 5 m/s (position kept: only the estimate)
+        v.t += 0.02
+        v.estimate.step(0.02, 5.0)
+        if k % 2:
+            g = message(v, HOME, 33)[1]
+            lo = message(v, HOME, 32)[1]
+            rel.append(g["relative_alt"] / 1000.0)
+            local.append(-lo["z"])
+    rel, local = np.array(rel), np.array(local)
+    assert np.abs(np.diff(local)).max() < 0.1                 # the local height moves smoothly ...
+    assert 0.3 < local.std() < 0.7                            # ... and wanders about 0.5 m at 5 m/s, as SIH's
+    assert np.abs(np.diff(rel)).max() > 1.0                   # relative_alt jumps by metres between messages
+    assert np.mean(np.abs(np.diff(rel)) > 0.5) > 0.01
