@@ -131,10 +131,10 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
     if latest is not None:
         sc.state.restore(np.load(out / "psi" / "latest.npy"))
     elif not dry_run:   # before connecting (a resumed flight goes on with AACC from its saved psi)
-        n, look = sc.mission.fleet.n, (settings or sc.mission.flight).lookahead
-        # planned with PX4's response to velocity setpoints (the emulator's, fitted to SIH) and the look-ahead
+        n, fs = sc.mission.fleet.n, settings or sc.mission.flight
+        # planned with PX4's response to the flight's setpoints (the emulator's, fitted to SIH) and the look-ahead
         choice = sc.plan_flight(lambda text: print(text, file=sys.stderr, flush=True),
-                                lambda: OffboardResponse(n), look)
+                                lambda: OffboardResponse(n, fs.setpoint == "velocity"), fs.lookahead)
         if choice is not None:
             print(choice.describe(sc.mission.plan.target), file=sys.stderr)
     m = sc.mission                       # a priority raster may carry the field frame

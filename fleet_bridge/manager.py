@@ -20,14 +20,14 @@ import numpy as np
 from mission.config import FlightConfig
 from mission.controller import CoverageController
 from mission.errors import FleetBridgeError
-from mission.frames import FieldFrame
+from mission.frames import FieldFrame, geodetic_to_enu
 from mission.geometry import closest_pair
 from mission.scenario import Scenario
 from mission.sensing import observing
 from mission.sorties import SortiePlan, overhead_s, plan
 from mission.step import CoverageStep, TickRecord
 
-from .link import TIME_JUMP_S, LinkError, VehicleLink, VehicleState, clock, euler_deg, mavlink_text
+from .link import TIME_JUMP_S, LinkError, Target, VehicleLink, VehicleState, clock, euler_deg, mavlink_text
 from .rundir import RunRecorder
 
 if TYPE_CHECKING:
@@ -67,6 +67,8 @@ STOP_WAIT_S = 5.0       # ... waiting at most this long
 FENCE_ATTEMPTS = 3      # uploads (and read-backs) tried per vehicle
 FENCE_TOL_DEG = 2e-7     # deg: a fence vertex read back may differ by MISSION_ITEM_INT's rounding (1e-7)
 FAILSAFE_TEXT_S = 5.0    # s: the autopilot's warnings this recent name the failsafe that took a vehicle
+POSITION_GAIN = 1.0      # 1/s: the autopilot's position loop on a trajectory setpoint (PX4 MPC_XY_P 0.95, the
+                         # emulator 1.0; the larger bounds the speed for both)
 HOLD_WAIT_S = 24 * 3600.0   # s: an operator's hold lasts until they land or return the fleet (or a pilot does)
 
 
@@ -90,12 +92,15 @@ class Member:
     offboard_wall: float = 0.0          # clock() when offboard was last (re)started: older heartbeats say nothing
     seen_untrusted: int = 0             # dropped messages already reported ...
     seen_rejected: int = 0              # ... and positions not believed
+    seen_stream_faults: int = 0         # ... and setpoint sends that failed
     trust_wall: float = -1e9            # when those were last reported (rate limit)
     camera: bool = False                # its camera component shoots (else the virtual camera stands in)
     params: dict[str, float] = field(default_factory=dict)   # the settings preflight read
     p: np.ndarray = field(default_factory=lambda: np.zeros(2))
     z: float = 0.0
     v: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    ref: np.ndarray | None = None       # field xy of its trajectory reference (trajectory setpoints)
+    to_local: tuple | None = None       # (home it was made for, offset, matrix): field xy -> its local NE
 
 
 class MissionManager:
@@ -168,7 +173,7 @@ class MissionManager:
             st = mb.link.state
             if st.lat is not None:
                 self._read(mb)
-            out.append({"sysid": st.sysid, "lat": st.lat, "lon": st.lon, "alt_rel": st.alt_rel,
+            out.append({"sysid": st.sysid, "lat": st.lat, "lon": st.lon, "alt_rel": st.height,
                         "x": mb.p[0] if st.lat is not None else None, "y": mb.p[1] if st.lat is not None else None,
                         "vx": mb.v[0], "vy": mb.v[1], "mode": st.mode, "armed": st.armed, "battery": st.battery,
                         "active": mb.active})
@@ -194,7 +199,7 @@ class MissionManager:
         st = mb.link.state
         xyz = self.frame.to_field(st.lat, st.lon, st.alt_amsl)
         mb.p = xyz[:2].copy()
-        mb.z = st.alt_rel
+        mb.z = st.height
         mb.v = self.frame.velocity_from_ned(np.array([st.vel_ned[:2]]))[0]
 
     def _reference(self) -> Member | None:
@@ -228,7 +233,7 @@ class MissionManager:
             check(f"vehicle {st.sysid} battery", st.battery >= self.s.battery_min,
                   f"{100 * st.battery:.0f} % (need {100 * self.s.battery_min:.0f} %)")
             if self.resuming and st.armed and not st.landed:
-                check(f"vehicle {st.sysid} in flight (resuming)", True, f"at {st.alt_rel:.1f} m, mode {st.mode}")
+                check(f"vehicle {st.sysid} in flight (resuming)", True, f"at {st.height:.1f} m, mode {st.mode}")
             else:
                 check(f"vehicle {st.sysid} landed", st.landed and not st.armed,
                       f"landed state {st.landed_state}, armed {st.armed}")
@@ -402,25 +407,25 @@ class MissionManager:
         self.event("arming")
         await self._all(lambda mb: self._confirmed(mb, "arm", mb.link.arm(), lambda st: st.armed), what="arm")
         await self._all(lambda mb: self._confirmed(mb, "takeoff", mb.link.takeoff(z_c),
-                                                   lambda st: st.mode == "TAKEOFF" or st.alt_rel > 0.5),
+                                                   lambda st: st.mode == "TAKEOFF" or st.height > 0.5),
                         what="takeoff")
         self.event("takeoff", altitude=z_c)
 
         def low(mb: Member) -> bool:
-            return mb.active and not abs(mb.link.state.alt_rel - z_c) <= self.s.climb_tolerance
+            return mb.active and not abs(mb.link.state.height - z_c) <= self.s.climb_tolerance
         await self._until(lambda: self._abort.is_set() or not any(low(mb) for mb in self.fleet),
                           self.s.takeoff_timeout)
         if self._abort.is_set():
             return
         for mb in self.fleet:
             if low(mb):
-                self._drop(mb, f"did not reach z_c (at {mb.link.state.alt_rel:.1f} m)")
-        self.event("at_altitude", altitudes=[round(mb.link.state.alt_rel, 2) for mb in self.fleet])
+                self._drop(mb, f"did not reach z_c (at {mb.link.state.height:.1f} m)")
+        self.event("at_altitude", altitudes=[round(mb.link.state.height, 2) for mb in self.fleet])
         await self._offboard()
 
     async def _offboard(self) -> None:
         for mb in self.fleet:
-            mb.link.set_velocity(0.0, 0.0, 0.0)
+            self._stop(mb)
             mb.offboard_wall = clock()
         await self._all(lambda mb: mb.link.start_offboard(), what="offboard start")
         self.event("offboard")
@@ -467,7 +472,7 @@ class MissionManager:
 
     async def _rejoin(self) -> None:
         """Resume with the vehicles still in the air (their failsafe holds them): back to z_c, offboard."""
-        self.event("rejoin", altitudes=[round(mb.link.state.alt_rel, 2) for mb in self.fleet],
+        self.event("rejoin", altitudes=[round(mb.link.state.height, 2) for mb in self.fleet],
                    modes=[mb.link.state.mode for mb in self.fleet])
         await self._offboard()
 
@@ -512,17 +517,72 @@ class MissionManager:
             rate.append(self.s.obstacle_drift if grow and base + grow < cap else 0.0)
         return np.array(pos).reshape(-1, 2), np.array(rad), np.array(rate)
 
-    def _setpoints(self, members: list[Member], u: np.ndarray) -> None:
+    def _setpoints(self, members: list[Member], u: np.ndarray, dt: float) -> None:
+        """The filtered velocities out. Trajectory setpoints carry each vehicle's reference forward by its
+        velocity, so the reference only ever goes where the safety filter sent it, kept within ``leash`` of
+        where the vehicle will be; the autopilot's position loop closes the lag and holds z_c itself."""
         ne = self.frame.velocity_to_ned(u)
-        z_c = self.m.fleet.z_c
-        for mb, (vn, ve) in zip(members, ne):
-            vd = -float(np.clip(self.s.z_gain * (z_c - mb.link.state.alt_rel), -self.s.vz_max, self.s.vz_max))
-            mb.link.set_velocity(vn, ve, vd)
+        for mb, uf, (vn, ve) in zip(members, u, ne):
+            local = self._local(mb)
+            if local is None:
+                vd = -float(np.clip(self.s.z_gain * (self.m.fleet.z_c - mb.link.state.height), -self.s.vz_max,
+                                    self.s.vz_max))
+                mb.link.set_velocity(vn, ve, vd)
+                continue
+            # where the vehicle is now: its report carried on over the report's age
+            anchor = mb.p + mb.v * max(0.0, clock() - mb.link.state.position_wall)
+            mb.ref = anchor + self._lead((anchor if mb.ref is None else mb.ref) + uf * dt - anchor, uf)
+            mb.link.set_target(Target((float(vn), float(ve), 0.0), local(mb.ref)))
+
+    def _lead(self, lead: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The reference's lead on the vehicle, cut to ``leash`` and so that the autopilot's velocity setpoint
+        (u fed forward plus POSITION_GAIN times the lead) stays within u_max."""
+        d = float(np.hypot(*lead))
+        if d > self.s.leash:
+            lead = lead * (self.s.leash / d)
+        k = POSITION_GAIN * lead
+        kk, uk, room = float(k @ k), float(u @ k), self.m.fleet.u_max ** 2 - float(u @ u)
+        if kk > 0.0 and float((u + k) @ (u + k)) > self.m.fleet.u_max ** 2:
+            lead = lead * max(0.0, (-uk + np.sqrt(max(uk * uk + kk * room, 0.0))) / kk)
+        return lead
+
+    def _local(self, mb: Member) -> Callable[[np.ndarray], tuple[float, float, float]] | None:
+        """Field xy -> the vehicle's own local NED position at z_c, for trajectory setpoints (None: velocity
+        setpoints, by choice or while the vehicle has not said where home is in its local frame)."""
+        st = mb.link.state
+        if self.s.setpoint != "trajectory" or st.home is None or st.home_local is None:
+            return None
+        if mb.to_local is None or mb.to_local[0] != (st.home, st.home_local):
+            # the field and the vehicle's local frame are tangent planes metres apart: one affine map (mm over
+            # a kilometre), from three points through the geodetic frame
+            pts = np.array([(0.0, 0.0), (100.0, 0.0), (0.0, 100.0)])
+            geo = [self.frame.to_geodetic(x, y, 0.0) for x, y in pts]
+            en = np.array([geodetic_to_enu(lat, lon, alt, st.home)[:2] for lat, lon, alt in geo])
+            ne = en[:, ::-1] + np.array(st.home_local[:2])
+            mb.to_local = ((st.home, st.home_local), ne[0], (ne[1:] - ne[0]).T / 100.0)
+        _, b, A = mb.to_local
+        z_sp = st.home_local[2] + st.z_resets - self.m.fleet.z_c
+
+        def to_local(xy: np.ndarray) -> tuple[float, float, float]:
+            n, e = b + A @ xy
+            return float(n), float(e), z_sp
+        return to_local
+
+    def _stop(self, mb: Member) -> None:
+        """Brake to a stop: at the point where braking at brake_decel ends (trajectory), or zero velocity."""
+        local = self._local(mb)
+        if local is None:
+            mb.link.set_velocity(0.0, 0.0, 0.0)
+            return
+        self._read(mb)
+        speed = float(np.hypot(*mb.v))
+        mb.ref = mb.p + mb.v * speed / (2.0 * self.s.brake_decel)
+        mb.link.set_target(Target((0.0, 0.0, 0.0), local(mb.ref)))
 
     def _hold_all(self, why: str) -> None:
         for mb in self.fleet:
             if mb.active:
-                mb.link.set_velocity(0.0, 0.0, 0.0)
+                self._stop(mb)
         self.event("hold", reason=why)
 
     async def _cover(self) -> None:
@@ -607,7 +667,7 @@ class MissionManager:
             self._hold_all("tick overrun")
             self.event("tick_overrun", compute_s=compute)
             return None
-        self._setpoints(members, rec.cmd.u)
+        self._setpoints(members, rec.cmd.u, dt)
         z = np.full(len(self.fleet), np.nan)
         index = [mb.index for mb in members]
         z[index] = [mb.z for mb in members]
@@ -659,6 +719,11 @@ class MissionManager:
                 self.event("position_rejected", vehicle=st.sysid, rejected=new[1], total=st.rejected_positions,
                            detail=f"vehicle time jumped more than {TIME_JUMP_S} s")
             mb.seen_untrusted, mb.seen_rejected, mb.trust_wall = ln.untrusted, st.rejected_positions, clock()
+        if ln.stream_faults > mb.seen_stream_faults:
+            self.event("stream_fault", vehicle=st.sysid, faults=ln.stream_faults, error=ln.stream_error,
+                       detail="a setpoint could not be sent; the stream goes on (the autopilot's offboard-loss "
+                              "failsafe takes the vehicle if it stays silent)")
+            mb.seen_stream_faults = ln.stream_faults
 
     async def _faults(self, members: list[Member]) -> None:
         for mb in members:
@@ -710,12 +775,12 @@ class MissionManager:
         if lost:                               # what the operator must go and find: as last seen
             now = clock()
             self.event("lost", vehicles={mb.link.state.sysid: {
-                "armed": mb.link.state.armed, "alt": round(mb.link.state.alt_rel, 2), "lat": mb.link.state.lat,
+                "armed": mb.link.state.armed, "alt": round(mb.link.state.height, 2), "lat": mb.link.state.lat,
                 "lon": mb.link.state.lon, "silent_s": round(now - mb.link.state.position_wall, 1)} for mb in lost})
         if not flying:
             return
         for mb in flying:
-            mb.link.set_velocity(0.0, 0.0, 0.0)
+            self._stop(mb)
         # stop in offboard first, then land where they stopped: PX4's Land at speed runs on (6 m from 4.4 m/s,
         # measured), towards the fence; a zero velocity setpoint stops it in about 2 m
         await self._until(lambda: all(float(np.hypot(*mb.link.state.vel_ned[:2])) < STOP_SPEED
@@ -743,5 +808,5 @@ class MissionManager:
         watched = waiting()
         self._unlanded_silent = any(mb.link.state.armed and mb not in watched for mb in flying)
         self.event("landed", vehicles={mb.link.state.sysid: {"armed": mb.link.state.armed,
-                                                             "alt": round(mb.link.state.alt_rel, 2)}
+                                                             "alt": round(mb.link.state.height, 2)}
                                        for mb in flying})

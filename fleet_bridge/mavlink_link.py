@@ -10,14 +10,17 @@ from urllib.parse import urlparse
 
 from pymavlink.dialects.v20 import common as mav
 
-from .link import SETPOINT_STREAM_HZ, LinkError, VehicleLink, clock, mavlink_text
+from .link import LinkError, Target, VehicleLink, clock, mavlink_text
 from .signing import refused, secure
 
 CAMERA_ID = mav.MAV_COMP_ID_CAMERA     # the camera component of a vehicle (100)
 CAMERA_MESSAGES = ("CAMERA_IMAGE_CAPTURED", "COMMAND_ACK")
 VELOCITY_ONLY = 0xDC7   # ignore position, acceleration, yaw and yaw rate
+TRAJECTORY = 0xDC0      # position with velocity feed-forward: ignore acceleration, yaw and yaw rate
 # what the bridge asks every autopilot to stream (message id, interval in us): positions at the 20 Hz tick
-POSITION_RATES = ((mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 50_000), (mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 200_000))
+# (LOCAL_POSITION_NED: the height, see VehicleState.height)
+POSITION_RATES = ((mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 50_000), (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 50_000),
+                  (mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 200_000))
 RESULTS = {v: k for k, v in vars(mav).items() if k.startswith("MAV_RESULT_") and isinstance(v, int)}
 MISSION_RESULTS = {v: k for k, v in vars(mav).items() if k.startswith("MAV_MISSION_") and isinstance(v, int)
                    and not k.startswith("MAV_MISSION_TYPE")}
@@ -26,6 +29,11 @@ FENCE = mav.MAV_MISSION_TYPE_FENCE
 VERTEX = mav.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION
 TRANSFER_TIMEOUT_S = 1.0     # s for the autopilot's next mission-protocol message ...
 TRANSFER_RETRIES = 5         # ... this many times, re-sending our last one, before the transfer fails
+
+
+def type_mask(target: Target) -> tuple[int, tuple[float, float, float]]:
+    """SET_POSITION_TARGET_LOCAL_NED's type mask and position fields for a setpoint."""
+    return (VELOCITY_ONLY, (0.0, 0.0, 0.0)) if target.pos is None else (TRAJECTORY, target.pos)
 
 
 def parse_udp(url: str) -> tuple[str, str, int]:
@@ -145,22 +153,10 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
             self.tx.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE)
             await asyncio.sleep(1.0)
 
-    async def _stream(self):
-        while True:
-            if self.streaming:
-                self._send_setpoint()
-            await asyncio.sleep(1.0 / SETPOINT_STREAM_HZ)
-
-    def _send_setpoint(self):
-        vn, ve, vd = self.current_setpoint()
-        self.tx.set_position_target_local_ned_send(0, self.state.sysid, 1, mav.MAV_FRAME_LOCAL_NED, VELOCITY_ONLY,
-                                                   0, 0, 0, vn, ve, vd, 0, 0, 0, 0, 0)
-        self.setpoints_sent += 1
-
-    def set_velocity(self, vn, ve, vd):
-        super().set_velocity(vn, ve, vd)
-        if self.streaming:
-            self._send_setpoint()
+    def _send(self, target: Target) -> None:
+        mask, pos = type_mask(target)
+        self.tx.set_position_target_local_ned_send(0, self.state.sysid, 1, mav.MAV_FRAME_LOCAL_NED, mask,
+                                                   *pos, *target.vel, 0, 0, 0, 0, 0)
 
     # -- commands -------------------------------------------------------------
     async def command(self, cmd: int, *params: float, retries: int = 3, timeout: float = 0.5,
@@ -208,7 +204,7 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
 
     async def start_offboard(self):
         self.streaming = True
-        self._send_setpoint()
+        self._send(self.current_setpoint())
         await asyncio.sleep(0.1)
         await self._mode(6)
 

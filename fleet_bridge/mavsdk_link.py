@@ -19,10 +19,10 @@ from mavsdk.asyncio.plugins.offboard import OffboardAsync
 from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 from mavsdk.plugins.mavlink_direct import MavlinkMessage
-from mavsdk.plugins.offboard import VelocityNedYaw
+from mavsdk.plugins.offboard import PositionNedYaw, VelocityNedYaw
 from pymavlink.dialects.v20 import common as mav
 
-from .link import SETPOINT_STREAM_HZ, LinkError, VehicleLink, clock
+from .link import LinkError, Target, VehicleLink, clock
 from .mavlink_link import CAMERA_ID
 
 _SDKS: dict[str, Mavsdk] = {}
@@ -51,7 +51,7 @@ class MavsdkLink(VehicleLink):
         super().__init__(url, sysid, tlog)
         self.system: Any = None
         self._tasks: list[asyncio.Task] = []
-        self.streaming = False
+        self._sends: set[asyncio.Task] = set()     # setpoint calls under way
         self._encoder: Any = None
         self._camera_encoder: Any = None
         # MAVSDK plugins, made once the autopilot answered (connect)
@@ -96,7 +96,8 @@ class MavsdkLink(VehicleLink):
         self.camera = CameraAsync(self.system)
         self.geofence = GeofenceAsync(self.system)
         self._tasks = [asyncio.create_task(self._listen()), asyncio.create_task(self._stream())]
-        await self.telemetry.set_rate_position(20.0)
+        await self.telemetry.set_rate_position(20.0)               # GLOBAL_POSITION_INT: the tick ...
+        await self.telemetry.set_rate_position_velocity_ned(20.0)  # ... LOCAL_POSITION_NED: the height
         await self.wait_for(lambda: self.state.heartbeat_wall > 0, timeout, "a heartbeat")
         try:    # a vehicle without GPS has no position: the preflight gate reports it
             await self.wait_for(lambda: self.state.t is not None and self.state.home is not None, 5.0, "position")
@@ -116,22 +117,25 @@ class MavsdkLink(VehicleLink):
                 if pkt:
                     self.tlog.write_packet(pkt)
 
-    async def _stream(self):
-        """Keep the setpoint MAVSDK re-sends equal to ours, so the time-to-live holds there too."""
-        while True:
-            if self.streaming:
-                await self._push()
-            await asyncio.sleep(1.0 / SETPOINT_STREAM_HZ)
+    def _send(self, target: Target) -> None:
+        """Keep the setpoint MAVSDK re-sends equal to ours, so the time-to-live holds there too. The call is
+        a task, kept until done; its failure is the stream's fault (counted, reported by the manager)."""
+        task = asyncio.get_running_loop().create_task(self._push(target))
+        self._sends.add(task)
+        task.add_done_callback(self._sent)
 
-    async def _push(self):
-        vn, ve, vd = self.current_setpoint()
-        await self.offboard.set_velocity_ned(VelocityNedYaw(vn, ve, vd, 0.0))
-        self.setpoints_sent += 1
+    def _sent(self, task: asyncio.Task) -> None:
+        self._sends.discard(task)
+        if not task.cancelled() and task.exception() is not None:
+            self.stream_faults += 1
+            self.stream_error = repr(task.exception())
 
-    def set_velocity(self, vn, ve, vd):
-        super().set_velocity(vn, ve, vd)
-        if self.streaming:
-            asyncio.get_running_loop().create_task(self._push())
+    async def _push(self, target: Target) -> None:
+        vel = VelocityNedYaw(*target.vel, 0.0)
+        if target.pos is None:
+            await self.offboard.set_velocity_ned(vel)
+        else:
+            await self.offboard.set_position_velocity_ned(PositionNedYaw(*target.pos, 0.0), vel)
 
     async def _call(self, what: str, coro):
         try:
@@ -163,7 +167,7 @@ class MavsdkLink(VehicleLink):
 
     async def start_offboard(self):
         self.streaming = True
-        await self._push()
+        await self._push(self.current_setpoint())
         await self._call("offboard start", self.offboard.start())
 
     async def stop_offboard(self):
@@ -222,7 +226,7 @@ class MavsdkLink(VehicleLink):
     async def close(self) -> None:
         for t in self._tasks:
             t.cancel()
-        await asyncio.gather(*self._tasks, return_exceptions=True)
+        await asyncio.gather(*self._tasks, *self._sends, return_exceptions=True)
         # every plugin goes before the Mavsdk instance it lives in, not whenever the garbage collector runs
         for plugin in (self.action, self.offboard, self.param, self.telemetry, self.direct, self.camera,
                        self.geofence):

@@ -18,8 +18,8 @@ from sim.px4 import Mode
 from sim.telemetry import Faults, Streams, message
 from sim.vehicle import FRAME_LOCAL_NED, Refused, Vehicle
 
-from .link import SETPOINT_STREAM_HZ, LinkError, VehicleLink, clock
-from .mavlink_link import POSITION_RATES, VELOCITY_ONLY
+from .link import LinkError, Target, VehicleLink, clock
+from .mavlink_link import POSITION_RATES, type_mask
 
 PHYSICS_HZ = 50.0
 
@@ -144,24 +144,13 @@ class MemoryLink(VehicleLink):
         except Refused as r:
             raise LinkError(f"{self}: {what} refused: {r}") from None
 
-    async def _stream(self) -> None:
-        while True:
-            if self.streaming:
-                self._send_setpoint()
-            await asyncio.sleep(1.0 / SETPOINT_STREAM_HZ)
-
-    def _send_setpoint(self) -> None:
+    def _send(self, target: Target) -> None:
         f = self.mv.faults
         if f.silent(self.mv.model.t) or (f.loss_in and self.mv.rng.random() < f.loss_in):
             self.mv.dropped_in += 1
             return
-        self.mv.model.offboard_setpoint(FRAME_LOCAL_NED, VELOCITY_ONLY, (0.0, 0.0, 0.0), self.current_setpoint())
-        self.setpoints_sent += 1
-
-    def set_velocity(self, vn: float, ve: float, vd: float) -> None:
-        super().set_velocity(vn, ve, vd)
-        if self.streaming:
-            self._send_setpoint()
+        mask, pos = type_mask(target)
+        self.mv.model.offboard_setpoint(FRAME_LOCAL_NED, mask, pos, target.vel)
 
     async def arm(self) -> None:
         self._do("arming", self.mv.model.arm)
@@ -186,7 +175,7 @@ class MemoryLink(VehicleLink):
 
     async def start_offboard(self) -> None:
         self.streaming = True
-        self._send_setpoint()
+        self._send(self.current_setpoint())
         await asyncio.sleep(0.1)
         self._do("offboard", self.mv.model.request_mode, Mode.OFFBOARD)
 

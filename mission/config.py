@@ -180,7 +180,11 @@ class FlightConfig(_Model):
     silent_after: float = Field(1.5, gt=0)               # s without positions: the vehicle leaves the partition
     own_stall_s: float = Field(0.9, gt=0)               # s between ticks that count as the bridge's own stall
     climb_tolerance: float = Field(0.5, gt=0)            # m around z_c
-    z_gain: float = Field(1.0, gt=0)                     # 1/s, vertical loop on the relative altitude
+    # trajectory: position (z at z_c) with the QP's velocity fed forward, so the autopilot's own position
+    # controller holds the altitude and closes the lag; velocity: velocity only, altitude by the loop below
+    setpoint: Literal["trajectory", "velocity"] = "trajectory"
+    leash: float = Field(1.0, gt=0)                      # m a trajectory reference may lead the vehicle's position
+    z_gain: float = Field(1.0, gt=0)                     # 1/s, the velocity mode's vertical loop on the height
     vz_max: float = Field(1.0, gt=0)                     # m/s
     tick_budget: float = Field(0.25, gt=0)               # s of compute per tick before it counts as an overrun
     collision_margin: float = Field(0.5, ge=0)           # m added to d_ca: real vehicles lag their setpoints ...
