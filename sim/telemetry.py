@@ -91,8 +91,9 @@ class Streams:
 
 
 def geodetic(v: Vehicle, home: tuple[float, float, float]) -> tuple[float, float, float]:
-    n, e, d = v.pos
-    return enu_to_geodetic(float(e), float(n), -float(d), home)
+    """Where the vehicle's global estimate says it is: its altitude off the local one (HeightEstimate)."""
+    n, e, _ = v.pos
+    return enu_to_geodetic(float(e), float(n), v.reported_altitude + v.estimate.global_offset, home)
 
 
 def message(v: Vehicle, home: tuple[float, float, float], msg_id: int) -> tuple[str, dict] | None:
@@ -130,10 +131,12 @@ def message(v: Vehicle, home: tuple[float, float, float], msg_id: int) -> tuple[
         lat, lon, alt = geodetic(v, home)
         vn, ve, vd = (int(round(100 * x)) for x in v.vel)
         return "GLOBAL_POSITION_INT", {"time_boot_ms": tb, "lat": int(round(lat * 1e7)), "lon": int(round(lon * 1e7)),
-                                       "alt": int(round(alt * 1000)), "relative_alt": int(round(v.altitude * 1000)),
+                                       "alt": int(round(alt * 1000)),
+                                       "relative_alt": int(round((alt - home[2]) * 1000)),
                                        "vx": vn, "vy": ve, "vz": vd, "hdg": int(math.degrees(v.yaw) % 360 * 100)}
     if msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-        x, y, z = map(float, v.pos)
+        x, y = map(float, v.pos[:2])
+        z = -v.reported_altitude
         vx, vy, vz = map(float, v.vel)
         return "LOCAL_POSITION_NED", {"time_boot_ms": tb, "x": x, "y": y, "z": z, "vx": vx, "vy": vy, "vz": vz}
     if msg_id == mav.MAVLINK_MSG_ID_ATTITUDE:

@@ -68,17 +68,49 @@ def horizontal_step(vel, vint, target, dt, acc_max, vel_max, velocity_only):
 
 
 class OffboardResponse:
-    """N vehicles' horizontal response to velocity-only offboard setpoints (the emulator's, fitted to PX4
-    SIH): ``v = response(v, u, dt)``. A flight is planned with it (mission/planning.py)."""
+    """N vehicles' horizontal response to offboard setpoints (the emulator's, fitted to PX4 SIH):
+    ``v = response(v, u, dt)``. A flight is planned with it (mission/planning.py). Velocity-only setpoints
+    first reach VEL_FF of u; trajectory setpoints (position with u fed forward) reach u, the position loop
+    closing the lag."""
 
-    def __init__(self, n: int):
+    def __init__(self, n: int, velocity_only: bool = True):
         self.acc, self.vmax = float(PARAMS["MPC_ACC_HOR"][0]), float(PARAMS["MPC_XY_VEL_MAX"][0])   # PX4's defaults
         self.vint = np.zeros((n, 2))
+        self.velocity_only = velocity_only
 
     def __call__(self, v: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
         v = np.array(v, dtype=float)
-        horizontal_step(v, self.vint, np.ascontiguousarray(u, dtype=float), dt, self.acc, self.vmax, True)
+        horizontal_step(v, self.vint, np.ascontiguousarray(u, dtype=float), dt, self.acc, self.vmax,
+                        self.velocity_only)
         return v
+
+
+class HeightEstimate:
+    """The error of the height PX4 SIH's estimator reports, measured on 40 m lanes at 5 m/s (README): its
+    local z wanders from where the vehicle holds it, smoothly (0.08 m at most between messages 48 ms apart;
+    std 0.48 m, correlation 0.46 after 2 s), modelled as an Ornstein-Uhlenbeck error low-passed once, both
+    with time constant WANDER_TAU_S, std 0.1 m per m/s of horizontal speed; and GLOBAL_POSITION_INT's
+    altitude sits off the local one by an offset that stays put and jumps about 1.2 times a second (std
+    0.52 m, within +-1.6 m; jumps of up to 2.6 m). Seeded per vehicle."""
+
+    WANDER_PER_MS, WANDER_TAU_S = 0.1, 1.25
+    JUMP_RATE, JUMP_STD, JUMP_MAX = 1.2, 0.55, 1.6
+
+    def __init__(self, seed: int):
+        self.rng = np.random.default_rng(seed)
+        self._drive = 0.0         # the OU error before the low-pass
+        self.local = 0.0          # m the reported local height is above the vehicle's own
+        self.global_offset = 0.0  # m the reported global altitude is above the reported local height
+
+    def step(self, dt: float, speed: float) -> None:
+        a = math.exp(-dt / self.WANDER_TAU_S)
+        # the low-pass halves the OU's variance: its std is sqrt(2) times the wander's
+        std = math.sqrt(2.0) * self.WANDER_PER_MS * speed
+        self._drive = a * self._drive + std * math.sqrt(1 - a * a) * self.rng.standard_normal()
+        self.local += (self._drive - self.local) * (1 - a)
+        if self.rng.random() < self.JUMP_RATE * dt:
+            self.global_offset = float(np.clip(self.JUMP_STD * self.rng.standard_normal(), -self.JUMP_MAX,
+                                               self.JUMP_MAX))
 
 
 class Refused(Exception):
@@ -137,6 +169,7 @@ class Vehicle:
         self._takeoff_t0 = 0.0
         self._vint = np.zeros((1, 2))      # the slow part of the horizontal velocity response
         self.stats = SetpointStats()
+        self.estimate = HeightEstimate(sysid)
         self._landed_since: float | None = 0.0
         self._armed_at = 0.0
         self._flew = False
@@ -154,6 +187,11 @@ class Vehicle:
     @property
     def altitude(self) -> float:
         return -self.pos[2]
+
+    @property
+    def reported_altitude(self) -> float:
+        """The height above home the vehicle reports in LOCAL_POSITION_NED (its estimate)."""
+        return self.altitude + self.estimate.local
 
     @property
     def landed_state(self) -> int:
@@ -321,6 +359,7 @@ class Vehicle:
         self._respond(target, dt)
         self.pos += self.vel * dt
         self._ground(dt)
+        self.estimate.step(dt, 0.0 if self.landed else math.hypot(self.vel[0], self.vel[1]))
         self._check_fence()
         speed2 = float(self.vel @ self.vel)
         if self.armed:
