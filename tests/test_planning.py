@@ -162,9 +162,12 @@ def test_head_on_lanes_on_the_vehicles_response_with_a_look_ahead_stay_apart(off
 @pytest.mark.looptime
 async def test_a_planned_flight_flies_its_lanes_on_the_vehicles(tmp_path):
     """Through the in-memory autopilots (their velocity lag, the look-ahead): the plan is announced, flown
-    at the speed limit, and the mission reaches the planner's target within a few seconds of the plan."""
+    at the speed limit, and the mission reaches the planner's target within a few seconds of the plan.
+    Velocity setpoints: with them the planner picks lanes on this field (with trajectory setpoints, which
+    PX4 tracks at the full speed, it picks AACC: the next test)."""
     m = mission()
-    await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.1, time_limit=150))
+    await demo(3, tmp_path, "memory", mission=m,
+               settings=FlightConfig(end_fraction=0.1, time_limit=150, setpoint="velocity"))
     ev = events(tmp_path)
     plan = next(e for e in ev if e["event"] == "plan")
     assert plan["chosen"] != "aacc" and "coverage_done" in [e["event"] for e in ev]
@@ -176,6 +179,23 @@ async def test_a_planned_flight_flies_its_lanes_on_the_vehicles(tmp_path):
     speed = np.hypot(V[..., 0], V[..., 1])
     assert np.nanmedian(speed[speed > 0.5]) > 0.75 * m.fleet.u_max       # PX4's slow velocity tail on short lanes
     assert (tmp_path / "plan.json").exists()
+
+
+@pytest.mark.looptime
+async def test_a_planned_flight_with_trajectory_setpoints_flies_as_planned(tmp_path):
+    """The default setpoints: planned with the response to them, flown close to the plan, at z_c, never past
+    u_max (the reference's lead is cut so that PX4's position loop cannot push the vehicle faster)."""
+    m = mission()
+    await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.1, time_limit=150))
+    ev = events(tmp_path)
+    plan = next(e for e in ev if e["event"] == "plan")
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["outcome"] == "completed" and s["t_final"] <= 1.25 * plan["t_target_s"]
+    _head, a = read_ts(tmp_path)
+    V = np.stack([a[:, [5 + 4 * i, 6 + 4 * i]] for i in range(3)], 1)
+    assert np.nanmax(np.hypot(V[..., 0], V[..., 1])) <= m.fleet.u_max + 0.05
+    z = a[:, -3:]
+    assert np.nanmean(np.abs(z - m.fleet.z_c) <= 1.0) > 0.9
 
 
 @pytest.mark.looptime

@@ -2,6 +2,7 @@
 conformance session (tests/conformance.py) against PX4 and the emulator.
 
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py            # the three-way mission (about 2 min)
+    FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py setpoints  # the probe mission per setpoint mode
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py conformance
 
 Prints one JSON object per run (and, for conformance, the README's markdown table on stderr).
@@ -23,6 +24,7 @@ from fleet_bridge.flight import demo, demo_px4, start_homes  # noqa: E402
 from fleet_bridge.px4_sitl import Px4Fleet, api_url  # noqa: E402
 from fleet_bridge.rundir import RunRecorder, read_timeseries  # noqa: E402
 from mission.config import FlightConfig, load_mission  # noqa: E402
+from mission.sensing import ALTITUDE_GATE  # noqa: E402
 from sim.emulator import EmulatedFleet  # noqa: E402
 from sim.simulator import simulate  # noqa: E402
 from sim.sources import scenario_for  # noqa: E402
@@ -41,9 +43,31 @@ def summary_row(kind: str, run: Path) -> dict:
     n = s["drones"]
     speed = np.hypot(*[np.stack([ts[f"v{a}{i}"] for i in range(1, n + 1)]) for a in "xy"])
     at = {f"J_{k}s": round(float(J[np.argmin(np.abs(t - k))]), 4) for k in (10, 20, 30, 40) if t[-1] >= k - 0.1}
-    return {"run": kind, **at, "J_final": round(s["J_final_fraction"], 4), "min_separation_m": s["min_separation"],
-            "max_speed": round(s["max_speed"], 2), "mean_speed": round(float(np.nanmean(speed)), 2),
-            "distance_m": round(s["distance_flown"], 1)}
+    row = {"run": kind, **at, "J_final": round(s["J_final_fraction"], 4), "min_separation_m": s["min_separation"],
+           "max_speed": round(s["max_speed"], 2), "mean_speed": round(float(np.nanmean(speed)), 2),
+           "distance_m": round(s["distance_flown"], 1)}
+    if "z1" in ts:       # flights: the height each vehicle reported, and how much of the time it observed
+        z = np.stack([ts[f"z{i}"] for i in range(1, n + 1)])
+        z_c = json.loads((run / "summary.json").read_text()).get("z_c", 10.0)
+        row.update({"altitude_min_m": round(float(np.nanmin(z)), 2), "altitude_max_m": round(float(np.nanmax(z)), 2),
+                    "within_0.5m": round(float(np.nanmean(np.abs(z - z_c) <= 0.5)), 3),
+                    "observing_share": round(float(np.nanmean(np.abs(z - z_c) <= ALTITUDE_GATE)), 3)})
+    return row
+
+
+async def setpoint_modes(package: str) -> list[dict]:
+    """The probe mission with each setpoint mode, on the emulator (real time) and on PX4 SITL."""
+    m = load_mission(preset="ifac2022", overrides=FIELD)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for mode in ("trajectory", "velocity"):
+            flight = FlightConfig(end_fraction=0.0, time_limit=SECONDS, setpoint=mode)
+            out = Path(tmp) / mode
+            await demo(3, out / "emu", "mavsdk", free_udp_base(3), speed_factor=1.0, mission=m, settings=flight)
+            rows.append({"setpoint": mode, **summary_row("emulator (MAVSDK)", out / "emu")})
+            await demo_px4(3, out / "px4", package, "mavsdk", mission=m, settings=flight)
+            rows.append({"setpoint": mode, **summary_row("PX4 SITL SIH (MAVSDK)", out / "px4")})
+    return rows
 
 
 async def three_way(package: str) -> list[dict]:
@@ -84,7 +108,11 @@ if __name__ == "__main__":
     if not package:
         sys.exit("set FLEET_BRIDGE_PX4_SITL to a PX4 SITL tree or its .tar.gz")
     with stdout_to_stderr():
-        out = [asyncio.run(conformance_run(package))] if sys.argv[1:] == ["conformance"] else \
-            [{"bench": "px4-three-way", **row} for row in asyncio.run(three_way(package))]
+        if sys.argv[1:] == ["conformance"]:
+            out = [asyncio.run(conformance_run(package))]
+        elif sys.argv[1:] == ["setpoints"]:
+            out = [{"bench": "px4-setpoints", **row} for row in asyncio.run(setpoint_modes(package))]
+        else:
+            out = [{"bench": "px4-three-way", **row} for row in asyncio.run(three_way(package))]
     for row in out:
         print(json.dumps(row), flush=True)
