@@ -5,6 +5,8 @@ import pytest
 
 from fleet_bridge.px4_sitl import Px4Error, Px4Fleet
 
+pytestmark = pytest.mark.xdist_group("px4-ports")    # binds PX4 SITL's fixed ports
+
 HOME = [(47.0, 8.0, 400.0)]
 
 
