@@ -211,8 +211,11 @@ class _TlogReader:
             a = a[np.argsort(a[:, 0], kind="stable")]
             a = a[np.concatenate([[True], np.diff(a[:, 0]) > 0])]   # repeated reports dropped
             home = self.home.get(sid)
-            tr = Track(f"{self.path.stem}#{sid}", a[:, 0], a[:, 1], a[:, 2], a[:, 3], home[2] if home else None,
-                       rel=self._height(sid, a[:, 0], a[:, 4]), home=home, photos=self.photos.get(sid, []))
+            rel, alt = self._height(sid, a[:, 0], a[:, 4]), a[:, 3]
+            if rel is not a[:, 4]:      # the altitude the replay flies: the ground under home plus the height
+                alt = (home[2] if home else float(np.median(a[:, 3] - a[:, 4]))) + rel
+            tr = Track(f"{self.path.stem}#{sid}", a[:, 0], a[:, 1], a[:, 2], alt, home[2] if home else None,
+                       rel=rel, home=home, photos=self.photos.get(sid, []))
             if self.no_fix.get(sid):
                 tr.notes.append(("no_fix_dropped", {"track": tr.name, "reports": self.no_fix[sid],
                                                     "detail": "positions without a 3-D fix or at lat = lon = 0"}))

@@ -226,7 +226,7 @@ def test_fly_refuses_risky_autopilot_settings_unless_accepted(tmp_path):
     m = tmp_path / "m.toml"
     m.write_text('preset = "ifac2022"\n')
     base = free_udp_base(3)
-    emu = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "emulate", "--vehicles", "3", "--base-port",
+    emu = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "emulate", "--vehicles", "3", "--listen-base", "0", "--base-port",
                             str(base), "--home", "44.590556,7.491717,0", "--spacing", "2.5"],
                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:

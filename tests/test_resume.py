@@ -82,7 +82,7 @@ def test_resume_after_a_bridge_crash(tmp_path):
 def _emulator(base: int, home: tuple[float, ...], stats, speed_factor: float = 4):
     """`fleet-bridge emulate` for three vehicles at the small mission's start (fresh batteries each start)."""
     lat, lon, alt = home
-    emu = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "emulate", "--vehicles", "3", "--base-port",
+    emu = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "emulate", "--vehicles", "3", "--listen-base", "0", "--base-port",
                             str(base), "--listen-base", "0", "--home", f"{lat},{lon},{alt}", "--spacing", "4",
                             "--speed-factor", str(speed_factor), "--stats-json", str(stats)],
                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
