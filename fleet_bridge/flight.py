@@ -12,8 +12,8 @@ import numpy as np
 from mission.config import FlightConfig, Mission, load_mission
 from mission.errors import InputError
 from mission.frames import FieldFrame
+from mission.response import OffboardResponse
 from sim.sources import scenario_for
-from sim.vehicle import OffboardResponse
 
 from .link import LinkError, VehicleLink
 from .live import LiveState

@@ -16,9 +16,9 @@ class PathFollower:
     def __init__(self, paths: list[np.ndarray], u_max: float, dt: float):
         self.paths = [np.asarray(w, float).reshape(-1, 2) for w in paths]
         self.lengths = np.array([len(w) for w in self.paths], dtype=int)
-        self._way = np.zeros((len(self.paths), max(1, int(self.lengths.max(initial=0))), 2))
+        self.way = np.zeros((len(self.paths), max(1, int(self.lengths.max(initial=0))), 2))   # padded
         for i, w in enumerate(self.paths):
-            self._way[i, :len(w)] = w
+            self.way[i, :len(w)] = w
         self.next = np.zeros(len(self.paths), dtype=int)
         self.u_max, self.dt = u_max, dt
         self._reach = u_max * dt * 0.5
@@ -34,7 +34,7 @@ class PathFollower:
             self._from = p.copy()
         while True:
             live = self.next < self.lengths
-            w = self._way[rows, np.minimum(self.next, self._way.shape[1] - 1)]
+            w = self.way[rows, np.minimum(self.next, self.way.shape[1] - 1)]
             d = w - p
             dist = np.hypot(d[:, 0], d[:, 1])
             leg = w - self._from

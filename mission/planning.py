@@ -31,6 +31,7 @@ from .grid import Box
 from .importance import ImportanceState
 from .neighbourhood import Stencil
 from .paths import PathFollower
+from .response import OffboardResponse, fly_lanes
 from .step import CoverageStep, Dynamics, kinematic_ticks
 from .survey import Footprint, Pattern, survey_paths
 
@@ -111,8 +112,14 @@ def lane_plans(field_box: Box, footprint: Footprint, n: int, sigma: float) -> li
 def flown_track(plan: LanePlan, start: np.ndarray, u_max: float, dt: float, n_ticks: int,
                 dynamics: Dynamics, lookahead: float) -> tuple[np.ndarray, int]:
     """The positions (n_ticks, N, 2) of vehicles with ``dynamics`` flying the plan, steered on p + v lookahead
-    (a flight's track, not the paths'), and the tick after which the plan is done."""
+    (a flight's track, not the paths'), and the tick after which the plan is done. PX4's response
+    (OffboardResponse) flies compiled, the same arithmetic (mission.response.fly_lanes)."""
     f = PathFollower(plan.paths, u_max, dt)
+    if isinstance(dynamics, OffboardResponse):
+        track = np.empty((n_ticks, len(f.paths), 2))
+        last = fly_lanes(f.way, f.lengths.astype(np.int64), np.ascontiguousarray(start, dtype=float), u_max, dt,
+                         lookahead, dynamics.acc, dynamics.vmax, dynamics.velocity_only, dynamics.vint, track)
+        return track[:last], last
     p = np.asarray(start, float).copy()
     v = np.zeros_like(p)
     track = np.empty((n_ticks, len(p), 2))

@@ -1,7 +1,7 @@
 """One PX4-like multirotor: flight modes, arming, offboard and kinematics, in simulated time, no I/O.
 
-Kinematics: a first-order velocity response (time constant TAU) towards the
-mode's velocity target, with the horizontal acceleration limit MPC_ACC_HOR_MAX
+Kinematics: the horizontal velocity response of mission.response (time constant
+TAU) towards the mode's velocity target, with the acceleration limit MPC_ACC_HOR
 and the speed limits MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP/DN. The horizontal
 response, the take-off spool-up and the failsafe without RC follow what the
 real PX4 SITL (SIH) does in the same scripted session (tests/conformance.py). Positions are local
@@ -14,16 +14,12 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
 
 from mission.geometry import inside_polygon
+from mission.response import TAU, horizontal_step
 
 from .px4 import FENCE_ACTIONS, OFFBOARD_LOSS_ACTIONS, PARAMS, Mode
 
-TAU = 0.35            # s, velocity response
-# Measured on the PX4 SITL (SIH) build with the same scripted session (tests/conformance.py):
-VEL_FF = 0.75         # a horizontal velocity target is first reached to this fraction (2.3 of 3 m/s in 2 s) ...
-VEL_TI = 15.0         # s ... and the rest is closed slowly (2.43 m/s after 5 s)
 SPOOLUP_S = 2.5       # s from the take-off command to leaving the ground
 TKO_RAMP_S = 4.0      # s over which the climb speed ramps up to MPC_TKO_SPEED
 POS_GAIN = 1.0        # 1/s, position hold and position setpoints
@@ -37,52 +33,6 @@ SPEED_DRAIN = 1 / 60000.0  # extra per (m/s)^2 per second
 IGNORE_POS = 0b000000000111
 IGNORE_VEL = 0b000000111000
 FRAME_LOCAL_NED, FRAME_LOCAL_OFFSET_NED, FRAME_BODY_NED, FRAME_BODY_OFFSET_NED = 1, 7, 8, 9
-
-
-@njit("void(f8[:, ::1], f8[:, ::1], f8[:, ::1], f8, f8, f8, b1)", cache=True)
-def horizontal_step(vel, vint, target, dt, acc_max, vel_max, velocity_only):
-    """One step of the horizontal velocity response of n vehicles, in place on vel and vint (n, 2): the
-    target cut to vel_max, first-order towards it with the acceleration limit. To velocity-only offboard
-    setpoints PX4 SIH (measured) first reaches VEL_FF of the target and closes the rest slowly (the integral
-    ``vint``, the same slowing down as speeding up); position-controlled modes close their own error (vint is
-    reset). Compiled: every emulated vehicle takes this step 50 times a simulated second."""
-    lim = acc_max * dt
-    gain = min(1.0, dt / TAU)
-    for i in range(vel.shape[0]):
-        hx, hy = target[i, 0], target[i, 1]
-        hs = math.hypot(hx, hy)
-        if hs > vel_max:
-            hx, hy = hx * vel_max / hs, hy * vel_max / hs
-        if velocity_only:
-            vint[i, 0] += (hx - vel[i, 0]) * dt / VEL_TI
-            vint[i, 1] += (hy - vel[i, 1]) * dt / VEL_TI
-            hx, hy = VEL_FF * hx + vint[i, 0], VEL_FF * hy + vint[i, 1]
-        else:
-            vint[i, 0] = vint[i, 1] = 0.0
-        dx, dy = (hx - vel[i, 0]) * gain, (hy - vel[i, 1]) * gain
-        ah = math.hypot(dx, dy)
-        if ah > lim:
-            dx, dy = dx * lim / ah, dy * lim / ah
-        vel[i, 0] += dx
-        vel[i, 1] += dy
-
-
-class OffboardResponse:
-    """N vehicles' horizontal response to offboard setpoints (the emulator's, fitted to PX4 SIH):
-    ``v = response(v, u, dt)``. A flight is planned with it (mission/planning.py). Velocity-only setpoints
-    first reach VEL_FF of u; trajectory setpoints (position with u fed forward) reach u, the position loop
-    closing the lag."""
-
-    def __init__(self, n: int, velocity_only: bool = True):
-        self.acc, self.vmax = float(PARAMS["MPC_ACC_HOR"][0]), float(PARAMS["MPC_XY_VEL_MAX"][0])   # PX4's defaults
-        self.vint = np.zeros((n, 2))
-        self.velocity_only = velocity_only
-
-    def __call__(self, v: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
-        v = np.array(v, dtype=float)
-        horizontal_step(v, self.vint, np.ascontiguousarray(u, dtype=float), dt, self.acc, self.vmax,
-                        self.velocity_only)
-        return v
 
 
 class HeightEstimate:

@@ -134,13 +134,13 @@ def test_crossing_lanes_are_flown_through_the_safety_filter():
 
 @pytest.mark.parametrize("offset", [0.4, 0.05])
 def test_head_on_lanes_on_the_vehicles_response_with_a_look_ahead_stay_apart(offset):
-    """As a flight flies them: PX4's velocity response (sim.vehicle.OffboardResponse) and the bridge's look-ahead.
+    """As a flight flies them: PX4's velocity response (mission.response.OffboardResponse) and the bridge's look-ahead.
     The look-ahead positions of two drones closing at 10 m/s pass through each other 3 m before the drones do;
     rows written on them let the drones through (the 3-vehicle demo met at 0.13 m, the 20-vehicle one at
     0.05 m); and the single integrator's barrier brakes later than 3 m/s2 can stop. Written on where the
     drones are, braking for where they are heading and no faster than they can stop, they keep d_ca."""
+    from mission.response import OffboardResponse
     from mission.step import kinematic_ticks
-    from sim.vehicle import OffboardResponse
 
     # the controller a flight makes (manager._controller): braking at flight.brake_decel
     m = mission(fleet={"start": [[2.0, 10.0], [22.0, 10.0 + offset]]}, run={"duration": 20.0},
@@ -208,3 +208,24 @@ async def test_a_survey_flown_on_the_vehicles_holds_at_its_end(tmp_path):
     _head, a = read_ts(tmp_path)
     V = np.stack([a[:, [5 + 4 * i, 6 + 4 * i]] for i in range(3)], 1)
     assert np.nanmax(np.hypot(V[-20:, :, 0], V[-20:, :, 1])) < 0.2        # hovering at the end, not AACC
+
+
+@pytest.mark.parametrize("velocity_only", [True, False])
+def test_the_compiled_lane_flight_is_the_python_one(velocity_only):
+    """The planner's compiled flight of a lane plan (mission.response.fly_lanes) against PathFollower and
+    OffboardResponse stepped in Python, tick by tick, for every lane plan of the small orchard."""
+    from mission.planning import flown_track
+    from mission.response import OffboardResponse
+    from sim.sources import scenario_for
+
+    sc = scenario_for(mission())
+    m = sc.mission
+    plans = lane_plans(sc.field, sc.footprint(), m.fleet.n, m.sensing.sigma)
+    assert len(plans) >= 4
+    for lp in plans:
+        resp = OffboardResponse(m.fleet.n, velocity_only)
+        fast, last = flown_track(lp, sc.start, m.fleet.u_max, m.run.dt, 900, OffboardResponse(m.fleet.n,
+                                                                                              velocity_only), 0.3)
+        slow, last_py = flown_track(lp, sc.start, m.fleet.u_max, m.run.dt, 900, lambda v, u, dt: resp(v, u, dt), 0.3)
+        assert last == last_py and fast.shape == slow.shape
+        np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-9)

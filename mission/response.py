@@ -1,0 +1,104 @@
+"""How a PX4 multirotor's horizontal velocity answers an offboard setpoint: the model flights are planned with.
+
+Fitted to the real PX4 SITL (SIH) in the same scripted session (tests/conformance.py) and used by the
+emulated vehicle (sim.vehicle), the planner's rollouts and a lane plan's compiled flight (``fly_lanes``).
+No I/O: a real flight's planner imports it as the emulator does.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+TAU = 0.35            # s, velocity response
+# Measured on the PX4 SITL (SIH) build with the same scripted session (tests/conformance.py):
+VEL_FF = 0.75         # a horizontal velocity target is first reached to this fraction (2.3 of 3 m/s in 2 s) ...
+VEL_TI = 15.0         # s ... and the rest is closed slowly (2.43 m/s after 5 s)
+ACC_HOR = 3.0         # m/s2: PX4's MPC_ACC_HOR default (sim.px4.PARAMS)
+XY_VEL_MAX = 12.0     # m/s: PX4's MPC_XY_VEL_MAX default
+
+
+@njit("void(f8[:, ::1], f8[:, ::1], f8[:, ::1], f8, f8, f8, b1)", cache=True)
+def horizontal_step(vel, vint, target, dt, acc_max, vel_max, velocity_only):
+    """One step of the horizontal velocity response of n vehicles, in place on vel and vint (n, 2): the
+    target cut to vel_max, first-order towards it with the acceleration limit. To velocity-only offboard
+    setpoints PX4 SIH (measured) first reaches VEL_FF of the target and closes the rest slowly (the integral
+    ``vint``, the same slowing down as speeding up); position-controlled modes close their own error (vint is
+    reset). Compiled: every emulated vehicle takes this step 50 times a simulated second."""
+    lim = acc_max * dt
+    gain = min(1.0, dt / TAU)
+    for i in range(vel.shape[0]):
+        hx, hy = target[i, 0], target[i, 1]
+        hs = math.hypot(hx, hy)
+        if hs > vel_max:
+            hx, hy = hx * vel_max / hs, hy * vel_max / hs
+        if velocity_only:
+            vint[i, 0] += (hx - vel[i, 0]) * dt / VEL_TI
+            vint[i, 1] += (hy - vel[i, 1]) * dt / VEL_TI
+            hx, hy = VEL_FF * hx + vint[i, 0], VEL_FF * hy + vint[i, 1]
+        else:
+            vint[i, 0] = vint[i, 1] = 0.0
+        dx, dy = (hx - vel[i, 0]) * gain, (hy - vel[i, 1]) * gain
+        ah = math.hypot(dx, dy)
+        if ah > lim:
+            dx, dy = dx * lim / ah, dy * lim / ah
+        vel[i, 0] += dx
+        vel[i, 1] += dy
+
+
+class OffboardResponse:
+    """N vehicles' horizontal response to offboard setpoints: ``v = response(v, u, dt)``. Velocity-only
+    setpoints first reach VEL_FF of u; trajectory setpoints (position with u fed forward) reach u, the
+    position loop closing the lag."""
+
+    def __init__(self, n: int, velocity_only: bool = True, acc: float = ACC_HOR, vmax: float = XY_VEL_MAX):
+        self.acc, self.vmax = float(acc), float(vmax)
+        self.vint = np.zeros((n, 2))
+        self.velocity_only = velocity_only
+
+    def __call__(self, v: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        v = np.array(v, dtype=float)
+        horizontal_step(v, self.vint, np.ascontiguousarray(u, dtype=float), dt, self.acc, self.vmax,
+                        self.velocity_only)
+        return v
+
+
+@njit("i8(f8[:, :, ::1], i8[::1], f8[:, ::1], f8, f8, f8, f8, f8, b1, f8[:, ::1], f8[:, :, ::1])", cache=True)
+def fly_lanes(way, lengths, start, u_max, dt, lookahead, acc, vmax, velocity_only, vint, track):
+    """The flight of a lane plan by vehicles with this response, steered on p + v lookahead, written into
+    ``track`` (n_ticks, N, 2); returns the tick after which every drone is done (n_ticks if not). The same
+    arithmetic as mission.paths.PathFollower.command and OffboardResponse tick by tick, compiled (the
+    planner screens dozens of plans this way before take-off)."""
+    n, width = way.shape[0], way.shape[1]
+    reach = u_max * dt * 0.5
+    p = start.copy()
+    v = np.zeros((n, 2))
+    u = np.zeros((n, 2))
+    frm = start.copy()
+    nxt = np.zeros(n, np.int64)
+    for k in range(track.shape[0]):
+        track[k] = p
+        done = True
+        for i in range(n):
+            qx, qy = p[i, 0] + lookahead * v[i, 0], p[i, 1] + lookahead * v[i, 1]
+            while True:
+                live = nxt[i] < lengths[i]
+                j = min(nxt[i], width - 1)
+                dx, dy = way[i, j, 0] - qx, way[i, j, 1] - qy
+                dist = math.hypot(dx, dy)
+                passed = -dx * (way[i, j, 0] - frm[i, 0]) + -dy * (way[i, j, 1] - frm[i, 1]) > 0
+                if not (live and (dist <= reach or passed)):
+                    break
+                frm[i, 0], frm[i, 1] = way[i, j, 0], way[i, j, 1]
+                nxt[i] += 1
+            scale = min(u_max, dist / dt) / max(dist, 1e-300) if live else 0.0
+            u[i, 0], u[i, 1] = dx * scale, dy * scale
+            done = done and nxt[i] >= lengths[i]
+        if done:
+            return k + 1
+        horizontal_step(v, vint, u, dt, acc, vmax, velocity_only)
+        for i in range(n):
+            p[i, 0] += v[i, 0] * dt
+            p[i, 1] += v[i, 1] * dt
+    return track.shape[0]
