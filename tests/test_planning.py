@@ -226,6 +226,7 @@ def test_the_compiled_lane_flight_is_the_python_one(velocity_only):
         resp = OffboardResponse(m.fleet.n, velocity_only)
         fast, last = flown_track(lp, sc.start, m.fleet.u_max, m.run.dt, 900, OffboardResponse(m.fleet.n,
                                                                                               velocity_only), 0.3)
-        slow, last_py = flown_track(lp, sc.start, m.fleet.u_max, m.run.dt, 900, lambda v, u, dt: resp(v, u, dt), 0.3)
+        # its bound method is no OffboardResponse: flown_track steps it in Python
+        slow, last_py = flown_track(lp, sc.start, m.fleet.u_max, m.run.dt, 900, resp.__call__, 0.3)
         assert last == last_py and fast.shape == slow.shape
         np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-9)
