@@ -54,6 +54,28 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def cmd_plan(args) -> int:
+    from mission.planning import Choice
+    from sim.sources import scenario_for
+
+    from . import planfile
+    from .flight import plan_for_flight
+
+    m = load_mission(path=args.mission)
+    sc = scenario_for(m, args.priority)
+    for w in sc.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    choice = plan_for_flight(sc, m.flight) or Choice("aacc", None, None)
+    out = Path(args.out)
+    planfile.write(out / "plan.json", choice, sc, m.flight)
+    print(choice.describe(m.plan.target))
+    if choice.plan is not None:
+        files = planfile.qgc_plans(out, choice.plan, sc, m.fleet.u_max)
+        print(f"QGroundControl plans: {', '.join(str(f) for f in files)}")
+    print(f"fly it without planning again: fleet-bridge fly {args.mission} --plan {out / 'plan.json'} --vehicle ...")
+    return 0
+
+
 def _plan(sc, quiet: bool = False) -> None:
     """Plan before take-off (plan.planner = "auto") and say what was chosen."""
     say = None if quiet else (lambda text: print(text, file=sys.stderr, flush=True))
@@ -198,7 +220,8 @@ def cmd_fly(args) -> int:
                               settings=settings,
                               priority=args.priority, broker=_broker(args, m), resume=bool(run),
                               console=_console(args), accept_risk=args.accept_risk,
-                              next_sortie=bool(args.continue_run), signing_key=_signing_key(args)))
+                              next_sortie=bool(args.continue_run), signing_key=_signing_key(args),
+                              plan_file=Path(args.plan) if args.plan else None))
     except PreflightError as e:
         for r in e.report:
             print(f"{'ok  ' if r['ok'] else 'FAIL'} {r['check']}: {r['detail']}")
@@ -525,6 +548,13 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--workdir", help="instances' working directories (default: a temporary folder, removed)")
     p.set_defaults(func=cmd_px4_sitl)
 
+    p = sub.add_parser("plan", help="plan a flight once (plan.json and each vehicle's QGroundControl .plan), to "
+                                    "fly later with fly --plan")
+    p.add_argument("mission", help="mission file (.toml or .yaml)")
+    p.add_argument("--priority", help="priority raster as phi(0)")
+    p.add_argument("--out", required=True, help="folder for plan.json and vehicle_N.plan")
+    p.set_defaults(func=cmd_plan)
+
     p = sub.add_parser("fly", help="fly a mission with PX4 vehicles (SITL or real)")
     p.add_argument("mission", nargs="?", help="mission file (.toml or .yaml); with --resume, the run's own")
     p.add_argument("--vehicle", action="append", required=True,
@@ -534,6 +564,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--priority", help="priority raster as phi(0)")
     p.add_argument("--out", default="runs/flight")
     p.add_argument("--dry-run", action="store_true", help="connect and run the preflight gate only")
+    p.add_argument("--plan", metavar="PLAN_JSON", help="fly this plan (fleet-bridge plan) without planning again; "
+                                                     "refused if it was made for another mission")
     p.add_argument("--resume", metavar="RUN_DIR", help="go on with an interrupted flight from its last psi")
     p.add_argument("--continue", dest="continue_run", metavar="RUN_DIR",
                    help="the run's next sortie: take off again (fresh batteries) and go on from its psi")

@@ -12,9 +12,12 @@ import numpy as np
 from mission.config import FlightConfig, Mission, load_mission
 from mission.errors import InputError
 from mission.frames import FieldFrame
+from mission.planning import Choice
 from mission.response import OffboardResponse
+from mission.scenario import Scenario
 from sim.sources import scenario_for
 
+from . import planfile
 from .link import LinkError, VehicleLink
 from .live import LiveState
 from .manager import MissionManager, PreflightError
@@ -107,11 +110,19 @@ async def _run_with_signals(mgr: MissionManager, rec: RunRecorder) -> dict:
                 pass
 
 
+def plan_for_flight(sc: Scenario, fs: FlightConfig) -> Choice | None:
+    """The plan before take-off, with PX4's response to the flight's setpoints (the emulator's, fitted to SIH)
+    and the flight's look-ahead."""
+    n = sc.mission.fleet.n
+    return sc.plan_flight(lambda text: print(text, file=sys.stderr, flush=True),
+                          lambda: OffboardResponse(n, fs.setpoint == "velocity"), fs.lookahead)
+
+
 async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = "mavsdk", dry_run: bool = False,
               settings: FlightConfig | None = None, priority=None, on_manager=None, broker=None,
               resume: bool = False, links: list[VehicleLink] | None = None,
               console: OperatorOptions | None = None, accept_risk: bool = True, next_sortie: bool = False,
-              signing_key: bytes | None = None) -> dict:
+              signing_key: bytes | None = None, plan_file: Path | None = None) -> dict:
     """Connect, preflight and (unless dry_run) fly the mission; returns the summary or the preflight report.
 
     ``resume``: ``out`` is the run directory of an interrupted flight; its mission and its last psi
@@ -120,6 +131,8 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
     ``signing_key``: MAVLink 2 signing on every link (pymavlink backend). ``links``: ready links
     (the in-memory fleet) instead of vehicle URLs. ``console``: the operator's web view and status line.
     ``accept_risk``: risky autopilot settings warn instead of refusing (the fly command refuses by default).
+    ``plan_file``: a plan.json from ``fleet-bridge plan``, flown without planning again once it is found
+    to be made for this mission.
     """
     out = Path(out)
     latest = None
@@ -130,11 +143,11 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
     sc = scenario_for(m, priority)
     if latest is not None:
         sc.state.restore(np.load(out / "psi" / "latest.npy"))
+    elif plan_file is not None:          # made before (fleet-bridge plan): checked, not planned again
+        sc.plan = planfile.read(plan_file, sc, settings or sc.mission.flight)
+        print(f"plan: {sc.plan.label} (from {plan_file}, made for this mission)", file=sys.stderr)
     elif not dry_run:   # before connecting (a resumed flight goes on with AACC from its saved psi)
-        n, fs = sc.mission.fleet.n, settings or sc.mission.flight
-        # planned with PX4's response to the flight's setpoints (the emulator's, fitted to SIH) and the look-ahead
-        choice = sc.plan_flight(lambda text: print(text, file=sys.stderr, flush=True),
-                                lambda: OffboardResponse(n, fs.setpoint == "velocity"), fs.lookahead)
+        choice = plan_for_flight(sc, settings or sc.mission.flight)
         if choice is not None:
             print(choice.describe(sc.mission.plan.target), file=sys.stderr)
     m = sc.mission                       # a priority raster may carry the field frame
