@@ -89,7 +89,16 @@ def _log_tlogs(links: list[VehicleLink], tlogs: Path, rec: RunRecorder) -> None:
             rec.event("tlog", file=str(src.relative_to(tlogs.parent)), url=ln.url, sysid=ln.state.sysid)
 
 
-async def _run_with_signals(mgr: MissionManager, rec: RunRecorder) -> dict:
+async def _judged(mgr: MissionManager, rec: RunRecorder) -> None:
+    """The preflight gate; a refusal closes the run directory with its report."""
+    try:
+        await mgr.judge()
+    except PreflightError as e:
+        rec.close(completed=False, preflight=e.report)
+        raise
+
+
+async def _run_with_signals(mgr: MissionManager, rec: RunRecorder, judged: bool = False) -> dict:
     """Fly, with SIGINT/SIGTERM turned into an abort (land everyone, keep the run)."""
     loop = asyncio.get_running_loop()
     try:
@@ -98,7 +107,7 @@ async def _run_with_signals(mgr: MissionManager, rec: RunRecorder) -> dict:
     except (NotImplementedError, RuntimeError):
         pass
     try:
-        return await mgr.run()
+        return await mgr.run(judged)
     except PreflightError as e:
         rec.close(completed=False, preflight=e.report)
         raise
@@ -146,10 +155,8 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
     elif plan_file is not None:          # made before (fleet-bridge plan): checked, not planned again
         sc.plan = planfile.read(plan_file, sc, settings or sc.mission.flight)
         print(f"plan: {sc.plan.label} (from {plan_file}, made for this mission)", file=sys.stderr)
-    elif not dry_run:   # before connecting (a resumed flight goes on with AACC from its saved psi)
-        choice = plan_for_flight(sc, settings or sc.mission.flight)
-        if choice is not None:
-            print(choice.describe(sc.mission.plan.target), file=sys.stderr)
+    # else planned once the vehicles passed the preflight (a resumed flight goes on with AACC from its psi)
+    to_plan = latest is None and plan_file is None and not dry_run
     m = sc.mission                       # a priority raster may carry the field frame
     frame = FieldFrame(m.field.origin, m.field.heading_deg)
     tlogs = out / "tlogs"
@@ -180,7 +187,7 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
     try:
         async with OperatorConsole(console or OperatorOptions(status=False, verbose=True), live) as op:
             return await _connect_and_fly(sc, links, frame, rec, settings, telemetry, latest, on_manager,
-                                          dry_run, tlogs, op, accept_risk, next_sortie)
+                                          dry_run, tlogs, op, accept_risk, next_sortie, to_plan)
     finally:
         await asyncio.gather(*(ln.close() for ln in links), return_exceptions=True)
         if not rec.closed:
@@ -190,7 +197,7 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
 
 
 async def _connect_and_fly(sc, links, frame, rec, settings, telemetry, latest, on_manager, dry_run, tlogs,
-                           op: OperatorConsole, accept_risk: bool, next_sortie: bool) -> dict:
+                           op: OperatorConsole, accept_risk: bool, next_sortie: bool, to_plan: bool) -> dict:
     await asyncio.gather(*(ln.connect() for ln in links))
     _log_tlogs(links, tlogs, rec)
     mgr = MissionManager(sc, links, frame, rec, settings)
@@ -205,7 +212,13 @@ async def _connect_and_fly(sc, links, frame, rec, settings, telemetry, latest, o
         rep = await mgr.preflight()
         rec.close(completed=True, dry_run=True)
         return {"preflight": rep}
-    s = await _run_with_signals(mgr, rec)
+    if to_plan:     # the gate first, so that a refusal costs seconds; then the plan, the links kept alive
+        await _judged(mgr, rec)
+        choice = await asyncio.to_thread(plan_for_flight, sc, settings or sc.mission.flight)
+        if choice is not None:
+            print(choice.describe(sc.mission.plan.target), file=sys.stderr)
+            rec.planned(choice)
+    s = await _run_with_signals(mgr, rec, judged=to_plan)
     op.live.finished = s.get("outcome", "ended")
     return s
 

@@ -299,10 +299,17 @@ class MissionManager:
             check(f"vehicle {sysid} {name}", not why or self.accept_risk, detail)
 
     # -- the mission --------------------------------------------------------------
-    async def run(self) -> dict:
+    async def judge(self) -> list[dict]:
+        """The preflight gate: its report, or PreflightError when a check fails."""
         rep = await self.preflight()
         if not all(r["ok"] for r in rep):
             raise PreflightError(rep)
+        return rep
+
+    async def run(self, judged: bool = False) -> dict:
+        """Fly the mission; ``judged``: the preflight gate has passed already (judge)."""
+        if not judged:
+            await self.judge()
         rejoin = self.resuming and all(mb.link.state.armed and not mb.link.state.landed for mb in self.fleet)
         try:
             await self._fences(required=not rejoin)

@@ -32,6 +32,7 @@ from mission.errors import FleetBridgeError
 from mission.frames import FieldFrame
 from mission.metrics import RunningSummary
 from mission.photos import Photos, VirtualCamera
+from mission.planning import Choice
 from mission.scenario import Scenario
 from mission.sensing import observing
 from mission.step import TickRecord
@@ -143,8 +144,7 @@ class RunRecorder:
         self.event("start", mission=sc.mission.name, drones=self.n, grid=list(sc.grid.shape),
                    J0=sc.state.J0, dropped_fraction=comp.dropped_fraction)
         if sc.plan is not None and not resume:
-            (self.dir / "plan.json").write_text(json.dumps(sc.plan.summary(), indent=2))
-            self.event("plan", chosen=sc.plan.label, t_target_s=sc.plan.t_target, wall_s=round(sc.plan.wall_s, 2))
+            self.planned(sc.plan)
         if comp.dropped_fraction > 0.005:
             self.event("warning", message=f"{100 * comp.dropped_fraction:.2f} % of the importance is seen from "
                                           "outside the drone grid and cannot be covered")
@@ -159,6 +159,11 @@ class RunRecorder:
             data["ground"] = np.array([gg.x0, gg.y0, gg.cx, gg.cy, gg.nx, gg.ny], float)
             data["phi0"] = sc.vfield.phi0.astype(np.float32)
         np.savez_compressed(self.dir / "field.npz", **data)
+
+    def planned(self, plan: Choice) -> None:
+        """The flight's plan: plan.json (every candidate's figures) and a plan event."""
+        (self.dir / "plan.json").write_text(json.dumps(plan.summary(), indent=2))
+        self.event("plan", chosen=plan.label, t_target_s=plan.t_target, wall_s=round(plan.wall_s, 2))
 
     def event(self, kind: str, t: float | None = None, **fields) -> None:
         rec = {"wall": time.time(), "event": kind}

@@ -114,3 +114,29 @@ def test_the_plan_command_writes_the_plan_and_qgroundcontrol_files(tmp_path):
                         str(tmp_path / "p" / "plan.json"), "--vehicle", "udpin://127.0.0.1:9", "--dry-run",
                         "--out", str(tmp_path / "f")], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "fleet changed" in r.stderr, r.stderr[-2000:]
+
+
+@pytest.mark.looptime
+async def test_a_preflight_refusal_comes_before_the_planning(tmp_path, capfd):
+    """The gate judges the vehicles first: a refusal does not wait for the plan (the orchard's plan takes
+    seconds), and the run directory keeps the refused report, no plan."""
+    from fleet_bridge.flight import demo
+    from fleet_bridge.manager import PreflightError
+
+    with pytest.raises(PreflightError, match="duplicated: \\[2\\]"):
+        await demo(3, tmp_path, "memory", mission=mission(), fleet_options={"sysids": [1, 2, 2]})
+    assert "planning: screening" not in capfd.readouterr().err
+    assert not (tmp_path / "plan.json").exists() and "plan" not in [e["event"] for e in events(tmp_path)]
+    assert json.loads((tmp_path / "summary.json").read_text())["preflight"]
+
+
+@pytest.mark.looptime
+async def test_a_flight_is_planned_after_its_preflight_with_the_links_open(tmp_path):
+    from fleet_bridge.flight import demo
+
+    m = vmission()
+    s = await demo(3, tmp_path, "memory", mission=m, settings=m.flight.model_copy(
+        update={"end_fraction": 0.1, "time_limit": 150}))
+    kinds = [e["event"] for e in events(tmp_path)]
+    assert kinds.index("preflight") < kinds.index("plan") < kinds.index("fence") < kinds.index("arming")
+    assert s["plan"] != "aacc" and (tmp_path / "plan.json").exists()
