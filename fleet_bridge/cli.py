@@ -266,6 +266,34 @@ def _positive_or_zero(text: str) -> float:
     return v
 
 
+def _size(text: str) -> tuple[float, float]:
+    """W,H in metres, both finite and > 0 (an empty field has nothing to draw)."""
+    try:
+        w, h = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text}: give W,H in metres") from None
+    if not (math.isfinite(w) and math.isfinite(h) and w > 0 and h > 0):
+        raise argparse.ArgumentTypeError(f"{text}: W and H must be finite and > 0 m")
+    return w, h
+
+
+def _finite(text: str) -> float:
+    v = float(text)
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"{text}: must be a finite number")
+    return v
+
+
+def _latlon(text: str) -> tuple[float, float]:
+    try:
+        lat, lon = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text}: give LAT,LON in degrees") from None
+    if not (abs(lat) <= 90 and abs(lon) <= 180):
+        raise argparse.ArgumentTypeError(f"{text}: latitude within +-90 and longitude within +-180 degrees")
+    return lat, lon
+
+
 def _fault_spec(item: str, attr: str, n: int) -> tuple[int, float]:
     """``I:T`` of --silent-at and its kin: a vehicle that exists and a finite time >= 0."""
     flag = "--" + attr.replace("_", "-")
@@ -330,17 +358,27 @@ def cmd_emulate(args) -> int:
     from sim.emulator import EmulatedFleet
 
     home = _home(args.home)
+    where: dict = {"home": home, "spacing": args.spacing}
+    if args.mission:          # at the mission's start positions, as demo and px4-sitl put them
+        from .flight import start_homes
+        homes = start_homes(load_mission(path=args.mission))
+        if len(homes) != args.vehicles:
+            raise InputError(f"--mission {args.mission}: {len(homes)} start positions for --vehicles "
+                             f"{args.vehicles}")
+        where = {"homes": homes}
+    # the faults are checked before any port is taken: bad input costs nothing
+    faults = [(attr, *_fault_spec(item, attr, args.vehicles))
+              for spec, attr in ((args.silent_at, "silent_at"), (args.gps_loss_at, "gps_loss_at"),
+                                 (args.low_battery_at, "low_battery_at"), (args.rc_takeover_at, "rc_takeover_at"))
+              for item in spec or []]
 
     async def run():
-        async with EmulatedFleet(args.vehicles, base_port=args.base_port, home=home, spacing=args.spacing,
+        async with EmulatedFleet(args.vehicles, base_port=args.base_port, **where,
                                  speed_factor=args.speed_factor, loss=args.loss, latency=args.latency,
                                  listen_base=args.listen_base, camera=not args.no_camera,
                                  signing_key=_signing_key(args)) as fleet:
-            for spec, attr in ((args.silent_at, "silent_at"), (args.gps_loss_at, "gps_loss_at"),
-                               (args.low_battery_at, "low_battery_at"), (args.rc_takeover_at, "rc_takeover_at")):
-                for item in spec or []:
-                    i, t = _fault_spec(item, attr, args.vehicles)
-                    setattr(fleet.vehicles[i - 1].faults, attr, t)
+            for attr, i, t in faults:
+                setattr(fleet.vehicles[i - 1].faults, attr, t)
             for ev in fleet.vehicles:
                 print(f"vehicle {ev.sysid}: UDP {ev.port} -> {ev.target[0]}:{ev.target[1]}, home {ev.home}",
                       flush=True)
@@ -424,9 +462,7 @@ def cmd_synth_orchard(args) -> int:
 
     from sim.orchard import synth_orthomosaic
 
-    w, h = (float(v) for v in args.size.split(","))
-    lat, lon = (float(v) for v in args.origin.split(","))
-    bands, mask, profile, _ = synth_orthomosaic((w, h), args.pixel, args.heading, (lat, lon), args.crs, args.seed)
+    bands, mask, profile, _ = synth_orthomosaic(args.size, args.pixel, args.heading, args.origin, args.crs, args.seed)
     with rasterio.open(args.out, "w", **profile) as ds:
         ds.write(bands)
         for i, name in enumerate(("Blue", "Green", "Red", "RedEdge", "NIR"), 1):
@@ -587,6 +623,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--vehicles", type=int, default=3)
     p.add_argument("--base-port", type=int, default=14540, help="vehicle i sends to this + i")
     p.add_argument("--listen-base", type=int, default=14580, help="vehicle i listens on this + i (0: any)")
+    p.add_argument("--mission", help="put the vehicles at this mission's start positions (instead of --home)")
     p.add_argument("--home", default="47.397742,8.545594,488.0", help="LAT,LON,ALT of vehicle 1")
     p.add_argument("--spacing", type=float, default=2.5, help="m between homes, eastwards")
     p.add_argument("--speed-factor", type=float, default=1.0)
@@ -635,10 +672,10 @@ def parser() -> argparse.ArgumentParser:
     p = sub.add_parser("synth-orchard", help="synthetic multispectral orthomosaic of an orchard and its canopy mask")
     p.add_argument("--out", required=True)
     p.add_argument("--mask-out")
-    p.add_argument("--size", default="30,40", help="W,H of the field in m (rows along H)")
-    p.add_argument("--pixel", type=float, default=0.05, help="m")
-    p.add_argument("--heading", type=float, default=0.0, help="bearing of the rows, degrees")
-    p.add_argument("--origin", default="44.590556,7.491667", help="LAT,LON of the field corner")
+    p.add_argument("--size", type=_size, default=(30.0, 40.0), help="W,H of the field in m (rows along H)")
+    p.add_argument("--pixel", type=_positive, default=0.05, help="m")
+    p.add_argument("--heading", type=_finite, default=0.0, help="bearing of the rows, degrees")
+    p.add_argument("--origin", type=_latlon, default=(44.590556, 7.491667), help="LAT,LON of the field corner")
     p.add_argument("--crs", default="utm", help="utm or EPSG:4326")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_synth_orchard)

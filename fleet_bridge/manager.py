@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mav
 
 from mission.config import FlightConfig
 from mission.controller import CoverageController
@@ -210,8 +211,11 @@ class MissionManager:
         rep: list[dict] = []
 
         def complete(st: VehicleState) -> bool:
+            """Everything the gate judges has been heard (the landed state too: EXTENDED_SYS_STATE may come
+            seconds after the positions, and judging without it blamed the vehicle)."""
             ready = st.prearm_ok or (self.resuming and st.armed)
-            return st.t is not None and st.home is not None and st.battery == st.battery and st.gps_fix > 0 and ready
+            return st.t is not None and st.home is not None and st.battery == st.battery and st.gps_fix > 0 \
+                and st.landed_state != mav.MAV_LANDED_STATE_UNDEFINED and ready
 
         # lossy or slow links: give every vehicle's telemetry a moment to arrive before judging it
         await self._until(lambda: all(complete(mb.link.state) for mb in self.fleet), self.s.preflight_wait)
@@ -235,8 +239,10 @@ class MissionManager:
             if self.resuming and st.armed and not st.landed:
                 check(f"vehicle {st.sysid} in flight (resuming)", True, f"at {st.height:.1f} m, mode {st.mode}")
             else:
+                heard = st.landed_state != mav.MAV_LANDED_STATE_UNDEFINED
                 check(f"vehicle {st.sysid} landed", st.landed and not st.armed,
-                      f"landed state {st.landed_state}, armed {st.armed}")
+                      f"landed state {st.landed_state}, armed {st.armed}" if heard else
+                      f"no landed state (EXTENDED_SYS_STATE) heard in {self.s.preflight_wait:g} s")
                 why = st.last_warning()
                 check(f"vehicle {st.sysid} pre-arm checks", st.prearm_ok,
                       "pass" if st.prearm_ok else f"the autopilot reports them failing in mode {st.mode}"
@@ -244,9 +250,11 @@ class MissionManager:
             if st.t is not None:
                 self._read(mb)
             box = self.sc.flight_box
-            check(f"vehicle {st.sysid} inside the flight box", box.contains(mb.p),
+            inside = bool(box.contains(mb.p))
+            check(f"vehicle {st.sysid} inside the flight box", inside,
                   f"at ({mb.p[0]:.1f}, {mb.p[1]:.1f}) m, box x [{box.x0:.1f}, {box.x1:.1f}] y [{box.y0:.1f}, "
-                  f"{box.y1:.1f}]")
+                  f"{box.y1:.1f}]" + ("" if inside else "; put the vehicles over the field (field.origin is its "
+                                      "corner; emulate --mission FILE starts emulated ones at the mission's starts)"))
             await self._settings_checks(mb, check)
         if len(self.fleet) > 1:
             d = closest_pair(np.array([mb.p for mb in self.fleet]))[2]

@@ -40,6 +40,14 @@ CASES = [
     ("replay max speed", {}, ["replay", "x.tlog", "--max-speed", "0", "--out", "r"], "--max-speed"),
     ("priority-map radius", {}, ["priority-map", "o.tif", "--opening-m", "-1", "--out", "p.tif"], "--opening-m"),
     ("coverage-quality on nothing", {}, ["coverage-quality", "missing_run"], "missing_run"),
+    ("synth-orchard of no size", {}, ["synth-orchard", "--size", "0,0", "--out", "o.tif"], "--size: 0,0: W and H"),
+    ("synth-orchard size garbage", {}, ["synth-orchard", "--size", "big", "--out", "o.tif"], "give W,H"),
+    ("synth-orchard pixel nan", {}, ["synth-orchard", "--pixel", "nan", "--out", "o.tif"], "--pixel: nan"),
+    ("synth-orchard origin off the earth", {}, ["synth-orchard", "--origin", "95,7", "--out", "o.tif"],
+     "latitude within"),
+    ("a plan that is no plan", {"m.toml": 'preset = "ifac2022"\n', "p.json": "[]"},
+     ["fly", "m.toml", "--plan", "p.json", "--vehicle", "udpin://127.0.0.1:9", "--out", "f"],
+     "--plan p.json: not a plan file"),
 ]
 
 

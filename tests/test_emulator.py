@@ -1,6 +1,7 @@
 """The MAVLink emulator flown by real clients: MAVSDK 4.x and plain pymavlink."""
 import asyncio
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -391,3 +392,28 @@ def test_the_fleet_process_ends_when_the_bridge_is_killed(tmp_path):
             pytest.fail(f"the emulator process {child} outlived the killed bridge")
     finally:
         bridge.kill()
+
+
+def test_emulate_puts_the_vehicles_at_a_missions_starts(tmp_path):
+    """emulate --mission: the homes are the mission's start positions (the default homes are PX4's, in Zurich,
+    over no mission's field), so that fly's preflight finds them inside the flight box."""
+    from fleet_bridge.flight import start_homes
+    from mission.config import load_mission
+
+    mf = tmp_path / "m.toml"
+    mf.write_text('preset = "ifac2022"\n')
+    base = free_udp_base(3)
+    p = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "emulate", "--vehicles", "3", "--mission", str(mf),
+                          "--listen-base", "0", "--base-port", str(base)], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        lines = [p.stdout.readline() for _ in range(3)]
+    finally:
+        p.send_signal(signal.SIGINT)
+        p.communicate(timeout=30)
+    homes = [tuple(float(v) for v in ln.split("home (")[1].rstrip(")\n").split(", ")) for ln in lines]
+    for got, want in zip(homes, start_homes(load_mission(path=mf))):
+        assert np.allclose(got[:2], want[:2], atol=1e-8), (got, want)
+    r = subprocess.run([sys.executable, "-m", "fleet_bridge.cli", "emulate", "--vehicles", "2", "--mission", str(mf)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "3 start positions for --vehicles 2" in r.stderr, r.stderr

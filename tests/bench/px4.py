@@ -3,6 +3,7 @@ conformance session (tests/conformance.py) against PX4 and the emulator.
 
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py            # the three-way mission (about 2 min)
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py setpoints  # the probe mission per setpoint mode
+    FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py orchard    # the orchard preset per mode (25 min)
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py conformance
 
 Prints one JSON object per run (and, for conformance, the README's markdown table on stderr).
@@ -53,6 +54,40 @@ def summary_row(kind: str, run: Path) -> dict:
                     "within_0.5m": round(float(np.nanmean(np.abs(z - z_c) <= 0.5)), 3),
                     "observing_share": round(float(np.nanmean(np.abs(z - z_c) <= ALTITUDE_GATE)), 3)})
     return row
+
+
+def orchard_row(kind: str, run: Path) -> dict:
+    """The orchard flight against its plan: predicted and flown t10, J every minute, height, speed."""
+    s = json.loads((run / "summary.json").read_text())
+    ev = [json.loads(line) for line in (run / "events.jsonl").read_text().splitlines()]
+    plan = next((e for e in ev if e["event"] == "plan"), {})
+    ts = read_timeseries(run)
+    t, J = ts["t"] - ts["t"][0], ts["J"] / s["J0"]
+    row = summary_row(kind, run)
+    for k in ("J_10s", "J_20s", "J_30s", "J_40s"):
+        row.pop(k, None)
+    row.update({f"J_{k}s": round(float(J[np.argmin(np.abs(t - k))]), 4) for k in (60, 120, 180, 240)
+                if t[-1] >= k - 0.1})
+    hit = np.flatnonzero(J <= 0.1)
+    flown = float(t[hit[0]]) if hit.size else None
+    row.update({"plan": plan.get("chosen"), "t10_predicted_s": plan.get("t_target_s"),
+                "t10_flown_s": None if flown is None else round(flown, 1), "outcome": s.get("outcome")})
+    return row
+
+
+async def orchard(package: str) -> list[dict]:
+    """The orchard preset (300 s) on 3 PX4 SIH vehicles and on the emulator (2x), per setpoint mode."""
+    m = load_mission(preset="orchard", overrides={"run": {"duration": 300.0}})
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for mode in ("trajectory", "velocity"):
+            flight = m.flight.model_copy(update={"setpoint": mode, "end_fraction": 0.0})
+            out = Path(tmp) / mode
+            await demo(3, out / "emu", "mavsdk", free_udp_base(3), speed_factor=2.0, mission=m, settings=flight)
+            rows.append({"setpoint": mode, **orchard_row("emulator (MAVSDK, 2x)", out / "emu")})
+            await demo_px4(3, out / "px4", package, "mavsdk", mission=m, settings=flight)
+            rows.append({"setpoint": mode, **orchard_row("PX4 SITL SIH (MAVSDK)", out / "px4")})
+    return rows
 
 
 async def setpoint_modes(package: str) -> list[dict]:
@@ -110,6 +145,8 @@ if __name__ == "__main__":
     with stdout_to_stderr():
         if sys.argv[1:] == ["conformance"]:
             out = [asyncio.run(conformance_run(package))]
+        elif sys.argv[1:] == ["orchard"]:
+            out = [{"bench": "px4-orchard", **row} for row in asyncio.run(orchard(package))]
         elif sys.argv[1:] == ["setpoints"]:
             out = [{"bench": "px4-setpoints", **row} for row in asyncio.run(setpoint_modes(package))]
         else:
