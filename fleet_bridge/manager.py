@@ -38,7 +38,10 @@ if TYPE_CHECKING:
 WAKE_S = 0.5       # s: waits on vehicle messages also wake this often (a silent fleet sends none)
 TRUST_REPORT_S = 5.0   # s between reports of dropped or disbelieved messages, per vehicle
 PILOT_MODES = ("POSCTL", "ALTCTL", "MANUAL", "STABILIZED", "ACRO")   # modes only an RC pilot flies
-OFFBOARD_CONFIRM_S = 3.0   # s for a vehicle to report OFFBOARD after the request (heartbeats are 1 Hz)
+OFFBOARD_CONFIRM_S = 3.0   # s for a vehicle to report OFFBOARD after the request (heartbeats are 1 Hz) ...
+OFFBOARD_TRIES = 3         # ... requests before it is given up (PX4 SITL left one in HOLD after the first, 1 in 3)
+STEP_DEADLINE_S = 15.0     # s per vehicle for arming, take-off or offboard to be accepted, tried again meanwhile:
+RETRY_BACKOFF_S = (0.5, 1.0, 2.0, 4.0)   # PX4 answers TEMPORARILY_REJECTED until its checks pass
 ACK_GRACE = 3.0    # s: how long a command without acknowledgement may take to show in telemetry
 
 
@@ -91,6 +94,7 @@ class Member:
     offboard_seen: bool = False         # a heartbeat said OFFBOARD after the bridge asked for it
     handed_over: bool = False           # a pilot or the autopilot's failsafe has it: never commanded again
     offboard_wall: float = 0.0          # clock() when offboard was last (re)started: older heartbeats say nothing
+    offboard_tries: int = 0             # offboard requests so far
     seen_untrusted: int = 0             # dropped messages already reported ...
     seen_rejected: int = 0              # ... and positions not believed
     seen_stream_faults: int = 0         # ... and setpoint sends that failed
@@ -373,6 +377,26 @@ class MissionManager:
             self.event("ack_lost", vehicle=mb.link.state.sysid, command=what,
                        detail="no acknowledgement, but the vehicle reports it done")
 
+    async def _retrying(self, mb: Member, what: str, command: Callable[[], Awaitable[None]],
+                        done: Callable[[VehicleState], bool]) -> None:
+        """A step tried again with backoff until the vehicle takes it or STEP_DEADLINE_S runs out (an autopilot
+        that is not ready yet refuses for a while); never once a pilot or the operator's abort has it. Events
+        say how many tries it took."""
+        end = clock() + STEP_DEADLINE_S
+        for tries in range(1, 1000):
+            try:
+                await self._confirmed(mb, what, command(), done)
+            except LinkError as e:
+                wait = RETRY_BACKOFF_S[min(tries, len(RETRY_BACKOFF_S)) - 1]
+                if mb.handed_over or self._abort.is_set() or clock() + wait > end:
+                    raise
+                self.event("retry", vehicle=mb.link.state.sysid, step=what, attempt=tries, error=str(e))
+                await asyncio.sleep(wait)
+                continue
+            if tries > 1:
+                self.event("step_done", vehicle=mb.link.state.sysid, step=what, tries=tries)
+            return
+
     @staticmethod
     def _lost(mb: Member) -> bool:
         return mb.why_out.startswith("silent")
@@ -420,10 +444,13 @@ class MissionManager:
     async def _take_off(self) -> None:
         z_c = self.m.fleet.z_c
         self.event("arming")
-        await self._all(lambda mb: self._confirmed(mb, "arm", mb.link.arm(), lambda st: st.armed), what="arm")
-        await self._all(lambda mb: self._confirmed(mb, "takeoff", mb.link.takeoff(z_c),
-                                                   lambda st: st.mode == "TAKEOFF" or st.height > 0.5),
-                        what="takeoff")
+        async def up(mb: Member) -> None:
+            """Each vehicle on its own: armed, then told to take off at once (PX4 disarms an armed vehicle
+            that has not taken off within COM_DISARM_PRFLT), whatever the others are doing."""
+            await self._retrying(mb, "arm", mb.link.arm, lambda st: st.armed)
+            await self._retrying(mb, "takeoff", lambda: mb.link.takeoff(z_c),
+                                 lambda st: st.mode == "TAKEOFF" or st.height > 0.5)
+        await self._all(up, what="arm and take off")
         self.event("takeoff", altitude=z_c)
 
         def low(mb: Member) -> bool:
@@ -442,7 +469,10 @@ class MissionManager:
         for mb in self.fleet:
             self._stop(mb)
             mb.offboard_wall = clock()
-        await self._all(lambda mb: mb.link.start_offboard(), what="offboard start")
+        await self._all(lambda mb: self._retrying(mb, "offboard", mb.link.start_offboard,
+                                                  lambda st: st.mode == "OFFBOARD"), what="offboard start")
+        for mb in self.fleet:
+            mb.offboard_tries = 1
         self.event("offboard")
         await self._cameras_on()
 
@@ -753,8 +783,16 @@ class MissionManager:
                 mb.offboard_seen = True
             elif mb.offboard_seen:            # it was in OFFBOARD and left it without the bridge asking
                 self._hand_over(mb)
+            elif clock() - mb.offboard_wall > OFFBOARD_CONFIRM_S and st.mode in PILOT_MODES:
+                self._hand_over(mb)           # a pilot took it before it ever showed OFFBOARD
+            elif clock() - mb.offboard_wall > OFFBOARD_CONFIRM_S and mb.offboard_tries < OFFBOARD_TRIES:
+                mb.offboard_tries += 1        # accepted but not shown (PX4 SITL left one in HOLD): ask again
+                self.event("retry", vehicle=st.sysid, step="offboard", attempt=mb.offboard_tries,
+                           error=f"still in {st.mode} {OFFBOARD_CONFIRM_S:g} s after the request")
+                mb.offboard_wall = clock()
+                await self._try(mb.link.start_offboard())
             elif clock() - mb.offboard_wall > OFFBOARD_CONFIRM_S:
-                self._drop(mb, f"never confirmed OFFBOARD (mode {st.mode})")
+                self._drop(mb, f"never confirmed OFFBOARD (mode {st.mode}, {mb.offboard_tries} requests)")
                 await self._try(mb.link.land())
 
     def _hand_over(self, mb: Member) -> None:

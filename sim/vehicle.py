@@ -120,6 +120,7 @@ class Vehicle:
         self._vint = np.zeros((1, 2))      # the slow part of the horizontal velocity response
         self.stats = SetpointStats()
         self.estimate = HeightEstimate(sysid)
+        self.not_ready = {"arm": 0, "offboard": 0}   # requests to refuse or ignore before it takes them (tests)
         self._landed_since: float | None = 0.0
         self._armed_at = 0.0
         self._flew = False
@@ -192,6 +193,9 @@ class Vehicle:
     def arm(self, force: bool = False) -> None:
         if self.armed:
             return
+        if self.not_ready["arm"] > 0:            # an autopilot whose checks have not passed yet (tests)
+            self.not_ready["arm"] -= 1
+            raise Refused(TEMPORARILY_REJECTED, "arming temporarily rejected: not ready yet")
         why = None if force else self.armable()
         if why:
             self.say(CRITICAL, f"Arming denied: {why}")
@@ -242,6 +246,9 @@ class Vehicle:
         self._set_mode(Mode.RTL)
 
     def request_mode(self, mode: Mode) -> None:
+        if mode is Mode.OFFBOARD and self.not_ready["offboard"] > 0:
+            self.not_ready["offboard"] -= 1      # accepted, and then not entered (seen on PX4 SITL, 1 run in 3)
+            return
         if mode is Mode.OFFBOARD and self.armed and not self.setpoints_streaming():
             # disarmed, PX4 (SIH, measured) accepts OFFBOARD without a stream; armed it needs one
             raise Refused(TEMPORARILY_REJECTED, "offboard denied: no setpoint stream")

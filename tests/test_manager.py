@@ -271,3 +271,34 @@ async def test_a_silent_vehicle_stays_an_obstacle_with_a_growing_clearance(tmp_p
             # response: measured dips of up to 0.75 m at a 10 m boundary)
             assert d >= base and d >= clearance - 1.0, (row[0], i, d, clearance)
     assert closest < 1.0                      # they did come to the boundary: the rows were active
+
+
+async def test_an_autopilot_not_ready_yet_is_asked_again_and_every_vehicle_covers(tmp_path):
+    """Vehicle 2 answers ARM with TEMPORARILY_REJECTED twice, vehicle 3 accepts OFFBOARD and stays in HOLD the
+    first time (both seen on PX4 SITL): the bridge asks again with backoff, and all three enter coverage."""
+    m = small_mission()
+
+    def not_ready(fleet):
+        fleet.vehicles[1].model.not_ready["arm"] = 2
+        fleet.vehicles[2].model.not_ready["offboard"] = 1
+    s = await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.3, time_limit=60),
+                   on_fleet=not_ready)
+    ev = events(tmp_path)
+    assert s["outcome"] == "completed" and "vehicle_out" not in [e["event"] for e in ev]
+    retries = [e for e in ev if e["event"] == "retry"]
+    arm = [e for e in retries if e["step"] == "arm"]
+    assert [e["vehicle"] for e in arm] == [2, 2] and "temporarily rejected" in arm[0]["error"]
+    assert [(e["vehicle"], e["step"]) for e in retries if e["step"] == "offboard"] == [(3, "offboard")]
+    done = [e for e in ev if e["event"] == "step_done"]
+    assert {"vehicle": 2, "step": "arm", "tries": 3}.items() <= done[0].items()
+
+
+async def test_a_vehicle_that_never_enters_offboard_is_given_up_after_three_requests(tmp_path):
+    m = small_mission()
+    s = await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.3, time_limit=60),
+                   on_fleet=lambda fleet: fleet.vehicles[0].model.not_ready.update(offboard=99))
+    ev = events(tmp_path)
+    out = [e for e in ev if e["event"] == "vehicle_out"]
+    assert len(out) == 1 and out[0]["vehicle"] == 1 and "3 requests" in out[0]["reason"]
+    assert len([e for e in ev if e["event"] == "retry" and e["vehicle"] == 1]) == 2
+    assert s["outcome"] == "incomplete"
