@@ -120,11 +120,11 @@ async def _run_with_signals(mgr: MissionManager, rec: RunRecorder, judged: bool 
 
 
 def plan_for_flight(sc: Scenario, fs: FlightConfig) -> Choice | None:
-    """The plan before take-off, with PX4's response to the flight's setpoints (the emulator's, fitted to SIH)
-    and the flight's look-ahead."""
+    """The plan before take-off, with PX4's response to the flight's setpoints (the emulator's, fitted to SIH),
+    the flight's look-ahead and the safety filter it flies."""
     n = sc.mission.fleet.n
     return sc.plan_flight(lambda text: print(text, file=sys.stderr, flush=True),
-                          lambda: OffboardResponse(n, fs.setpoint == "velocity"), fs.lookahead)
+                          lambda: OffboardResponse(n, fs.setpoint == "velocity"), fs.lookahead, fs)
 
 
 async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = "mavsdk", dry_run: bool = False,

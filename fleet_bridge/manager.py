@@ -19,7 +19,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
 from mission.config import FlightConfig
-from mission.controller import CoverageController
+from mission.controller import CoverageController, safety_filter
 from mission.errors import FleetBridgeError
 from mission.frames import FieldFrame, geodetic_to_enu
 from mission.geometry import closest_pair
@@ -262,7 +262,9 @@ class MissionManager:
             await self._settings_checks(mb, check)
         if len(self.fleet) > 1:
             d = closest_pair(np.array([mb.p for mb in self.fleet]))[2]
-            check("start separation", d > m.controller.d_ca, f"closest pair {d:.2f} m (d_ca = {m.controller.d_ca} m)")
+            need = m.controller.d_ca + self.s.collision_margin      # what the flight's safety filter keeps
+            check("start separation", d > need, f"closest pair {d:.2f} m (d_ca {m.controller.d_ca:g} m + "
+                                                f"collision_margin {self.s.collision_margin:g} m = {need:g} m)")
         self.plan = self._sortie_plan()
         if self.plan is None:
             check("sorties", True, "battery endurance unknown (set [fleet] battery_minutes): one sortie, the "
@@ -525,12 +527,9 @@ class MissionManager:
         """The controller for the vehicles still in the partition (rebuilt when one leaves); the others are
         its obstacles while they may be in the air."""
         if alive not in self._controllers:
-            mc = self.m.controller
-            ctrl = mc.model_copy(update={"d_ca": mc.d_ca + self.s.collision_margin,
-                                         "brake_decel": mc.brake_decel or self.s.brake_decel})
-            self._controllers[alive] = CoverageController(ctrl, self.m.sensing, self.m.fleet.u_max,
-                                                          self.sc.flight_box, len(alive), self.sc.controller.nominal,
-                                                          obstacles=len(self.fleet) - len(alive))
+            self._controllers[alive] = safety_filter(self.m, self.sc.flight_box, len(alive),
+                                                     self.sc.controller.nominal, self.s,
+                                                     obstacles=len(self.fleet) - len(alive))
         c = self._controllers[alive]
         # the lane plan (this step's) is the whole fleet's: with a vehicle gone the others go on with AACC
         whole = len(alive) == len(self.fleet)

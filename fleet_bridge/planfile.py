@@ -38,6 +38,7 @@ def fingerprint(sc: Scenario, flight: FlightConfig) -> dict[str, str]:
         "sensing": [m.sensing.model_dump(mode="json"), m.virtual_field.model_dump(mode="json"), m.run.dt],
         "controller": [m.controller.model_dump(mode="json"), m.plan.model_dump(mode="json"), m.run.duration],
         "vehicle model": {"setpoint": flight.setpoint, "lookahead": flight.lookahead,
+                          "margin": flight.collision_margin, "brake": flight.brake_decel,
                           "response": [TAU, VEL_FF, VEL_TI, ACC_HOR, XY_VEL_MAX]},
     }
     return {k: hashlib.sha256(json.dumps(v, sort_keys=True).encode()).hexdigest()[:16] for k, v in parts.items()}

@@ -37,7 +37,7 @@ import numpy as np
 from numba import njit
 
 from . import planar_qp
-from .config import ControllerConfig, SensingConfig
+from .config import ControllerConfig, FlightConfig, Mission, SensingConfig
 from .geometry import pairwise
 from .grid import Box
 from .importance import ImportanceState
@@ -368,3 +368,16 @@ class CoverageController:
         need = np.empty(D.shape)
         _neighbour_demands(rel, ahead, D, Ddot, a_c, alone, self._brake, self._inner, need)
         self._b[:, self._coll] = need
+
+
+def safety_filter(m: Mission, flight_box: Box, n: int, nominal: CentroidNominal | None = None,
+                  flight: FlightConfig | None = None, obstacles: int = 0) -> CoverageController:
+    """The one way a run builds its controller and safety filter (box, collisions, speed limit): the mission's
+    for simulate, and for a flight (and the planner's rollouts of one) with the flight's collision margin
+    added to d_ca and its braking limit, since real vehicles lag their setpoints and brake at a bounded rate.
+    The dense reference (sim/reference.py) builds its own on purpose: it is the independent check."""
+    mc = m.controller
+    if flight is not None:
+        mc = mc.model_copy(update={"d_ca": mc.d_ca + flight.collision_margin,
+                                   "brake_decel": mc.brake_decel or flight.brake_decel})
+    return CoverageController(mc, m.sensing, m.fleet.u_max, flight_box, n, nominal, obstacles=obstacles)

@@ -26,7 +26,8 @@ from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
-from .controller import CoverageController
+from .config import FlightConfig
+from .controller import safety_filter
 from .grid import Box
 from .importance import ImportanceState
 from .neighbourhood import Stencil
@@ -161,12 +162,13 @@ def screen(plan: LanePlan, stencil: Stencil, psi: np.ndarray, start: np.ndarray,
 
 
 def fly_exactly(sc: Scenario, plan: LanePlan | None, psi: np.ndarray, horizon: float, target: float,
-                dynamics: Callable[[], Dynamics] | None = None, lookahead: float = 0.0) -> tuple[float | None, float]:
+                dynamics: Callable[[], Dynamics] | None = None, lookahead: float = 0.0,
+                flight: FlightConfig | None = None) -> tuple[float | None, float]:
     """(time to J <= target, J at the end) of the mission flown with ``plan`` on a copy of psi, stopping at
-    ``horizon``: the tick, controller and safety filter of a flight (and its vehicles' dynamics)."""
+    ``horizon``: the tick, controller and safety filter of the run (a ``flight``'s, with its vehicles'
+    dynamics, when given)."""
     m = sc.mission
-    ctrl = CoverageController(m.controller, m.sensing, m.fleet.u_max, sc.flight_box, m.fleet.n,
-                              sc.controller.nominal)
+    ctrl = safety_filter(m, sc.flight_box, m.fleet.n, sc.controller.nominal, flight)
     ctrl.follow(plan, m.run.dt)
     state = ImportanceState(sc.grid, psi, m.sensing.delta, m.importance.update)
     step = CoverageStep(state, sc.stencil, ctrl, ctrl.gamma, m.sensing.sigma, m.sensing.delta, 1 << 30)
@@ -180,7 +182,8 @@ def fly_exactly(sc: Scenario, plan: LanePlan | None, psi: np.ndarray, horizon: f
 
 
 def choose(sc: Scenario, progress: Callable[[str], None] | None = None,
-           dynamics: Callable[[], Dynamics] | None = None, lookahead: float = 0.0) -> Choice:
+           dynamics: Callable[[], Dynamics] | None = None, lookahead: float = 0.0,
+           flight: FlightConfig | None = None) -> Choice:
     """The fastest of AACC and the lane plans to J <= plan.target J0 within the mission's duration; for a
     flight, with its vehicles' ``dynamics`` (a factory: each rollout gets fresh ones) and look-ahead."""
     t0 = time.perf_counter()
@@ -219,7 +222,7 @@ def choose(sc: Scenario, progress: Callable[[str], None] | None = None,
     for i in finalists:
         cand = plans[i] if i < len(plans) else None
         limit = horizon if best is None or not np.isfinite(best[0]) else best[0]
-        t, j = fly_exactly(sc, cand, psi, limit, target, dynamics, lookahead)
+        t, j = fly_exactly(sc, cand, psi, limit, target, dynamics, lookahead, flight)
         row = rows[i]
         row["t_target_s"] = None if t is None else round(t, 2)
         if t is None and limit < horizon:

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import Mission, MissionError
-from .controller import CoverageController
+from .config import FlightConfig, Mission, MissionError
+from .controller import CoverageController, safety_filter
 from .geometry import closest_pair
 from .grid import Box, Grid
 from .importance import ImportanceState
@@ -56,13 +56,14 @@ class Scenario:
         return Footprint(self.grid, self.compression.psi0 > 0)
 
     def plan_flight(self, progress: Callable[[str], None] | None = None,
-                    dynamics: Callable[[], Dynamics] | None = None, lookahead: float = 0.0) -> Choice | None:
+                    dynamics: Callable[[], Dynamics] | None = None, lookahead: float = 0.0,
+                    flight: FlightConfig | None = None) -> Choice | None:
         """The plan before take-off, as the mission asks (plan.planner): chosen by simulation from the current
-        psi (auto; with the vehicles' ``dynamics`` and the flight's ``lookahead`` when given), a survey, or
-        none (AACC alone). Kept for every later step()."""
+        psi (auto; with the vehicles' ``dynamics`` and the ``flight``'s look-ahead and safety filter when
+        given), a survey, or none (AACC alone). Kept for every later step()."""
         p = self.mission.plan
         if self.plan is None and p.planner == "auto":
-            self.plan = choose(self, progress, dynamics, lookahead)
+            self.plan = choose(self, progress, dynamics, lookahead, flight)
         elif self.plan is None and p.planner in ("survey", "crosshatch"):
             pattern: Pattern = "crosshatch" if p.planner == "crosshatch" else "lanes"
             self.plan = survey(self, pattern, p.spacing or 2 * self.mission.sensing.sigma)
@@ -133,6 +134,6 @@ def build(m: Mission, priority: PriorityMap | None = None,
     check_start(m, flight_box)
     state = ImportanceState(grid, comp.psi0, m.sensing.delta, m.importance.update)
     nominal = CentroidNominal(grid, m.controller.nominal_max) if m.controller.nominal == "centroid" else None
-    ctrl = CoverageController(m.controller, m.sensing, m.fleet.u_max, flight_box, m.fleet.n, nominal)
+    ctrl = safety_filter(m, flight_box, m.fleet.n, nominal)
     return Scenario(m, field_box, flight_box, grid, vfield, comp, state, Stencil(grid, m.sensing.sigma), ctrl,
                     warnings=warnings)

@@ -18,7 +18,7 @@ from sim.sources import scenario_for
 
 from .test_bridge import events, read_ts
 
-SMALL = {"name": "small-orchard", "field": {"x": [0.0, 24.0], "y": [0.0, 30.0]},
+SMALL = {"name": "small-orchard", "field": {"x": [0.0, 30.0], "y": [0.0, 30.0]},
          "fleet": {"start": [[4.0, 1.0], [8.0, 1.0], [12.0, 1.0]]}, "run": {"duration": 150.0}}
 
 
@@ -163,8 +163,7 @@ def test_head_on_lanes_on_the_vehicles_response_with_a_look_ahead_stay_apart(off
 async def test_a_planned_flight_flies_its_lanes_on_the_vehicles(tmp_path):
     """Through the in-memory autopilots (their velocity lag, the look-ahead): the plan is announced, flown
     at the speed limit, and the mission reaches the planner's target within a few seconds of the plan.
-    Velocity setpoints: with them the planner picks lanes on this field (with trajectory setpoints, which
-    PX4 tracks at the full speed, it picks AACC: the next test)."""
+    Velocity setpoints (the next test: trajectory setpoints)."""
     m = mission()
     await demo(3, tmp_path, "memory", mission=m,
                settings=FlightConfig(end_fraction=0.1, time_limit=150, setpoint="velocity"))
