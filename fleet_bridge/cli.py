@@ -48,10 +48,14 @@ def cmd_simulate(args) -> int:
             s = rec.close(completed=True)
     print(f"J: {s['J0']:.4g} -> {s['J_final']:.4g} ({100 * s['J_final_fraction']:.1f} % of J0) "
           f"in {s['t_final']:.0f} s; "
-          f"10 % at {s['t_10pct']} s, 1 % at {s['t_1pct']} s; max speed {s['max_speed']:.2f} m/s, "
+          f"10 % {_at(s['t_10pct'])}, 1 % {_at(s['t_1pct'])}; max speed {s['max_speed']:.2f} m/s, "
           f"min separation {s['min_separation']} m; dropped {100 * s['dropped_fraction']:.3f} %")
     print(f"run directory: {args.out}  (draw the figures with: fleet-bridge report {args.out})")
     return 0
+
+
+def _at(t: float | None) -> str:
+    return "not reached" if t is None else f"at {t} s"
 
 
 def cmd_plan(args) -> int:
@@ -225,14 +229,36 @@ def cmd_fly(args) -> int:
     except PreflightError as e:
         for r in e.report:
             print(f"{'ok  ' if r['ok'] else 'FAIL'} {r['check']}: {r['detail']}")
+        print(_verdict(e.report), file=sys.stderr)
         print("preflight refused: no vehicle was armed", file=sys.stderr)
         return 3
     if args.dry_run:
         for r in res["preflight"]:
             print(f"{'ok  ' if r['ok'] else 'FAIL'} {r['check']}: {r['detail']}")
+        print(_verdict(res["preflight"]))
         return 0 if all(r["ok"] for r in res["preflight"]) else 3
-    print(json.dumps(res, indent=2))
+    print(_summary_line(res, out))
     return _exit_for(res)
+
+
+def _verdict(report: list[dict]) -> str:
+    """One line: the gate's verdict and the risks the operator accepted."""
+    bad = [r["check"] for r in report if not r["ok"]]
+    risks = [r["check"] for r in report if r["ok"] and "RISK" in str(r["detail"])]
+    head = f"preflight: {len(report) - len(bad)} of {len(report)} checks pass" + \
+        (f"; FAILED: {', '.join(bad)}" if bad else "")
+    return head + (f"; risks accepted (--accept-risk): {', '.join(risks)}" if risks else "")
+
+
+def _summary_line(s: dict, out: Path) -> str:
+    """What the operator needs at the end; the whole summary is in the run directory."""
+    frac = s.get("J_final_fraction")
+    sep = s.get("min_separation")
+    return (f"outcome {s.get('outcome', 'unknown')}: J {100 * frac:.1f} % of J0 after {s.get('t_final', 0):.0f} s"
+            if frac is not None else f"outcome {s.get('outcome', 'unknown')}") + \
+        (f", min separation {sep:.2f} m" if isinstance(sep, int | float) else "") + \
+        (f", {s['photos_captured']} photos" if s.get("photos_captured") else "") + \
+        f"; run directory {out} (summary.json, events.jsonl)"
 
 
 MAVSDK_MAX_VEHICLES = 19   # libmavsdk 4.1 corrupts its heap with 20 or more instances (one per link)

@@ -94,7 +94,7 @@ async def _judged(mgr: MissionManager, rec: RunRecorder) -> None:
     try:
         await mgr.judge()
     except PreflightError as e:
-        rec.close(completed=False, preflight=e.report)
+        rec.close(completed=False, outcome="refused", preflight=e.report)
         raise
 
 
@@ -109,7 +109,7 @@ async def _run_with_signals(mgr: MissionManager, rec: RunRecorder, judged: bool 
     try:
         return await mgr.run(judged)
     except PreflightError as e:
-        rec.close(completed=False, preflight=e.report)
+        rec.close(completed=False, outcome="refused", preflight=e.report)
         raise
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -191,7 +191,7 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
     finally:
         await asyncio.gather(*(ln.close() for ln in links), return_exceptions=True)
         if not rec.closed:
-            rec.close(completed=False)
+            rec.close(completed=False, outcome="incomplete")
         if pub is not None:
             await pub.close()
 
@@ -210,7 +210,8 @@ async def _connect_and_fly(sc, links, frame, rec, settings, telemetry, latest, o
         on_manager(mgr)
     if dry_run:
         rep = await mgr.preflight()
-        rec.close(completed=True, dry_run=True)
+        ok = all(r["ok"] for r in rep)
+        rec.close(completed=False, outcome="dry_run" if ok else "refused", dry_run=True, preflight_ok=ok)
         return {"preflight": rep}
     if to_plan:     # the gate first, so that a refusal costs seconds; then the plan, the links kept alive
         await _judged(mgr, rec)

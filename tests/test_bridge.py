@@ -247,6 +247,12 @@ def test_fly_refuses_risky_autopilot_settings_unless_accepted(tmp_path):
     assert "fly --accept-risk" in refused.stdout
     assert accepted.returncode == 0, accepted.stdout + accepted.stderr
     assert "ok   vehicle 1 COM_OBL_RC_ACT: 0; RISK" in accepted.stdout and "accepted with --accept-risk" in accepted.stdout
+    # one verdict line each, and an outcome in the run directory that says what happened
+    assert "preflight: " in refused.stdout and "FAILED: vehicle 1 COM_OBL_RC_ACT" in refused.stdout
+    assert "risks accepted (--accept-risk): vehicle 1 COM_OBL_RC_ACT" in accepted.stdout
+    a, b = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("a", "b"))
+    assert a["outcome"] == "refused" and a["completed"] is False and a["preflight_ok"] is False
+    assert b["outcome"] == "dry_run" and b["completed"] is False and b["preflight_ok"] is True
 
 
 @pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
