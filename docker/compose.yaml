@@ -41,8 +41,11 @@ services:
     volumes:
       - ../runs:/home/bridge/runs
       - ./mission.toml:/home/bridge/mission.toml:ro
+    # simulated vehicles: PX4 SITL's default failsafes (offboard loss to Position, ...) are accepted and
+    # reported; `fly` refuses them without --accept-risk, as it should on real vehicles
     command: ["fly", "/home/bridge/mission.toml",
               "--vehicle", "udpin://0.0.0.0:14540",
               "--vehicle", "udpin://0.0.0.0:14541",
               "--vehicle", "udpin://0.0.0.0:14542",
+              "--accept-risk",
               "--out", "/home/bridge/runs/sitl"]
