@@ -38,6 +38,7 @@ if TYPE_CHECKING:
 WAKE_S = 0.5       # s: waits on vehicle messages also wake this often (a silent fleet sends none)
 TRUST_REPORT_S = 5.0   # s between reports of dropped or disbelieved messages, per vehicle
 PILOT_MODES = ("POSCTL", "ALTCTL", "MANUAL", "STABILIZED", "ACRO")   # modes only an RC pilot flies
+TAKEOFF_MODES = ("TAKEOFF", "HOLD", "READY")   # what PX4 shows from arming to hovering at the take-off altitude
 OFFBOARD_CONFIRM_S = 3.0   # s for a vehicle to report OFFBOARD after the request (heartbeats are 1 Hz) ...
 OFFBOARD_TRIES = 3         # ... requests before it is given up (PX4 SITL left one in HOLD after the first, 1 in 3)
 STEP_DEADLINE_S = 15.0     # s per vehicle for arming, take-off or offboard to be accepted, tried again meanwhile:
@@ -95,6 +96,7 @@ class Member:
     handed_over: bool = False           # a pilot or the autopilot's failsafe has it: never commanded again
     offboard_wall: float = 0.0          # clock() when offboard was last (re)started: older heartbeats say nothing
     offboard_tries: int = 0             # offboard requests so far
+    mode_wall: float = 0.0              # clock() of the bridge's last mode request (take-off, land, return)
     seen_untrusted: int = 0             # dropped messages already reported ...
     seen_rejected: int = 0              # ... and positions not believed
     seen_stream_faults: int = 0         # ... and setpoint sends that failed
@@ -452,13 +454,21 @@ class MissionManager:
             await self._retrying(mb, "arm", mb.link.arm, lambda st: st.armed)
             await self._retrying(mb, "takeoff", lambda: mb.link.takeoff(z_c),
                                  lambda st: st.mode == "TAKEOFF" or st.height > 0.5)
+            mb.mode_wall = clock()
         await self._all(up, what="arm and take off")
         self.event("takeoff", altitude=z_c)
 
         def low(mb: Member) -> bool:
             return mb.active and not abs(mb.link.state.height - z_c) <= self.s.climb_tolerance
-        await self._until(lambda: self._abort.is_set() or not any(low(mb) for mb in self.fleet),
-                          self.s.takeoff_timeout)
+        end = clock() + self.s.takeoff_timeout
+
+        def up_or_over() -> bool:
+            return self._abort.is_set() or not any(low(mb) for mb in self.fleet)
+        while not up_or_over() and clock() < end:
+            # a pilot may take a climbing vehicle: it is theirs at once, not "did not reach z_c"
+            await self._until(lambda: up_or_over() or bool(self._taken(TAKEOFF_MODES)), max(0.0, end - clock()))
+            for mb in self._taken(TAKEOFF_MODES):
+                self._hand_over(mb)
         if self._abort.is_set():
             return
         for mb in self.fleet:
@@ -794,6 +804,12 @@ class MissionManager:
                 self._drop(mb, f"never confirmed OFFBOARD (mode {st.mode}, {mb.offboard_tries} requests)")
                 await self._try(mb.link.land())
 
+    def _taken(self, expected: tuple[str, ...]) -> list[Member]:
+        """Armed vehicles still the bridge's in a mode it did not ask for (a pilot's switch, a ground station,
+        the autopilot's failsafe), judged on a heartbeat newer than the bridge's last request."""
+        return [mb for mb in self.fleet if not mb.handed_over and mb.link.state.armed
+                and mb.link.state.heartbeat_wall > mb.mode_wall and mb.link.state.mode not in expected]
+
     def _hand_over(self, mb: Member) -> None:
         """A mode change the bridge did not command: the pilot (RC) or the autopilot's own failsafe has the
         vehicle. PX4's rule for companion computers: never switch back, never command it again. The
@@ -851,14 +867,22 @@ class MissionManager:
         await asyncio.gather(*(self._try(mb.link.return_home() if action == "return" else mb.link.land())
                                for mb in flying))
 
+        for mb in flying:
+            mb.mode_wall = clock()
+        home_modes = ("RTL", "HOLD") if action == "return" else ("LAND", "HOLD")
+
         def waiting() -> list[Member]:   # a vehicle that stopped reporting cannot be watched any longer
             now = clock()
-            return [mb for mb in flying if mb.link.state.armed and now - mb.link.state.position_wall
-                    < self.s.silent_after]
+            for mb in self._taken(home_modes):
+                if mb in flying:         # a pilot took it on its way down: theirs, not waited for
+                    self._hand_over(mb)
+            return [mb for mb in flying if mb.link.state.armed and not mb.handed_over
+                    and now - mb.link.state.position_wall < self.s.silent_after]
         await self._until(lambda: not waiting(), self.s.land_timeout)
-        self._unlanded = [mb.link.state.sysid for mb in flying if mb.link.state.armed]
+        self._unlanded = [mb.link.state.sysid for mb in flying if mb.link.state.armed and not mb.handed_over]
         watched = waiting()
-        self._unlanded_silent = any(mb.link.state.armed and mb not in watched for mb in flying)
+        self._unlanded_silent = any(mb.link.state.armed and mb not in watched and not mb.handed_over
+                                    for mb in flying)
         self.event("landed", vehicles={mb.link.state.sysid: {"armed": mb.link.state.armed,
                                                              "alt": round(mb.link.state.height, 2)}
                                        for mb in flying})

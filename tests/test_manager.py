@@ -302,3 +302,55 @@ async def test_a_vehicle_that_never_enters_offboard_is_given_up_after_three_requ
     assert len(out) == 1 and out[0]["vehicle"] == 1 and "3 requests" in out[0]["reason"]
     assert len([e for e in ev if e["event"] == "retry" and e["vehicle"] == 1]) == 2
     assert s["outcome"] == "incomplete"
+
+
+async def test_a_pilot_who_takes_a_climbing_vehicle_keeps_it(tmp_path):
+    """The RC switch to Position comes while vehicle 1 climbs: it is the pilot's at once
+    (pilot_takeover, not "did not reach z_c"), never commanded again (still armed and airborne in Position at
+    the end), and the other two fly the mission."""
+    m = small_mission()
+    fleets = []
+
+    def pilot(fleet):
+        fleets.append(fleet)
+        fleet.vehicles[0].faults.rc_takeover_at = 10.0
+    s = await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.3, time_limit=60),
+                   on_fleet=pilot)
+    ev = events(tmp_path)
+    take = [e for e in ev if e["event"] == "pilot_takeover"]
+    assert len(take) == 1 and take[0]["vehicle"] == 1 and take[0]["mode"] == "POSCTL"
+    kinds = [e["event"] for e in ev]
+    assert kinds.index("pilot_takeover") < kinds.index("at_altitude")
+    assert not any("did not reach" in e.get("reason", "") for e in ev)
+    assert 1 not in next(e for e in ev if e["event"] == "ending")["vehicles"]
+    v = fleets[0].vehicles[0].model
+    assert v.armed and not v.landed and v.mode is Mode.POSCTL and 0.5 < v.altitude < m.fleet.z_c - 1.0
+    assert s["outcome"] == "completed" and "coverage_done" in kinds
+
+
+async def test_a_pilot_who_takes_a_landing_vehicle_keeps_it(tmp_path):
+    """The switch comes after the bridge told everyone to land: that vehicle is the pilot's (no wait for it to
+    disarm, no second command), the others land, and the run is not called incomplete for it."""
+    m = small_mission()
+    fleets = []
+
+    def hook(mgr):
+        said = mgr.event
+
+        def event(kind, **f):
+            said(kind, **f)
+            if kind == "ending":
+                v = fleets[0].vehicles[1]
+                v.faults.rc_takeover_at = v.model.t + 1.0
+        mgr.event = event
+    s = await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.3, time_limit=60),
+                   on_fleet=fleets.append, on_manager=hook)
+    ev = events(tmp_path)
+    take = [e for e in ev if e["event"] == "pilot_takeover"]
+    assert len(take) == 1 and take[0]["vehicle"] == 2
+    kinds = [e["event"] for e in ev]
+    assert kinds.index("ending") < kinds.index("pilot_takeover") < kinds.index("landed")
+    v = fleets[0].vehicles[1].model
+    assert v.armed and not v.landed and v.mode is Mode.POSCTL
+    assert all(w.model.landed and not w.model.armed for k, w in enumerate(fleets[0].vehicles) if k != 1)
+    assert s["outcome"] == "completed"
