@@ -13,6 +13,7 @@ import math
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
+from enum import Enum, StrEnum
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -77,6 +78,30 @@ POSITION_GAIN = 1.0      # 1/s: the autopilot's position loop on a trajectory se
 HOLD_WAIT_S = 24 * 3600.0   # s: an operator's hold lasts until they land or return the fleet (or a pilot does)
 
 
+class Out(Enum):
+    """Why a vehicle left the mission: the outcome is decided from these, never from the events' wording."""
+
+    SILENT = "silent"                   # no position reports: a lost link
+    HANDED_OVER = "handed_over"         # a pilot, a ground station or the autopilot's failsafe has it
+    LOW_BATTERY = "low_battery"         # sent home
+    NOT_AT_ALTITUDE = "not_at_altitude"
+    NO_OFFBOARD = "no_offboard"
+    REFUSED = "refused"                 # a step it did not take (arm, take-off, offboard)
+
+
+HANDED_BACK = (Out.HANDED_OVER, Out.LOW_BATTERY)     # out, but in safe hands: the mission can still complete
+
+
+class Outcome(StrEnum):
+    """summary.json's outcome (MissionManager.outcome)."""
+
+    COMPLETED = "completed"
+    ABORTED = "aborted"
+    VEHICLES_LOST = "vehicles_lost"
+    INCOMPLETE = "incomplete"
+    SORTIE_DONE = "sortie_done"
+
+
 class PreflightError(FleetBridgeError):
     def __init__(self, report: list[dict]):
         self.report = report
@@ -91,7 +116,8 @@ class Member:
     index: int
     link: VehicleLink
     active: bool = True
-    why_out: str = ""
+    why_out: str = ""                   # said in the vehicle_out event
+    out: Out | None = None              # why it left, for the outcome
     offboard_seen: bool = False         # a heartbeat said OFFBOARD after the bridge asked for it
     handed_over: bool = False           # a pilot or the autopilot's failsafe has it: never commanded again
     offboard_wall: float = 0.0          # clock() when offboard was last (re)started: older heartbeats say nothing
@@ -338,14 +364,15 @@ class MissionManager:
             await self._come_home()
         outcome = self.outcome()
         sorties = {} if self.plan is None else {"sorties_planned": self._sorties_planned()}
-        return self.rec.close(completed=outcome == "completed", outcome=outcome, sortie=self.sortie, **sorties)
+        return self.rec.close(completed=outcome is Outcome.COMPLETED, outcome=outcome.value, sortie=self.sortie,
+                              **sorties)
 
     def _sorties_planned(self) -> int:
         """The run's sorties: those flown before this one and what this one's plan still needs."""
         assert self.plan is not None
         return self.sortie - 1 + self.plan.sorties
 
-    def outcome(self) -> str:
+    def outcome(self) -> Outcome:
         """completed: ran to its end, every vehicle down and disarmed or handed back (a low-battery return,
         a pilot's takeover);
         aborted: operator or signal; vehicles_lost: a link lost before the end; incomplete: a vehicle
@@ -353,14 +380,13 @@ class MissionManager:
         too: nobody flew it to its end); sortie_done: this battery load's coverage is flown and everyone
         is down, the mission goes on with fresh batteries (fly --continue)."""
         if self._abort.is_set():
-            return "aborted"
+            return Outcome.ABORTED
         if any(self._lost(mb) for mb in self.fleet) or self._unlanded_silent:
-            return "vehicles_lost"
-        handed_back = ("low battery", "handed over")
-        if any(not mb.active and not mb.why_out.startswith(handed_back) for mb in self.fleet) or self._unlanded \
+            return Outcome.VEHICLES_LOST
+        if any(not mb.active and mb.out not in HANDED_BACK for mb in self.fleet) or self._unlanded \
                 or self._no_vehicles:
-            return "incomplete"
-        return "sortie_done" if self._sortie_over else "completed"
+            return Outcome.INCOMPLETE
+        return Outcome.SORTIE_DONE if self._sortie_over else Outcome.COMPLETED
 
     async def _all(self, fn: Callable[[Member], Awaitable[None]], members: list[Member] | None = None,
                    what: str = "") -> None:
@@ -368,7 +394,7 @@ class MissionManager:
         res = await asyncio.gather(*(fn(mb) for mb in members), return_exceptions=True)
         for mb, r in zip(members, res):
             if isinstance(r, Exception):
-                self._drop(mb, f"{what}: {r}")
+                self._drop(mb, Out.REFUSED, f"{what}: {r}")
 
     async def _confirmed(self, mb: Member, what: str, command: Awaitable[None],
                          done: Callable[[VehicleState], bool]) -> None:
@@ -403,12 +429,12 @@ class MissionManager:
 
     @staticmethod
     def _lost(mb: Member) -> bool:
-        return mb.why_out.startswith("silent")
+        return mb.out is Out.SILENT
 
-    def _drop(self, mb: Member, why: str) -> None:
+    def _drop(self, mb: Member, out: Out, why: str) -> None:
         if mb.active:
             mb.active = False
-            mb.why_out = why
+            mb.out, mb.why_out = out, why
             self.event("vehicle_out", vehicle=mb.link.state.sysid, reason=why)
 
     async def _fences(self, required: bool = True) -> None:
@@ -473,7 +499,7 @@ class MissionManager:
             return
         for mb in self.fleet:
             if low(mb):
-                self._drop(mb, f"did not reach z_c (at {mb.link.state.height:.1f} m)")
+                self._drop(mb, Out.NOT_AT_ALTITUDE, f"did not reach z_c (at {mb.link.state.height:.1f} m)")
         self.event("at_altitude", altitudes=[round(mb.link.state.height, 2) for mb in self.fleet])
         await self._offboard()
 
@@ -687,7 +713,7 @@ class MissionManager:
         now = clock()
         silent = [mb for mb in self.fleet if mb.active and now - mb.link.state.position_wall > self.s.silent_after]
         for mb in silent:
-            self._drop(mb, "silent: no position reports")
+            self._drop(mb, Out.SILENT, "silent: no position reports")
         # told to land all at once: a lost fleet ends in one command timeout, not one per vehicle in turn
         await asyncio.gather(*(self._try(mb.link.land()) for mb in silent))
         ref = self._reference()
@@ -784,7 +810,7 @@ class MissionManager:
             self._trust(mb)
             st = mb.link.state
             if st.battery < self.s.battery_home:
-                self._drop(mb, f"low battery {100 * st.battery:.0f} %: returning home")
+                self._drop(mb, Out.LOW_BATTERY, f"low battery {100 * st.battery:.0f} %: returning home")
                 await self._try(mb.link.return_home())
             elif st.heartbeat_wall <= mb.offboard_wall:
                 continue                      # no heartbeat since offboard was requested: nothing to judge
@@ -801,7 +827,8 @@ class MissionManager:
                 mb.offboard_wall = clock()
                 await self._try(mb.link.start_offboard())
             elif clock() - mb.offboard_wall > OFFBOARD_CONFIRM_S:
-                self._drop(mb, f"never confirmed OFFBOARD (mode {st.mode}, {mb.offboard_tries} requests)")
+                self._drop(mb, Out.NO_OFFBOARD, f"never confirmed OFFBOARD (mode {st.mode}, {mb.offboard_tries} "
+                                                "requests)")
                 await self._try(mb.link.land())
 
     def _taken(self, expected: tuple[str, ...]) -> list[Member]:
@@ -824,7 +851,7 @@ class MissionManager:
                   "offboard-loss failsafe, caused by the bridge") if stall else \
             "the vehicle left OFFBOARD without the bridge asking: it is no longer commanded"
         self.event(kind, vehicle=st.sysid, mode=st.mode, bridge_stall=stall, detail=detail, autopilot_says=said)
-        self._drop(mb, f"handed over: {kind} ({st.mode})")
+        self._drop(mb, Out.HANDED_OVER, f"handed over: {kind} ({st.mode})")
 
     async def _try(self, coro: Awaitable[None]) -> bool:
         try:
