@@ -180,9 +180,10 @@ class FlightConfig(_Model):
     silent_after: float = Field(1.5, gt=0)               # s without positions: the vehicle leaves the partition
     own_stall_s: float = Field(0.9, gt=0)               # s between ticks that count as the bridge's own stall
     climb_tolerance: float = Field(0.5, gt=0)            # m around z_c
-    # trajectory: position (z at z_c) with the QP's velocity fed forward, so the autopilot's own position
-    # controller holds the altitude and closes the lag; velocity: velocity only, altitude by the loop below
-    setpoint: Literal["trajectory", "velocity"] = "trajectory"
+    # velocity: velocity only, the altitude by the loop below on the local height; trajectory: position (z at
+    # z_c) with the QP's velocity fed forward, the autopilot's position loop holding z and closing the lag.
+    # velocity is the default by measurement on PX4 SIH (README: the orchard 254 against 263 s to 10 % of J0)
+    setpoint: Literal["trajectory", "velocity"] = "velocity"
     leash: float = Field(1.0, gt=0)                      # m a trajectory reference may lead the vehicle's position
     z_gain: float = Field(1.0, gt=0)                     # 1/s, the velocity mode's vertical loop on the height
     vz_max: float = Field(1.0, gt=0)                     # m/s

@@ -16,7 +16,7 @@ from sim.sources import scenario_for
 from .test_bridge import events
 from .test_planning import SMALL, mission
 
-VELOCITY = {"flight": {"setpoint": "velocity"}}     # the plan is made for velocity setpoints: not the default
+VELOCITY = {"flight": {"setpoint": "velocity"}}     # the plan is made for velocity setpoints (the default)
 
 
 def vmission(**over):

@@ -182,10 +182,11 @@ async def test_a_planned_flight_flies_its_lanes_on_the_vehicles(tmp_path):
 
 @pytest.mark.looptime
 async def test_a_planned_flight_with_trajectory_setpoints_flies_as_planned(tmp_path):
-    """The default setpoints: planned with the response to them, flown close to the plan, at z_c, never past
+    """Trajectory setpoints: planned with the response to them, flown close to the plan, at z_c, never past
     u_max (the reference's lead is cut so that PX4's position loop cannot push the vehicle faster)."""
     m = mission()
-    await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.1, time_limit=150))
+    await demo(3, tmp_path, "memory", mission=m,
+               settings=FlightConfig(end_fraction=0.1, time_limit=150, setpoint="trajectory"))
     ev = events(tmp_path)
     plan = next(e for e in ev if e["event"] == "plan")
     s = json.loads((tmp_path / "summary.json").read_text())
