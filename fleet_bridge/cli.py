@@ -292,12 +292,18 @@ def _positive_or_zero(text: str) -> float:
     return v
 
 
+def _pair(text: str, form: str) -> tuple[float, float]:
+    """Two numbers "A,B" (``form`` names them for the error)."""
+    try:
+        a, b = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text}: give {form}") from None
+    return a, b
+
+
 def _size(text: str) -> tuple[float, float]:
     """W,H in metres, both finite and > 0 (an empty field has nothing to draw)."""
-    try:
-        w, h = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text}: give W,H in metres") from None
+    w, h = _pair(text, "W,H in metres")
     if not (math.isfinite(w) and math.isfinite(h) and w > 0 and h > 0):
         raise argparse.ArgumentTypeError(f"{text}: W and H must be finite and > 0 m")
     return w, h
@@ -311,10 +317,7 @@ def _finite(text: str) -> float:
 
 
 def _latlon(text: str) -> tuple[float, float]:
-    try:
-        lat, lon = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text}: give LAT,LON in degrees") from None
+    lat, lon = _pair(text, "LAT,LON in degrees")
     if not (abs(lat) <= 90 and abs(lon) <= 180):
         raise argparse.ArgumentTypeError(f"{text}: latitude within +-90 and longitude within +-180 degrees")
     return lat, lon

@@ -78,30 +78,26 @@ def orchard_row(kind: str, run: Path) -> dict:
 async def orchard(package: str) -> list[dict]:
     """The orchard preset (300 s) on 3 PX4 SIH vehicles and on the emulator (2x), per setpoint mode."""
     m = load_mission(preset="orchard", overrides={"run": {"duration": 300.0}})
-    rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for mode in ("trajectory", "velocity"):
-            flight = m.flight.model_copy(update={"setpoint": mode, "end_fraction": 0.0})
-            out = Path(tmp) / mode
-            await demo(3, out / "emu", "mavsdk", free_udp_base(3), speed_factor=2.0, mission=m, settings=flight)
-            rows.append({"setpoint": mode, **orchard_row("emulator (MAVSDK, 2x)", out / "emu")})
-            await demo_px4(3, out / "px4", package, "mavsdk", mission=m, settings=flight)
-            rows.append({"setpoint": mode, **orchard_row("PX4 SITL SIH (MAVSDK)", out / "px4")})
-    return rows
+    return await per_mode(package, m, m.flight.model_copy(update={"end_fraction": 0.0}), 2.0, orchard_row)
 
 
 async def setpoint_modes(package: str) -> list[dict]:
     """The probe mission with each setpoint mode, on the emulator (real time) and on PX4 SITL."""
     m = load_mission(preset="ifac2022", overrides=FIELD)
+    return await per_mode(package, m, FlightConfig(end_fraction=0.0, time_limit=SECONDS), 1.0, summary_row)
+
+
+async def per_mode(package: str, m, flight: FlightConfig, speed: float, row) -> list[dict]:
+    """The mission with each setpoint mode, on the emulator at ``speed`` and on 3 PX4 SITL vehicles."""
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for mode in ("trajectory", "velocity"):
-            flight = FlightConfig(end_fraction=0.0, time_limit=SECONDS, setpoint=mode)
+            fs = flight.model_copy(update={"setpoint": mode})
             out = Path(tmp) / mode
-            await demo(3, out / "emu", "mavsdk", free_udp_base(3), speed_factor=1.0, mission=m, settings=flight)
-            rows.append({"setpoint": mode, **summary_row("emulator (MAVSDK)", out / "emu")})
-            await demo_px4(3, out / "px4", package, "mavsdk", mission=m, settings=flight)
-            rows.append({"setpoint": mode, **summary_row("PX4 SITL SIH (MAVSDK)", out / "px4")})
+            await demo(3, out / "emu", "mavsdk", free_udp_base(3), speed_factor=speed, mission=m, settings=fs)
+            rows.append({"setpoint": mode, **row(f"emulator (MAVSDK, {speed:g}x)", out / "emu")})
+            await demo_px4(3, out / "px4", package, "mavsdk", mission=m, settings=fs)
+            rows.append({"setpoint": mode, **row("PX4 SITL SIH (MAVSDK)", out / "px4")})
     return rows
 
 
