@@ -23,7 +23,6 @@ from .conftest import free_udp_base
 
 # Real-time flights over UDP on a shared 2-core machine: a test that loses a race with the scheduler is
 # run once more (the same assertions); a real defect fails both times.
-pytestmark = pytest.mark.flaky(reruns=1)
 
 
 SMALL = {"name": "small", "field": {"x": [0.0, 24.0], "y": [0.0, 24.0]},

@@ -26,7 +26,6 @@ from .conftest import free_udp_base
 
 # Real-time flights over UDP on a shared 2-core machine: a test that loses a race with the scheduler is
 # run once more (the same assertions); a real defect fails both times.
-pytestmark = pytest.mark.flaky(reruns=1)
 
 
 

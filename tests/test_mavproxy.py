@@ -22,7 +22,6 @@ from sim.emulator import EmulatedFleet
 MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).with_name("mavproxy.py"))
 PACKAGE = os.environ.get("FLEET_BRIDGE_PX4_SITL", "")
 pytestmark = [pytest.mark.skipif(not Path(MAVPROXY).exists(), reason="MAVProxy is not installed (test extras)"),
-              pytest.mark.flaky(reruns=1),        # real time over UDP
               pytest.mark.xdist_group("px4-ports")]   # PX4 SITL's fixed ports (14540+, its GCS 14550)
 
 # what the operator reads, in order (PX4 SIH, measured with this session); "#" stands for any number

@@ -21,8 +21,7 @@ from .conftest import free_udp_base
 from .test_bridge import small_mission
 
 MOSQUITTO = shutil.which("mosquitto") or ("/usr/sbin/mosquitto" if Path("/usr/sbin/mosquitto").exists() else None)
-pytestmark = [pytest.mark.skipif(MOSQUITTO is None, reason="mosquitto is not installed (.ci/run installs it)"),
-              pytest.mark.flaky(reruns=1)]    # real-time flights over UDP: a lost scheduling race gets one rerun
+pytestmark = pytest.mark.skipif(MOSQUITTO is None, reason="mosquitto is not installed (.ci/run installs it)")
 SCHEMAS = json.loads(SCHEMA.read_text())
 
 

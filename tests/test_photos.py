@@ -152,7 +152,6 @@ def test_camera_config_is_validated():
     assert CameraConfig(interval_s=1.0, distance_m=3.0).distance_m == 3.0      # distance wins when both are set
 
 
-@pytest.mark.flaky(reruns=1)        # real-time UDP
 async def test_mavsdk_camera_plugin_takes_a_photo_from_the_emulator():
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.camera import CameraAsync
@@ -193,7 +192,6 @@ async def test_mavsdk_camera_plugin_takes_a_photo_from_the_emulator():
         assert len(fleet.vehicles[0].camera.captured) == 1
 
 
-@pytest.mark.flaky(reruns=1)        # real-time UDP
 @pytest.mark.parametrize("camera, distance", [(True, None), (False, None), (True, 3.0)])
 async def test_flight_records_what_the_cameras_report(tmp_path, camera, distance):
     """With a camera component the bridge starts it (at the interval, or by distance through the autopilot)

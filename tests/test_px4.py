@@ -31,7 +31,6 @@ PACKAGE = os.environ.get("FLEET_BRIDGE_PX4_SITL", "")
 pytestmark = [
     pytest.mark.skipif(not PACKAGE or not Path(PACKAGE).exists(),
                        reason="no PX4 SITL package: set FLEET_BRIDGE_PX4_SITL to a PX4 SITL tree or its .tar.gz"),
-    pytest.mark.flaky(reruns=1),
     pytest.mark.xdist_group("px4-ports"),      # PX4 SITL's fixed ports: one test at a time on one worker
 ]
 

@@ -9,7 +9,6 @@ import sys
 import time
 
 import numpy as np
-import pytest
 
 from mission.config import dump_mission
 from mission.frames import FieldFrame
@@ -19,7 +18,6 @@ from .test_bridge import small_mission
 
 # Real-time flights over UDP on a shared 2-core machine: a test that loses a race with the scheduler is
 # run once more (the same assertions); a real defect fails both times.
-pytestmark = pytest.mark.flaky(reruns=1)
 
 
 
