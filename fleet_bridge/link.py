@@ -242,7 +242,7 @@ class VehicleLink(ABC):
         self._sp = target
         self._sp_wall = clock()
         if self.streaming:
-            self._send(target)
+            self._send_counted(target)
 
     def current_setpoint(self) -> Target:
         """What the stream sends now: a stale setpoint becomes a stop (zero velocity, at its position if it
@@ -255,17 +255,20 @@ class VehicleLink(ABC):
         """Put one setpoint on the link (the backends' offboard message)."""
         raise LinkError(f"{self}: this link cannot stream setpoints")
 
+    def _send_counted(self, target: Target) -> None:
+        """One send; a fault in it is counted and kept in ``stream_error`` for the manager to report, and
+        the stream goes on (a silent stream would hand the vehicle to its offboard-loss failsafe)."""
+        try:
+            self._send(target)
+        except Exception as e:
+            self.stream_faults += 1
+            self.stream_error = repr(e)
+
     async def _stream(self) -> None:
-        """The setpoint stream (while ``streaming``). A fault in one send is counted and kept in
-        ``stream_error`` for the manager to report; the stream goes on, since a silent stream would hand the
-        vehicle to its offboard-loss failsafe."""
+        """The setpoint stream, while ``streaming``."""
         while True:
             if self.streaming:
-                try:
-                    self._send(self.current_setpoint())
-                except Exception as e:
-                    self.stream_faults += 1
-                    self.stream_error = repr(e)
+                self._send_counted(self.current_setpoint())
             await asyncio.sleep(1.0 / SETPOINT_STREAM_HZ)
 
     async def wait_for(self, cond: Callable[[], bool], timeout: float, what: str) -> None:

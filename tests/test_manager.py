@@ -354,3 +354,26 @@ async def test_a_pilot_who_takes_a_landing_vehicle_keeps_it(tmp_path):
     assert v.armed and not v.landed and v.mode is Mode.POSCTL
     assert all(w.model.landed and not w.model.armed for k, w in enumerate(fleets[0].vehicles) if k != 1)
     assert s["outcome"] == "completed"
+
+
+async def test_a_setpoint_send_that_fails_is_reported_and_the_stream_goes_on(tmp_path):
+    """A send raising inside vehicle 2's setpoint stream (a bug, a full socket buffer) is a stream_fault event,
+    and the stream keeps going: the vehicle stays in OFFBOARD and in the mission."""
+    m = small_mission()
+
+    def flaky_send(mgr):
+        ln = mgr.fleet[1].link
+        real, calls = ln._send, {"n": 0}
+
+        def send(target):
+            calls["n"] += 1
+            if calls["n"] in (40, 41, 42):
+                raise OSError("send failed")
+            real(target)
+        ln._send = send
+    s = await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.3, time_limit=60),
+                   on_manager=flaky_send)
+    ev = events(tmp_path)
+    faults = [e for e in ev if e["event"] == "stream_fault"]
+    assert faults and faults[0]["vehicle"] == 2 and "send failed" in faults[0]["error"]
+    assert "vehicle_out" not in [e["event"] for e in ev] and s["outcome"] == "completed"
