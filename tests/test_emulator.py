@@ -24,6 +24,10 @@ from sim.px4 import Mode
 
 from .conftest import free_udp_base
 
+# real-time UDP with injected loss (20 %): one more try, as for the real autopilot (the race that needed it last,
+# OFFBOARD asked for before a lossy link had carried any setpoint, is fixed in _fly)
+pytestmark = pytest.mark.flaky(reruns=1)
+
 # Real-time flights over UDP on a shared 2-core machine: a test that loses a race with the scheduler is
 # run once more (the same assertions); a real defect fails both times.
 
@@ -66,6 +70,8 @@ async def _fly(fleet, index, system, vel, fly_s):
     await _until(lambda: ev.model.mode is Mode.HOLD and ev.model.altitude > alt - 0.1, fleet, 20, "takeoff")
     assert abs(ev.model.altitude - alt) < 0.2
     await off.set_velocity_ned(VelocityNedYaw(*vel, 0.0))
+    # PX4 refuses OFFBOARD until setpoints stream (> 2 Hz); on a lossy link the first ones may all be lost
+    await _until(ev.model.setpoints_streaming, fleet, 5, "the setpoint stream")
     await off.start()
     await _until(lambda: ev.model.mode is Mode.OFFBOARD, fleet, 2, "offboard")
     p0, t0 = ev.model.pos.copy(), fleet.t
