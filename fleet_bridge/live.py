@@ -14,6 +14,10 @@ from typing import Any
 
 import numpy as np
 
+from .lifecycle import Phase
+
+PHASES = frozenset(p.value for p in Phase)
+
 TRAIL_POINTS = 600          # per vehicle, one every TRAIL_EVERY_S
 TRAIL_EVERY_S = 0.5
 J_EVERY_S = 0.5
@@ -28,6 +32,11 @@ def _num(v: Any) -> float | None:
     except (TypeError, ValueError):
         return None
     return f if math.isfinite(f) else None
+
+
+def _phase(p: object) -> str:
+    """A lifecycle phase, or "?" for anything else a sender may have put there."""
+    return p if isinstance(p, str) and p in PHASES else "?"
 
 
 class LiveState:
@@ -69,7 +78,7 @@ class LiveState:
             "id": vid, "x": x, "y": y, "lat": _num(v.get("lat")), "lon": _num(v.get("lon")),
             "alt": _num(v.get("alt_rel", v.get("alt"))), "mode": str(v.get("mode") or "?"),
             "armed": bool(v.get("armed")), "battery": _num(v.get("battery")),
-            "active": bool(v.get("active", True)), "seen": now}
+            "active": bool(v.get("active", True)), "phase": _phase(v.get("phase")), "seen": now}
         if x is not None and y is not None and now - self._last_trail.get(vid, -math.inf) >= TRAIL_EVERY_S:
             self.trails.setdefault(vid, deque(maxlen=TRAIL_POINTS)).append((round(x, 2), round(y, 2)))
             self._last_trail[vid] = now

@@ -13,7 +13,6 @@ import math
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
-from enum import Enum, StrEnum
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -29,6 +28,7 @@ from mission.sensing import observing
 from mission.sorties import SortiePlan, overhead_s, plan
 from mission.step import CoverageStep, TickRecord
 
+from .lifecycle import ESCAPES, Lifecycle, Out, Outcome, Phase, outcome
 from .link import TIME_JUMP_S, LinkError, Target, VehicleLink, VehicleState, clock, euler_deg, mavlink_text
 from .rundir import RunRecorder
 
@@ -78,30 +78,6 @@ POSITION_GAIN = 1.0      # 1/s: the autopilot's position loop on a trajectory se
 HOLD_WAIT_S = 24 * 3600.0   # s: an operator's hold lasts until they land or return the fleet (or a pilot does)
 
 
-class Out(Enum):
-    """Why a vehicle left the mission: the outcome is decided from these, never from the events' wording."""
-
-    SILENT = "silent"                   # no position reports: a lost link
-    HANDED_OVER = "handed_over"         # a pilot, a ground station or the autopilot's failsafe has it
-    LOW_BATTERY = "low_battery"         # sent home
-    NOT_AT_ALTITUDE = "not_at_altitude"
-    NO_OFFBOARD = "no_offboard"
-    REFUSED = "refused"                 # a step it did not take (arm, take-off, offboard)
-
-
-HANDED_BACK = (Out.HANDED_OVER, Out.LOW_BATTERY)     # out, but in safe hands: the mission can still complete
-
-
-class Outcome(StrEnum):
-    """summary.json's outcome (MissionManager.outcome)."""
-
-    COMPLETED = "completed"
-    ABORTED = "aborted"
-    VEHICLES_LOST = "vehicles_lost"
-    INCOMPLETE = "incomplete"
-    SORTIE_DONE = "sortie_done"
-
-
 class PreflightError(FleetBridgeError):
     def __init__(self, report: list[dict]):
         self.report = report
@@ -115,11 +91,7 @@ class Member:
 
     index: int
     link: VehicleLink
-    active: bool = True
-    why_out: str = ""                   # said in the vehicle_out event
-    out: Out | None = None              # why it left, for the outcome
-    offboard_seen: bool = False         # a heartbeat said OFFBOARD after the bridge asked for it
-    handed_over: bool = False           # a pilot or the autopilot's failsafe has it: never commanded again
+    life: Lifecycle = field(default_factory=Lifecycle)
     offboard_wall: float = 0.0          # clock() when offboard was last (re)started: older heartbeats say nothing
     offboard_tries: int = 0             # offboard requests so far
     mode_wall: float = 0.0              # clock() of the bridge's last mode request (take-off, land, return)
@@ -135,6 +107,16 @@ class Member:
     ref: np.ndarray | None = None       # field xy of its trajectory reference (trajectory setpoints)
     to_local: tuple | None = None       # (home it was made for, offset, matrix): field xy -> its local NE
 
+    @property
+    def active(self) -> bool:
+        """Flown by the mission (lifecycle.FLYING)."""
+        return self.life.active
+
+    @property
+    def handed_over(self) -> bool:
+        """A pilot or the autopilot's failsafe has it: never commanded again."""
+        return self.life.handed_over
+
 
 class MissionManager:
     def __init__(self, sc: Scenario, links: list[VehicleLink], frame: FieldFrame, recorder: RunRecorder,
@@ -142,6 +124,8 @@ class MissionManager:
         self.sc = sc
         self.m = sc.mission
         self.fleet = [Member(i, link) for i, link in enumerate(links)]
+        for mb in self.fleet:
+            mb.life.on_change = self._phase_event(mb)
         self.frame = frame
         self.rec = recorder
         self.s = settings or self.m.flight
@@ -154,8 +138,6 @@ class MissionManager:
         self._step: CoverageStep | None = None
         self._last_tick_wall: float | None = None
         self._last_tick_gap = 0.0               # clock() between the last two ticks: the bridge's own stalls
-        self._unlanded: list[int] = []          # still armed when the landing wait ended
-        self._unlanded_silent = False           # ... and not reporting any more
         self.t0: float | None = None
         self.inject_fault_at: float | None = None     # tests: a controller fault at this mission time
         self.ticks = 0
@@ -172,6 +154,14 @@ class MissionManager:
         self._no_vehicles = False                     # the coverage ended because no vehicle was left to fly it
 
     # -- events --------------------------------------------------------------
+    def _phase_event(self, mb: Member) -> Callable[[Phase, Phase, str], None]:
+        def said(old: Phase, new: Phase, why: str) -> None:
+            extra = {"reason": why} if why else {}
+            self.event("phase", vehicle=mb.link.state.sysid, phase=new.value, was=old.value, **extra)
+            if new in ESCAPES:
+                self.event("vehicle_out", vehicle=mb.link.state.sysid, phase=new.value, reason=why)
+        return said
+
     def event(self, kind: str, **f) -> None:
         t = None
         ref = self._reference()
@@ -209,7 +199,7 @@ class MissionManager:
             out.append({"sysid": st.sysid, "lat": st.lat, "lon": st.lon, "alt_rel": st.height,
                         "x": mb.p[0] if st.lat is not None else None, "y": mb.p[1] if st.lat is not None else None,
                         "vx": mb.v[0], "vy": mb.v[1], "mode": st.mode, "armed": st.armed, "battery": st.battery,
-                        "active": mb.active})
+                        "active": mb.active, "phase": mb.life.phase.value})
         return out
 
     async def _until(self, cond: Callable[[], bool], timeout: float) -> bool:
@@ -346,6 +336,8 @@ class MissionManager:
         rep = await self.preflight()
         if not all(r["ok"] for r in rep):
             raise PreflightError(rep)
+        for mb in self.fleet:         # what the gate judged is heard and passed: ready
+            mb.life.to(Phase.READY)
         return rep
 
     async def run(self, judged: bool = False) -> dict:
@@ -356,6 +348,8 @@ class MissionManager:
         try:
             await self._fences(required=not rejoin)
             if rejoin:
+                for mb in self.fleet:
+                    mb.life.to(Phase.AT_ALTITUDE, "resuming in the air")
                 await self._rejoin()
             else:
                 await self._take_off()
@@ -373,20 +367,9 @@ class MissionManager:
         return self.sortie - 1 + self.plan.sorties
 
     def outcome(self) -> Outcome:
-        """completed: ran to its end, every vehicle down and disarmed or handed back (a low-battery return,
-        a pilot's takeover);
-        aborted: operator or signal; vehicles_lost: a link lost before the end; incomplete: a vehicle
-        refused, dropped out or not seen landed, or every vehicle left before the coverage's end (handed back
-        too: nobody flew it to its end); sortie_done: this battery load's coverage is flown and everyone
-        is down, the mission goes on with fresh batteries (fly --continue)."""
-        if self._abort.is_set():
-            return Outcome.ABORTED
-        if any(self._lost(mb) for mb in self.fleet) or self._unlanded_silent:
-            return Outcome.VEHICLES_LOST
-        if any(not mb.active and mb.out not in HANDED_BACK for mb in self.fleet) or self._unlanded \
-                or self._no_vehicles:
-            return Outcome.INCOMPLETE
-        return Outcome.SORTIE_DONE if self._sortie_over else Outcome.COMPLETED
+        """From the vehicles' final phases (lifecycle.outcome)."""
+        return outcome([mb.life for mb in self.fleet], self._abort.is_set(), not self._no_vehicles,
+                       self._sortie_over)
 
     async def _all(self, fn: Callable[[Member], Awaitable[None]], members: list[Member] | None = None,
                    what: str = "") -> None:
@@ -429,13 +412,12 @@ class MissionManager:
 
     @staticmethod
     def _lost(mb: Member) -> bool:
-        return mb.out is Out.SILENT
+        return mb.life.phase is Phase.LOST
 
-    def _drop(self, mb: Member, out: Out, why: str) -> None:
+    def _drop(self, mb: Member, out: Out | None, why: str) -> None:
+        """The bridge gives up on a vehicle it flies (``out`` None: it fell silent)."""
         if mb.active:
-            mb.active = False
-            mb.out, mb.why_out = out, why
-            self.event("vehicle_out", vehicle=mb.link.state.sysid, reason=why)
+            mb.life.to(Phase.LOST if out is None else Phase.OUT, why, out)
 
     async def _fences(self, required: bool = True) -> None:
         """The flight box (plus fence_margin) as every vehicle's own geofence, uploaded and read back before
@@ -478,28 +460,37 @@ class MissionManager:
             """Each vehicle on its own: armed, then told to take off at once (PX4 disarms an armed vehicle
             that has not taken off within COM_DISARM_PRFLT), whatever the others are doing."""
             await self._retrying(mb, "arm", mb.link.arm, lambda st: st.armed)
+            mb.life.to(Phase.ARMED)
             await self._retrying(mb, "takeoff", lambda: mb.link.takeoff(z_c),
                                  lambda st: st.mode == "TAKEOFF" or st.height > 0.5)
             mb.mode_wall = clock()
+            mb.life.to(Phase.TAKING_OFF)
         await self._all(up, what="arm and take off")
         self.event("takeoff", altitude=z_c)
 
-        def low(mb: Member) -> bool:
-            return mb.active and not abs(mb.link.state.height - z_c) <= self.s.climb_tolerance
-        end = clock() + self.s.takeoff_timeout
+        def climbing(mb: Member) -> bool:
+            """Still on its way up, within its own deadline from its take-off (one slow vehicle does not
+            hold the others' verdicts); those that arrive are at altitude."""
+            if mb.life.phase is not Phase.TAKING_OFF:
+                return False
+            if abs(mb.link.state.height - z_c) <= self.s.climb_tolerance:
+                mb.life.to(Phase.AT_ALTITUDE)
+                return False
+            if clock() - mb.mode_wall > self.s.takeoff_timeout:
+                self._drop(mb, Out.NOT_AT_ALTITUDE, f"did not reach z_c in {self.s.takeoff_timeout:g} s (at "
+                                                    f"{mb.link.state.height:.1f} m)")
+                return False
+            return True
 
         def up_or_over() -> bool:
-            return self._abort.is_set() or not any(low(mb) for mb in self.fleet)
-        while not up_or_over() and clock() < end:
+            return self._abort.is_set() or not any([climbing(mb) for mb in self.fleet])
+        while not up_or_over():
             # a pilot may take a climbing vehicle: it is theirs at once, not "did not reach z_c"
-            await self._until(lambda: up_or_over() or bool(self._taken(TAKEOFF_MODES)), max(0.0, end - clock()))
+            await self._until(lambda: up_or_over() or bool(self._taken(TAKEOFF_MODES)), self.s.takeoff_timeout)
             for mb in self._taken(TAKEOFF_MODES):
                 self._hand_over(mb)
         if self._abort.is_set():
             return
-        for mb in self.fleet:
-            if low(mb):
-                self._drop(mb, Out.NOT_AT_ALTITUDE, f"did not reach z_c (at {mb.link.state.height:.1f} m)")
         self.event("at_altitude", altitudes=[round(mb.link.state.height, 2) for mb in self.fleet])
         await self._offboard()
 
@@ -713,7 +704,7 @@ class MissionManager:
         now = clock()
         silent = [mb for mb in self.fleet if mb.active and now - mb.link.state.position_wall > self.s.silent_after]
         for mb in silent:
-            self._drop(mb, Out.SILENT, "silent: no position reports")
+            self._drop(mb, None, "silent: no position reports")
         # told to land all at once: a lost fleet ends in one command timeout, not one per vehicle in turn
         await asyncio.gather(*(self._try(mb.link.land()) for mb in silent))
         ref = self._reference()
@@ -815,8 +806,8 @@ class MissionManager:
             elif st.heartbeat_wall <= mb.offboard_wall:
                 continue                      # no heartbeat since offboard was requested: nothing to judge
             elif st.mode == "OFFBOARD":
-                mb.offboard_seen = True
-            elif mb.offboard_seen:            # it was in OFFBOARD and left it without the bridge asking
+                mb.life.to(Phase.IN_COVERAGE)
+            elif mb.life.phase is Phase.IN_COVERAGE:   # it was in OFFBOARD and left it without the bridge asking
                 self._hand_over(mb)
             elif clock() - mb.offboard_wall > OFFBOARD_CONFIRM_S and st.mode in PILOT_MODES:
                 self._hand_over(mb)           # a pilot took it before it ever showed OFFBOARD
@@ -831,10 +822,11 @@ class MissionManager:
                                                 "requests)")
                 await self._try(mb.link.land())
 
-    def _taken(self, expected: tuple[str, ...]) -> list[Member]:
+    def _taken(self, expected: tuple[str, ...], members: list[Member] | None = None) -> list[Member]:
         """Armed vehicles still the bridge's in a mode it did not ask for (a pilot's switch, a ground station,
         the autopilot's failsafe), judged on a heartbeat newer than the bridge's last request."""
-        return [mb for mb in self.fleet if not mb.handed_over and mb.link.state.armed
+        return [mb for mb in (self.fleet if members is None else members) if mb.life.commanded
+                and mb.link.state.armed
                 and mb.link.state.heartbeat_wall > mb.mode_wall and mb.link.state.mode not in expected]
 
     def _hand_over(self, mb: Member) -> None:
@@ -845,13 +837,12 @@ class MissionManager:
         kind = "pilot_takeover" if st.mode in PILOT_MODES else "autopilot_failsafe"
         stall = self._last_tick_gap > self.s.own_stall_s
         said = st.warnings(since=clock() - FAILSAFE_TEXT_S)    # e.g. "Geofence: approaching or outside geofence"
-        mb.handed_over = True
         mb.link.streaming = False
         detail = (f"after a bridge stall of {self._last_tick_gap:.2f} s without setpoints: the autopilot's "
                   "offboard-loss failsafe, caused by the bridge") if stall else \
             "the vehicle left OFFBOARD without the bridge asking: it is no longer commanded"
         self.event(kind, vehicle=st.sysid, mode=st.mode, bridge_stall=stall, detail=detail, autopilot_says=said)
-        self._drop(mb, Out.HANDED_OVER, f"handed over: {kind} ({st.mode})")
+        mb.life.to(Phase.PILOT if kind == "pilot_takeover" else Phase.FAILSAFE, f"handed over: {kind} ({st.mode})")
 
     async def _try(self, coro: Awaitable[None]) -> bool:
         try:
@@ -862,54 +853,84 @@ class MissionManager:
             return False
 
     async def _come_home(self) -> None:
-        """Hold everyone, then land or return (configurable); wait until landed and disarmed."""
+        """Stop everyone, hold if the operator said so, then land or return (configurable); wait until landed
+        and disarmed. A pilot may take any of them on the way: from then on it is theirs."""
         await self._cameras_off()
-        flying = [mb for mb in self.fleet if (mb.link.state.armed or not mb.link.state.landed) and not mb.handed_over
-                  and not self._lost(mb)]      # a silent one was told to land when it fell silent
+        for mb in self.fleet:                  # never armed: on the ground already
+            if mb.life.phase in (Phase.CONNECTED, Phase.READY) and not mb.link.state.armed:
+                mb.life.to(Phase.LANDED, "never armed")
+        self._report_lost()
+        # a silent one was told to land when it fell silent; a pilot's or a failsafe's is not commanded
+        flying = [mb for mb in self.fleet if (mb.link.state.armed or not mb.link.state.landed) and mb.life.commanded]
+        if not flying:
+            return
+        action = await self._ending(flying)
+        flying = [mb for mb in flying if mb.life.commanded]
+        self.event("ending", action=action, vehicles=[mb.link.state.sysid for mb in flying])
+        await asyncio.gather(*(self._try(mb.link.return_home() if action == "return" else mb.link.land())
+                               for mb in flying))
+        for mb in flying:
+            mb.mode_wall = clock()
+            mb.life.to(Phase.LANDING, action)
+        await self._landing(flying, ("RTL", "HOLD") if action == "return" else ("LAND", "HOLD"))
+
+    def _report_lost(self) -> None:
         lost = [mb for mb in self.fleet if self._lost(mb)]
         if lost:                               # what the operator must go and find: as last seen
             now = clock()
             self.event("lost", vehicles={mb.link.state.sysid: {
                 "armed": mb.link.state.armed, "alt": round(mb.link.state.height, 2), "lat": mb.link.state.lat,
                 "lon": mb.link.state.lon, "silent_s": round(now - mb.link.state.position_wall, 1)} for mb in lost})
-        if not flying:
-            return
+
+    async def _ending(self, flying: list[Member]) -> str:
+        """Stop in offboard first, then (the operator's hold) hover until told to land or return; the action
+        to end with. PX4's Land at speed runs on (6 m from 4.4 m/s, measured), towards the fence; a zero
+        velocity setpoint stops it in about 2 m."""
+        ending = [mb for mb in flying if mb.active]
         for mb in flying:
+            if mb.active:
+                mb.life.to(Phase.ENDING)
             self._stop(mb)
-        # stop in offboard first, then land where they stopped: PX4's Land at speed runs on (6 m from 4.4 m/s,
-        # measured), towards the fence; a zero velocity setpoint stops it in about 2 m
-        await self._until(lambda: all(float(np.hypot(*mb.link.state.vel_ned[:2])) < STOP_SPEED
-                                      for mb in flying if mb.link.streaming), STOP_WAIT_S)
+
+        def taken() -> bool:
+            for mb in self._taken(("OFFBOARD", "HOLD"), ending):
+                self._hand_over(mb)
+            return False
+        await self._until(lambda: taken() or all(float(np.hypot(*mb.link.state.vel_ned[:2])) < STOP_SPEED
+                                                 for mb in flying if mb.link.streaming), STOP_WAIT_S)
         action = self._end_action or self.s.on_end
         while action == "hold":       # the operator's hold: hover until told to land or return
-            self.event("ending", action=action, vehicles=[mb.link.state.sysid for mb in flying])
+            held = [mb for mb in flying if mb.life.commanded]
+            self.event("ending", action=action, vehicles=[mb.link.state.sysid for mb in held])
             self._next_action.clear()
-            await asyncio.gather(*(self._try(mb.link.hold()) for mb in flying))
-            await self._until(lambda: self._next_action.is_set() or not any(mb.link.state.armed for mb in flying),
+            await asyncio.gather(*(self._try(mb.link.hold()) for mb in held))
+            await self._until(lambda: taken() or self._next_action.is_set() or self._all_down(flying),
                               HOLD_WAIT_S)
-            if not any(mb.link.state.armed for mb in flying):
+            if self._all_down(flying):
                 break
             action = self._end_action or self.s.on_end
-        self.event("ending", action=action, vehicles=[mb.link.state.sysid for mb in flying])
-        await asyncio.gather(*(self._try(mb.link.return_home() if action == "return" else mb.link.land())
-                               for mb in flying))
+        return action
 
-        for mb in flying:
-            mb.mode_wall = clock()
-        home_modes = ("RTL", "HOLD") if action == "return" else ("LAND", "HOLD")
+    @staticmethod
+    def _all_down(flying: list[Member]) -> bool:
+        return not any(mb.link.state.armed for mb in flying if mb.life.commanded)
 
+    async def _landing(self, flying: list[Member], home_modes: tuple[str, ...]) -> None:
+        """Wait until every vehicle sent down is disarmed, taken by a pilot, or silent (lost)."""
         def waiting() -> list[Member]:   # a vehicle that stopped reporting cannot be watched any longer
             now = clock()
-            for mb in self._taken(home_modes):
-                if mb in flying:         # a pilot took it on its way down: theirs, not waited for
-                    self._hand_over(mb)
-            return [mb for mb in flying if mb.link.state.armed and not mb.handed_over
+            for mb in self._taken(home_modes, flying):    # a pilot took it on its way down: theirs
+                self._hand_over(mb)
+            for mb in flying:
+                if not mb.link.state.armed:
+                    mb.life.to(Phase.LANDED)
+            return [mb for mb in flying if mb.life.phase is Phase.LANDING
                     and now - mb.link.state.position_wall < self.s.silent_after]
         await self._until(lambda: not waiting(), self.s.land_timeout)
-        self._unlanded = [mb.link.state.sysid for mb in flying if mb.link.state.armed and not mb.handed_over]
         watched = waiting()
-        self._unlanded_silent = any(mb.link.state.armed and mb not in watched and not mb.handed_over
-                                    for mb in flying)
+        for mb in flying:       # armed, and stopped reporting on its way down: lost (what is still watched and
+            if mb.life.phase is Phase.LANDING and mb not in watched:     # armed stays landing: not seen down)
+                mb.life.to(Phase.LOST, "silent while landing")
         self.event("landed", vehicles={mb.link.state.sysid: {"armed": mb.link.state.armed,
                                                              "alt": round(mb.link.state.height, 2)}
                                        for mb in flying})

@@ -257,7 +257,7 @@ class _SimTelemetry:
         p, v, cmd = rec.p, rec.v, rec.cmd
         vehicles = [{"sysid": i + 1, "lat": None, "lon": None, "alt_rel": self.sc.mission.fleet.z_c,
                      "x": p[i, 0], "y": p[i, 1], "vx": v[i, 0], "vy": v[i, 1], "mode": "SIMULATED", "armed": True,
-                     "battery": None, "active": True} for i in range(len(p))]
+                     "battery": None, "active": True, "phase": "in_coverage"} for i in range(len(p))]
         self.tel.tick(rec.t, rec.J, self.J0, vehicles, cmd.I, cmd.h, cmd.slack, np.hypot(v[:, 0], v[:, 1]))
         if psi is not None:
             self.tel.psi(rec.t, self.sc.grid, psi, float(self.sc.state.psi0.max()))

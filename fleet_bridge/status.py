@@ -21,7 +21,8 @@ def status_line(live: LiveState) -> str:
     t = "t -" if s["t"] is None else f"t {s['t']:6.1f} s"
     j = "J/J0 -" if s["J_fraction"] is None else f"J/J0 {100 * s['J_fraction']:5.1f} %"
     up = sum(1 for v in vs if v["armed"] and (v["alt"] or 0.0) > 1.0)
-    modes = ", ".join(f"{m} x{k}" if k > 1 else m for m, k in Counter(v["mode"] for v in vs).items()) or "-"
+    modes = ", ".join(f"{m} x{k}" if k > 1 else m for m, k in Counter(f"{v['phase']} {v['mode']}" for v in vs
+                                                                      ).items()) or "-"
     stale = [f"{v['id']} silent {v['link_age_s']:.0f} s" for v in vs if v["link_age_s"] > STALE_S]
     line = f"{t} | {j} | airborne {up}/{len(vs)} | {modes}"
     if stale:

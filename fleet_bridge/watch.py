@@ -28,12 +28,14 @@ def render(missions: dict, invalid: int = 0) -> str:
         jf = cov.get("J_fraction")
         lines.append(f"mission {name}: {m.get('status', '?')}   t = {cov.get('t', 0):7.1f} s   "
                      f"J/J0 = {jf:.3f}" if jf is not None else f"mission {name}: {m.get('status', '?')}")
-        lines.append(f"  {'id':>3} {'mode':>9} {'armed':>5} {'x':>7} {'y':>7} {'alt':>6} {'speed':>6} {'batt':>5}")
+        lines.append(f"  {'id':>3} {'phase':>11} {'mode':>9} {'armed':>5} {'x':>7} {'y':>7} {'alt':>6} "
+                     f"{'speed':>6} {'batt':>5}")
         for sid, v in sorted(m.get("vehicles", {}).items()):
             sp = (v.get("vx") or 0) ** 2 + (v.get("vy") or 0) ** 2
             fmt = lambda x, f: (f"{x:{f}}" if isinstance(x, (int, float)) else "   -")
             mode = printable(v.get("mode", "?"))
-            lines.append(f"  {sid:>3} {mode:>9} {v.get('armed')!s:>5} {fmt(v.get('x'), '7.1f')} "
+            phase = printable(v.get("phase", "?"))
+            lines.append(f"  {sid:>3} {phase:>11} {mode:>9} {v.get('armed')!s:>5} {fmt(v.get('x'), '7.1f')} "
                          f"{fmt(v.get('y'), '7.1f')} {fmt(v.get('alt_rel'), '6.1f')} {sp ** 0.5:6.2f} "
                          f"{fmt((v.get('battery') or 0) * 100, '4.0f')}%" + ("" if v.get("active", True) else "  out"))
         for e in m.get("events", [])[-5:]:

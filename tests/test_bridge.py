@@ -43,6 +43,11 @@ def events(out):
     return [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
 
 
+def phases(out, sysid: int) -> list[str]:
+    """One vehicle's lifecycle phases, in the order the run's events record them."""
+    return [e["phase"] for e in events(out) if e["event"] == "phase" and e["vehicle"] == sysid]
+
+
 def check_flight(out, fleet, m, end_fraction, settings_margin=0.0):
     head, a = read_ts(out)
     n = m.fleet.n

@@ -20,7 +20,7 @@ from mission.frames import FieldFrame
 from mission.metrics import min_separation
 from sim.px4 import Mode
 
-from .test_bridge import SMALL, events, read_ts
+from .test_bridge import SMALL, events, phases, read_ts
 
 pytestmark = pytest.mark.looptime
 
@@ -34,9 +34,12 @@ async def test_mission_flies_lands_and_keeps_its_guarantees(tmp_path):
     fleets = []
     await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.3, time_limit=120),
                on_fleet=fleets.append)
-    kinds = [e["event"] for e in events(tmp_path)]
+    kinds = [e["event"] for e in events(tmp_path) if e["event"] != "phase"]
     assert kinds[:7] == ["start", "preflight", "fence", "arming", "takeoff", "at_altitude", "offboard"]
     assert "coverage_done" in kinds and kinds[-2:] == ["landed", "end"]
+    for sysid in (1, 2, 3):       # every vehicle through the whole lifecycle, in order
+        assert phases(tmp_path, sysid) == ["ready", "armed", "taking_off", "at_altitude", "in_coverage", "ending",
+                                           "landing", "landed"]
     _head, a = read_ts(tmp_path)
     assert a[-1, 1] <= 0.3 * a[0, 1]
     P = np.stack([a[:, [3 + 4 * i, 4 + 4 * i]] for i in range(3)], 1)

@@ -6,11 +6,13 @@ each test (about 5 s), at the small mission's start positions; the
 conformance session runs against PX4 and the emulator at the same time.
 """
 import asyncio
+import contextlib
 import json
 import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +27,8 @@ from sim.emulator import EmulatedFleet
 
 from . import conformance
 from .conftest import free_udp_base
-from .test_bridge import SMALL, events, read_ts
+from .pilot import Pilot
+from .test_bridge import SMALL, events, phases, read_ts
 
 PACKAGE = os.environ.get("FLEET_BRIDGE_PX4_SITL", "")
 pytestmark = [
@@ -167,3 +170,36 @@ async def test_px4_flies_the_mission(px4, tmp_path, backend):
     for f in ("mission.toml", "summary.json", "timeseries.csv", "controller.csv", "events.jsonl", "field.npz",
               "psi/psi0.npy", "psi/index.csv", "tlogs/vehicle_1.tlog", "tlogs/vehicle_3.tlog"):
         assert (tmp_path / f).exists(), f
+
+
+async def test_pilots_take_px4_vehicles_at_take_off_in_coverage_and_landing(px4, tmp_path):
+    """Three pilots on PX4's GCS ports, sticks centred from the start as a real RC: vehicle 1 switched to
+    Position at 4 m of its climb, vehicle 2 after 8 s of coverage, vehicle 3 on its way down. Each stays the
+    pilot's: armed, airborne and in Position at the end, never switched again by the bridge; the mission is
+    completed (every vehicle in safe hands)."""
+    m = small_mission()
+    since: list[float] = []
+
+    def covering_for_8_s(seen) -> bool:
+        if seen.mode == "OFFBOARD" and not since:
+            since.append(time.time())
+        return seen.mode == "OFFBOARD" and time.time() - since[0] > 8.0
+    pilots = [Pilot(0, lambda seen: seen.mode == "TAKEOFF" and seen.height > 4.0), Pilot(1, covering_for_8_s),
+              Pilot(2, lambda seen: seen.mode == "LAND" and seen.height < m.fleet.z_c - 1.5)]
+    with contextlib.ExitStack() as stack:
+        for p in pilots:
+            stack.enter_context(p)
+        s = await fly(m, [api_url(i) for i in range(3)], tmp_path, "pymavlink",
+                      settings=FlightConfig(end_fraction=0.0, time_limit=25.0))
+        await asyncio.sleep(2.0)
+        for p in pilots:
+            assert p.took is not None, p.seen
+            assert p.seen.armed and p.seen.mode == "POSCTL" and p.seen.height > 2.0, (p.sysid, p.seen)
+            assert set(p.modes_since(p.took + 1.0)) <= {"POSCTL"}, (p.sysid, p.seen.modes)
+    ev = events(tmp_path)
+    take = {e["vehicle"]: e for e in ev if e["event"] == "pilot_takeover"}
+    assert sorted(take) == [1, 2, 3] and all(e["mode"] == "POSCTL" for e in take.values())
+    assert phases(tmp_path, 1)[-2:] == ["taking_off", "pilot"]
+    assert phases(tmp_path, 2)[-2:] == ["in_coverage", "pilot"]
+    assert phases(tmp_path, 3)[-2:] == ["landing", "pilot"]
+    assert s["outcome"] == "completed", s

@@ -102,7 +102,7 @@ def test_live_state_from_mqtt_and_the_status_line():
     live = LiveState()
     live.mqtt("fleet-bridge/v1/orchard/coverage", {"t": 30.0, "J": 25.0, "J_fraction": 0.25})
     live.mqtt("fleet-bridge/v1/orchard/vehicles/2/state", {"x": 1.0, "y": 2.0, "mode": "OFFBOARD", "armed": True,
-                                                           "alt_rel": 10.0, "battery": 0.5})
+                                                           "alt_rel": 10.0, "battery": 0.5, "phase": "in_coverage"})
     live.mqtt("fleet-bridge/v1/orchard/vehicles/x/state", {"x": 1.0})             # not a vehicle id: ignored
     live.mqtt("fleet-bridge/v1/orchard/psi", {"nx": 2, "ny": 3, "x0": 0, "y0": 0, "cx": 1, "cy": 1,
                                               "data": [0, 10, 20, 30, 40, 500]})
@@ -112,7 +112,7 @@ def test_live_state_from_mqtt_and_the_status_line():
     assert [v["id"] for v in s["vehicles"]] == [2] and s["vehicles"][0]["alt"] == 10.0
     assert live.psi_image is not None and live.psi_image.max() == 255 and s["psi_extent"] == [0, 2, 0, 3]
     line = status_line(live)
-    assert "t   30.0 s" in line and "J/J0  25.0 %" in line and "airborne 1/1" in line and "OFFBOARD" in line
+    assert "t   30.0 s" in line and "J/J0  25.0 %" in line and "airborne 1/1" in line and "in_coverage OFFBOARD" in line
     live.vehicles[2]["seen"] -= 5.0                      # silent for 5 s: flagged
     assert "link: 2 silent 5 s" in status_line(live)
 
@@ -173,6 +173,8 @@ async def test_page_in_a_real_browser_against_emulated_vehicles(tmp_path):
             first = float((await page.text_content("#jfrac")).split()[0])
             await page.wait_for_function(f"parseFloat(document.getElementById('jfrac').textContent) < {first - 1}",
                                          timeout=90_000)
+            await page.wait_for_function("[...document.querySelectorAll('#vehicles tbody tr')]"
+                                         ".every(r => r.children[1].textContent === 'in_coverage')")
             await page.wait_for_timeout(2500)                      # trails, psi image and J plot drawn
             await page.screenshot(path=str(tmp_path / "web.png"))
             # Land all without the token: refused, nothing happens
@@ -183,7 +185,7 @@ async def test_page_in_a_real_browser_against_emulated_vehicles(tmp_path):
             await page.click("button[data-action=land]")
             await page.wait_for_function("document.getElementById('cmd-result').dataset.status === '200'")
             await page.wait_for_function("[...document.querySelectorAll('#vehicles tbody tr')]"
-                                         ".every(r => r.children[2].textContent === 'no')", timeout=90_000)
+                                         ".every(r => r.children[3].textContent === 'no')", timeout=90_000)
             await browser.close()
 
     from fleet_bridge.operator import OperatorConsole

@@ -67,7 +67,7 @@ function drawTable() {
   body.replaceChildren(...state.vehicles.map(v => {
     const tr = document.createElement("tr");
     tr.dataset.vehicle = String(v.id);
-    const cells = [v.id, v.mode, v.armed ? "yes" : "no", fmt(v.alt, 1),
+    const cells = [v.id, v.phase, v.mode, v.armed ? "yes" : "no", fmt(v.alt, 1),
                    v.battery === null ? "-" : `${Math.round(100 * v.battery)} %`, `${fmt(v.link_age_s, 1)} s`];
     for (const c of cells) {
       const td = document.createElement("td");

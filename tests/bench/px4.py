@@ -5,14 +5,18 @@ conformance session (tests/conformance.py) against PX4 and the emulator.
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py setpoints  # the probe mission per setpoint mode
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py orchard    # the orchard preset per mode (25 min)
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py conformance
+    FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py soak --runs 20   # 20 small missions per backend
 
 Prints one JSON object per run (and, for conformance, the README's markdown table on stderr).
 """
+import argparse
 import asyncio
 import json
 import os
 import sys
 import tempfile
+import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from fleet_bridge.bench import stdout_to_stderr  # noqa: E402
-from fleet_bridge.flight import demo, demo_px4, start_homes  # noqa: E402
+from fleet_bridge.flight import demo, demo_px4, fly, start_homes  # noqa: E402
 from fleet_bridge.px4_sitl import Px4Fleet, api_url  # noqa: E402
 from fleet_bridge.rundir import RunRecorder, read_timeseries  # noqa: E402
 from mission.config import FlightConfig, load_mission  # noqa: E402
@@ -134,10 +138,77 @@ async def conformance_run(package: str) -> dict:
     return {"bench": "conformance", "rows": rows}
 
 
+def soak_row(backend: str, run: int, out: Path, fly_wall: float) -> dict:
+    """One soak run from its events: who entered coverage, the tries each step took, the outcome, the waits."""
+    ev = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+    phases: dict[int, list[str]] = {}
+    for e in ev:
+        if e["event"] == "phase":
+            phases.setdefault(e["vehicle"], []).append(e["phase"])
+    s = json.loads((out / "summary.json").read_text())
+    start = next((e["wall"] for e in ev if e["event"] == "coverage_start"), None)
+    ready = max((e["wall"] for e in ev if e["event"] == "phase" and e["phase"] == "ready"), default=None)
+    plan_s = sum(e.get("wall_s", 0.0) for e in ev if e["event"] == "plan")
+    tries = Counter()
+    for e in ev:
+        if e["event"] == "retry":
+            tries[e["step"]] += 1
+    return {"backend": backend, "run": run, "outcome": s.get("outcome"),
+            "in_coverage": sum("in_coverage" in p for p in phases.values()), "vehicles": s.get("drones"),
+            "retries": dict(tries), "final_phases": {k: p[-1] for k, p in phases.items()},
+            "fly_to_coverage_s": None if start is None else round(start - fly_wall - plan_s, 1),
+            "ready_to_coverage_s": None if start is None or ready is None else round(start - ready, 1)}
+
+
+async def soak(package: str, runs: int, backends: list[str]) -> list[dict]:
+    """``runs`` small missions on 3 fresh PX4 SIH vehicles per backend, one after another: a row per run
+    (and on stderr as each ends) and a summary per backend."""
+    m = load_mission(preset="ifac2022", overrides=FIELD)
+    flight = FlightConfig(end_fraction=0.0, time_limit=15.0)
+    summaries, every = [], []
+    for backend in backends:
+        rows: list[dict] = []
+        for k in range(runs):
+            with tempfile.TemporaryDirectory() as tmp, Px4Fleet(package, start_homes(m), Path(tmp) / "px4"):
+                wall = time.time()
+                try:
+                    await fly(m, [api_url(i) for i in range(3)], Path(tmp) / "run", backend, settings=flight)
+                except Exception as e:          # a refused preflight, a link that never came: counted
+                    print(json.dumps({"backend": backend, "run": k, "error": repr(e)}), flush=True)
+                    rows.append({"backend": backend, "run": k, "outcome": "error", "in_coverage": 0, "retries": {},
+                                 "fly_to_coverage_s": None, "ready_to_coverage_s": None})
+                    continue
+                rows.append(soak_row(backend, k, Path(tmp) / "run", wall))
+            print(json.dumps({"bench": "px4-soak-run", **rows[-1]}), flush=True)    # progress, on stderr
+        every += [{"bench": "px4-soak-run", **r} for r in rows]
+        waits = [r["fly_to_coverage_s"] for r in rows if r["fly_to_coverage_s"] is not None]
+        ready = [r["ready_to_coverage_s"] for r in rows if r["ready_to_coverage_s"] is not None]
+        retries: Counter = Counter()
+        for r in rows:
+            retries.update(r["retries"])
+        summaries.append({"bench": "px4-soak", "backend": backend, "runs": runs,
+                          "all_in_coverage": sum(r["in_coverage"] == 3 for r in rows),
+                          "outcomes": dict(Counter(r["outcome"] for r in rows)), "retries": dict(retries),
+                          "fly_to_coverage_s": {"median": float(np.median(waits)), "max": max(waits)} if waits else None,
+                          "ready_to_coverage_s": {"median": float(np.median(ready)), "max": max(ready)} if ready
+                          else None})
+    return every + summaries
+
+
 if __name__ == "__main__":
     package = os.environ.get("FLEET_BRIDGE_PX4_SITL")
     if not package:
         sys.exit("set FLEET_BRIDGE_PX4_SITL to a PX4 SITL tree or its .tar.gz")
+    if sys.argv[1:2] == ["soak"]:
+        ap = argparse.ArgumentParser(prog="px4.py soak")
+        ap.add_argument("--runs", type=int, default=20)
+        ap.add_argument("--backend", choices=("mavsdk", "pymavlink"), action="append")
+        a = ap.parse_args(sys.argv[2:])
+        with stdout_to_stderr():
+            out = asyncio.run(soak(package, a.runs, a.backend or ["mavsdk", "pymavlink"]))
+        for row in out:
+            print(json.dumps(row), flush=True)
+        sys.exit(0)
     with stdout_to_stderr():
         if sys.argv[1:] == ["conformance"]:
             out = [asyncio.run(conformance_run(package))]
