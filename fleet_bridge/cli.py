@@ -323,19 +323,26 @@ def _latlon(text: str) -> tuple[float, float]:
     return lat, lon
 
 
-def _fault_spec(item: str, attr: str, n: int) -> tuple[int, float]:
-    """``I:T`` of --silent-at and its kin: a vehicle that exists and a finite time >= 0."""
+def _fault_spec(item: str, attr: str, n: int) -> tuple[int, float, float | None]:
+    """``I:T`` of --silent-at and its kin: a vehicle that exists and a finite time >= 0; --silent-at also takes
+    ``I:T:S``, silent for S seconds only (a link that fades out and comes back)."""
     flag = "--" + attr.replace("_", "-")
-    i, _, t = item.partition(":")
+    parts = item.split(":")
     try:
-        k, when = int(i), float(t)
+        if len(parts) not in ((2, 3) if attr == "silent_at" else (2,)):
+            raise ValueError
+        k, when = int(parts[0]), float(parts[1])
+        span = float(parts[2]) if len(parts) == 3 else None
     except ValueError:
-        raise InputError(f"{flag} {item}: give VEHICLE:TIME, e.g. 2:30") from None
+        raise InputError(f"{flag} {item}: give VEHICLE:TIME, e.g. 2:30"
+                         + (" (or VEHICLE:TIME:SECONDS, e.g. 2:30:3)" if attr == "silent_at" else "")) from None
     if not 1 <= k <= n:
         raise InputError(f"{flag} {item}: vehicle {k} does not exist (vehicles 1..{n})")
     if not (math.isfinite(when) and when >= 0):
         raise InputError(f"{flag} {item}: the time must be a finite number of seconds >= 0")
-    return k, when
+    if span is not None and not (math.isfinite(span) and span > 0):
+        raise InputError(f"{flag} {item}: the silence must last a finite number of seconds > 0")
+    return k, when, span
 
 
 def _home(spec: str) -> tuple[float, float, float]:
@@ -406,8 +413,10 @@ def cmd_emulate(args) -> int:
                                  speed_factor=args.speed_factor, loss=args.loss, latency=args.latency,
                                  listen_base=args.listen_base, camera=not args.no_camera,
                                  signing_key=_signing_key(args)) as fleet:
-            for attr, i, t in faults:
+            for attr, i, t, span in faults:
                 setattr(fleet.vehicles[i - 1].faults, attr, t)
+                if span is not None:
+                    fleet.vehicles[i - 1].faults.silent_for = span
             for ev in fleet.vehicles:
                 print(f"vehicle {ev.sysid}: UDP {ev.port} -> {ev.target[0]}:{ev.target[1]}, home {ev.home}",
                       flush=True)
@@ -658,7 +667,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--speed-factor", type=float, default=1.0)
     p.add_argument("--loss", type=float, default=0.0, help="packet loss probability, each direction")
     p.add_argument("--latency", type=float, default=0.0, help="added latency, s, each direction")
-    p.add_argument("--silent-at", action="append", metavar="I:T", help="vehicle I goes silent at time T")
+    p.add_argument("--silent-at", action="append", metavar="I:T[:S]",
+                   help="vehicle I goes silent at time T (for S seconds only: a link that comes back)")
     p.add_argument("--gps-loss-at", action="append", metavar="I:T", help="vehicle I loses GPS at time T")
     p.add_argument("--low-battery-at", action="append", metavar="I:T", help="vehicle I's battery drops at T")
     p.add_argument("--rc-takeover-at", action="append", metavar="I:T",

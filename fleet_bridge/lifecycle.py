@@ -36,6 +36,7 @@ class Out(Enum):
     """Why the bridge gave up on a vehicle (Phase.OUT)."""
 
     LOW_BATTERY = "low_battery"         # sent home: out, but in safe hands
+    GPS_LOST = "gps_lost"               # landed where it is (PX4 does the same seconds later): safe hands too
     NOT_AT_ALTITUDE = "not_at_altitude"
     NO_OFFBOARD = "no_offboard"
     REFUSED = "refused"                 # a step it did not take (arm, take-off, offboard)
@@ -57,16 +58,23 @@ FLOW: tuple[tuple[Phase, Phase, str], ...] = (
     (P.TAKING_OFF, P.ENDING, "the mission ended during its take-off"),
     (P.ENDING, P.LANDING, "told to land or return"),
     (P.OUT, P.LANDING, "told to land or return"),
+    (P.OUT, P.LANDED, "HEARTBEAT disarmed (sent down when it was given up on)"),
     (P.LANDING, P.LANDED, "HEARTBEAT disarmed"),
     (P.READY, P.LANDED, "the mission ended before it armed"),
     (P.CONNECTED, P.LANDED, "the mission ended before it was ready"),
+    (P.LOST, P.FAILSAFE, "it reports again, armed: its autopilot's failsafe flew it meanwhile"),
+    (P.LOST, P.PILOT, "it reports again, armed, in a pilot's mode"),
+    (P.LOST, P.LANDED, "it reports again, disarmed"),
 )
 ESCAPES = (P.PILOT, P.FAILSAFE, P.LOST, P.OUT)        # reachable from any phase that is not final
-FINAL = (P.LANDED, P.PILOT, P.FAILSAFE, P.LOST)       # nothing moves a vehicle out of these
+FINAL = (P.LANDED, P.PILOT, P.FAILSAFE)       # nothing moves a vehicle out of these
 FLYING = (P.CONNECTED, P.READY, P.ARMED, P.TAKING_OFF, P.AT_ALTITUDE, P.IN_COVERAGE, P.ENDING)   # the bridge's
 _NEXT: dict[Phase, set[Phase]] = {}
 for _a, _b, _ in FLOW:
     _NEXT.setdefault(_a, set()).add(_b)
+
+
+SAFE_OUT = (Out.LOW_BATTERY, Out.GPS_LOST)     # given up on, but brought down as its autopilot would
 
 
 class LifecycleError(RuntimeError):
@@ -88,6 +96,8 @@ class Lifecycle:
         there. An escape is allowed from any phase that is not final; a move FLOW lacks raises."""
         if self.phase in FINAL or self.phase is phase:
             return False
+        if self.phase is P.LOST and phase not in _NEXT[P.LOST]:
+            return False                  # silent: nothing but its own reports moves it
         if phase not in ESCAPES and phase not in _NEXT.get(self.phase, ()):
             raise LifecycleError(f"no transition {self.phase} -> {phase}")
         if self.phase is P.OUT and phase is P.OUT:
@@ -135,17 +145,17 @@ def outcome(lives: list[Lifecycle], aborted: bool, covered: bool, sortie_over: b
     """The mission's outcome from where its vehicles ended.
 
     aborted: the operator or a signal ended it. vehicles_lost: a vehicle fell silent. incomplete: a
-    vehicle the bridge gave up on (but a low-battery return), one not seen landed, or no vehicle left to
+    vehicle the bridge gave up on (but for SAFE_OUT), one not seen landed, or no vehicle left to
     fly the coverage to its end (``covered`` False). completed: every vehicle landed and disarmed, or in
-    safe hands (a pilot, the autopilot's failsafe, a low-battery return); sortie_done: the same, with this
-    battery load's coverage flown and the mission going on after a battery swap.
+    safe hands (a pilot, the autopilot's failsafe, a low-battery return or GPS-loss landing); sortie_done:
+    the same, with this battery load's coverage flown and the mission going on after a battery swap.
     """
     if aborted:
         return Outcome.ABORTED
     if any(lf.phase is P.LOST for lf in lives):
         return Outcome.VEHICLES_LOST
     def safe(lf: Lifecycle) -> bool:
-        return lf.out in (None, Out.LOW_BATTERY) and (lf.phase in (P.LANDED, P.PILOT, P.FAILSAFE)
+        return lf.out in (None, *SAFE_OUT) and (lf.phase in (P.LANDED, P.PILOT, P.FAILSAFE)
                                                       or lf.phase is P.OUT)   # a low-battery return, on its way
     if not covered or not all(safe(lf) for lf in lives):
         return Outcome.INCOMPLETE

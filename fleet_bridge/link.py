@@ -62,6 +62,7 @@ class VehicleState:
     battery: float = math.nan         # 0..1
     battery_time_s: float = math.nan  # the autopilot's estimate of the flight time left (BATTERY_STATUS), if any
     gps_fix: int = 0
+    gps_wall: float = 0.0             # loop time of the last 3-D fix
     sensors_healthy: int = 0
     sensors_present: int = 0
     autopilot: int = 0                # MAV_AUTOPILOT of the heartbeat
@@ -116,19 +117,7 @@ class VehicleState:
 
     def _apply(self, name: str, f: dict, now: float) -> None:
         if name == "GLOBAL_POSITION_INT":
-            t = f["time_boot_ms"] / 1000.0
-            if self.t is not None:
-                ahead = TIME_JUMP_S + TIME_RATE_MAX * max(0.0, now - self.position_wall)
-                if t - self.t > ahead or self.t - t > TIME_JUMP_S:
-                    self.rejected_positions += 1
-                    return
-            self.t = t
-            self.lat, self.lon = f["lat"] * 1e-7, f["lon"] * 1e-7
-            self.alt_amsl, self.alt_rel = f["alt"] / 1000.0, f["relative_alt"] / 1000.0
-            self.vel_ned = (f["vx"] / 100.0, f["vy"] / 100.0, f["vz"] / 100.0)
-            self.position_wall = now
-            self.positions += 1
-            self.updated.set()
+            self._global(f, now)
         elif name == "LOCAL_POSITION_NED":
             self._local(f)
         elif name == "HEARTBEAT":
@@ -151,6 +140,8 @@ class VehicleState:
             self.battery_time_s = float(left) if left and left > 0 else math.nan
         elif name == "GPS_RAW_INT":
             self.gps_fix = f["fix_type"]
+            if self.gps_fix >= 3:
+                self.gps_wall = now
         elif name == "STATUSTEXT":
             self.texts.append((int(f["severity"]), mavlink_text(f["text"]).strip(), now))
         elif name == "HOME_POSITION":
@@ -159,6 +150,21 @@ class VehicleState:
         elif name == "CAMERA_IMAGE_CAPTURED" and f.get("capture_result") == 1:
             self.captures.append(f)
 
+
+    def _global(self, f: dict, now: float) -> None:
+        t = f["time_boot_ms"] / 1000.0
+        if self.t is not None:
+            ahead = TIME_JUMP_S + TIME_RATE_MAX * max(0.0, now - self.position_wall)
+            if t - self.t > ahead or self.t - t > TIME_JUMP_S:
+                self.rejected_positions += 1
+                return
+        self.t = t
+        self.lat, self.lon = f["lat"] * 1e-7, f["lon"] * 1e-7
+        self.alt_amsl, self.alt_rel = f["alt"] / 1000.0, f["relative_alt"] / 1000.0
+        self.vel_ned = (f["vx"] / 100.0, f["vy"] / 100.0, f["vz"] / 100.0)
+        self.position_wall = now
+        self.positions += 1
+        self.updated.set()
 
     def _local(self, f: dict) -> None:
         t = f["time_boot_ms"] / 1000.0

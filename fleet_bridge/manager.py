@@ -44,6 +44,7 @@ OFFBOARD_CONFIRM_S = 3.0   # s for a vehicle to report OFFBOARD after the reques
 OFFBOARD_TRIES = 3         # ... requests before it is given up (PX4 SITL left one in HOLD after the first, 1 in 3)
 STEP_DEADLINE_S = 15.0     # s per vehicle for arming, take-off or offboard to be accepted, tried again meanwhile:
 RETRY_BACKOFF_S = (0.5, 1.0, 2.0, 4.0)   # PX4 answers TEMPORARILY_REJECTED until its checks pass
+GPS_LOST_S = 1.0   # s without a 3-D fix before a vehicle's positions are no longer flown on
 ACK_GRACE = 3.0    # s: how long a command without acknowledgement may take to show in telemetry
 
 
@@ -138,7 +139,8 @@ class MissionManager:
         self._step: CoverageStep | None = None
         self._last_tick_wall: float | None = None
         self._last_tick_gap = 0.0               # clock() between the last two ticks: the bridge's own stalls
-        self.t0: float | None = None
+        self.t0: float | None = None            # the first reference's vehicle time at the coverage start
+        self._t0s: dict[int, float] = {}        # every vehicle's own time then: PX4 instances' clocks differ
         self.inject_fault_at: float | None = None     # tests: a controller fault at this mission time
         self.ticks = 0
         self.telemetry: Telemetry | None = None       # live MQTT telemetry when a broker is set
@@ -165,9 +167,16 @@ class MissionManager:
     def event(self, kind: str, **f) -> None:
         t = None
         ref = self._reference()
-        if ref is not None and ref.link.state.t is not None and self.t0 is not None:
-            t = round(self.t_offset + ref.link.state.t - self.t0, 3)
+        if ref is not None and ref.link.state.t is not None and self._t0s:
+            t = round(self.t_offset + self._elapsed(ref), 3)
         self.rec.event(kind, t=t, **f)
+
+    def _elapsed(self, mb: Member, vehicle_t: float | None = None) -> float:
+        """Coverage time of one of the vehicle's time stamps (its last report's by default), on its own clock:
+        vehicles boot at different times, so the reference may change without the mission's time jumping."""
+        t = mb.link.state.t if vehicle_t is None else vehicle_t
+        assert t is not None and self.t0 is not None
+        return t - self._t0s.get(mb.index, self.t0)
 
     def abort(self, why: str = "operator abort") -> None:
         if not self._abort.is_set():
@@ -537,11 +546,11 @@ class MissionManager:
             caps = mb.link.state.captures
             while caps:
                 f = caps.popleft()
-                if self.t0 is None:
+                if not self._t0s:
                     continue                    # before the coverage started: not the mission's photos
                 yaw, pitch, roll = euler_deg(f["q"])
                 self.rec.capture(mb.index + 1, int(f["image_index"]) + 1,
-                                 self.t_offset + f["time_boot_ms"] / 1000.0 - self.t0, f["lat"] * 1e-7,
+                                 self.t_offset + self._elapsed(mb, f["time_boot_ms"] / 1000.0), f["lat"] * 1e-7,
                                  f["lon"] * 1e-7, f["alt"] / 1000.0, yaw, pitch, roll, mavlink_text(f["file_url"]))
 
     async def _rejoin(self) -> None:
@@ -663,9 +672,11 @@ class MissionManager:
         ref = self._reference()
         if ref is None or ref.link.state.t is None:
             return
-        self.t0 = t_prev = ref.link.state.t
+        self.t0 = ref.link.state.t
+        self._t0s = {mb.index: mb.link.state.t for mb in self.fleet if mb.link.state.t is not None}
         self.event("coverage_start", vehicle_time=self.t0, reference=ref.link.state.sysid)
         self._step = self.sc.step()
+        t_prev = 0.0
         while not self._abort.is_set():
             t_now = await self._next_report()
             if t_now is None:
@@ -678,7 +689,7 @@ class MissionManager:
             now = clock()
             self._last_tick_gap = 0.0 if self._last_tick_wall is None else now - self._last_tick_wall
             self._last_tick_wall = now
-            rec = self._tick(members, self.t_offset + t_now - self.t0, t_now - t_prev)
+            rec = self._tick(members, self.t_offset + t_now, t_now - t_prev)
             t_prev = t_now
             if rec is None:
                 return
@@ -690,7 +701,7 @@ class MissionManager:
     async def _next_report(self) -> float | None:
         """Wait (at most a second) for the reference vehicle's next position; drop the silent ones.
 
-        Returns the reference's vehicle time, or None when no vehicle is left.
+        Returns the coverage time of the reference's last report, or None when no vehicle is left.
         """
         ref = self._reference()
         if ref is None:
@@ -708,7 +719,7 @@ class MissionManager:
         # told to land all at once: a lost fleet ends in one command timeout, not one per vehicle in turn
         await asyncio.gather(*(self._try(mb.link.land()) for mb in silent))
         ref = self._reference()
-        return None if ref is None else ref.link.state.t
+        return None if ref is None or ref.link.state.t is None else self._elapsed(ref)
 
     def _tick(self, members: list[Member], t: float, dt: float) -> TickRecord | None:
         """One coverage step on the members' reported positions; setpoints out; recorded. None: stop."""
@@ -759,11 +770,10 @@ class MissionManager:
         if self.s.end_fraction * st.J0 >= st.J:
             self.event("coverage_done", J_fraction=st.J / st.J0)
             return True
-        assert self.t0 is not None
-        if self.t_offset + t_now - self.t0 >= self.time_limit:
+        if self.t_offset + t_now >= self.time_limit:
             self.event("time_limit", J_fraction=st.J / st.J0)
             return True
-        if self.plan is not None and self.plan.sorties > 1 and t_now - self.t0 >= self.plan.per_sortie_s:
+        if self.plan is not None and self.plan.sorties > 1 and t_now >= self.plan.per_sortie_s:
             self._sortie_over = True
             self.event("sortie_end", sortie=self.sortie, sorties=self._sorties_planned(),
                        J_fraction=st.J / st.J0, detail="the batteries' coverage time is flown: everyone lands; swap "
@@ -779,28 +789,49 @@ class MissionManager:
         self.telemetry.psi(rec.t, self.sc.grid, imp.psi, float(imp.psi0.max()))
 
     def _trust(self, mb: Member) -> None:
-        """Report, at most every TRUST_REPORT_S per vehicle, messages and positions that were not believed."""
+        """Report, at most every TRUST_REPORT_S per vehicle, messages and positions that were not believed and
+        setpoints that could not be sent."""
         ln, st = mb.link, mb.link.state
-        new = (ln.untrusted - mb.seen_untrusted, st.rejected_positions - mb.seen_rejected)
-        if (new[0] or new[1]) and clock() - mb.trust_wall >= TRUST_REPORT_S:
+        new = (ln.untrusted - mb.seen_untrusted, st.rejected_positions - mb.seen_rejected,
+               ln.stream_faults - mb.seen_stream_faults)
+        if any(new) and clock() - mb.trust_wall >= TRUST_REPORT_S:
             if new[0]:
                 self.event("untrusted_sender", vehicle=st.sysid, dropped=new[0], total=ln.untrusted,
                            detail="messages claiming this vehicle from another address")
             if new[1]:
                 self.event("position_rejected", vehicle=st.sysid, rejected=new[1], total=st.rejected_positions,
                            detail=f"vehicle time jumped more than {TIME_JUMP_S} s")
-            mb.seen_untrusted, mb.seen_rejected, mb.trust_wall = ln.untrusted, st.rejected_positions, clock()
-        if ln.stream_faults > mb.seen_stream_faults:
-            self.event("stream_fault", vehicle=st.sysid, faults=ln.stream_faults, error=ln.stream_error,
-                       detail="a setpoint could not be sent; the stream goes on (the autopilot's offboard-loss "
-                              "failsafe takes the vehicle if it stays silent)")
-            mb.seen_stream_faults = ln.stream_faults
+            if new[2]:
+                self.event("stream_fault", vehicle=st.sysid, faults=ln.stream_faults, error=ln.stream_error,
+                           detail="a setpoint could not be sent; the stream goes on (the autopilot's offboard-loss "
+                                  "failsafe takes the vehicle if it stays silent)")
+            mb.seen_untrusted, mb.seen_rejected, mb.seen_stream_faults = ln.untrusted, st.rejected_positions, \
+                ln.stream_faults
+            mb.trust_wall = clock()
+
+    def _returned(self) -> None:
+        """A lost vehicle reporting again (a link that faded out and came back) is in the hands of whoever flew
+        it meanwhile: its autopilot's failsafe or a pilot; or it is down. Never the bridge's again."""
+        now = clock()
+        for mb in self.fleet:
+            st = mb.link.state
+            if mb.life.phase is not Phase.LOST or now - st.position_wall > self.s.silent_after:
+                continue
+            whose = Phase.LANDED if not st.armed else Phase.PILOT if st.mode in PILOT_MODES else Phase.FAILSAFE
+            self.event("vehicle_back", vehicle=st.sysid, mode=st.mode, armed=st.armed, height=round(st.height, 2),
+                       detail="it reports again: no longer commanded")
+            mb.life.to(whose, f"back in {st.mode}" + ("" if st.armed else ", disarmed"))
 
     async def _faults(self, members: list[Member]) -> None:
+        self._returned()
         for mb in members:
             self._trust(mb)
             st = mb.link.state
-            if st.battery < self.s.battery_home:
+            if st.gps_fix < 3 and clock() - st.gps_wall > GPS_LOST_S:
+                # PX4 dead-reckons on and lands by itself once its estimate times out (SIH: 5.5 s, measured)
+                self._drop(mb, Out.GPS_LOST, f"GPS lost (fix type {st.gps_fix} for {GPS_LOST_S:g} s): landing")
+                await self._try(mb.link.land())
+            elif st.battery < self.s.battery_home:
                 self._drop(mb, Out.LOW_BATTERY, f"low battery {100 * st.battery:.0f} %: returning home")
                 await self._try(mb.link.return_home())
             elif st.heartbeat_wall <= mb.offboard_wall:
@@ -856,9 +887,10 @@ class MissionManager:
         """Stop everyone, hold if the operator said so, then land or return (configurable); wait until landed
         and disarmed. A pilot may take any of them on the way: from then on it is theirs."""
         await self._cameras_off()
-        for mb in self.fleet:                  # never armed: on the ground already
-            if mb.life.phase in (Phase.CONNECTED, Phase.READY) and not mb.link.state.armed:
-                mb.life.to(Phase.LANDED, "never armed")
+        for mb in self.fleet:                  # never armed, or down already since it was given up on
+            if mb.life.phase in (Phase.CONNECTED, Phase.READY, Phase.OUT) and not mb.link.state.armed:
+                mb.life.to(Phase.LANDED, "never armed" if mb.life.phase is not Phase.OUT else "")
+        self._returned()
         self._report_lost()
         # a silent one was told to land when it fell silent; a pilot's or a failsafe's is not commanded
         flying = [mb for mb in self.fleet if (mb.link.state.armed or not mb.link.state.landed) and mb.life.commanded]
@@ -917,9 +949,13 @@ class MissionManager:
 
     async def _landing(self, flying: list[Member], home_modes: tuple[str, ...]) -> None:
         """Wait until every vehicle sent down is disarmed, taken by a pilot, or silent (lost)."""
+        sent = clock()
+
         def waiting() -> list[Member]:   # a vehicle that stopped reporting cannot be watched any longer
             now = clock()
-            for mb in self._taken(home_modes, flying):    # a pilot took it on its way down: theirs
+            # PX4 acknowledges Land and may show OFFBOARD for a heartbeat more (seen with its GPS lost)
+            expected = home_modes + (("OFFBOARD",) if now - sent < ACK_GRACE else ())
+            for mb in self._taken(expected, flying):      # a pilot took it on its way down: theirs
                 self._hand_over(mb)
             for mb in flying:
                 if not mb.link.state.armed:

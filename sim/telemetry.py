@@ -28,6 +28,7 @@ DEFAULT_RATES = {
     mav.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
     mav.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5,
 }
+GPS_FAILSAFE_S = 5.5   # s from a GPS lost in the air to PX4's failsafe landing (SIH, SIM_GPS_USED 0: 5.6 s)
 SENSORS = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_3D_ACCEL | mav.MAV_SYS_STATUS_SENSOR_3D_MAG
            | mav.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | mav.MAV_SYS_STATUS_SENSOR_GPS
            | mav.MAV_SYS_STATUS_PREARM_CHECK)
@@ -41,13 +42,15 @@ class Faults:
     loss_out: float = 0.0
     latency: float = 0.0
     silent_at: float | None = None
+    silent_for: float | None = None         # s the silence lasts (None: for good)
     gps_loss_at: float | None = None
     low_battery_at: float | None = None
     rc_takeover_at: float | None = None     # a pilot switches to Position on the RC and holds the vehicle
+    gps_failsafe: bool = False              # PX4's failsafe for a GPS lost in the air has acted
 
 
     def silent(self, t: float) -> bool:
-        return self.silent_at is not None and t >= self.silent_at
+        return self.silent_at is not None and self.silent_at <= t < self.silent_at + (self.silent_for or math.inf)
 
     def apply(self, v: Vehicle) -> None:
         """The timed faults that act on the vehicle itself (GPS loss lands it, as PX4's failsafe does)."""
@@ -55,6 +58,11 @@ class Faults:
             v.gps_ok = False
             v.note("GPS lost")
             if not v.landed:
+                v.gps_lost_t = v.t
+        if v.gps_lost_t is not None and not self.gps_failsafe and v.t - v.gps_lost_t >= GPS_FAILSAFE_S:
+            self.gps_failsafe = True     # the estimate timed out: PX4's failsafe descends where it is
+            if not v.landed:
+                v.say(mav.MAV_SEVERITY_CRITICAL, "Failsafe activated")
                 v.land()
         if self.rc_takeover_at is not None and v.t >= self.rc_takeover_at:
             v.rc = True
@@ -126,7 +134,7 @@ def message(v: Vehicle, home: tuple[float, float, float], msg_id: int) -> tuple[
                                "vel": int(100 * math.hypot(v.vel[0], v.vel[1])),
                                "cog": int(math.degrees(v.yaw) % 360 * 100), "satellites_visible": sats}
     if msg_id == mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
-        if not v.gps_ok:
+        if not v.gps_ok and v.gps_lost_t is None:
             return None
         lat, lon, alt = geodetic(v, home)
         vn, ve, vd = (int(round(100 * x)) for x in v.vel)

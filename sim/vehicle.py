@@ -112,6 +112,7 @@ class Vehicle:
         self.landed = True
         self.battery = 1.0
         self.gps_ok = True
+        self.gps_lost_t: float | None = None   # lost in the air: the estimate dead-reckons on (positions go on)
         self.hold_point = np.zeros(3)
         self.takeoff_alt = 0.0
         self.setpoint: Setpoint | None = None

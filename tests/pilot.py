@@ -30,12 +30,14 @@ class Seen:
 
 
 class Pilot:
-    def __init__(self, instance: int, take_when: Callable[[Seen], bool] | None = None):
+    def __init__(self, instance: int, take_when: Callable[[Seen], bool] | None = None, sticks: bool = True):
+        self.sticks = sticks                   # a pilot's RC (else a ground station without a joystick)
         self.sysid = instance + 1
         self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{18570 + instance}", source_system=240 + instance)
         self.take_when = take_when
         self.seen = Seen()
         self.took: float | None = None     # wall clock of the switch
+        self.gps_lost: list[float] = []    # wall clock of a GPS loss it caused
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"pilot-{self.sysid}", daemon=True)
 
@@ -57,7 +59,8 @@ class Pilot:
             if now - beat >= 1.0:
                 self.conn.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
                 beat = now
-            self.conn.mav.manual_control_send(self.sysid, 0, 0, 500, 0, 0)      # sticks centred: hold
+            if self.sticks:
+                self.conn.mav.manual_control_send(self.sysid, 0, 0, 500, 0, 0)      # sticks centred: hold
             self._read()
             if self.take_when is not None and self.took is None and self.seen.armed and self.take_when(self.seen):
                 self.took = time.time()

@@ -42,8 +42,17 @@ def test_a_pilot_a_failsafe_or_silence_take_it_from_any_phase_and_keep_it(where,
         lf.to(p)
     assert lf.to(escape, "taken")
     assert not lf.commanded and not lf.active and lf.why == "taken"
+    back = {Phase.FAILSAFE, Phase.PILOT, Phase.LANDED} if escape is Phase.LOST else set()
     for p in (*MAIN, *ESCAPES):                     # never commanded again, whatever the manager tries
-        assert not lf.to(p) and lf.phase is escape
+        if p not in back:
+            assert not lf.to(p) and lf.phase is escape
+
+
+def test_a_lost_vehicle_that_reports_again_is_whoever_flew_it_meanwhile():
+    lf = flown(Phase.READY, Phase.ARMED, Phase.TAKING_OFF, Phase.AT_ALTITUDE, Phase.IN_COVERAGE, Phase.LOST)
+    assert not lf.to(Phase.ENDING) and not lf.to(Phase.OUT)      # silent: the bridge cannot move it
+    assert lf.to(Phase.FAILSAFE, "back in RTL") and not lf.commanded
+    assert outcome([lf], False, True, False) is Outcome.COMPLETED    # in its failsafe's hands, not lost
 
 
 def test_a_vehicle_given_up_is_still_brought_down():

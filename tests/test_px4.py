@@ -7,6 +7,7 @@ conformance session runs against PX4 and the emulator at the same time.
 """
 import asyncio
 import contextlib
+import itertools
 import json
 import os
 import signal
@@ -28,6 +29,7 @@ from sim.emulator import EmulatedFleet
 from . import conformance
 from .conftest import free_udp_base
 from .pilot import Pilot
+from .relay import LinkRelay
 from .test_bridge import SMALL, events, phases, read_ts
 
 PACKAGE = os.environ.get("FLEET_BRIDGE_PX4_SITL", "")
@@ -203,3 +205,63 @@ async def test_pilots_take_px4_vehicles_at_take_off_in_coverage_and_landing(px4,
     assert phases(tmp_path, 2)[-2:] == ["in_coverage", "pilot"]
     assert phases(tmp_path, 3)[-2:] == ["landing", "pilot"]
     assert s["outcome"] == "completed", s
+
+
+async def test_faults_injected_into_px4(px4, tmp_path):
+    """Mid-coverage, one fault per vehicle on the real autopilot: vehicle 1's setpoint sends start failing
+    (6 s in), vehicle 2's link fades out both ways for 3 s (10 s in), vehicle 3 loses its GPS (14 s in).
+
+    PX4 SIH does not act on MAV_CMD_INJECT_FAILURE for the GPS (no acknowledgement, the fix stays 3-D:
+    tried with SYS_FAILURE_EN 1 and with its `failure gps off` shell command), so the GPS is lost through
+    SIH's own simulator parameter: SIM_GPS_USED 0 satellites. PX4 then dead-reckons on and lands by itself
+    5.6 s later (measured); the bridge lands it at once. The offboard-loss failsafe takes vehicles 1 and 2
+    (RTL: no RC). The mission clock runs on although the reference vehicle changes twice."""
+    m = small_mission()
+    bridge2 = free_udp_base(1)
+    sends_fail: list[float] = []
+
+    def faults(mgr):
+        ln = mgr.fleet[0].link
+        real = ln._send
+
+        def send(target):
+            if sends_fail and time.time() > sends_fail[0]:
+                raise OSError("injected: setpoint send failed")
+            real(target)
+        ln._send = send
+
+    async def inject(gcs: Pilot, relay: LinkRelay):
+        while "OFFBOARD" not in [md for _, md in gcs.seen.modes]:
+            await asyncio.sleep(0.2)
+        await asyncio.sleep(6.0)
+        sends_fail.append(time.time())
+        await asyncio.sleep(4.0)
+        relay.drop(3.0)
+        await asyncio.sleep(4.0)
+        gcs.gps_lost.append(time.time())
+        await gcs.param("SIM_GPS_USED", 0)
+    with Pilot(2, sticks=False) as gcs, LinkRelay(14541, bridge2) as relay:
+        task = asyncio.get_running_loop().create_task(inject(gcs, relay))
+        s = await fly(m, [api_url(0), f"udpin://0.0.0.0:{bridge2}", api_url(2)], tmp_path, "pymavlink",
+                      settings=FlightConfig(end_fraction=0.0, time_limit=40.0), on_manager=faults)
+        await task
+    ev = events(tmp_path)
+    by = {k: [e for e in ev if e.get("vehicle") == k] for k in (1, 2, 3)}
+    # 1: the stream's failures reported (rate-limited), PX4's offboard-loss failsafe has it
+    assert 1 <= len([e for e in by[1] if e["event"] == "stream_fault"]) <= 4
+    fs = next(e for e in by[1] if e["event"] == "autopilot_failsafe")
+    assert fs["mode"] == "RTL" and not fs["bridge_stall"], fs
+    assert phases(tmp_path, 1)[-2:] == ["in_coverage", "failsafe"]
+    # 2: lost, then back in its failsafe's hands (the bridge's blind Land may reach it once the link is back)
+    back = next(e for e in by[2] if e["event"] == "vehicle_back")
+    assert back["mode"] in ("RTL", "LAND") and relay.dropped > 0, back
+    assert phases(tmp_path, 2)[-3:] == ["in_coverage", "lost", "failsafe"]
+    # 3: out on the GPS loss within about a second, landed by the bridge; PX4 confirms it is landing
+    out3 = next(e for e in by[3] if e["event"] == "vehicle_out")
+    assert "GPS lost" in out3["reason"] and out3["wall"] - gcs.gps_lost[0] < 4.0, out3
+    assert phases(tmp_path, 3)[-2:] in (["out", "landing"], ["landing", "landed"]), phases(tmp_path, 3)
+    assert "LAND" in gcs.modes_since(gcs.gps_lost[0])
+    # nobody flew the coverage to its end: incomplete, and said so; the mission clock never went back
+    assert "no_vehicles" in [e["event"] for e in ev] and s["outcome"] == "incomplete"
+    t = [e["t"] for e in ev if "t" in e]
+    assert all(b >= a - 0.06 for a, b in itertools.pairwise(t)), t
