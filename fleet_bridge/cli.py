@@ -223,7 +223,7 @@ def cmd_fly(args) -> int:
         res = asyncio.run(fly(m, args.vehicle, out, _backend(args.backend, len(args.vehicle)), args.dry_run,
                               settings=settings,
                               priority=args.priority, broker=_broker(args, m), resume=bool(run),
-                              console=_console(args), accept_risk=args.accept_risk,
+                              console=_console(args), accept_risk=args.accept_risk, set_params=args.set_params,
                               next_sortie=bool(args.continue_run), signing_key=_signing_key(args),
                               plan_file=Path(args.plan) if args.plan else None))
     except PreflightError as e:
@@ -245,9 +245,11 @@ def _verdict(report: list[dict]) -> str:
     """One line: the gate's verdict and the risks the operator accepted."""
     bad = [r["check"] for r in report if not r["ok"]]
     risks = [r["check"] for r in report if r["ok"] and "RISK" in str(r["detail"])]
+    fixed = [r["check"] for r in report if "set by --set-params" in str(r["detail"])]
     head = f"preflight: {len(report) - len(bad)} of {len(report)} checks pass" + \
         (f"; FAILED: {', '.join(bad)}" if bad else "")
-    return head + (f"; risks accepted (--accept-risk): {', '.join(risks)}" if risks else "")
+    return head + (f"; risks accepted (--accept-risk): {', '.join(risks)}" if risks else "") + \
+        (f"; written by --set-params: {', '.join(fixed)}" if fixed else "")
 
 
 def _summary_line(s: dict, out: Path) -> str:
@@ -258,6 +260,7 @@ def _summary_line(s: dict, out: Path) -> str:
             if frac is not None else f"outcome {s.get('outcome', 'unknown')}") + \
         (f", min separation {sep:.2f} m" if isinstance(sep, int | float) else "") + \
         (f", {s['photos_captured']} photos" if s.get("photos_captured") else "") + \
+        "".join(f"; vehicle {k} {v['phase']}" for k, v in s.get("vehicles", {}).items() if v["phase"] != "landed") + \
         f"; run directory {out} (summary.json, events.jsonl)"
 
 
@@ -645,6 +648,9 @@ def parser() -> argparse.ArgumentParser:
                    help="the run's next sortie: take off again (fresh batteries) and go on from its psi")
     p.add_argument("--accept-risk", action="store_true",
                    help="fly even with risky autopilot settings (offboard loss to Position, no geofence action, ...)")
+    p.add_argument("--set-params", action="store_true",
+                   help="write the recommended value of every risky autopilot setting on each vehicle (shown in "
+                        "the preflight report), read it back, then judge")
     p.add_argument("--on-end", choices=["land", "return"], default=None,
                    help="what the vehicles do at the end (default: the mission's flight.on_end, land)")
     p.add_argument("--signing-key-file", metavar="FILE",

@@ -131,7 +131,7 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
               settings: FlightConfig | None = None, priority=None, on_manager=None, broker=None,
               resume: bool = False, links: list[VehicleLink] | None = None,
               console: OperatorOptions | None = None, accept_risk: bool = True, next_sortie: bool = False,
-              signing_key: bytes | None = None, plan_file: Path | None = None) -> dict:
+              signing_key: bytes | None = None, plan_file: Path | None = None, set_params: bool = False) -> dict:
     """Connect, preflight and (unless dry_run) fly the mission; returns the summary or the preflight report.
 
     ``resume``: ``out`` is the run directory of an interrupted flight; its mission and its last psi
@@ -140,6 +140,8 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
     ``signing_key``: MAVLink 2 signing on every link (pymavlink backend). ``links``: ready links
     (the in-memory fleet) instead of vehicle URLs. ``console``: the operator's web view and status line.
     ``accept_risk``: risky autopilot settings warn instead of refusing (the fly command refuses by default).
+    ``set_params``: risky autopilot settings are written with the recommended values (preflight.SETTINGS)
+    and read back before they are judged.
     ``plan_file``: a plan.json from ``fleet-bridge plan``, flown without planning again once it is found
     to be made for this mission.
     """
@@ -187,7 +189,7 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
     try:
         async with OperatorConsole(console or OperatorOptions(status=False, verbose=True), live) as op:
             return await _connect_and_fly(sc, links, frame, rec, settings, telemetry, latest, on_manager,
-                                          dry_run, tlogs, op, accept_risk, next_sortie, to_plan)
+                                          dry_run, tlogs, op, (accept_risk, set_params), next_sortie, to_plan)
     finally:
         await asyncio.gather(*(ln.close() for ln in links), return_exceptions=True)
         if not rec.closed:
@@ -197,12 +199,12 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
 
 
 async def _connect_and_fly(sc, links, frame, rec, settings, telemetry, latest, on_manager, dry_run, tlogs,
-                           op: OperatorConsole, accept_risk: bool, next_sortie: bool, to_plan: bool) -> dict:
+                           op: OperatorConsole, risk: tuple[bool, bool], next_sortie: bool, to_plan: bool) -> dict:
     await asyncio.gather(*(ln.connect() for ln in links))
     _log_tlogs(links, tlogs, rec)
     mgr = MissionManager(sc, links, frame, rec, settings)
     mgr.telemetry = telemetry
-    mgr.accept_risk = accept_risk
+    mgr.accept_risk, mgr.set_params = risk
     op.attach(mgr)
     if latest is not None:     # a new sortie starts on the ground; a resumed flight may find its vehicles aloft
         mgr.resuming, mgr.t_offset, mgr.sortie = not next_sortie, float(latest["t"]), rec.sortie

@@ -9,25 +9,23 @@ faster than real time. Every decision and fault goes to events.jsonl.
 from __future__ import annotations
 
 import asyncio
-import math
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mav
 
 from mission.config import FlightConfig
 from mission.controller import CoverageController, safety_filter
 from mission.errors import FleetBridgeError
 from mission.frames import FieldFrame, geodetic_to_enu
-from mission.geometry import closest_pair
 from mission.scenario import Scenario
 from mission.sensing import observing
-from mission.sorties import SortiePlan, overhead_s, plan
+from mission.sorties import SortiePlan
 from mission.step import CoverageStep, TickRecord
 
+from . import preflight
 from .lifecycle import ESCAPES, Lifecycle, Out, Outcome, Phase, outcome
 from .link import TIME_JUMP_S, LinkError, Target, VehicleLink, VehicleState, clock, euler_deg, mavlink_text
 from .rundir import RunRecorder
@@ -48,27 +46,6 @@ GPS_LOST_S = 1.0   # s without a 3-D fix before a vehicle's positions are no lon
 ACK_GRACE = 3.0    # s: how long a command without acknowledgement may take to show in telemetry
 
 
-def _loss_to_rc(v: float, _u: float) -> str | None:
-    return ("a lost offboard link hands the vehicle to Position/Altitude/Manual (hovering where it is while an RC "
-            "link holds); over people set 3 (Return) or 4 (Land)") if int(v) in (0, 1, 2) else None
-
-
-# (parameter, integer, what makes it risky): read and reported by every preflight
-SETTINGS: tuple[tuple[str, bool, Callable[[float, float], str | None] | None], ...] = (
-    ("COM_OBL_RC_ACT", True, _loss_to_rc),
-    ("COM_OF_LOSS_T", False, lambda v, _u: f"offboard loss is noticed only after {v:g} s" if v > 2.0 else None),
-    ("NAV_DLL_ACT", True, None),
-    ("GF_ACTION", True, lambda v, _u: {0: "no action on a geofence breach",
-                                       1: "a geofence breach only warns"}.get(int(v))),
-    ("MPC_XY_VEL_MAX", False, lambda v, u: f"the autopilot caps speed at {v:g} m/s, below the mission's u_max "
-                                           f"{u:g} m/s" if v < u else None),
-    ("COM_LOW_BAT_ACT", True, lambda v, _u: "a low battery only warns" if int(v) == 0 else None),
-    ("BAT_LOW_THR", False, None),
-    ("BAT_CRIT_THR", False, None),
-    ("MPC_TKO_SPEED", False, None),          # the sortie estimate's climb ...
-    ("MPC_LAND_SPEED", False, None),         # ... and landing speeds
-)
-RETURN_EXTRA_S = 30.0    # s a sortie ending in Return adds to the landing (PX4 climbs to RTL_RETURN_ALT first)
 STOP_SPEED = 0.5        # m/s: at the end, vehicles slow below this in offboard before they land ...
 STOP_WAIT_S = 5.0       # ... waiting at most this long
 FENCE_ATTEMPTS = 3      # uploads (and read-backs) tried per vehicle
@@ -148,6 +125,7 @@ class MissionManager:
         self._end_action: str | None = None           # the operator's hold / return / land, over flight.on_end
         self._next_action = asyncio.Event()           # the operator spoke again (after a hold)
         self.accept_risk = True                       # risky autopilot settings warn (the fly command refuses)
+        self.set_params = False                       # risky settings are written with the recommended values
         self.t_offset = 0.0                           # mission time already flown (a resumed mission)
         self.resuming = False
         self.sortie = 1                               # which battery load of the mission this is (fly --continue)
@@ -239,105 +217,50 @@ class MissionManager:
 
     # -- preflight -------------------------------------------------------------
     async def preflight(self) -> list[dict]:
-        rep: list[dict] = []
-
-        def complete(st: VehicleState) -> bool:
-            """Everything the gate judges has been heard (the landed state too: EXTENDED_SYS_STATE may come
-            seconds after the positions, and judging without it blamed the vehicle)."""
-            ready = st.prearm_ok or (self.resuming and st.armed)
-            return st.t is not None and st.home is not None and st.battery == st.battery and st.gps_fix > 0 \
-                and st.landed_state != mav.MAV_LANDED_STATE_UNDEFINED and ready
-
+        """The gate's report (fleet_bridge.preflight judges; this gathers what it judges)."""
         # lossy or slow links: give every vehicle's telemetry a moment to arrive before judging it
-        await self._until(lambda: all(complete(mb.link.state) for mb in self.fleet), self.s.preflight_wait)
-
-        def check(name, ok, detail):
-            rep.append({"check": name, "ok": bool(ok), "detail": detail})
-
+        await self._until(lambda: all(preflight.heard(mb.link.state, self.resuming) for mb in self.fleet),
+                          self.s.preflight_wait)
         m = self.m
-        check("fleet size", len(self.fleet) == m.fleet.n,
-              f"{len(self.fleet)} vehicles for a mission of {m.fleet.n}")
-        ids = [mb.link.state.sysid for mb in self.fleet]
-        dup = sorted({i for i in ids if ids.count(i) > 1})
-        check("unique system ids", not dup, f"ids {ids}" + (f"; duplicated: {dup} (set MAV_SYS_ID)" if dup else ""))
         for mb in self.fleet:
-            st = mb.link.state
-            check(f"vehicle {st.sysid} GPS", st.gps_ok and st.t is not None,
-                  f"fix type {st.gps_fix}" + ("" if st.t is not None else ", no position reports"))
-            check(f"vehicle {st.sysid} home", st.home is not None, f"home {st.home}")
-            check(f"vehicle {st.sysid} battery", st.battery >= self.s.battery_min,
-                  f"{100 * st.battery:.0f} % (need {100 * self.s.battery_min:.0f} %)")
-            if self.resuming and st.armed and not st.landed:
-                check(f"vehicle {st.sysid} in flight (resuming)", True, f"at {st.height:.1f} m, mode {st.mode}")
-            else:
-                heard = st.landed_state != mav.MAV_LANDED_STATE_UNDEFINED
-                check(f"vehicle {st.sysid} landed", st.landed and not st.armed,
-                      f"landed state {st.landed_state}, armed {st.armed}" if heard else
-                      f"no landed state (EXTENDED_SYS_STATE) heard in {self.s.preflight_wait:g} s")
-                why = st.last_warning()
-                check(f"vehicle {st.sysid} pre-arm checks", st.prearm_ok,
-                      "pass" if st.prearm_ok else f"the autopilot reports them failing in mode {st.mode}"
-                      + (f" (it says: {why})" if why else ""))
-            if st.t is not None:
+            if mb.link.state.t is not None:
                 self._read(mb)
-            box = self.sc.flight_box
-            inside = bool(box.contains(mb.p))
-            check(f"vehicle {st.sysid} inside the flight box", inside,
-                  f"at ({mb.p[0]:.1f}, {mb.p[1]:.1f}) m, box x [{box.x0:.1f}, {box.x1:.1f}] y [{box.y0:.1f}, "
-                  f"{box.y1:.1f}]" + ("" if inside else "; put the vehicles over the field (field.origin is its "
-                                      "corner; emulate --mission FILE starts emulated ones at the mission's starts)"))
-            await self._settings_checks(mb, check)
-        if len(self.fleet) > 1:
-            d = closest_pair(np.array([mb.p for mb in self.fleet]))[2]
-            need = m.controller.d_ca + self.s.collision_margin      # what the flight's safety filter keeps
-            check("start separation", d > need, f"closest pair {d:.2f} m (d_ca {m.controller.d_ca:g} m + "
-                                                f"collision_margin {self.s.collision_margin:g} m = {need:g} m)")
-        self.plan = self._sortie_plan()
-        if self.plan is None:
-            check("sorties", True, "battery endurance unknown (set [fleet] battery_minutes): one sortie, the "
-                                   f"in-flight battery check (below {100 * self.s.battery_home:.0f} %) sends a "
-                                   "vehicle home")
-        else:
-            check("sorties", self.plan.sorties > 0, self.plan.describe())
+        need = m.controller.d_ca + self.s.collision_margin          # what the flight's safety filter keeps
+        rep = preflight.fleet_rows(m.fleet.n, [mb.link.state.sysid for mb in self.fleet],
+                                   np.array([mb.p for mb in self.fleet]), need,
+                                   f"d_ca {m.controller.d_ca:g} m + collision_margin {self.s.collision_margin:g} m")
+        for mb in self.fleet:
+            rep += preflight.vehicle_rows(mb.link.state, mb.p, self.sc.flight_box, self.s.battery_min, self.resuming,
+                                          self.s.preflight_wait)
+            rep += await self._settings(mb)
+        self.plan = preflight.sortie_plan([mb.link.state for mb in self.fleet], self.fleet[0].params,
+                                          m.fleet.battery_minutes, self.s.battery_home, self.sc.flight_box,
+                                          m.fleet.u_max, m.fleet.z_c, self.s.on_end == "return",
+                                          self.time_limit - self.t_offset)
+        rep.append(preflight.sortie_row(self.plan, self.s.battery_home))
         self.rec.event("preflight", report=rep)
         return rep
 
-    def _sortie_plan(self) -> SortiePlan | None:
-        """Coverage per battery from each vehicle's charge (and [fleet] battery_minutes, or the autopilot's own
-        estimate of its flight time), down to the battery_home reserve."""
-        endurance = {}
-        for mb in self.fleet:
-            st = mb.link.state
-            if not math.isfinite(st.battery):
-                continue
-            if self.m.fleet.battery_minutes is not None:
-                endurance[st.sysid] = 60.0 * self.m.fleet.battery_minutes * (st.battery - self.s.battery_home)
-            elif math.isfinite(st.battery_time_s) and st.battery > 0:
-                endurance[st.sysid] = st.battery_time_s * (st.battery - self.s.battery_home) / st.battery
-        p = self.fleet[0].params
-        extra = RETURN_EXTRA_S + float(np.hypot(self.sc.flight_box.x1 - self.sc.flight_box.x0,
-                                                self.sc.flight_box.y1 - self.sc.flight_box.y0)) / self.m.fleet.u_max
-        over = overhead_s(self.m.fleet.z_c, p.get("MPC_TKO_SPEED", 1.5) or 1.5, p.get("MPC_LAND_SPEED", 0.7) or 0.7) \
-            + (extra if self.s.on_end == "return" else 0.0)
-        return plan(max(0.0, self.time_limit - self.t_offset), endurance, over)
-
-    async def _settings_checks(self, mb: Member, check) -> None:
-        """The autopilot settings that decide what a lost or fleeing vehicle does (PX4 names). A risky value
-        fails the check unless the operator accepted the risk (fly --accept-risk); it is reported either way."""
-        sysid = mb.link.state.sysid
-        for name, integer, risk in SETTINGS:
+    async def _settings(self, mb: Member) -> list[dict]:
+        """The autopilot settings that decide what a lost or fleeing vehicle does, read (and with set_params a
+        risky one written with the recommended value and read back). A risky value fails its check unless the
+        operator accepted the risk (fly --accept-risk); it is reported either way."""
+        sysid, u_max, rows = mb.link.state.sysid, self.m.fleet.u_max, []
+        for st in preflight.SETTINGS:
             try:
-                val = await mb.link.get_param(name, integer)
+                val = await mb.link.get_param(st.name, st.integer)
+                was = None
+                if self.set_params and st.risk and st.fix and st.risk(val, u_max):
+                    was, want = val, st.fix(val, u_max)
+                    await mb.link.set_param(st.name, want, st.integer)
+                    val = await mb.link.get_param(st.name, st.integer)
+                    self.event("param_set", vehicle=sysid, name=st.name, was=was, value=val, wanted=want)
             except LinkError as e:
-                check(f"vehicle {sysid} {name}", False, str(e))
+                rows.append(preflight.row(f"vehicle {sysid} {st.name}", False, str(e)))
                 continue
-            mb.params[name] = val
-            why = risk(val, self.m.fleet.u_max) if risk else None
-            detail = f"{val:g}"
-            if why:
-                detail += f"; RISK: {why}" + (" (accepted with --accept-risk)" if self.accept_risk
-                                               else " (fix it, or fly --accept-risk)")
-            check(f"vehicle {sysid} {name}", not why or self.accept_risk, detail)
+            mb.params[st.name] = val
+            rows.append(preflight.setting_row(sysid, st, val, u_max, self.accept_risk, was))
+        return rows
 
     # -- the mission --------------------------------------------------------------
     async def judge(self) -> list[dict]:
@@ -367,7 +290,12 @@ class MissionManager:
             await self._come_home()
         outcome = self.outcome()
         sorties = {} if self.plan is None else {"sorties_planned": self._sorties_planned()}
+        # where each vehicle ended, and why: whose hands it is in (a pilot's, its failsafe's) or why it left
+        vehicles = {str(mb.link.state.sysid): {"phase": mb.life.phase.value, "why": mb.life.why,
+                                               **({"out": mb.life.out.value} if mb.life.out else {})}
+                    for mb in self.fleet}
         return self.rec.close(completed=outcome is Outcome.COMPLETED, outcome=outcome.value, sortie=self.sortie,
+                              vehicles=vehicles,
                               **sorties)
 
     def _sorties_planned(self) -> int:

@@ -463,5 +463,5 @@ class EmulatedFleet:
                 "motion_latency": list(ev.stats.motion_latency), "response_latency": list(ev.stats.response_latency),
                 "rx_bad": ev.stats.rx_bad, "unsigned_refused": ev.stats.unsigned_refused,
                 "tx_messages": ev.stats.tx_messages, "mode": ev.model.mode.name,
-                "armed": ev.model.armed})
+                "armed": ev.model.armed, "altitude": round(float(ev.model.altitude), 2)})
         return out

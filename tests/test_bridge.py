@@ -224,9 +224,10 @@ async def test_a_spoofer_on_the_bridges_port_steers_nothing(tmp_path, backend):
             assert v.model.landed and not v.model.armed
 
 
-def test_fly_refuses_risky_autopilot_settings_unless_accepted(tmp_path):
+def test_fly_refuses_risky_autopilot_settings_unless_accepted_or_fixed(tmp_path):
     """PX4's default COM_OBL_RC_ACT = 0 leaves a vehicle whose offboard link is lost to the RC modes: `fly`
-    reports and refuses it (exit 3); `--accept-risk` flies with it reported."""
+    reports and refuses it (exit 3); `--accept-risk` flies with it reported; `--set-params` writes the
+    recommended value on each autopilot and reads it back, after which a plain `fly` passes."""
     m = tmp_path / "m.toml"
     m.write_text('preset = "ifac2022"\n')
     base = free_udp_base(3)
@@ -243,6 +244,10 @@ def test_fly_refuses_risky_autopilot_settings_unless_accepted(tmp_path):
         accepted = subprocess.run([sys.executable, "-m", "fleet_bridge.cli", "fly", str(m), *vehicles, "--backend",
                                    "pymavlink", "--dry-run", "--accept-risk", "--out", str(tmp_path / "b")],
                                   capture_output=True, text=True, timeout=90)
+        fixed, after = (subprocess.run([sys.executable, "-m", "fleet_bridge.cli", "fly", str(m), *vehicles, "--backend",
+                                        "pymavlink", "--dry-run", *flag, "--out", str(tmp_path / d)],
+                                       capture_output=True, text=True, timeout=90)
+                        for flag, d in ((["--set-params"], "c"), ([], "d")))
     finally:
         emu.send_signal(signal.SIGINT)
         emu.wait(timeout=30)
@@ -257,6 +262,13 @@ def test_fly_refuses_risky_autopilot_settings_unless_accepted(tmp_path):
     a, b = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("a", "b"))
     assert a["outcome"] == "refused" and a["completed"] is False and a["preflight_ok"] is False
     assert b["outcome"] == "dry_run" and b["completed"] is False and b["preflight_ok"] is True
+    assert fixed.returncode == 0, fixed.stdout + fixed.stderr
+    for k in (1, 2, 3):
+        assert f"ok   vehicle {k} COM_OBL_RC_ACT: 4 (set by --set-params, was 0: Land" in fixed.stdout, fixed.stdout
+    assert "written by --set-params: vehicle 1 COM_OBL_RC_ACT" in fixed.stdout and "RISK" not in fixed.stdout
+    written = [e for e in events(tmp_path / "c") if e["event"] == "param_set"]
+    assert sorted(e["vehicle"] for e in written) == [1, 2, 3] and all(e["value"] == 4 for e in written)
+    assert after.returncode == 0 and "ok   vehicle 2 COM_OBL_RC_ACT: 4" in after.stdout    # kept on board
 
 
 @pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
@@ -288,3 +300,42 @@ async def test_losing_every_link_ends_the_run_within_seconds(tmp_path, backend):
     lost = next(e for e in ev if e["event"] == "lost")["vehicles"]
     assert set(lost) == {"1", "2", "3"} and all(v["armed"] and v["alt"] > 5 for v in lost.values())
     assert sum(e["event"] == "vehicle_out" for e in ev) == 3
+
+
+def test_a_pilot_who_takes_over_during_take_off_keeps_the_vehicle(tmp_path):
+    """The lifecycle issue's report, as a user runs it: `emulate --rc-takeover-at 1:15` (vehicle 1 climbing
+    or just up) and `fly` of a 20 x 20 m, 40 s mission. Vehicle 1 is the pilot's from then on: still armed and
+    airborne in Position at the end, never told to land; the others fly and land; the mission completes and
+    the last line says where vehicle 1 is."""
+    m = tmp_path / "m.toml"
+    m.write_text('preset = "ifac2022"\nname = "small"\n[field]\nx = [0.0, 20.0]\ny = [0.0, 20.0]\n'
+                 '[fleet]\nstart = [[4.0, 2.0], [8.0, 2.0], [12.0, 2.0]]\n[run]\nduration = 40.0\n')
+    base, stats = free_udp_base(3), tmp_path / "stats.json"
+    emu = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "emulate", "--vehicles", "3", "--listen-base",
+                            "0", "--base-port", str(base), "--mission", str(m), "--speed-factor", "2",
+                            "--rc-takeover-at", "1:15", "--stats-json", str(stats)],
+                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        for _ in range(4):
+            emu.stdout.readline()
+        vehicles = [a for i in range(3) for a in ("--vehicle", f"udpin://0.0.0.0:{base + i}")]
+        r = subprocess.run([sys.executable, "-m", "fleet_bridge.cli", "fly", str(m), *vehicles, "--backend",
+                            "pymavlink", "--accept-risk", "--no-status", "--out", str(tmp_path / "run")],
+                           capture_output=True, text=True, timeout=240)
+    finally:
+        emu.send_signal(signal.SIGINT)
+        emu.wait(timeout=30)
+    assert r.returncode == 0, r.stdout + r.stderr
+    last = r.stdout.strip().splitlines()[-1]
+    assert last.startswith("outcome completed") and "vehicle 1 pilot" in last, last
+    ev = events(tmp_path / "run")
+    take = [e for e in ev if e["event"] == "pilot_takeover"]
+    assert len(take) == 1 and take[0]["vehicle"] == 1 and take[0]["mode"] == "POSCTL"
+    assert 1 not in next(e for e in ev if e["event"] == "ending")["vehicles"]
+    # at 2x the switch comes during the climb or just after it (the deterministic in-climb case is
+    # test_manager's): before coverage either way
+    ph = phases(tmp_path / "run", 1)
+    assert ph[-1] == "pilot" and ph[-2] in ("taking_off", "at_altitude"), ph
+    v = {x["sysid"]: x for x in json.loads(stats.read_text())["vehicles"]}
+    assert v[1]["armed"] and v[1]["mode"] == "POSCTL" and v[1]["altitude"] > 1.0, v[1]
+    assert not v[2]["armed"] and not v[3]["armed"]

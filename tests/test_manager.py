@@ -370,6 +370,9 @@ async def test_a_pilot_who_takes_a_climbing_vehicle_keeps_it(tmp_path):
     v = fleets[0].vehicles[0].model
     assert v.armed and not v.landed and v.mode is Mode.POSCTL and 0.5 < v.altitude < m.fleet.z_c - 1.0
     assert s["outcome"] == "completed" and "coverage_done" in kinds
+    assert s["vehicles"]["1"] == {"phase": "pilot", "why": "handed over: pilot_takeover (POSCTL)"}
+    assert s["vehicles"]["2"]["phase"] == s["vehicles"]["3"]["phase"] == "landed"
+    assert phases(tmp_path, 1) == ["ready", "armed", "taking_off", "pilot"]
 
 
 async def test_a_pilot_who_takes_a_landing_vehicle_keeps_it(tmp_path):

@@ -1,0 +1,151 @@
+"""The preflight gate's verdicts: pure functions from what the vehicles reported to report rows.
+
+The manager gathers (waits for telemetry, reads and with ``fly --set-params`` writes parameters); what is
+judged, and why, is here, testable without a link. A row is ``{"check", "ok", "detail"}``.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mav
+
+from mission.geometry import closest_pair
+from mission.grid import Box
+from mission.sorties import SortiePlan, overhead_s, plan
+
+from .link import VehicleState
+
+RETURN_EXTRA_S = 30.0    # s a sortie ending in Return adds to the landing (PX4 climbs to RTL_RETURN_ALT first)
+
+
+def _loss_to_rc(v: float, _u: float) -> str | None:
+    return ("a lost offboard link hands the vehicle to Position/Altitude/Manual (hovering where it is while an RC "
+            "link holds); over people set 3 (Return) or 4 (Land)") if int(v) in (0, 1, 2) else None
+
+
+@dataclass(frozen=True)
+class Setting:
+    """An autopilot parameter every preflight reads (PX4 names): what makes a value risky, and the value
+    ``fly --set-params`` writes instead."""
+
+    name: str
+    integer: bool
+    risk: Callable[[float, float], str | None] | None = None     # (value, u_max) -> why it is risky
+    fix: Callable[[float, float], float] | None = None           # (value, u_max) -> the recommended value
+    why_fix: str = ""
+
+
+SETTINGS: tuple[Setting, ...] = (
+    Setting("COM_OBL_RC_ACT", True, _loss_to_rc, lambda _v, _u: 4.0,
+            "Land: each vehicle descends where it is, so no two vehicles' paths home cross"),
+    Setting("COM_OF_LOSS_T", False, lambda v, _u: f"offboard loss is noticed only after {v:g} s" if v > 2.0 else None,
+            lambda _v, _u: 1.0, "PX4's default: a second without setpoints is a lost offboard link"),
+    Setting("NAV_DLL_ACT", True),
+    Setting("GF_ACTION", True, lambda v, _u: {0: "no action on a geofence breach",
+                                              1: "a geofence breach only warns"}.get(int(v)),
+            lambda _v, _u: 2.0, "Hold at the fence (PX4 SIH stops about 3 m past it from 3 m/s)"),
+    Setting("MPC_XY_VEL_MAX", False, lambda v, u: f"the autopilot caps speed at {v:g} m/s, below the mission's "
+                                                  f"u_max {u:g} m/s" if v < u else None,
+            lambda _v, u: u, "the mission's u_max"),
+    Setting("COM_LOW_BAT_ACT", True, lambda v, _u: "a low battery only warns" if int(v) == 0 else None,
+            lambda _v, _u: 3.0, "Return at the critical level, land at the emergency level"),
+    Setting("BAT_LOW_THR", False),
+    Setting("BAT_CRIT_THR", False),
+    Setting("MPC_TKO_SPEED", False),          # the sortie estimate's climb ...
+    Setting("MPC_LAND_SPEED", False),         # ... and landing speeds
+)
+
+
+def row(check: str, ok: bool, detail: str) -> dict:
+    return {"check": check, "ok": bool(ok), "detail": detail}
+
+
+def heard(st: VehicleState, resuming: bool) -> bool:
+    """Everything the gate judges has been heard (the landed state too: EXTENDED_SYS_STATE may come seconds
+    after the positions, and judging without it blamed the vehicle)."""
+    ready = st.prearm_ok or (resuming and st.armed)
+    return st.t is not None and st.home is not None and st.battery == st.battery and st.gps_fix > 0 \
+        and st.landed_state != mav.MAV_LANDED_STATE_UNDEFINED and ready
+
+
+def vehicle_rows(st: VehicleState, p: np.ndarray, box: Box, battery_min: float, resuming: bool,
+                 waited_s: float) -> list[dict]:
+    """One vehicle's own state: GPS, home, battery, on the ground (or, resuming, in the air), pre-arm checks,
+    over the field (``p``: its field position)."""
+    s = st.sysid
+    rows = [row(f"vehicle {s} GPS", st.gps_ok and st.t is not None,
+                f"fix type {st.gps_fix}" + ("" if st.t is not None else ", no position reports")),
+            row(f"vehicle {s} home", st.home is not None, f"home {st.home}"),
+            row(f"vehicle {s} battery", st.battery >= battery_min,
+                f"{100 * st.battery:.0f} % (need {100 * battery_min:.0f} %)")]
+    if resuming and st.armed and not st.landed:
+        rows.append(row(f"vehicle {s} in flight (resuming)", True, f"at {st.height:.1f} m, mode {st.mode}"))
+    else:
+        known = st.landed_state != mav.MAV_LANDED_STATE_UNDEFINED
+        rows.append(row(f"vehicle {s} landed", st.landed and not st.armed,
+                        f"landed state {st.landed_state}, armed {st.armed}" if known else
+                        f"no landed state (EXTENDED_SYS_STATE) heard in {waited_s:g} s"))
+        why = st.last_warning()
+        rows.append(row(f"vehicle {s} pre-arm checks", st.prearm_ok,
+                        "pass" if st.prearm_ok else f"the autopilot reports them failing in mode {st.mode}"
+                        + (f" (it says: {why})" if why else "")))
+    inside = bool(box.contains(p))
+    rows.append(row(f"vehicle {s} inside the flight box", inside,
+                    f"at ({p[0]:.1f}, {p[1]:.1f}) m, box x [{box.x0:.1f}, {box.x1:.1f}] y [{box.y0:.1f}, "
+                    f"{box.y1:.1f}]" + ("" if inside else "; put the vehicles over the field (field.origin is its "
+                                        "corner; emulate --mission FILE starts emulated ones at the mission's "
+                                        "starts)")))
+    return rows
+
+
+def setting_row(sysid: int, setting: Setting, value: float, u_max: float, accept_risk: bool,
+                was: float | None = None) -> dict:
+    """A setting as read (``was``: the value before fly --set-params wrote it)."""
+    why = setting.risk(value, u_max) if setting.risk else None
+    detail = f"{value:g}" + (f" (set by --set-params, was {was:g}: {setting.why_fix})" if was is not None else "")
+    if why:
+        detail += f"; RISK: {why}" + (" (accepted with --accept-risk)" if accept_risk
+                                      else " (fix it: fly --set-params, or fly --accept-risk)")
+    return row(f"vehicle {sysid} {setting.name}", not why or accept_risk, detail)
+
+
+def fleet_rows(n_mission: int, sysids: list[int], positions: np.ndarray, need_m: float, why_need: str) -> list[dict]:
+    """The fleet as a whole: its size, its system ids, its start separation (``need_m``: what the flight's
+    safety filter keeps)."""
+    dup = sorted({i for i in sysids if sysids.count(i) > 1})
+    rows = [row("fleet size", len(sysids) == n_mission, f"{len(sysids)} vehicles for a mission of {n_mission}"),
+            row("unique system ids", not dup, f"ids {sysids}" + (f"; duplicated: {dup} (set MAV_SYS_ID)" if dup
+                                                                  else ""))]
+    if len(sysids) > 1:
+        d = closest_pair(positions)[2]
+        rows.append(row("start separation", d > need_m, f"closest pair {d:.2f} m ({why_need} = {need_m:g} m)"))
+    return rows
+
+
+def sortie_plan(states: list[VehicleState], params: dict[str, float], battery_minutes: float | None,
+                battery_home: float, box: Box, u_max: float, z_c: float, returns: bool,
+                time_left: float) -> SortiePlan | None:
+    """Coverage per battery from each vehicle's charge (and [fleet] battery_minutes, or the autopilot's own
+    estimate of its flight time), down to the battery_home reserve; None when no endurance is known."""
+    endurance = {}
+    for st in states:
+        if not math.isfinite(st.battery):
+            continue
+        if battery_minutes is not None:
+            endurance[st.sysid] = 60.0 * battery_minutes * (st.battery - battery_home)
+        elif math.isfinite(st.battery_time_s) and st.battery > 0:
+            endurance[st.sysid] = st.battery_time_s * (st.battery - battery_home) / st.battery
+    extra = RETURN_EXTRA_S + float(np.hypot(box.x1 - box.x0, box.y1 - box.y0)) / u_max
+    over = overhead_s(z_c, params.get("MPC_TKO_SPEED", 1.5) or 1.5, params.get("MPC_LAND_SPEED", 0.7) or 0.7) \
+        + (extra if returns else 0.0)
+    return plan(max(0.0, time_left), endurance, over)
+
+
+def sortie_row(p: SortiePlan | None, battery_home: float) -> dict:
+    if p is None:
+        return row("sorties", True, "battery endurance unknown (set [fleet] battery_minutes): one sortie, the "
+                                    f"in-flight battery check (below {100 * battery_home:.0f} %) sends a vehicle home")
+    return row("sorties", p.sorties > 0, p.describe())
