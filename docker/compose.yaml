@@ -41,11 +41,12 @@ services:
     volumes:
       - ../runs:/home/bridge/runs
       - ./mission.toml:/home/bridge/mission.toml:ro
-    # simulated vehicles: PX4 SITL's default failsafes (offboard loss to Position, ...) are accepted and
-    # reported; `fly` refuses them without --accept-risk, as it should on real vehicles
+    # PX4 SITL's default failsafes (offboard loss to Position, ...) are risky for a fleet, and `fly` refuses
+    # them: --set-params writes the recommended values on each instance (reported in the preflight), as a
+    # user would on real vehicles (--accept-risk would fly with the defaults, reported)
     command: ["fly", "/home/bridge/mission.toml",
               "--vehicle", "udpin://0.0.0.0:14540",
               "--vehicle", "udpin://0.0.0.0:14541",
               "--vehicle", "udpin://0.0.0.0:14542",
-              "--accept-risk",
+              "--set-params",
               "--out", "/home/bridge/runs/sitl"]

@@ -45,7 +45,7 @@ class Out(Enum):
 P = Phase
 # (from, to, the report that moves it): the whole main flow, read top to bottom
 FLOW: tuple[tuple[Phase, Phase, str], ...] = (
-    (P.CONNECTED, P.READY, "pre-arm checks pass (SYS_STATUS), GPS, home, battery and landed state heard"),
+    (P.CONNECTED, P.READY, "the preflight gate passes: pre-arm checks, GPS, home, battery, landed state"),
     (P.READY, P.ARMED, "HEARTBEAT armed"),
     (P.READY, P.AT_ALTITUDE, "resuming: it reports armed and airborne"),
     (P.ARMED, P.TAKING_OFF, "mode TAKEOFF, or climbing above 0.5 m"),

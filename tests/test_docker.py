@@ -34,10 +34,10 @@ def test_compose_file_is_valid():
     assert [svc[k]["command"] for k in px4] == [["-i", str(i)] for i in range(3)]
     homes = {(svc[k]["environment"]["PX4_HOME_LAT"], svc[k]["environment"]["PX4_HOME_LON"]) for k in px4}
     assert len(homes) == 3                      # distinct homes: the preflight separation check passes
-    # the bridge's command is one the CLI takes, and flies the SITL defaults (refused without --accept-risk)
+    # the bridge's command is one the CLI takes, and fixes the SITL's risky defaults (else refused) itself
     from fleet_bridge.cli import parser
     args = parser().parse_args(cmd)
-    assert args.func.__name__ == "cmd_fly" and args.accept_risk and len(args.vehicle) == 3
+    assert args.func.__name__ == "cmd_fly" and args.set_params and not args.accept_risk and len(args.vehicle) == 3
 
 
 def test_dockerfile_passes_hadolint():

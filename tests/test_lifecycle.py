@@ -1,4 +1,6 @@
 """The vehicle lifecycle's table: what moves a vehicle, what cannot, and the outcome its phases give."""
+from pathlib import Path
+
 import pytest
 
 from fleet_bridge.lifecycle import ESCAPES, FINAL, FLOW, Lifecycle, LifecycleError, Out, Outcome, Phase, outcome, table
@@ -89,3 +91,8 @@ def test_the_outcome_comes_from_the_phases():
     refused.to(Phase.LANDING)
     refused.to(Phase.LANDED)
     assert outcome([done, refused], False, True, False) is Outcome.INCOMPLETE   # down, but it never flew
+
+
+def test_the_readme_shows_this_table():
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    assert table() in readme, "README's lifecycle table is stale: paste fleet_bridge.lifecycle.table()"

@@ -125,6 +125,16 @@ async def test_preflight_reads_the_real_parameters(px4, tmp_path):
     assert checks["vehicle 2 GF_ACTION"]["detail"] == "2" and checks["vehicle 3 COM_LOW_BAT_ACT"]["detail"] == "3"
     assert checks["vehicle 3 COM_OF_LOSS_T"]["detail"] == "1"
     assert checks["vehicle 2 pre-arm checks"]["ok"]
+    # fly --set-params: the risky default written on each PX4 and read back, the gate passes without accepting
+    res = await fly(m, [api_url(i) for i in range(3)], tmp_path / "set", "pymavlink", dry_run=True,
+                    accept_risk=False, set_params=True)
+    checks = {r["check"]: r for r in res["preflight"]}
+    assert all(r["ok"] for r in res["preflight"]), res["preflight"]
+    for k in (1, 2, 3):
+        assert checks[f"vehicle {k} COM_OBL_RC_ACT"]["detail"].startswith("4 (set by --set-params, was 0")
+    res = await fly(m, [api_url(i) for i in range(3)], tmp_path / "again", "pymavlink", dry_run=True,
+                    accept_risk=False)
+    assert {r["check"]: r for r in res["preflight"]}["vehicle 2 COM_OBL_RC_ACT"]["detail"] == "4"
 
 
 async def _operator_switches_to_hold(sysid: int, after_s: float) -> None:
