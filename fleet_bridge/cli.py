@@ -735,7 +735,8 @@ def parser() -> argparse.ArgumentParser:
     p = sub.add_parser("replay", help="recompute psi, phi and J from recorded positions")
     p.add_argument("logs", nargs="+", help="run directories, PX4 .ulg, MAVLink .tlog or ArduPilot DataFlash .bin files")
     p.add_argument("--mission", help="mission file (field frame, model); default: ifac2022 at the first position")
-    p.add_argument("--any-altitude", action="store_true", help="count observations at any altitude, not only z_c")
+    p.add_argument("--any-altitude", action="store_true",
+                   help="count all of the exposure at any altitude (else it follows the height off z_c)")
     p.add_argument("--max-speed", type=_positive, default=30.0,
                    help="m/s: a fix implying more than this from the last one is cut out (reported)")
     p.add_argument("--out", required=True)

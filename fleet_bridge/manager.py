@@ -2,7 +2,7 @@
 
 The loop is paced by the reference vehicle's position reports (requested at
 20 Hz of vehicle time), psi integrates over the vehicles' own timestamps, and
-only drones holding z_c observe (mission.sensing.observing),
+each drone's exposure follows its true height (mission.sensing.exposure),
 so the same code is right for a real flight and for an emulator running
 faster than real time. Every decision and fault goes to events.jsonl.
 """
@@ -21,7 +21,7 @@ from mission.controller import CoverageController, safety_filter
 from mission.errors import FleetBridgeError
 from mission.frames import FieldFrame, geodetic_to_enu
 from mission.scenario import Scenario
-from mission.sensing import observing
+from mission.sensing import exposure, lowest_for
 from mission.sorties import SortiePlan
 from mission.step import CoverageStep, TickRecord
 
@@ -659,8 +659,8 @@ class MissionManager:
         V = np.array([mb.v for mb in members])
         # the command takes effect after the link latency and the vehicle's velocity lag
         ahead = np.clip(P + self.s.lookahead * V, [box.x0, box.y0], [box.x1, box.y1])
-        obs = observing(np.array([mb.z for mb in members]), np.array([mb.link.state.vel_ned[2] for mb in members]),
-                        self.m.fleet.z_c)
+        obs = exposure(np.array([mb.z for mb in members]), self.m.fleet.z_c, self.m.sensing.sigma,
+                       lowest_for(self.m))
         c0 = time.perf_counter()
         try:
             if self.inject_fault_at is not None and t - self.t_offset >= self.inject_fault_at:

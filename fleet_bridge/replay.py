@@ -30,7 +30,7 @@ import numpy as np
 from mission.config import Mission, load_mission
 from mission.errors import FleetBridgeError
 from mission.frames import FieldFrame
-from mission.sensing import ALTITUDE_GATE, CLIMB_GATE, observing
+from mission.sensing import ALTITUDE_BAND, exposure, lowest_for
 from sim.sources import scenario_for
 
 from .link import euler_deg, mavlink_text
@@ -373,7 +373,8 @@ def resample(tracks: list[Track], dt: float) -> tuple[np.ndarray, np.ndarray]:
 
 def replay(paths: list[str | Path], out: str | Path, mission: Mission | None = None,
            gated: bool = True, max_speed: float = MAX_SPEED) -> dict:
-    """Recompute coverage; ``gated``: count observations only as mission.sensing.observing says."""
+    """Recompute coverage; ``gated``: each vehicle's exposure as its height gives it (mission.sensing.exposure),
+    else all of it."""
     logs = [Path(p) for p in paths]
     if mission is None and logs[0].is_dir() and (logs[0] / "mission.toml").exists():
         mission = load_mission(path=logs[0] / "mission.toml")      # a run directory brings its own
@@ -405,7 +406,7 @@ def replay(paths: list[str | Path], out: str | Path, mission: Mission | None = N
     home_alt = [float(np.median(tr.alt - tr.rel)) if tr.rel is not None else
                 (tr.home_alt if tr.home_alt is not None else float(tr.alt[0])) for tr in tracks]
     rec = RunRecorder(out, sc, altitude=True, virtual_camera=False)
-    rec.event("replay", gated=gated, altitude_gate=ALTITUDE_GATE, climb_gate=CLIMB_GATE, max_gap=MAX_GAP,
+    rec.event("replay", gated=gated, altitude_band=ALTITUDE_BAND, max_gap=MAX_GAP,
               max_speed=max_speed)
     t_first = min(tr.t[0] for tr in tracks)
     for k, tr in enumerate(tracks):
@@ -420,12 +421,13 @@ def replay(paths: list[str | Path], out: str | Path, mission: Mission | None = N
             rec.capture(k + 1, ph["index"], ph["t"] - t_first, ph["lat"], ph["lon"], ph["alt"], yaw, pitch, roll,
                         ph["file"] or f"vehicle{k + 1}_{ph['index']:05d}.jpg")
     step = sc.step()
+    lowest = lowest_for(m)
     vel = np.gradient(xyz, dt, axis=0) if len(t) > 1 else np.zeros_like(xyz)
     for k, tk in enumerate(t):
         P = xyz[k, :, :2]
         z = geo[k, :, 2] - np.array(home_alt)
         present = np.flatnonzero(np.isfinite(P[:, 0]))
-        obs = observing(z[present], vel[k, present, 2], m.fleet.z_c) if gated else np.ones(len(present), bool)
+        obs = exposure(z[present], m.fleet.z_c, m.sensing.sigma, lowest) if gated else None
         r = step(float(tk), dt, P[present], vel[k, present, :2], observing=obs, command=False)
         rec.record(r.expanded(present, n), z=z)
     return rec.close(completed=True, replayed=[str(p) for p in logs])

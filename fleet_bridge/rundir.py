@@ -34,7 +34,7 @@ from mission.metrics import RunningSummary
 from mission.photos import Photos, VirtualCamera
 from mission.planning import Choice
 from mission.scenario import Scenario
-from mission.sensing import observing
+from mission.sensing import exposure, lowest_for
 from mission.step import TickRecord
 
 from .images import QUALITY_KEYS, quality, read_rows, virtual_name, write_images
@@ -191,8 +191,9 @@ class RunRecorder:
         if self.camera is not None and self.virtual_camera:
             z_c = self.sc.mission.fleet.z_c
             zz = np.full(self.n, z_c) if z is None else np.asarray(z, float)
-            # observing at z_c (the sensing gate; the record carries no climb rate), and no camera of its own
-            obs = np.isfinite(p[:, 0]) & observing(zz, np.zeros(self.n), z_c) \
+            # near z_c (its exposure counts), and no camera of its own
+            m = self.sc.mission
+            obs = np.isfinite(p[:, 0]) & (exposure(zz, z_c, m.sensing.sigma, lowest_for(m)) > 0) \
                 & np.array([i not in self.real_camera for i in range(1, self.n + 1)])
             self.camera.update(t, np.nan_to_num(p), np.nan_to_num(v), zz, obs)
         self._last_t, self._snapped = t, rec.snapshot

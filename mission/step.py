@@ -77,8 +77,9 @@ class CoverageStep:
                  planner: Planner | None = None, command: bool = True) -> TickRecord:
         """One tick at mission time t, dt after the previous one.
 
-        ``steer``: positions to command on (a flight's look-ahead), default p. ``observing``: which
-        drones observe from now until the next tick (default all). ``planner``: this tick's planner
+        ``steer``: positions to command on (a flight's look-ahead), default p. ``observing``: each drone's
+        share of its modelled exposure from now until the next tick, in [0, 1] (mission.sensing.exposure;
+        default 1 for all; 0 leaves it out of the partition). ``planner``: this tick's planner
         (a flight rebuilds it when a vehicle leaves). ``command=False``: no planner, only the
         coverage terms (a replay).
         """
@@ -93,14 +94,25 @@ class CoverageStep:
                    plan.command(steer, st, self.stencil.view(steer), now=p))
         else:
             cmd = self._passive(view)
-        if observing is None or observing.all():
-            self._observed = view
-        else:
-            self._observed = self.stencil.view(p[observing]) if observing.any() else None
+        self._observed = self._observing(p, view, observing)
         rec = TickRecord(self.k, t, st.J, p, np.asarray(v, dtype=float), cmd, st.j_near(view),
                          self.k % self.snapshot_every == 0)
         self.k += 1
         return rec
+
+    def _observing(self, p: np.ndarray, view: LocalView, weight: np.ndarray | None) -> LocalView | None:
+        """The view psi decays through until the next tick: the drones that observe at all, each one's
+        sensing scaled by its share."""
+        if weight is None:
+            return view
+        w = np.asarray(weight, dtype=float)
+        seen = w > 0.0
+        if not seen.any():
+            return None
+        out = view if seen.all() else self.stencil.view(p[seen])
+        if np.any(w[seen] < 1.0):
+            out = dataclasses.replace(out, l=out.l * w[seen][:, None])
+        return out
 
     def _passive(self, view: LocalView) -> Command:
         n = view.idx.shape[0]

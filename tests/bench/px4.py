@@ -29,7 +29,7 @@ from fleet_bridge.flight import demo, demo_px4, fly, start_homes  # noqa: E402
 from fleet_bridge.px4_sitl import Px4Fleet, api_url  # noqa: E402
 from fleet_bridge.rundir import RunRecorder, read_timeseries  # noqa: E402
 from mission.config import FlightConfig, load_mission  # noqa: E402
-from mission.sensing import ALTITUDE_GATE  # noqa: E402
+from mission.sensing import exposure  # noqa: E402
 from sim.emulator import EmulatedFleet  # noqa: E402
 from sim.simulator import simulate  # noqa: E402
 from sim.sources import scenario_for  # noqa: E402
@@ -56,7 +56,8 @@ def summary_row(kind: str, run: Path) -> dict:
         z_c = json.loads((run / "summary.json").read_text()).get("z_c", 10.0)
         row.update({"altitude_min_m": round(float(np.nanmin(z)), 2), "altitude_max_m": round(float(np.nanmax(z)), 2),
                     "within_0.5m": round(float(np.nanmean(np.abs(z - z_c) <= 0.5)), 3),
-                    "observing_share": round(float(np.nanmean(np.abs(z - z_c) <= ALTITUDE_GATE)), 3)})
+                    "within_1m": round(float(np.nanmean(np.abs(z - z_c) <= 1.0)), 3),
+                    "exposure_share": round(float(np.nanmean(exposure(z, z_c, 1.0))), 3)})
     return row
 
 
