@@ -12,11 +12,22 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
+from mission.errors import FleetBridgeError
 from mission.geometry import closest_pair
 from mission.grid import Box
 from mission.sorties import SortiePlan, overhead_s, plan
 
 from .link import VehicleState
+
+
+class PreflightError(FleetBridgeError):
+    """The gate refused: nobody is armed; the report says why."""
+
+    def __init__(self, report: list[dict]):
+        self.report = report
+        bad = [r for r in report if not r["ok"]]
+        super().__init__("preflight refused: " + "; ".join(f"{r['check']}: {r['detail']}" for r in bad))
+
 
 RETURN_EXTRA_S = 30.0    # s a sortie ending in Return adds to the landing (PX4 climbs to RTL_RETURN_ALT first)
 

@@ -104,7 +104,15 @@ async def test_controller_fault_sends_zero_velocity_and_holds(tmp_path):
     fleets = []
 
     def arm(mgr):
-        mgr.inject_fault_at = 8.0
+        """The controller raises from mission time 8 s on, as a bug in it would."""
+        real = mgr._controller
+
+        def controller(alive):
+            c = real(alive)
+            if mgr._event_time() is not None and mgr._event_time() >= 8.0:
+                raise RuntimeError("injected controller fault")
+            return c
+        mgr._controller = controller
 
     await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.01, time_limit=120),
                on_fleet=fleets.append, on_manager=arm)
@@ -382,14 +390,14 @@ async def test_a_pilot_who_takes_a_landing_vehicle_keeps_it(tmp_path):
     fleets = []
 
     def hook(mgr):
-        said = mgr.event
+        said = mgr.crew.event
 
         def event(kind, **f):
             said(kind, **f)
             if kind == "ending":
                 v = fleets[0].vehicles[1]
                 v.faults.rc_takeover_at = v.model.t + 1.0
-        mgr.event = event
+        mgr.crew.event = event
     s = await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.3, time_limit=60),
                    on_fleet=fleets.append, on_manager=hook)
     ev = events(tmp_path)

@@ -1,0 +1,214 @@
+"""The fleet as a mission commands it: its members, the waits on what they report, and the rules every phase
+shares (retrying a step, giving a vehicle up, handing it to whoever took it).
+
+The mission manager, the take-off and the landing all act through one Crew, so that a vehicle is given up
+or handed over the same way whichever phase it is in.
+"""
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mission.config import FlightConfig
+from mission.frames import FieldFrame
+
+from .lifecycle import ESCAPES, Lifecycle, Out, Phase
+from .link import LinkError, VehicleLink, VehicleState, clock
+from .rundir import RunRecorder
+
+WAKE_S = 0.5       # s: waits on vehicle messages also wake this often (a silent fleet sends none)
+PILOT_MODES = ("POSCTL", "ALTCTL", "MANUAL", "STABILIZED", "ACRO")   # modes only an RC pilot flies
+STEP_DEADLINE_S = 15.0     # s per vehicle for arming, take-off or offboard to be accepted, tried again meanwhile:
+RETRY_BACKOFF_S = (0.5, 1.0, 2.0, 4.0)   # PX4 answers TEMPORARILY_REJECTED until its checks pass
+ACK_GRACE = 3.0    # s: how long a command without acknowledgement may take to show in telemetry
+FAILSAFE_TEXT_S = 5.0    # s: the autopilot's warnings this recent name the failsafe that took a vehicle
+
+
+@dataclass
+class Member:
+    """One vehicle of the fleet, as the mission sees it."""
+
+    index: int
+    link: VehicleLink
+    life: Lifecycle = field(default_factory=Lifecycle)
+    offboard_wall: float = 0.0          # clock() when offboard was last (re)started: older heartbeats say nothing
+    offboard_tries: int = 0             # offboard requests so far
+    mode_wall: float = 0.0              # clock() of the bridge's last mode request (take-off, land, return)
+    seen_untrusted: int = 0             # dropped messages already reported ...
+    seen_rejected: int = 0              # ... and positions not believed
+    seen_stream_faults: int = 0         # ... and setpoint sends that failed
+    trust_wall: float = -1e9            # when those were last reported (rate limit)
+    camera: bool = False                # its camera component shoots (else the virtual camera stands in)
+    params: dict[str, float] = field(default_factory=dict)   # the settings preflight read
+    p: np.ndarray = field(default_factory=lambda: np.zeros(2))   # field frame, as of ``read``
+    z: float = 0.0
+    v: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    ref: np.ndarray | None = None       # field xy of its trajectory reference (trajectory setpoints)
+    to_local: tuple | None = None       # (home it was made for, offset, matrix): field xy -> its local NE
+
+    @property
+    def st(self) -> VehicleState:
+        return self.link.state
+
+    @property
+    def sysid(self) -> int:
+        return self.link.state.sysid
+
+    @property
+    def active(self) -> bool:
+        """Flown by the mission (lifecycle.FLYING)."""
+        return self.life.active
+
+    @property
+    def handed_over(self) -> bool:
+        """A pilot or the autopilot's failsafe has it: never commanded again."""
+        return self.life.handed_over
+
+    def read(self, frame: FieldFrame) -> None:
+        """Its last report into the field frame: the one place p, z and v are refreshed."""
+        st = self.link.state
+        if st.t is None:
+            return
+        mb_xyz = frame.to_field(st.lat, st.lon, st.alt_amsl)
+        self.p = mb_xyz[:2].copy()
+        self.z = st.height
+        self.v = frame.velocity_from_ned(np.array([st.vel_ned[:2]]))[0]
+
+
+class Crew:
+    """The members, the flight settings, the run's events and the waits on what the vehicles report."""
+
+    def __init__(self, links: list[VehicleLink], frame: FieldFrame, settings: FlightConfig, rec: RunRecorder,
+                 mission_time: Callable[[], float | None]):
+        self.fleet = [Member(i, link) for i, link in enumerate(links)]
+        self.frame = frame
+        self.s = settings
+        self.rec = rec
+        self.mission_time = mission_time
+        self.aborted = asyncio.Event()
+        self.changed = asyncio.Event()         # any vehicle reported anything
+        self.last_tick_gap = 0.0               # clock() between the last two ticks: the bridge's own stalls
+        for mb in self.fleet:
+            mb.link.state.listeners.add(self.changed.set)
+            mb.life.on_change = self._phase_event(mb)
+
+    def event(self, kind: str, **f) -> None:
+        self.rec.event(kind, t=self.mission_time(), **f)
+
+    def _phase_event(self, mb: Member) -> Callable[[Phase, Phase, str], None]:
+        def said(old: Phase, new: Phase, why: str) -> None:
+            extra = {"reason": why} if why else {}
+            self.event("phase", vehicle=mb.sysid, phase=new.value, was=old.value, **extra)
+            if new in ESCAPES:
+                self.event("vehicle_out", vehicle=mb.sysid, phase=new.value, reason=why)
+        return said
+
+    def flying(self) -> list[Member]:
+        return [mb for mb in self.fleet if mb.active]
+
+    async def until(self, cond: Callable[[], bool], timeout: float) -> bool:
+        """Wait until cond() holds, re-checked at every vehicle message (and every WAKE_S); False on timeout."""
+        try:
+            async with asyncio.timeout(timeout):
+                while not cond():
+                    self.changed.clear()
+                    try:
+                        async with asyncio.timeout(WAKE_S):
+                            await self.changed.wait()
+                    except TimeoutError:
+                        pass
+            return True
+        except TimeoutError:
+            return cond()
+
+    async def all(self, fn: Callable[[Member], Awaitable[None]], what: str) -> None:
+        """``fn`` on every vehicle the mission flies, at once; one that raises is given up (refused)."""
+        members = self.flying()
+        res = await asyncio.gather(*(fn(mb) for mb in members), return_exceptions=True)
+        for mb, r in zip(members, res):
+            if isinstance(r, Exception):
+                self.drop(mb, Out.REFUSED, f"{what}: {r}")
+            elif isinstance(r, BaseException):
+                raise r
+
+    async def confirmed(self, mb: Member, what: str, command: Awaitable[None],
+                        done: Callable[[VehicleState], bool]) -> None:
+        """A command whose acknowledgement may be lost on a lossy link: believe the vehicle's own telemetry."""
+        try:
+            await command
+        except LinkError:
+            if not await self.until(lambda: done(mb.st), ACK_GRACE):
+                raise
+            self.event("ack_lost", vehicle=mb.sysid, command=what,
+                       detail="no acknowledgement, but the vehicle reports it done")
+
+    async def retrying(self, mb: Member, what: str, command: Callable[[], Awaitable[None]],
+                       done: Callable[[VehicleState], bool]) -> None:
+        """A step tried again with backoff until the vehicle takes it or STEP_DEADLINE_S runs out (an autopilot
+        that is not ready yet refuses for a while); never once a pilot or the operator's abort has it. Events
+        say how many tries it took."""
+        end = clock() + STEP_DEADLINE_S
+        for tries in range(1, 1000):
+            try:
+                await self.confirmed(mb, what, command(), done)
+            except LinkError as e:
+                wait = RETRY_BACKOFF_S[min(tries, len(RETRY_BACKOFF_S)) - 1]
+                if mb.handed_over or self.aborted.is_set() or clock() + wait > end:
+                    raise
+                self.event("retry", vehicle=mb.sysid, step=what, attempt=tries, error=str(e))
+                await asyncio.sleep(wait)
+                continue
+            if tries > 1:
+                self.event("step_done", vehicle=mb.sysid, step=what, tries=tries)
+            return
+
+    async def attempt(self, coro: Awaitable[None]) -> bool:
+        """A command whose failure is reported, not raised (the end of a flight goes on regardless)."""
+        try:
+            await coro
+            return True
+        except LinkError as e:
+            self.event("link_error", error=str(e))
+            return False
+
+    def drop(self, mb: Member, out: Out | None, why: str) -> None:
+        """The bridge gives up on a vehicle it flies (``out`` None: it fell silent)."""
+        if mb.active:
+            mb.life.to(Phase.LOST if out is None else Phase.OUT, why, out)
+
+    def taken(self, expected: tuple[str, ...], members: list[Member] | None = None) -> list[Member]:
+        """Armed vehicles still the bridge's in a mode it did not ask for (a pilot's switch, a ground station,
+        the autopilot's failsafe), judged on a heartbeat newer than the bridge's last request."""
+        return [mb for mb in (self.fleet if members is None else members) if mb.life.commanded
+                and mb.st.armed and mb.st.heartbeat_wall > mb.mode_wall and mb.st.mode not in expected]
+
+    def hand_over(self, mb: Member) -> None:
+        """A mode change the bridge did not command: the pilot (RC) or the autopilot's own failsafe has the
+        vehicle. PX4's rule for companion computers: never switch back, never command it again. The
+        bridge stops streaming to it (commanding no mode) and goes on with the others."""
+        st = mb.st
+        kind = "pilot_takeover" if st.mode in PILOT_MODES else "autopilot_failsafe"
+        stall = self.last_tick_gap > self.s.own_stall_s
+        said = st.warnings(since=clock() - FAILSAFE_TEXT_S)    # e.g. "Geofence: approaching or outside geofence"
+        mb.link.streaming = False
+        detail = (f"after a bridge stall of {self.last_tick_gap:.2f} s without setpoints: the autopilot's "
+                  "offboard-loss failsafe, caused by the bridge") if stall else \
+            "the vehicle left OFFBOARD without the bridge asking: it is no longer commanded"
+        self.event(kind, vehicle=st.sysid, mode=st.mode, bridge_stall=stall, detail=detail, autopilot_says=said)
+        mb.life.to(Phase.PILOT if kind == "pilot_takeover" else Phase.FAILSAFE, f"handed over: {kind} ({st.mode})")
+
+    def returned(self) -> None:
+        """A lost vehicle reporting again (a link that faded out and came back) is in the hands of whoever flew
+        it meanwhile: its autopilot's failsafe or a pilot; or it is down. Never the bridge's again."""
+        now = clock()
+        for mb in self.fleet:
+            st = mb.st
+            if mb.life.phase is not Phase.LOST or now - st.position_wall > self.s.silent_after:
+                continue
+            whose = Phase.LANDED if not st.armed else Phase.PILOT if st.mode in PILOT_MODES else Phase.FAILSAFE
+            self.event("vehicle_back", vehicle=st.sysid, mode=st.mode, armed=st.armed, height=round(st.height, 2),
+                       detail="it reports again: no longer commanded")
+            mb.life.to(whose, f"back in {st.mode}" + ("" if st.armed else ", disarmed"))
