@@ -46,7 +46,7 @@ from .nominal import CentroidNominal
 from .paths import PathFollower
 
 if TYPE_CHECKING:
-    from .planning import LanePlan
+    from .survey import LanePlan
 
 _ROWS_BOX = 4              # u_x >= .., -u_x >= .., u_y >= .., -u_y >= ..: the first rows of every drone
 _COLLISION_MARGIN = 1e-3
@@ -282,7 +282,7 @@ class CoverageController:
         return Command(u=u, I=I, h=I - level, slack=slack, u_nom=u_nom, solved=bool(ok.all()))
 
     def follow(self, plan: LanePlan | None, dt: float) -> None:
-        """Fly ``plan`` (a planning.LanePlan: paths and what comes after them) from its first waypoint; None: AACC."""
+        """Fly ``plan`` (a survey.LanePlan: paths and what comes after them) from its first waypoint; None: AACC."""
         self.plan = None if plan is None else PathFollower(plan.paths, self.u_max, dt)
         self.hold_after_plan = plan is not None and plan.then == "hold"
 

@@ -22,22 +22,37 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Literal
+from typing import Protocol
 
 import numpy as np
 
-from .config import FlightConfig
-from .controller import safety_filter
-from .grid import Box
+from .config import FlightConfig, Mission
+from .controller import CoverageController, safety_filter
+from .grid import Box, Grid
 from .importance import ImportanceState
 from .neighbourhood import Stencil
 from .paths import PathFollower
 from .response import OffboardResponse, fly_lanes
 from .step import CoverageStep, Dynamics, kinematic_ticks
-from .survey import Footprint, Pattern, survey_paths
+from .survey import Footprint, LanePlan, Pattern, survey_paths
 
-if TYPE_CHECKING:
-    from .scenario import Scenario
+
+class Planned(Protocol):
+    """What planning reads of a mission's scenario (mission.scenario.Scenario is one): planning takes these,
+    not the scenario's module."""
+
+    mission: Mission
+    field: Box
+    flight_box: Box
+    grid: Grid
+    state: ImportanceState
+    stencil: Stencil
+    controller: CoverageController
+
+    @property
+    def start(self) -> np.ndarray: ...
+
+    def footprint(self) -> Footprint: ...
 
 SPACING_RANGE = (1.0, 3.5)        # x sigma: the lane spacings tried
 _SCREEN_CUTOFF = 1e-5             # sensing below this is left out of the screening model
@@ -45,19 +60,7 @@ _CLOSE = 0.02                     # screened this much behind the best: not flow
 _CHUNK_S = 2.0                    # s of flight per batch of the screening model
 
 
-@dataclass(frozen=True)
-class LanePlan:
-    pattern: Pattern
-    spacing: float
-    paths: list[np.ndarray]
-    then: Literal["aacc", "hold"] = "aacc"     # once flown: AACC goes on, or the drones hold (a plain survey)
-
-    @property
-    def label(self) -> str:
-        return f"{self.pattern} {self.spacing:.3g} m"
-
-
-def survey(sc: Scenario, pattern: Pattern, spacing: float) -> Choice:
+def survey(sc: Planned, pattern: Pattern, spacing: float) -> Choice:
     """The plain survey a user would fly (lanes ``spacing`` apart over the field's footprint), holding at its end."""
     m = sc.mission
     lp = LanePlan(pattern, spacing, survey_paths(sc.field, m.fleet.n, spacing, pattern, sc.footprint()), "hold")
@@ -161,7 +164,7 @@ def screen(plan: LanePlan, stencil: Stencil, psi: np.ndarray, start: np.ndarray,
     return None, j_prev
 
 
-def fly_exactly(sc: Scenario, plan: LanePlan | None, psi: np.ndarray, horizon: float, target: float,
+def fly_exactly(sc: Planned, plan: LanePlan | None, psi: np.ndarray, horizon: float, target: float,
                 dynamics: Callable[[], Dynamics] | None = None, lookahead: float = 0.0,
                 flight: FlightConfig | None = None) -> tuple[float | None, float]:
     """(time to J <= target, J at the end) of the mission flown with ``plan`` on a copy of psi, stopping at
@@ -181,7 +184,7 @@ def fly_exactly(sc: Scenario, plan: LanePlan | None, psi: np.ndarray, horizon: f
     return None, j
 
 
-def choose(sc: Scenario, progress: Callable[[str], None] | None = None,
+def choose(sc: Planned, progress: Callable[[str], None] | None = None,
            dynamics: Callable[[], Dynamics] | None = None, lookahead: float = 0.0,
            flight: FlightConfig | None = None) -> Choice:
     """The fastest of AACC and the lane plans to J <= plan.target J0 within the mission's duration; for a

@@ -10,6 +10,7 @@ controller follows it through its safety filter and the drones hold at its end.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -18,6 +19,21 @@ from .errors import InputError
 from .grid import Box, Grid
 
 Pattern = Literal["lanes", "crosshatch"]
+
+
+@dataclass(frozen=True)
+class LanePlan:
+    """Every drone's lanes, and what comes once they are flown: AACC goes on, or the drones hold (a plain
+    survey). Planning chooses one; the controller flies it."""
+
+    pattern: Pattern
+    spacing: float
+    paths: list[np.ndarray]
+    then: Literal["aacc", "hold"] = "aacc"
+
+    @property
+    def label(self) -> str:
+        return f"{self.pattern} {self.spacing:.3g} m"
 
 
 class Footprint:

@@ -16,12 +16,11 @@ from __future__ import annotations
 
 import math
 import time
-from typing import TYPE_CHECKING, ClassVar
+from typing import ClassVar, Protocol
 
 from pymavlink.dialects.v20 import common as mav
 
-if TYPE_CHECKING:
-    from .emulator import EmulatedVehicle
+from .vehicle import Vehicle
 
 COMPONENT_ID = mav.MAV_COMP_ID_CAMERA        # 100
 STORAGE_MIB = 64_000.0
@@ -42,8 +41,19 @@ def attitude_quaternion(yaw: float, pitch: float) -> list[float]:
     return [cy * cp, -sy * sp, cy * sp, sy * cp]
 
 
+class CameraHost(Protocol):
+    """What the camera needs of the vehicle it is mounted on (sim.emulator.EmulatedVehicle is one)."""
+
+    sysid: int
+    model: Vehicle
+
+    def codec(self, component: int) -> mav.MAVLink: ...
+
+    def geodetic(self) -> tuple[float, float, float]: ...
+
+
 class EmulatedCamera:
-    def __init__(self, vehicle: EmulatedVehicle, pitch_deg: float = -90.0):
+    def __init__(self, vehicle: CameraHost, pitch_deg: float = -90.0):
         self.v = vehicle
         self.tx = vehicle.codec(COMPONENT_ID)
         self.pitch = math.radians(pitch_deg)
