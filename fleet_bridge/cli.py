@@ -3,15 +3,23 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
-import signal
 import sys
-import time
 from pathlib import Path
 
-from mission.config import Mission, MissionError, load_mission, preset_names
-from mission.errors import FleetBridgeError, InputError
+from mission.config import Mission, load_mission, preset_names
+from mission.errors import FleetBridgeError
 from mission.priority import PriorityError
+
+from .cli_flight import (
+    broker_from_args,
+    broker_options,
+    cmd_demo,
+    cmd_emulate,
+    cmd_fly,
+    cmd_px4_sitl,
+    console_options,
+)
+from .cli_types import finite_arg, latlon_arg, positive_arg, positive_or_zero_arg, size_arg
 
 
 def _mission(args) -> Mission:
@@ -37,7 +45,7 @@ def cmd_simulate(args) -> int:
     for w in sc.warnings:
         print(f"warning: {w}", file=sys.stderr)
     _plan(sc, args.quiet)
-    broker = _broker(args, m)
+    broker = broker_from_args(args, m)
     with RunRecorder(args.out, sc) as rec:
         observers = [rec]
         if broker is not None:
@@ -124,316 +132,6 @@ def cmd_bench(args) -> int:
     with stdout_to_stderr():       # stdout carries exactly one JSON object
         res = run(args.scenario)
     print(json.dumps(res) if args.json else json.dumps(res, indent=2))
-    return 0
-
-
-def cmd_demo(args) -> int:
-    import asyncio
-
-    from .flight import demo
-    from .report import report
-
-    console = _console(args)
-    if args.px4:
-        from .flight import demo_px4
-        s = asyncio.run(demo_px4(args.vehicles, Path(args.out), args.px4, _backend(args.backend, args.vehicles),
-                                 broker=_broker(args), console=console))
-    else:
-        s = asyncio.run(demo(args.vehicles, Path(args.out), _backend(args.backend, args.vehicles), args.base_port,
-                             args.speed_factor, broker=_broker(args), console=console))
-    figs = report(args.out)
-    kind = "PX4 SITL" if args.px4 else "emulated"
-    print(f"demo: {args.vehicles} {kind} vehicles, J {s['J0']:.4g} -> {s['J_final']:.4g} "
-          f"({100 * s['J_final_fraction']:.1f} % of J0) in {s['t_final']:.0f} s of flight; "
-          f"max speed {s['max_speed']:.2f} m/s, min separation {_metres(s['min_separation'])}")
-    print(f"run directory: {args.out}")
-    print("figures: " + ", ".join(str(f) for f in figs))
-    _print_photos(s, Path(args.out))
-    return _exit_for(s)
-
-
-def _print_photos(s: dict, out: Path) -> None:
-    q = s.get("coverage_quality")
-    if q:
-        print(f"photos: {s['photos']} ({s.get('photos_captured', 0)} from the cameras) in {out / 'images.csv'} and "
-              f"{out / 'geo.txt'}; views per canopy point median {q['views_median']:g}, azimuth sectors median "
-              f"{q['azimuth_sectors_median']:g} of 8 ({out / 'coverage_quality.json'})")
-
-
-EXIT_NOT_COMPLETED = 4      # 2: bad input, 3: preflight refused
-EXIT_SORTIE_DONE = 5        # the batteries' sortie is flown; fly --continue goes on
-
-
-def _console(args):
-    from .operator import OperatorOptions
-    from .web import parse_listen, read_token
-
-    web = parse_listen(args.web) if args.web else None
-    token = read_token(args.web_token_file) if args.web_token_file else None
-    return OperatorOptions(web=web, token=token, status=not args.no_status, verbose=args.verbose)
-
-
-def _console_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--web", metavar="HOST:PORT", help="serve the operator's live web view (e.g. 127.0.0.1:8080; "
-                   "loopback unless you name another address); the command token is printed at start")
-    p.add_argument("--web-token-file", metavar="FILE", help="read the web view's command token from this file")
-    p.add_argument("--no-status", action="store_true", help="no status line on the terminal")
-    p.add_argument("--verbose", action="store_true", help="show MAVSDK's own log lines")
-
-
-def _metres(v: float | None) -> str:
-    return "-" if v is None else f"{v:.2f} m"
-
-
-def _exit_for(summary: dict) -> int:
-    """0 only for a completed mission; otherwise say how it ended."""
-    if summary.get("completed"):
-        return 0
-    if summary.get("outcome") == "sortie_done":
-        print(f"fleet-bridge: sortie {summary.get('sortie')} of {summary.get('sorties_planned')} done, everyone "
-              "landed: swap the batteries, then fleet-bridge fly --continue RUN_DIR", file=sys.stderr)
-        return EXIT_SORTIE_DONE
-    print(f"fleet-bridge: the mission did not complete: outcome {summary.get('outcome', 'unknown')} "
-          "(events.jsonl says why)", file=sys.stderr)
-    return EXIT_NOT_COMPLETED
-
-
-def cmd_fly(args) -> int:
-    import asyncio
-
-    from .flight import fly
-    from .manager import PreflightError
-
-    run = args.resume or args.continue_run
-    if args.resume and args.continue_run:
-        raise InputError("--resume (a crashed flight) or --continue (the next sortie), not both")
-    if run:
-        out = Path(run)
-        m = load_mission(path=args.mission) if args.mission else load_mission(path=out / "mission.toml")
-    elif args.mission:
-        out, m = Path(args.out), load_mission(path=args.mission)
-    else:
-        raise MissionError("fly needs a MISSION file (or --resume / --continue RUN_DIR)")
-    try:
-        update = ({"on_end": args.on_end} if args.on_end else {}) | ({"fence": False} if args.no_fence else {})
-        settings = m.flight.model_copy(update=update)
-        if args.no_fence:
-            print("warning: --no-fence: the autopilots get no geofence; only the bridge keeps the vehicles inside "
-                  "the field", file=sys.stderr)
-        res = asyncio.run(fly(m, args.vehicle, out, _backend(args.backend, len(args.vehicle)), args.dry_run,
-                              settings=settings,
-                              priority=args.priority, broker=_broker(args, m), resume=bool(run),
-                              console=_console(args), accept_risk=args.accept_risk, set_params=args.set_params,
-                              next_sortie=bool(args.continue_run), signing_key=_signing_key(args),
-                              plan_file=Path(args.plan) if args.plan else None))
-    except PreflightError as e:
-        for r in e.report:
-            print(f"{'ok  ' if r['ok'] else 'FAIL'} {r['check']}: {r['detail']}")
-        print(_verdict(e.report), file=sys.stderr)
-        print("preflight refused: no vehicle was armed", file=sys.stderr)
-        return 3
-    if args.dry_run:
-        for r in res["preflight"]:
-            print(f"{'ok  ' if r['ok'] else 'FAIL'} {r['check']}: {r['detail']}")
-        print(_verdict(res["preflight"]))
-        return 0 if all(r["ok"] for r in res["preflight"]) else 3
-    print(_summary_line(res, out))
-    return _exit_for(res)
-
-
-def _verdict(report: list[dict]) -> str:
-    """One line: the gate's verdict and the risks the operator accepted."""
-    bad = [r["check"] for r in report if not r["ok"]]
-    risks = [r["check"] for r in report if r["ok"] and "RISK" in str(r["detail"])]
-    fixed = [r["check"] for r in report if "set by --set-params" in str(r["detail"])]
-    head = f"preflight: {len(report) - len(bad)} of {len(report)} checks pass" + \
-        (f"; FAILED: {', '.join(bad)}" if bad else "")
-    return head + (f"; risks accepted (--accept-risk): {', '.join(risks)}" if risks else "") + \
-        (f"; written by --set-params: {', '.join(fixed)}" if fixed else "")
-
-
-def _summary_line(s: dict, out: Path) -> str:
-    """What the operator needs at the end; the whole summary is in the run directory."""
-    frac = s.get("J_final_fraction")
-    sep = s.get("min_separation")
-    return (f"outcome {s.get('outcome', 'unknown')}: J {100 * frac:.1f} % of J0 after {s.get('t_final', 0):.0f} s"
-            if frac is not None else f"outcome {s.get('outcome', 'unknown')}") + \
-        (f", min separation {sep:.2f} m" if isinstance(sep, int | float) else "") + \
-        (f", {s['photos_captured']} photos" if s.get("photos_captured") else "") + \
-        "".join(f"; vehicle {k} {v['phase']}" for k, v in s.get("vehicles", {}).items() if v["phase"] != "landed") + \
-        f"; run directory {out} (summary.json, events.jsonl)"
-
-
-MAVSDK_MAX_VEHICLES = 19   # libmavsdk 4.1 corrupts its heap with 20 or more instances (one per link)
-
-
-def _backend(backend: str, vehicles: int) -> str:
-    """The backend asked for, except MAVSDK for fleets it cannot hold: then pymavlink, said so."""
-    if backend == "mavsdk" and vehicles > MAVSDK_MAX_VEHICLES:
-        print(f"warning: {vehicles} vehicles: MAVSDK 4.1 fails with 20 or more links (a fence upload goes out "
-              "corrupted, the process aborts on exit); flying them with --backend pymavlink", file=sys.stderr)
-        return "pymavlink"
-    return backend
-
-
-def _signing_key(args) -> bytes | None:
-    from .signing import read_key
-    return read_key(args.signing_key_file) if args.signing_key_file else None
-
-
-def _positive(text: str) -> float:
-    v = float(text)
-    if not math.isfinite(v) or v <= 0:
-        raise argparse.ArgumentTypeError(f"{text}: must be > 0")
-    return v
-
-
-def _positive_or_zero(text: str) -> float:
-    v = float(text)
-    if not math.isfinite(v) or v < 0:
-        raise argparse.ArgumentTypeError(f"{text}: a length in metres, >= 0")
-    return v
-
-
-def _pair(text: str, form: str) -> tuple[float, float]:
-    """Two numbers "A,B" (``form`` names them for the error)."""
-    try:
-        a, b = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text}: give {form}") from None
-    return a, b
-
-
-def _size(text: str) -> tuple[float, float]:
-    """W,H in metres, both finite and > 0 (an empty field has nothing to draw)."""
-    w, h = _pair(text, "W,H in metres")
-    if not (math.isfinite(w) and math.isfinite(h) and w > 0 and h > 0):
-        raise argparse.ArgumentTypeError(f"{text}: W and H must be finite and > 0 m")
-    return w, h
-
-
-def _finite(text: str) -> float:
-    v = float(text)
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"{text}: must be a finite number")
-    return v
-
-
-def _latlon(text: str) -> tuple[float, float]:
-    lat, lon = _pair(text, "LAT,LON in degrees")
-    if not (abs(lat) <= 90 and abs(lon) <= 180):
-        raise argparse.ArgumentTypeError(f"{text}: latitude within +-90 and longitude within +-180 degrees")
-    return lat, lon
-
-
-def _fault_spec(item: str, attr: str, n: int) -> tuple[int, float, float | None]:
-    """``I:T`` of --silent-at and its kin: a vehicle that exists and a finite time >= 0; --silent-at also takes
-    ``I:T:S``, silent for S seconds only (a link that fades out and comes back)."""
-    flag = "--" + attr.replace("_", "-")
-    parts = item.split(":")
-    try:
-        if len(parts) not in ((2, 3) if attr == "silent_at" else (2,)):
-            raise ValueError
-        k, when = int(parts[0]), float(parts[1])
-        span = float(parts[2]) if len(parts) == 3 else None
-    except ValueError:
-        raise InputError(f"{flag} {item}: give VEHICLE:TIME, e.g. 2:30"
-                         + (" (or VEHICLE:TIME:SECONDS, e.g. 2:30:3)" if attr == "silent_at" else "")) from None
-    if not 1 <= k <= n:
-        raise InputError(f"{flag} {item}: vehicle {k} does not exist (vehicles 1..{n})")
-    if not (math.isfinite(when) and when >= 0):
-        raise InputError(f"{flag} {item}: the time must be a finite number of seconds >= 0")
-    if span is not None and not (math.isfinite(span) and span > 0):
-        raise InputError(f"{flag} {item}: the silence must last a finite number of seconds > 0")
-    return k, when, span
-
-
-def _home(spec: str) -> tuple[float, float, float]:
-    try:
-        lat, lon, alt = (float(v) for v in spec.split(","))
-    except ValueError:
-        raise InputError(f"--home {spec!r}: expected LAT,LON,ALT") from None
-    if not (-90 <= lat <= 90 and -180 <= lon <= 180):
-        raise InputError(f"--home {spec!r}: latitude in [-90, 90], longitude in [-180, 180]")
-    return lat, lon, alt
-
-
-def cmd_px4_sitl(args) -> int:
-    from sim.emulator import spaced_homes
-
-    from .px4_sitl import Px4Error, Px4Fleet, api_url
-
-    if not 1 <= args.vehicles <= 10:
-        raise InputError(f"--vehicles {args.vehicles}: allowed 1..10 (PX4 SITL gives instances above 9 one port)")
-    fleet = Px4Fleet(args.package, spaced_homes(args.vehicles, _home(args.home), args.spacing), args.workdir)
-    stop = {"signal": None}
-
-    def on_signal(sig, _frame):
-        stop["signal"] = sig
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        fleet.start()
-        for i, home in enumerate(fleet.homes):
-            print(f"vehicle {i + 1}: PX4 SITL instance {i}, {api_url(i)} (GCS UDP {18570 + i}), home "
-                  f"{home[0]:.7f}, {home[1]:.7f}, {home[2]:.1f}", flush=True)
-        print(f"{fleet.n} PX4 instances running in {fleet.workdir}; Ctrl-C stops them", flush=True)
-        while stop["signal"] is None:
-            dead = fleet.dead()
-            if dead:
-                tail = fleet.log(dead[0]).strip().splitlines()[-5:]
-                raise Px4Error(f"PX4 instance {dead[0]} stopped on its own; its log ends:\n  " + "\n  ".join(tail))
-            time.sleep(0.2)
-    finally:
-        fleet.stop()
-        for s, h in old.items():
-            signal.signal(s, h)
-    print("PX4 instances shut down", flush=True)
-    return 0
-
-
-def cmd_emulate(args) -> int:
-    import asyncio
-
-    from sim.emulator import EmulatedFleet
-
-    home = _home(args.home)
-    where: dict = {"home": home, "spacing": args.spacing}
-    if args.mission:          # at the mission's start positions, as demo and px4-sitl put them
-        from .flight import start_homes
-        homes = start_homes(load_mission(path=args.mission))
-        if len(homes) != args.vehicles:
-            raise InputError(f"--mission {args.mission}: {len(homes)} start positions for --vehicles "
-                             f"{args.vehicles}")
-        where = {"homes": homes}
-    # the faults are checked before any port is taken: bad input costs nothing
-    faults = [(attr, *_fault_spec(item, attr, args.vehicles))
-              for spec, attr in ((args.silent_at, "silent_at"), (args.gps_loss_at, "gps_loss_at"),
-                                 (args.low_battery_at, "low_battery_at"), (args.rc_takeover_at, "rc_takeover_at"))
-              for item in spec or []]
-
-    async def run():
-        async with EmulatedFleet(args.vehicles, base_port=args.base_port, **where,
-                                 speed_factor=args.speed_factor, loss=args.loss, latency=args.latency,
-                                 listen_base=args.listen_base, camera=not args.no_camera,
-                                 signing_key=_signing_key(args)) as fleet:
-            for attr, i, t, span in faults:
-                setattr(fleet.vehicles[i - 1].faults, attr, t)
-                if span is not None:
-                    fleet.vehicles[i - 1].faults.silent_for = span
-            for ev in fleet.vehicles:
-                print(f"vehicle {ev.sysid}: UDP {ev.port} -> {ev.target[0]}:{ev.target[1]}, home {ev.home}",
-                      flush=True)
-            print(f"{args.vehicles} vehicles at {args.speed_factor}x real time; Ctrl-C stops", flush=True)
-            stop = asyncio.Event()
-            loop = asyncio.get_running_loop()
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                loop.add_signal_handler(sig, stop.set)
-            await stop.wait()
-            return fleet.report()
-
-    report = asyncio.run(run())
-    if args.stats_json:
-        Path(args.stats_json).write_text(json.dumps(report))
     return 0
 
 
@@ -526,29 +224,6 @@ def cmd_replay(args) -> int:
     return 0
 
 
-def _broker(args, m=None):
-    """Broker settings from --broker and friends, else the mission file's [mqtt] (off without either)."""
-    from .mqtt import BrokerSettings, read_password
-
-    if getattr(args, "broker", None):
-        return BrokerSettings.parse(args.broker, username=args.mqtt_user, password=read_password(
-            args.mqtt_password_file), tls=args.mqtt_tls, ca_file=args.mqtt_ca)
-    if m is not None and m.mqtt is not None:
-        q = m.mqtt
-        return BrokerSettings.parse(q.broker, username=q.username, password=read_password(q.password_file),
-                                    tls=q.tls, ca_file=q.ca_file)
-    return None
-
-
-def _broker_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--broker", help="MQTT broker HOST[:PORT] for live telemetry (off when not given)")
-    p.add_argument("--mqtt-user")
-    p.add_argument("--mqtt-password-file", metavar="FILE",
-                   help="read the broker password from this file (else $FLEET_BRIDGE_MQTT_PASSWORD; never on argv)")
-    p.add_argument("--mqtt-tls", action="store_true")
-    p.add_argument("--mqtt-ca", help="CA certificate file for TLS")
-
-
 def cmd_watch(args) -> int:
     import asyncio
 
@@ -558,7 +233,7 @@ def cmd_watch(args) -> int:
     if args.web:
         from .web import parse_listen
         web = parse_listen(args.web)
-    asyncio.run(watch(_broker(args), args.mission, args.seconds, web=web))
+    asyncio.run(watch(broker_from_args(args), args.mission, args.seconds, web=web))
     return 0
 
 
@@ -583,7 +258,7 @@ def parser() -> argparse.ArgumentParser:
                         "simulation before take-off; aacc: the coverage controller alone; or a survey over the field "
                         "(lanes along the rows; crosshatch adds lanes across)")
     p.add_argument("--lane-spacing", type=float, help="survey lane spacing, m (default 2 sigma)")
-    _broker_args(p)
+    broker_options(p)
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("compare", help="planners on the same field: J(t) curves and a table")
@@ -613,8 +288,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--speed-factor", type=float, default=2.5, help="simulated time per wall second")
     p.add_argument("--px4", metavar="PACKAGE", help="fly real PX4 SITL (SIH) instances from this package "
                    "(a PX4 SITL tree or its .tar.gz) instead of the emulator; real time")
-    _broker_args(p)
-    _console_args(p)
+    broker_options(p)
+    console_options(p)
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("px4-sitl", help="run N PX4 SITL (SIH) instances in the foreground; Ctrl-C stops them")
@@ -659,8 +334,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--no-fence", action="store_true",
                    help="do not upload the flight box as the autopilots' geofence (warned: if the bridge dies, "
                         "nothing on board keeps them over the field)")
-    _broker_args(p)
-    _console_args(p)
+    broker_options(p)
+    console_options(p)
     p.set_defaults(func=cmd_fly)
 
     p = sub.add_parser("emulate", help="N PX4-like vehicles on UDP, like PX4 SITL instances")
@@ -696,10 +371,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--nodata", type=float, help="a value marking nodata in every band (0: black borders)")
     p.add_argument("--mask", help="canopy mask GeoTIFF (0 ground, 1 canopy, nodata): skips segmentation")
     p.add_argument("--model", help="ONNX U-Net for --segmenter unet")
-    p.add_argument("--closing-m", type=_positive_or_zero, default=0.0875,
+    p.add_argument("--closing-m", type=positive_or_zero_arg, default=0.0875,
                    help="closing radius, m (seed: 5 px of 1.75 cm)")
-    p.add_argument("--opening-m", type=_positive_or_zero, default=0.175, help="opening radius, m (seed: 10 px)")
-    p.add_argument("--average-m", type=_positive_or_zero, default=0.175, help="averaging filter radius, m")
+    p.add_argument("--opening-m", type=positive_or_zero_arg, default=0.175, help="opening radius, m (seed: 10 px)")
+    p.add_argument("--average-m", type=positive_or_zero_arg, default=0.175, help="averaging filter radius, m")
     p.add_argument("--cell", type=float, default=0.3, help="output cell, m (the mission's ground cell)")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_priority_map)
@@ -717,16 +392,16 @@ def parser() -> argparse.ArgumentParser:
     p = sub.add_parser("synth-orchard", help="synthetic multispectral orthomosaic of an orchard and its canopy mask")
     p.add_argument("--out", required=True)
     p.add_argument("--mask-out")
-    p.add_argument("--size", type=_size, default=(30.0, 40.0), help="W,H of the field in m (rows along H)")
-    p.add_argument("--pixel", type=_positive, default=0.05, help="m")
-    p.add_argument("--heading", type=_finite, default=0.0, help="bearing of the rows, degrees")
-    p.add_argument("--origin", type=_latlon, default=(44.590556, 7.491667), help="LAT,LON of the field corner")
+    p.add_argument("--size", type=size_arg, default=(30.0, 40.0), help="W,H of the field in m (rows along H)")
+    p.add_argument("--pixel", type=positive_arg, default=0.05, help="m")
+    p.add_argument("--heading", type=finite_arg, default=0.0, help="bearing of the rows, degrees")
+    p.add_argument("--origin", type=latlon_arg, default=(44.590556, 7.491667), help="LAT,LON of the field corner")
     p.add_argument("--crs", default="utm", help="utm or EPSG:4326")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_synth_orchard)
 
     p = sub.add_parser("watch", help="live terminal view of a mission's MQTT telemetry")
-    _broker_args(p)
+    broker_options(p)
     p.add_argument("--mission", default="+", help="mission name (default: every mission)")
     p.add_argument("--seconds", type=float, default=None, help="stop after this long")
     p.add_argument("--web", metavar="HOST:PORT", help="also serve the operator page, fed from MQTT (read-only)")
@@ -737,7 +412,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--mission", help="mission file (field frame, model); default: ifac2022 at the first position")
     p.add_argument("--any-altitude", action="store_true",
                    help="count all of the exposure at any altitude (else it follows the height off z_c)")
-    p.add_argument("--max-speed", type=_positive, default=30.0,
+    p.add_argument("--max-speed", type=positive_arg, default=30.0,
                    help="m/s: a fix implying more than this from the last one is cut out (reported)")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_replay)
