@@ -1,4 +1,4 @@
-"""The seed's figures drawn from a run directory (simulated, flown or replayed alike)."""
+"""The paper's figures drawn from a run directory (simulated, flown or replayed alike)."""
 from __future__ import annotations
 
 import csv
@@ -150,11 +150,11 @@ def fig_snapshots(run: Run, out: Path, count: int = 6) -> Path:
 
 
 def fig_polar(run: Run, out: Path, times: int = 4) -> Path | None:
-    """phi over (theta_h, theta_v) at the seed's checkpoints, reconstructed on demand from psi."""
+    """phi over (theta_h, theta_v) at the paper's checkpoints, reconstructed on demand from psi."""
     if run.vfield is None:
         return None
     vf = run.vfield
-    # the seed's checkpoints that fall in a ground cell of this field (a 20 m field holds few, on its edge none)
+    # the paper's checkpoints that fall in a ground cell of this field (a 20 m field holds few, on its edge none)
     pts = [c for c in CHECKPOINTS if bool(vf.ground.cell_of(np.array([c[0]]), np.array([c[1]]))[2][0])]
     if not pts:
         return None

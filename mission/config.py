@@ -86,7 +86,7 @@ class ControllerConfig(_Model):
             raise ValueError("must be >= 0 or 'auto'")
         return v
 
-    gamma: float | Literal["auto"] = "auto"         # the product's rule; the ifac2022 preset keeps the seed's 5000
+    gamma: float | Literal["auto"] = "auto"         # the product's rule; the ifac2022 preset keeps the paper's 5000
     auto_gamma_factor: float = Field(2.0, gt=0)
     eps: float = Field(1e-4, gt=0)
     slack_weight: float = Field(1.0, gt=0)
@@ -95,7 +95,7 @@ class ControllerConfig(_Model):
     collision_gain: float = Field(5.0, gt=0)
     d_ca: float = Field(0.5, ge=0)
     # m/s2 the vehicles can brake at: no pair closes faster than it can stop before d_ca (None: at once,
-    # single integrators as the seed's); a flight sets flight.brake_decel
+    # single integrators as the paper's); a flight sets flight.brake_decel
     brake_decel: float | None = Field(None, gt=0)
     nominal: Literal["zero", "centroid"] = "zero"
     nominal_max: float = Field(5.0, gt=0)

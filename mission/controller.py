@@ -1,4 +1,4 @@
-"""The angle-aware CBF-QP coverage controller (seed section 2.3, DESIGN section 3).
+"""The angle-aware CBF-QP coverage controller (Mammarella et al. 2022, eqs. 7-9; docs/model.md, The controller).
 
 Per drone i, inside its Voronoi cell V_i:
 
@@ -204,7 +204,7 @@ class CoverageController:
         self.hold_after_plan = False
         if ctrl.nominal == "centroid" and nominal is None:
             raise ValueError("nominal = 'centroid' needs a CentroidNominal")
-        # weight of |u - u_nom|^2: the seed's eps with u_nom = 0; with the centroid input the QP is a
+        # weight of |u - u_nom|^2: the paper's eps with u_nom = 0; with the centroid input the QP is a
         # safety filter on it, or gradients of numerical dust (|g| ~ 1e-5, still pushed by the slack
         # at a * gamma) would outweigh a nominal weighted 1e-4
         self.weight = ctrl.eps if ctrl.nominal == "zero" else ctrl.nominal_weight
@@ -268,8 +268,8 @@ class CoverageController:
             return Command(u=u_nom, I=I, h=I - level, slack=np.zeros(n), u_nom=u_nom, solved=True)
         # cost: eps |u - u_nom|^2 + rho s^2 (c - t)^2, each block divided by its own (eps + rho s^2).
         # Where rho s^2 / eps exceeds _CONDITION the u-curvature is raised, which shortens u by a
-        # relative 1 / _CONDITION (3 mm/s at 3 m/s): the problem the product has flown since it
-        # was solved by ADMM, kept so that the coverage curve stays the pinned one
+        # relative 1 / _CONDITION (3 mm/s at 3 m/s): it bounds the condition of the 2x2 problem, which
+        # the barrier's slack weight would otherwise make as stiff as 1e20 far from unobserved cells
         s2 = c.slack_weight * s * s
         weight = c.nominal_weight if planned else self.weight
         kappa = 1.0 / (weight + s2)
@@ -293,9 +293,9 @@ class CoverageController:
         hovering drone gets over the field's average importance density at the start:
         delta * 2 pi sigma^2 * J0 / A (A the flight box). It is in units of the field's own
         importance, so it needs no tuning per field whatever the priority map's scale. With
-        the default factor 2 a drone slows down only over ground twice as rich as average:
-        on the synthetic orchard that reaches 10 % of J0 in 195 s against 228 s with the
-        seed's gamma = 5000 (a level that falls with J measured worse: 211 s).
+        the default factor 2 a drone slows down only over ground twice as rich as average;
+        the README's efficiency section has the measurements against the paper's gamma = 5000
+        and against a level that falls with J.
         """
         if self.c.gamma != "auto":
             return float(self.c.gamma)

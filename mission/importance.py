@@ -1,6 +1,6 @@
 """Importance state psi on the drone grid and its decay under observation.
 
-Only psi is integrated (DESIGN section 2). The default step is exact for
+Only psi is integrated (docs/model.md, Importance). The default step is exact for
 positions held over dt: psi_k <- psi_k * exp(-delta * max_i l_ik * dt), which is
 unconditionally stable; ``euler`` reproduces the reference code
 (psi_k <- max(0, psi_k * (1 - delta * l_ik * dt))) for comparison only.
@@ -42,7 +42,7 @@ class ImportanceState:
             self.J -= _decay(self.psi, view.idx, view.own, view.l, self.delta * dt, self.scheme == "exact")
 
     def j_near(self, view: LocalView) -> np.ndarray:
-        """Importance within 2 sigma of each drone (the seed's J_near is drone 1's)."""
+        """Importance within 2 sigma of each drone (the paper's J_near is drone 1's)."""
         out = np.empty(len(view.idx))
         _j_near(self.psi, view.idx, view.near, out)
         return out

@@ -1,10 +1,10 @@
-"""Priority map from an orthomosaic (seed section 3).
+"""Priority map from an orthomosaic (Mammarella et al. 2022, section 3).
 
 Chain: canopy segmentation -> closing (flat disk) -> opening -> averaging filter
 with a circular kernel -> rescale to 0..255 -> the field frame at the mission
 cell size. Disks follow x^2 + y^2 <= r^2. The radii are ground distances (the
 seed's 5, 10 and 10 px at 1.75 cm), turned into pixels of each raster's own
-size, so a 3 cm or a 20 cm orthomosaic is refined as the seed's was.
+size, so a 3 cm or a 20 cm orthomosaic is refined as the paper's was.
 
 Nodata is carried through every step: morphology treats nodata as neutral
 (background for dilation, foreground for erosion) and the averaging filter is a
@@ -31,7 +31,7 @@ from .ortho import Ortho, Raster
 from .priority import PriorityError
 
 NODATA_OUT = -9999.0
-SAMPLE_SIDE = 6144      # rasters up to this side are processed whole (the seed's 5,600 px); larger ones by windows
+SAMPLE_SIDE = 6144      # rasters up to this side are processed whole (the paper's 5,600 px); larger ones by windows
 
 
 def disk(radius: int) -> np.ndarray:
@@ -138,7 +138,7 @@ def field_grid(valid: np.ndarray, transform, heading: float, cell: float) -> Fie
 
 @dataclass(frozen=True)
 class Radii:
-    """The refinement's radii on the ground, m: the seed's 5, 10 and 10 px at its 1.75 cm pixels."""
+    """The refinement's radii on the ground, m: the paper's 5, 10 and 10 px at its 1.75 cm pixels."""
 
     closing_m: float = 0.0875
     opening_m: float = 0.175
@@ -201,7 +201,7 @@ def _field_mean(fg: FieldGrid, src_transform, values: np.ndarray, valid: np.ndar
 def build_priority(src: Ortho, segment: Segmenter, cell: float = 0.3, radii: Radii = Radii(),
                    tile: int = 2048, sample_side: int = SAMPLE_SIDE,
                    progress: Callable[[int, int], None] | None = None) -> PriorityResult:
-    """The seed's chain, window by window; row heading and extent from one decimated sample.
+    """The paper's chain, window by window; row heading and extent from one decimated sample.
 
     Every step is local (morphology and averaging reach ``halo`` pixels), so windows
     read with that halo give exactly what the whole raster would. A field cell is
@@ -285,7 +285,7 @@ def write_priority(path: str | Path, res: PriorityResult) -> None:
 
 
 def figure(path: str | Path, res: PriorityResult) -> None:
-    """The seed's four panels: orthomosaic zoom, raw categorical map, refined map, priority map."""
+    """The paper's four panels: orthomosaic zoom, raw categorical map, refined map, priority map."""
     import matplotlib
 
     matplotlib.use("Agg")

@@ -2,7 +2,7 @@
 
 The drone grid tiles the flight box: the target field grown by the flight
 margin, which by default is the viewpoint reach (z_c - z) cot(theta_v,min), so
-that no virtual-field mass falls outside (DESIGN asks for <= 0.5 %). The seed's
+that no virtual-field mass falls outside (docs/model.md, Importance: at most 0.5 %). The paper's
 80 x 130 grid (0.75 m x 0.77 m) covers the field only and would drop about 5 %
 of the mass of a uniform field; the cell size is kept, the grid is padded.
 """

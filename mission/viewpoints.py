@@ -1,6 +1,6 @@
 """The 5-D virtual field q = [x, y, z, theta_h, theta_v] and its compression onto the drone grid.
 
-Angle convention (DESIGN section 2): ``theta_v`` in (0, pi/2] is the elevation
+Angle convention (docs/model.md, Angles): ``theta_v`` in (0, pi/2] is the elevation
 of the viewing ray at the target (pi/2 = straight above); ``theta_h`` is the
 azimuth of the *drone as seen from the target*, counter-clockwise from +x.
 So a target seen from its east (theta_h = 0) maps east of itself:
@@ -89,7 +89,7 @@ class Compression:
 
 @dataclass
 class VirtualField:
-    """phi(0) on ground cells, uniform over the viewing angles (DESIGN section 4).
+    """phi(0) on ground cells, uniform over the viewing angles (docs/model.md, Presets).
 
     ``phi0[ix, iy]`` is the importance of every (theta_h, theta_v) cell above
     ground cell (ix, iy); ``target_z`` is the target height (scalar or per cell).

@@ -24,7 +24,8 @@ from mission.frames import enu_to_geodetic, geodetic_to_enu
 from .camera import COMPONENT_ID as CAMERA_ID
 from .camera import EmulatedCamera
 from .fence import FenceStore
-from .px4 import INT, PARAMS, RANGES, Mode
+from .params import ParamServer
+from .px4 import Mode
 from .telemetry import DEFAULT_RATES, Faults, Streams, geodetic, message
 from .vehicle import Refused, Vehicle
 
@@ -77,6 +78,7 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
         self.gcs_seen = False
         self.camera = EmulatedCamera(self) if fleet.camera else None
         self.fence = FenceStore(self.tx, self.model, home)
+        self.params = ParamServer(self.tx, self.model)
         self._pending_sp: float | None = None
         self._position_sent: float | None = None
 
@@ -184,28 +186,6 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
     def _command_int(self, m) -> None:
         self._route_command(m, True)
 
-    def _param_list(self, _m) -> None:
-        for i, name in enumerate(PARAMS):
-            self._param_value(name, i)
-
-    def _param_read(self, m) -> None:
-        names = list(PARAMS)
-        wanted = _param_name(m.param_id) if m.param_index < 0 else (
-            names[m.param_index] if m.param_index < len(names) else None)
-        if wanted in PARAMS:
-            self._param_value(wanted, names.index(wanted))
-
-    def _param_set(self, m) -> None:
-        name = _param_name(m.param_id)
-        if name in PARAMS:
-            value = m.param_value
-            if PARAMS[name][1] == INT:
-                value = struct.unpack("<i", struct.pack("<f", value))[0]
-            lo, hi = RANGES.get(name, (0.0, math.inf))
-            if math.isfinite(value) and lo <= value <= hi:
-                self.model.params[name] = value
-            self._param_value(name, list(PARAMS).index(name))
-
     def _ftp(self, m) -> None:
         """MAVLink FTP as this PX4 build answers a ground station: no file system behind it, so every open is
         NAK FileNotFound (MAVProxy then reads the parameters with PARAM_REQUEST_LIST) and a session that
@@ -295,15 +275,6 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
             self._send(follow)
 
     # -- outgoing ------------------------------------------------------------
-    def _param_value(self, name: str, index: int) -> None:
-        value, kind = self.model.params[name], PARAMS[name][1]
-        if kind == INT:     # PX4 encodes integers bytewise in the float field
-            wire = struct.unpack("<f", struct.pack("<i", int(value)))[0]
-            ptype = mav.MAV_PARAM_TYPE_INT32
-        else:
-            wire, ptype = float(value), mav.MAV_PARAM_TYPE_REAL32
-        self.tx.param_value_send(name.encode(), wire, ptype, len(PARAMS), index)
-
     def geodetic(self) -> tuple[float, float, float]:
         return geodetic(self.model, self.home)
 
@@ -342,8 +313,9 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
 
 _HANDLERS = {"COMMAND_LONG": EmulatedVehicle._command_long, "COMMAND_INT": EmulatedVehicle._command_int,
              "SET_POSITION_TARGET_LOCAL_NED": EmulatedVehicle._setpoint,
-             "PARAM_REQUEST_LIST": EmulatedVehicle._param_list, "PARAM_REQUEST_READ": EmulatedVehicle._param_read,
-             "PARAM_SET": EmulatedVehicle._param_set, "FILE_TRANSFER_PROTOCOL": EmulatedVehicle._ftp,
+             "PARAM_REQUEST_LIST": lambda ev, m: ev.params.request_list(m),
+             "PARAM_REQUEST_READ": lambda ev, m: ev.params.read(m), "PARAM_SET": lambda ev, m: ev.params.set(m),
+             "FILE_TRANSFER_PROTOCOL": EmulatedVehicle._ftp,
              # the mission protocol: geofences (sim.fence); no mission or rally items
              "MISSION_COUNT": lambda ev, m: ev.fence.count(m), "MISSION_ITEM_INT": lambda ev, m: ev.fence.item(m),
              "MISSION_REQUEST_LIST": lambda ev, m: ev.fence.request_list(m),
@@ -355,12 +327,6 @@ _HANDLERS = {"COMMAND_LONG": EmulatedVehicle._command_long, "COMMAND_INT": Emula
 def _factory(ev: EmulatedVehicle):
     """The protocol factory create_datagram_endpoint wants, for an endpoint made beforehand."""
     return lambda: ev
-
-
-def _param_name(raw) -> str:
-    if isinstance(raw, bytes):
-        raw = raw.decode("ascii", "ignore")
-    return raw.split("\x00")[0]
 
 
 def spaced_homes(n: int, home: tuple[float, float, float], spacing: float) -> list[tuple[float, float, float]]:

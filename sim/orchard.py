@@ -1,4 +1,4 @@
-"""Synthetic orchard: tree rows like the seed's field, so everything runs with no input at all.
+"""Synthetic orchard: tree rows like the paper's field, so everything runs with no input at all.
 
 Rows run along the field frame's y axis, 3.5 m apart; trees stand about 0.9 m
 apart along a row with canopies of varying size and some gaps (missing
@@ -62,7 +62,7 @@ def synthetic_priority(field: Box, cell: float = 0.3, seed: int = 0, fine: float
     """Priority map of a synthetic orchard on a 0..255 scale at ``cell`` metres.
 
     The canopy mask is averaged with a circular kernel (no sharp edges, as in
-    the seed's chain); grass and soil keep a small importance ``ground_level``.
+    the paper's chain); grass and soil keep a small importance ``ground_level``.
     """
     fine = fine or min(cell / 6, 0.1)       # fine enough for canopy edges, bounded for large fields
     mask = OrchardLayout.generate(field, seed).canopy(fine)

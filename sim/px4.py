@@ -1,4 +1,4 @@
-"""PX4 facts the emulator honours: custom modes, parameters and their defaults (DESIGN section 5)."""
+"""PX4 facts the emulator honours: custom modes, parameters and their defaults (docs/model.md, PX4 facts)."""
 from __future__ import annotations
 
 from enum import Enum

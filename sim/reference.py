@@ -1,4 +1,4 @@
-"""The straightforward controller, as the seed's reference code does it: for the benchmark and the tests.
+"""The straightforward controller, as the paper's reference code does it: for the benchmark and the tests.
 
 Every tick: a dense Voronoi mask and sensing values over the whole grid, then
 one CVXOPT QP per drone in the original variables (u, w). It solves the same

@@ -18,6 +18,7 @@ import numpy as np
 from mission.geometry import inside_polygon
 from mission.response import TAU, horizontal_step
 
+from .height import HeightEstimate
 from .px4 import FENCE_ACTIONS, OFFBOARD_LOSS_ACTIONS, PARAMS, Mode
 
 SPOOLUP_S = 2.5       # s from the take-off command to leaving the ground
@@ -33,34 +34,6 @@ SPEED_DRAIN = 1 / 60000.0  # extra per (m/s)^2 per second
 IGNORE_POS = 0b000000000111
 IGNORE_VEL = 0b000000111000
 FRAME_LOCAL_NED, FRAME_LOCAL_OFFSET_NED, FRAME_BODY_NED, FRAME_BODY_OFFSET_NED = 1, 7, 8, 9
-
-
-class HeightEstimate:
-    """The error of the height PX4 SIH's estimator reports, measured on 40 m lanes at 5 m/s (README): its
-    local z wanders from where the vehicle holds it, smoothly (0.08 m at most between messages 48 ms apart;
-    std 0.48 m, correlation 0.46 after 2 s), modelled as an Ornstein-Uhlenbeck error low-passed once, both
-    with time constant WANDER_TAU_S, std 0.1 m per m/s of horizontal speed; and GLOBAL_POSITION_INT's
-    altitude sits off the local one by an offset that stays put and jumps about 1.2 times a second (std
-    0.52 m, within +-1.6 m; jumps of up to 2.6 m). Seeded per vehicle."""
-
-    WANDER_PER_MS, WANDER_TAU_S = 0.1, 1.25
-    JUMP_RATE, JUMP_STD, JUMP_MAX = 1.2, 0.55, 1.6
-
-    def __init__(self, seed: int):
-        self.rng = np.random.default_rng(seed)
-        self._drive = 0.0         # the OU error before the low-pass
-        self.local = 0.0          # m the reported local height is above the vehicle's own
-        self.global_offset = 0.0  # m the reported global altitude is above the reported local height
-
-    def step(self, dt: float, speed: float) -> None:
-        a = math.exp(-dt / self.WANDER_TAU_S)
-        # the low-pass halves the OU's variance: its std is sqrt(2) times the wander's
-        std = math.sqrt(2.0) * self.WANDER_PER_MS * speed
-        self._drive = a * self._drive + std * math.sqrt(1 - a * a) * self.rng.standard_normal()
-        self.local += (self._drive - self.local) * (1 - a)
-        if self.rng.random() < self.JUMP_RATE * dt:
-            self.global_offset = float(np.clip(self.JUMP_STD * self.rng.standard_normal(), -self.JUMP_MAX,
-                                               self.JUMP_MAX))
 
 
 class Refused(Exception):

@@ -6,6 +6,7 @@ conformance session (tests/conformance.py) against PX4 and the emulator.
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py orchard    # the orchard preset per mode (25 min)
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py conformance
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py soak --runs 20   # 20 small missions per backend
+    FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py fence --runs 8   # PX4's spread at a geofence
 
 Prints one JSON object per run (and, for conformance, the README's markdown table on stderr).
 """
@@ -139,6 +140,27 @@ async def conformance_run(package: str) -> dict:
     return {"bench": "conformance", "rows": rows}
 
 
+async def fence_spread(package: str, runs: int) -> list[dict]:
+    """The geofence session (tests/conformance.py) on a fresh PX4 SIH vehicle ``runs`` times, and once on the
+    emulator: how far past the fence each stops, so that the conformance tolerance is PX4's own spread."""
+    m = load_mission(preset="ifac2022", overrides=FIELD)
+    home = start_homes(m)[0]
+    rows = []
+    for k in range(runs):
+        with tempfile.TemporaryDirectory() as tmp, Px4Fleet(package, [home], Path(tmp)):
+            r = await conformance.fence_session(api_url(0))
+        rows.append({"bench": "px4-fence-run", "run": k, "autopilot": "px4",
+                     **{key: r[key] for key in ("stopped_past_fence_m", "breach_mode")}})
+        print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    base = free_udp_base(1)
+    async with EmulatedFleet(1, base_port=base, homes=[home]):
+        e = await conformance.fence_session(f"udpin://0.0.0.0:{base}")
+    past = [r["stopped_past_fence_m"] for r in rows]
+    rows.append({"bench": "px4-fence", "runs": runs, "px4_min": min(past), "px4_median": float(np.median(past)),
+                 "px4_max": max(past), "emulator": e["stopped_past_fence_m"]})
+    return rows
+
+
 def soak_row(backend: str, run: int, out: Path, fly_wall: float) -> dict:
     """One soak run from its events: who entered coverage, the tries each step took, the outcome, the waits."""
     ev = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
@@ -200,13 +222,14 @@ if __name__ == "__main__":
     package = os.environ.get("FLEET_BRIDGE_PX4_SITL")
     if not package:
         sys.exit("set FLEET_BRIDGE_PX4_SITL to a PX4 SITL tree or its .tar.gz")
-    if sys.argv[1:2] == ["soak"]:
-        ap = argparse.ArgumentParser(prog="px4.py soak")
-        ap.add_argument("--runs", type=int, default=20)
+    if sys.argv[1:2] in (["soak"], ["fence"]):
+        ap = argparse.ArgumentParser(prog=f"px4.py {sys.argv[1]}")
+        ap.add_argument("--runs", type=int, default=20 if sys.argv[1] == "soak" else 8)
         ap.add_argument("--backend", choices=("mavsdk", "pymavlink"), action="append")
         a = ap.parse_args(sys.argv[2:])
         with stdout_to_stderr():
-            out = asyncio.run(soak(package, a.runs, a.backend or ["mavsdk", "pymavlink"]))
+            out = asyncio.run(soak(package, a.runs, a.backend or ["mavsdk", "pymavlink"]) if sys.argv[1] == "soak"
+                              else fence_spread(package, a.runs))
         for row in out:
             print(json.dumps(row), flush=True)
         sys.exit(0)
