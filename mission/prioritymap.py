@@ -3,7 +3,7 @@
 Chain: canopy segmentation -> closing (flat disk) -> opening -> averaging filter
 with a circular kernel -> rescale to 0..255 -> the field frame at the mission
 cell size. Disks follow x^2 + y^2 <= r^2. The radii are ground distances (the
-seed's 5, 10 and 10 px at 1.75 cm), turned into pixels of each raster's own
+paper's 5, 10 and 10 px at 1.75 cm), turned into pixels of each raster's own
 size, so a 3 cm or a 20 cm orthomosaic is refined as the paper's was.
 
 Nodata is carried through every step: morphology treats nodata as neutral

@@ -8,7 +8,7 @@ So a target seen from its east (theta_h = 0) maps east of itself:
     zeta(q) = [x + (z_c - z) cot(theta_v) cos(theta_h),
                y + (z_c - z) cot(theta_v) sin(theta_h)]
 
-The seed prints the same map with minus signs (theta_h measured from the
+The paper prints the same map with minus signs (theta_h measured from the
 drone to the target); both describe the same geometry with theta_h shifted
 by pi.
 """
