@@ -208,9 +208,6 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
         await asyncio.sleep(0.1)
         await self._mode(6)
 
-    async def stop_offboard(self):
-        await self.hold()
-
     async def start_capture(self, interval_s: float) -> None:
         await self.command(mav.MAV_CMD_IMAGE_START_CAPTURE, 0, interval_s, 0, component=CAMERA_ID)
 

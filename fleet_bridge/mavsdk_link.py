@@ -170,11 +170,6 @@ class MavsdkLink(VehicleLink):
         await self._push(self.current_setpoint())
         await self._call("offboard start", self.offboard.start())
 
-    async def stop_offboard(self):
-        self.set_velocity(0.0, 0.0, 0.0)
-        await self._call("offboard stop", self.offboard.stop())
-        self.streaming = False
-
     async def start_capture(self, interval_s: float) -> None:
         """Through MAVSDK's Camera plugin, once it has discovered the vehicle's camera component."""
         try:

@@ -179,9 +179,6 @@ class MemoryLink(VehicleLink):
         await asyncio.sleep(0.1)
         self._do("offboard", self.mv.model.request_mode, Mode.OFFBOARD)
 
-    async def stop_offboard(self) -> None:
-        await self.hold()
-
     async def upload_fence(self, polygon: list[tuple[float, float]]) -> None:
         self._reachable()
         mv = self.mv

@@ -28,8 +28,6 @@ from .step import CoverageStep, Dynamics
 from .survey import Footprint, Pattern
 from .viewpoints import AngleBins, Compression, VirtualField
 
-DROP_WARN = 0.005
-
 
 @dataclass
 class Scenario:

@@ -75,7 +75,6 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
         self.transport: asyncio.DatagramTransport | None = None
         self.target = (fleet.target_host, fleet.base_port + index)
         self._rng = random.Random(fleet.seed * 1000 + index)
-        self.gcs_seen = False
         self.camera = EmulatedCamera(self) if fleet.camera else None
         self.fence = FenceStore(self.tx, self.model, home)
         self.params = ParamServer(self.tx, self.model)
@@ -171,9 +170,7 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
 
     def _handle(self, m) -> None:
         kind = m.get_type()
-        if kind == "HEARTBEAT":
-            self.gcs_seen = True
-        elif kind == "PING" and m.target_system == 0:
+        if kind == "PING" and m.target_system == 0:
             self.tx.ping_send(m.time_usec, m.seq, m.get_srcSystem(), m.get_srcComponent())
         elif kind == "TIMESYNC" and m.tc1 == 0:
             self.tx.timesync_send(int(self.model.t * 1e9), m.ts1)

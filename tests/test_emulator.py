@@ -121,7 +121,7 @@ async def test_pymavlink_client_flies_by_hand():
         assert ev.model.mode is Mode.OFFBOARD
         assert ev.model.pos[1] - p0[1] > 1.0 and abs(ev.model.pos[0] - p0[0]) < 0.2
         assert link.state.mode == "OFFBOARD"
-        await link.stop_offboard()
+        await link.hold()
         await link.land()
         await _until(lambda: not ev.model.armed, fleet, 30, "landing")
         assert await link.get_param("MAV_SYS_ID", True) == 1
