@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 from pathlib import Path
 
@@ -425,6 +426,15 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # the library reports progress and warnings through logging; the command line shows its own, bare, on
+    # stderr (not the root logger: aiohttp would log every request of the web view)
+    ours = logging.getLogger("fleet_bridge")
+    if not ours.handlers:
+        shown = logging.StreamHandler(sys.stderr)
+        shown.setFormatter(logging.Formatter("%(message)s"))
+        ours.addHandler(shown)
+        ours.setLevel(logging.INFO)
+        ours.propagate = False
     args = parser().parse_args(argv)
     try:
         return args.func(args)

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import signal
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +23,8 @@ from .live import LiveState
 from .manager import MissionManager, PreflightError
 from .operator import OperatorConsole, OperatorOptions
 from .rundir import RunRecorder
+
+log = logging.getLogger(__name__)
 
 DEMO_SPEED_FACTOR = 2.5     # the 4-minute ifac2022 mission in under 2 minutes of wall time
 
@@ -123,7 +125,7 @@ def plan_for_flight(sc: Scenario, fs: FlightConfig) -> Choice | None:
     """The plan before take-off, with PX4's response to the flight's setpoints (the emulator's, fitted to SIH),
     the flight's look-ahead and the safety filter it flies."""
     n = sc.mission.fleet.n
-    return sc.plan_flight(lambda text: print(text, file=sys.stderr, flush=True),
+    return sc.plan_flight(log.info,
                           lambda: OffboardResponse(n, fs.setpoint == "velocity"), fs.lookahead, fs)
 
 
@@ -156,7 +158,7 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
         sc.state.restore(np.load(out / "psi" / "latest.npy"))
     elif plan_file is not None:          # made before (fleet-bridge plan): checked, not planned again
         sc.plan = planfile.read(plan_file, sc, settings or sc.mission.flight)
-        print(f"plan: {sc.plan.label} (from {plan_file}, made for this mission)", file=sys.stderr)
+        log.info("plan: %s (from %s, made for this mission)", sc.plan.label, plan_file)
     # else planned once the vehicles passed the preflight (a resumed flight goes on with AACC from its psi)
     to_plan = latest is None and plan_file is None and not dry_run
     m = sc.mission                       # a priority raster may carry the field frame
@@ -166,7 +168,7 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
     links = _url_links(vehicles, backend, tlogs, signing_key) if links is None else links
     rec = RunRecorder(out, sc, altitude=True, resume=resume)
     for w in sc.warnings:
-        print(f"warning: {w}", file=sys.stderr)
+        log.warning("warning: %s", w)
         rec.event("warning", text=w)
     if latest is not None:
         rec.sortie = int(latest.get("sortie", 1)) + (1 if next_sortie else 0)
@@ -219,7 +221,7 @@ async def _connect_and_fly(sc, links, frame, rec, settings, telemetry, latest, o
         await _judged(mgr, rec)
         choice = await asyncio.to_thread(plan_for_flight, sc, settings or sc.mission.flight)
         if choice is not None:
-            print(choice.describe(sc.mission.plan.target), file=sys.stderr)
+            log.info("%s", choice.describe(sc.mission.plan.target))
             rec.planned(choice)
     s = await _run_with_signals(mgr, rec, judged=to_plan)
     op.live.finished = s.get("outcome", "ended")

@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import sys
+import logging
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from .live import LiveState
 from .status import StatusLine
+
+log = logging.getLogger(__name__)
 
 if TYPE_CHECKING:
     from .web import WebView
@@ -57,7 +59,7 @@ class OperatorConsole:
             token = self.opts.token or read_token(None)
             self._web = WebView(self.live, *self.opts.web, token, self._command)
             self.url = await self._web.start()
-            print(f"web view: {self.url}  (command token: {token})", file=sys.stderr, flush=True)
+            log.warning("web view: %s  (command token: %s)", self.url, token)
         if self.opts.status:
             self._tasks.append(asyncio.create_task(StatusLine(self.live).run()))
         return self

@@ -8,12 +8,14 @@ file only: never from the command line or the environment, never written into a 
 from __future__ import annotations
 
 import hashlib
+import logging
 import stat
-import sys
 import time
 from pathlib import Path
 
 from mission.errors import InputError
+
+log = logging.getLogger(__name__)
 
 EPOCH_2015 = 1420070400      # s: MAVLink signing timestamps count 10 us units from 2015-01-01 UTC
 
@@ -29,7 +31,7 @@ def read_key(path: str | Path) -> bytes:
     if not text:
         raise InputError(f"--signing-key-file {path}: empty; give 64 hex digits or a passphrase")
     if mode & (stat.S_IRWXG | stat.S_IRWXO):
-        print(f"warning: {path} can be read by other users (chmod 600 it)", file=sys.stderr)
+        log.warning("warning: %s can be read by other users (chmod 600 it)", path)
     if len(text) == 64:
         try:
             return bytes.fromhex(text)

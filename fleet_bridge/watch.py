@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import re
 import sys
 import time
@@ -11,6 +12,8 @@ from mission.errors import FleetBridgeError, InputError
 
 from .live import LiveState
 from .mqtt import PREFIX, BrokerSettings, check_mission_name, valid_payload
+
+log = logging.getLogger(__name__)
 
 CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f]")
 
@@ -55,7 +58,7 @@ async def watch(broker: BrokerSettings | None, mission: str = "+", seconds: floa
     live = LiveState()
     view = WebView(live, *web, read_token(None))
     url = await view.start()
-    print(f"web view (read-only): {url}", file=sys.stderr, flush=True)
+    log.warning("web view (read-only): %s", url)
     try:
         return await _watch(broker, mission, seconds, out, live)
     finally:

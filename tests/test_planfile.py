@@ -75,15 +75,16 @@ def test_a_file_that_is_no_plan_is_refused(tmp_path, made):
 
 
 @pytest.mark.looptime
-async def test_fly_with_a_plan_does_not_plan_again(made, tmp_path, capfd):
+async def test_fly_with_a_plan_does_not_plan_again(made, tmp_path, caplog):
+    caplog.set_level("INFO", logger="fleet_bridge")
     path, choice = made
     m = vmission()
     async with MemoryFleet(start_homes(m)) as mem:
         s = await fly(m, [], tmp_path, "memory", settings=m.flight.model_copy(update={"end_fraction": 0.1,
                                                                                        "time_limit": 150}),
                       links=list(mem.links()), plan_file=path)
-    err = capfd.readouterr().err
-    assert "planning: screening" not in err and f"plan: {choice.label} (from {path}" in err
+    said = caplog.text
+    assert "planning: screening" not in said and f"plan: {choice.label} (from {path}" in said
     plan = next(e for e in events(tmp_path) if e["event"] == "plan")
     assert plan["chosen"] == choice.label and s["plan"] == choice.label and s["outcome"] == "completed"
 
@@ -117,15 +118,16 @@ def test_the_plan_command_writes_the_plan_and_qgroundcontrol_files(tmp_path):
 
 
 @pytest.mark.looptime
-async def test_a_preflight_refusal_comes_before_the_planning(tmp_path, capfd):
+async def test_a_preflight_refusal_comes_before_the_planning(tmp_path, caplog):
     """The gate judges the vehicles first: a refusal does not wait for the plan (the orchard's plan takes
     seconds), and the run directory keeps the refused report, no plan."""
+    caplog.set_level("INFO", logger="fleet_bridge")
     from fleet_bridge.flight import demo
     from fleet_bridge.manager import PreflightError
 
     with pytest.raises(PreflightError, match="duplicated: \\[2\\]"):
         await demo(3, tmp_path, "memory", mission=mission(), fleet_options={"sysids": [1, 2, 2]})
-    assert "planning: screening" not in capfd.readouterr().err
+    assert "planning: screening" not in caplog.text
     assert not (tmp_path / "plan.json").exists() and "plan" not in [e["event"] for e in events(tmp_path)]
     assert json.loads((tmp_path / "summary.json").read_text())["preflight"]
 

@@ -19,15 +19,15 @@ from .test_bridge import Wire, events, small_mission, spoof_vehicle_1
 KEY = bytes(range(32))
 
 
-def test_a_key_file_holds_hex_or_a_passphrase(tmp_path, capsys):
+def test_a_key_file_holds_hex_or_a_passphrase(tmp_path, caplog):
     f = tmp_path / "key"
     f.write_text(KEY.hex() + "\n")
     f.chmod(0o600)
-    assert read_key(f) == KEY and capsys.readouterr().err == ""
+    assert read_key(f) == KEY and not caplog.records
     f.write_text("orchard secret\n")
     f.chmod(0o644)
     assert read_key(f) == hashlib.sha256(b"orchard secret").digest()       # MAVProxy's `signing setup`
-    assert "can be read by other users" in capsys.readouterr().err
+    assert "can be read by other users" in caplog.text
     f.write_text("  \n")
     with pytest.raises(InputError, match="empty"):
         read_key(f)
