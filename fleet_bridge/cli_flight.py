@@ -53,7 +53,7 @@ def _exit_for(summary: dict) -> int:
 def cmd_fly(args) -> int:
     import asyncio
 
-    from .flight import fly
+    from .flight import FlyRequest, fly
     from .manager import PreflightError
 
     run = args.resume or args.continue_run
@@ -72,12 +72,12 @@ def cmd_fly(args) -> int:
         if args.no_fence:
             print("warning: --no-fence: the autopilots get no geofence; only the bridge keeps the vehicles inside "
                   "the field", file=sys.stderr)
-        res = asyncio.run(fly(m, args.vehicle, out, _backend(args.backend, len(args.vehicle)), args.dry_run,
-                              settings=settings,
-                              priority=args.priority, broker=broker_from_args(args, m), resume=bool(run),
-                              console=_console(args), accept_risk=args.accept_risk, set_params=args.set_params,
-                              next_sortie=bool(args.continue_run), signing_key=_signing_key(args),
-                              plan_file=Path(args.plan) if args.plan else None))
+        res = asyncio.run(fly(FlyRequest(
+            m, args.vehicle, out, _backend(args.backend, len(args.vehicle)), args.dry_run, settings=settings,
+            priority=args.priority, broker=broker_from_args(args, m), resume=bool(run),
+            console=_console(args), accept_risk=args.accept_risk, set_params=args.set_params,
+            next_sortie=bool(args.continue_run), signing_key=_signing_key(args),
+            plan_file=Path(args.plan) if args.plan else None)))
     except PreflightError as e:
         for r in e.report:
             print(f"{'ok  ' if r['ok'] else 'FAIL'} {r['check']}: {r['detail']}")

@@ -5,7 +5,10 @@ import asyncio
 import json
 import logging
 import signal
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -23,6 +26,9 @@ from .live import LiveState
 from .manager import MissionManager, PreflightError
 from .operator import OperatorConsole, OperatorOptions
 from .rundir import RunRecorder
+
+if TYPE_CHECKING:
+    from .mqtt import BrokerSettings
 
 log = logging.getLogger(__name__)
 
@@ -129,31 +135,54 @@ def plan_for_flight(sc: Scenario, fs: FlightConfig) -> Choice | None:
                           lambda: OffboardResponse(n, fs.setpoint == "velocity"), fs.lookahead, fs)
 
 
-async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = "mavsdk", dry_run: bool = False,
-              settings: FlightConfig | None = None, priority=None, on_manager=None, broker=None,
-              resume: bool = False, links: list[VehicleLink] | None = None,
-              console: OperatorOptions | None = None, accept_risk: bool = True, next_sortie: bool = False,
-              signing_key: bytes | None = None, plan_file: Path | None = None, set_params: bool = False) -> dict:
+@dataclass
+class FlyRequest:
+    """What a user asks of a flight: the fly command's options.
+
+    ``vehicles``: URLs (``udpin://...``, ``URL#SYSID``). ``resume``: ``out`` is the run directory of an
+    interrupted flight; its mission and its last psi (at most a second old) come back and the mission
+    goes on from there. ``next_sortie`` (with resume): the vehicles are on the ground with fresh
+    batteries and the run's next sortie takes off. ``plan_file``: a plan.json from ``fleet-bridge plan``,
+    flown without planning again once it is found to be made for this mission. ``accept_risk``: risky
+    autopilot settings warn instead of refusing (refused by default, as on the command line).
+    ``set_params``: risky autopilot settings are written with the recommended values (preflight.SETTINGS)
+    and read back before they are judged. ``signing_key``: MAVLink 2 signing on every link (pymavlink
+    backend). ``console``: the operator's web view and status line.
+    """
+
+    mission: Mission | None
+    vehicles: list[str]
+    out: Path
+    backend: str = "mavsdk"
+    dry_run: bool = False
+    settings: FlightConfig | None = None
+    priority: str | Path | None = None
+    resume: bool = False
+    next_sortie: bool = False
+    plan_file: Path | None = None
+    accept_risk: bool = False
+    set_params: bool = False
+    signing_key: bytes | None = None
+    broker: BrokerSettings | None = None
+    console: OperatorOptions | None = None
+
+
+async def fly(req: FlyRequest, links: list[VehicleLink] | None = None,
+              on_manager: Callable[[MissionManager], None] | None = None) -> dict:
     """Connect, preflight and (unless dry_run) fly the mission; returns the summary or the preflight report.
 
-    ``resume``: ``out`` is the run directory of an interrupted flight; its mission and its last psi
-    (at most a second old) come back and the mission goes on from there. ``next_sortie`` (with resume):
-    the vehicles are on the ground with fresh batteries and the run's next sortie takes off.
-    ``signing_key``: MAVLink 2 signing on every link (pymavlink backend). ``links``: ready links
-    (the in-memory fleet) instead of vehicle URLs. ``console``: the operator's web view and status line.
-    ``accept_risk``: risky autopilot settings warn instead of refusing (the fly command refuses by default).
-    ``set_params``: risky autopilot settings are written with the recommended values (preflight.SETTINGS)
-    and read back before they are judged.
-    ``plan_file``: a plan.json from ``fleet-bridge plan``, flown without planning again once it is found
-    to be made for this mission.
+    ``links``: ready links (the in-memory fleet) instead of the request's URLs. ``on_manager``: called with
+    the manager before the preflight (tests and embedding programs).
     """
-    out = Path(out)
+    m, vehicles, backend, dry_run, settings = req.mission, req.vehicles, req.backend, req.dry_run, req.settings
+    resume, next_sortie, plan_file, broker = req.resume, req.next_sortie, req.plan_file, req.broker
+    out = Path(req.out)
     latest = None
     if resume:
         m, latest = _resume_point(out, m, next_sortie)
     if m is None:
         raise LinkError("fly needs a mission (or resume=True with a run directory)")
-    sc = scenario_for(m, priority)
+    sc = scenario_for(m, req.priority)
     if latest is not None:
         sc.state.restore(np.load(out / "psi" / "latest.npy"))
     elif plan_file is not None:          # made before (fleet-bridge plan): checked, not planned again
@@ -165,7 +194,7 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
     frame = FieldFrame(m.field.origin, m.field.heading_deg)
     tlogs = out / "tlogs"
     tlogs.mkdir(parents=True, exist_ok=True)
-    links = _url_links(vehicles, backend, tlogs, signing_key) if links is None else links
+    links = _url_links(vehicles, backend, tlogs, req.signing_key) if links is None else links
     rec = RunRecorder(out, sc, altitude=True, resume=resume)
     for w in sc.warnings:
         log.warning("warning: %s", w)
@@ -189,9 +218,10 @@ async def fly(m: Mission | None, vehicles: list[str], out: Path, backend: str = 
             sink(r)
     rec.on_event = on_event
     try:
-        async with OperatorConsole(console or OperatorOptions(status=False, verbose=True), live) as op:
+        async with OperatorConsole(req.console or OperatorOptions(status=False, verbose=True), live) as op:
             return await _connect_and_fly(sc, links, frame, rec, settings, telemetry, latest, on_manager,
-                                          dry_run, tlogs, op, (accept_risk, set_params), next_sortie, to_plan)
+                                          dry_run, tlogs, op, (req.accept_risk, req.set_params), next_sortie,
+                                          to_plan)
     finally:
         await asyncio.gather(*(ln.close() for ln in links), return_exceptions=True)
         if not rec.closed:
@@ -249,15 +279,15 @@ async def demo(n: int, out: Path, backend: str = "mavsdk", base_port: int = 1454
         async with MemoryFleet(**opts) as mem:
             if on_fleet:
                 on_fleet(mem)
-            return await fly(m, [], out, backend, settings=settings, on_manager=on_manager, broker=broker,
-                             links=list(mem.links()), console=console)
+            return await fly(FlyRequest(m, [], out, backend, settings=settings, broker=broker, console=console,
+                                        accept_risk=True), links=list(mem.links()), on_manager=on_manager)
     kind = EmulatedFleet if on_fleet else EmulatorProcess
     async with kind(len(opts["homes"]), base_port=base_port, speed_factor=speed_factor, **opts) as fleet:
         if on_fleet:
             on_fleet(fleet)
         urls = [f"udpin://0.0.0.0:{base_port + i}" for i in range(fleet.n)]
-        return await fly(m, urls, out, backend, settings=settings, on_manager=on_manager, broker=broker,
-                         console=console)
+        return await fly(FlyRequest(m, urls, out, backend, settings=settings, broker=broker, console=console,
+                                    accept_risk=True), on_manager=on_manager)
 
 
 async def demo_px4(n: int, out: Path, package: str | Path, backend: str = "mavsdk", mission: Mission | None = None,
@@ -268,5 +298,5 @@ async def demo_px4(n: int, out: Path, package: str | Path, backend: str = "mavsd
 
     m = mission or demo_mission(n)
     with Px4Fleet(package, start_homes(m), Path(out) / "px4"):
-        return await fly(m, [api_url(i) for i in range(m.fleet.n)], out, backend, settings=settings,
-                         on_manager=on_manager, broker=broker, console=console)
+        return await fly(FlyRequest(m, [api_url(i) for i in range(m.fleet.n)], out, backend, settings=settings,
+                                    broker=broker, console=console, accept_risk=True), on_manager=on_manager)

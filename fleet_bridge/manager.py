@@ -60,7 +60,7 @@ class MissionManager:
         self.ticks = 0
         self.telemetry: Telemetry | None = None       # live MQTT telemetry when a broker is set
         self.live: LiveState | None = None            # the operator's web view and status line
-        self.accept_risk = True                       # risky autopilot settings warn (the fly command refuses)
+        self.accept_risk = False                      # risky autopilot settings refuse (True: they warn)
         self.set_params = False                       # risky settings are written with the recommended values
         self.t_offset = 0.0                           # mission time already flown (a resumed mission)
         self.resuming = False

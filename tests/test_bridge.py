@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from fleet_bridge.flight import demo, fly
+from fleet_bridge.flight import FlyRequest, demo, fly
 from mission.config import FlightConfig, load_mission
 from mission.metrics import min_separation
 from sim.emulator import EmulatedFleet
@@ -131,7 +131,8 @@ async def test_fly_dry_run_connects_and_streams_nothing(tmp_path):
     frame = FieldFrame(m.field.origin, m.field.heading_deg)
     homes = [tuple(float(v) for v in frame.to_geodetic(x, y, 0.0)) for x, y in m.fleet.start]
     async with EmulatedFleet(3, base_port=base, homes=homes, speed_factor=2.0) as fleet:
-        res = await fly(m, [f"udpin://0.0.0.0:{base + i}" for i in range(3)], tmp_path, "mavsdk", dry_run=True)
+        res = await fly(FlyRequest(m, [f"udpin://0.0.0.0:{base + i}" for i in range(3)], tmp_path, "mavsdk",
+                                   dry_run=True, accept_risk=True))
         assert all(r["ok"] for r in res["preflight"]), res
         checks = {r["check"]: r["detail"] for r in res["preflight"]}
         assert checks["vehicle 2 COM_OBL_RC_ACT"].startswith("0; RISK") and checks["vehicle 1 COM_OF_LOSS_T"] == "1"
@@ -144,7 +145,8 @@ async def test_tlogs_stay_with_their_link_when_ids_come_in_another_order(tmp_pat
     base = free_udp_base(3)
     from fleet_bridge.flight import start_homes
     async with EmulatedFleet(3, base_port=base, homes=start_homes(m), speed_factor=2.0, sysids=[2, 1, 3]):
-        await fly(m, [f"udpin://0.0.0.0:{base + i}" for i in range(3)], tmp_path, "pymavlink", dry_run=True)
+        await fly(FlyRequest(m, [f"udpin://0.0.0.0:{base + i}" for i in range(3)], tmp_path, "pymavlink",
+                             dry_run=True, accept_risk=True))
     seen = {}
     for k in (1, 2, 3):
         log = mavutil.mavlink_connection(str(tmp_path / "tlogs" / f"vehicle_{k}.tlog"))

@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from fleet_bridge import planfile
-from fleet_bridge.flight import fly, plan_for_flight, start_homes
+from fleet_bridge.flight import FlyRequest, fly, plan_for_flight, start_homes
 from fleet_bridge.memory_link import MemoryFleet
 from mission.config import load_mission
 from mission.errors import InputError
@@ -80,9 +80,8 @@ async def test_fly_with_a_plan_does_not_plan_again(made, tmp_path, caplog):
     path, choice = made
     m = vmission()
     async with MemoryFleet(start_homes(m)) as mem:
-        s = await fly(m, [], tmp_path, "memory", settings=m.flight.model_copy(update={"end_fraction": 0.1,
-                                                                                       "time_limit": 150}),
-                      links=list(mem.links()), plan_file=path)
+        s = await fly(FlyRequest(m, [], tmp_path, "memory", settings=m.flight.model_copy(
+            update={"end_fraction": 0.1, "time_limit": 150}), plan_file=path, accept_risk=True), links=list(mem.links()))
     said = caplog.text
     assert "planning: screening" not in said and f"plan: {choice.label} (from {path}" in said
     plan = next(e for e in events(tmp_path) if e["event"] == "plan")

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from fleet_bridge.flight import fly, start_homes
+from fleet_bridge.flight import FlyRequest, fly, start_homes
 from fleet_bridge.px4_sitl import Px4Fleet, api_url
 from mission.config import FlightConfig, load_mission
 from mission.metrics import min_separation
@@ -118,7 +118,8 @@ async def test_the_emulators_geofence_holds_to_px4s(px4, tmp_path):
 
 async def test_preflight_reads_the_real_parameters(px4, tmp_path):
     m = small_mission()
-    res = await fly(m, [api_url(i) for i in range(3)], tmp_path, "pymavlink", dry_run=True)
+    res = await fly(FlyRequest(m, [api_url(i) for i in range(3)], tmp_path, "pymavlink", dry_run=True,
+                               accept_risk=True))
     checks = {r["check"]: r for r in res["preflight"]}
     assert all(r["ok"] for r in res["preflight"]), res["preflight"]
     assert checks["vehicle 1 COM_OBL_RC_ACT"]["detail"].startswith("0; RISK")       # PX4's default, reported
@@ -126,14 +127,13 @@ async def test_preflight_reads_the_real_parameters(px4, tmp_path):
     assert checks["vehicle 3 COM_OF_LOSS_T"]["detail"] == "1"
     assert checks["vehicle 2 pre-arm checks"]["ok"]
     # fly --set-params: the risky default written on each PX4 and read back, the gate passes without accepting
-    res = await fly(m, [api_url(i) for i in range(3)], tmp_path / "set", "pymavlink", dry_run=True,
-                    accept_risk=False, set_params=True)
+    res = await fly(FlyRequest(m, [api_url(i) for i in range(3)], tmp_path / "set", "pymavlink", dry_run=True,
+                               set_params=True))
     checks = {r["check"]: r for r in res["preflight"]}
     assert all(r["ok"] for r in res["preflight"]), res["preflight"]
     for k in (1, 2, 3):
         assert checks[f"vehicle {k} COM_OBL_RC_ACT"]["detail"].startswith("4 (set by --set-params, was 0")
-    res = await fly(m, [api_url(i) for i in range(3)], tmp_path / "again", "pymavlink", dry_run=True,
-                    accept_risk=False)
+    res = await fly(FlyRequest(m, [api_url(i) for i in range(3)], tmp_path / "again", "pymavlink", dry_run=True))
     assert {r["check"]: r for r in res["preflight"]}["vehicle 2 COM_OBL_RC_ACT"]["detail"] == "4"
 
 
@@ -154,8 +154,8 @@ async def test_px4_flies_the_mission(px4, tmp_path, backend):
     m = small_mission()
     takeover = asyncio.get_running_loop().create_task(_operator_switches_to_hold(3, 35.0)) \
         if backend == "pymavlink" else None
-    s = await fly(m, [api_url(i) for i in range(3)], tmp_path, backend,
-                  settings=FlightConfig(end_fraction=0.0, time_limit=25.0))
+    s = await fly(FlyRequest(m, [api_url(i) for i in range(3)], tmp_path, backend,
+                             settings=FlightConfig(end_fraction=0.0, time_limit=25.0), accept_risk=True))
     if takeover is not None:
         await takeover
         fs = [e for e in events(tmp_path) if e["event"] == "autopilot_failsafe"]
@@ -201,8 +201,8 @@ async def test_pilots_take_px4_vehicles_at_take_off_in_coverage_and_landing(px4,
     with contextlib.ExitStack() as stack:
         for p in pilots:
             stack.enter_context(p)
-        s = await fly(m, [api_url(i) for i in range(3)], tmp_path, "pymavlink",
-                      settings=FlightConfig(end_fraction=0.0, time_limit=25.0))
+        s = await fly(FlyRequest(m, [api_url(i) for i in range(3)], tmp_path, "pymavlink",
+                                 settings=FlightConfig(end_fraction=0.0, time_limit=25.0), accept_risk=True))
         await asyncio.sleep(2.0)
         for p in pilots:
             assert p.took is not None, p.seen
@@ -252,8 +252,9 @@ async def test_faults_injected_into_px4(px4, tmp_path):
         await gcs.param("SIM_GPS_USED", 0)
     with Pilot(2, sticks=False) as gcs, LinkRelay(14541, bridge2) as relay:
         task = asyncio.get_running_loop().create_task(inject(gcs, relay))
-        s = await fly(m, [api_url(0), f"udpin://0.0.0.0:{bridge2}", api_url(2)], tmp_path, "pymavlink",
-                      settings=FlightConfig(end_fraction=0.0, time_limit=40.0), on_manager=faults)
+        s = await fly(FlyRequest(m, [api_url(0), f"udpin://0.0.0.0:{bridge2}", api_url(2)], tmp_path, "pymavlink",
+                                 settings=FlightConfig(end_fraction=0.0, time_limit=40.0), accept_risk=True),
+                      on_manager=faults)
         await task
     ev = events(tmp_path)
     by = {k: [e for e in ev if e.get("vehicle") == k] for k in (1, 2, 3)}

@@ -6,7 +6,7 @@ import hashlib
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
-from fleet_bridge.flight import fly, make_link, start_homes
+from fleet_bridge.flight import FlyRequest, fly, make_link, start_homes
 from fleet_bridge.mavlink_link import MavlinkLink
 from fleet_bridge.signing import read_key, secure
 from mission.config import FlightConfig
@@ -91,8 +91,9 @@ async def test_a_signed_flight_completes_while_a_spoofer_sends_unsigned(tmp_path
     base = free_udp_base(3)
     async with EmulatedFleet(3, base_port=base, homes=start_homes(m), speed_factor=2.0, signing_key=KEY) as fleet:
         task = asyncio.get_running_loop().create_task(spoof_vehicle_1(fleet, base, 40))   # the bridge's port
-        s = await fly(m, [f"udpin://0.0.0.0:{base + i}" for i in range(3)], tmp_path, "pymavlink",
-                      settings=FlightConfig(end_fraction=0.0, time_limit=15.0), signing_key=KEY)
+        s = await fly(FlyRequest(m, [f"udpin://0.0.0.0:{base + i}" for i in range(3)], tmp_path, "pymavlink",
+                                 settings=FlightConfig(end_fraction=0.0, time_limit=15.0), signing_key=KEY,
+                                 accept_risk=True))
         await task
         assert all(v.model.landed and not v.model.armed for v in fleet.vehicles)
     kinds = [e["event"] for e in events(tmp_path)]

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from fleet_bridge.flight import fly, start_homes
+from fleet_bridge.flight import FlyRequest, fly, start_homes
 from fleet_bridge.link import LinkError
 from fleet_bridge.memory_link import MemoryFleet
 from mission.config import FlightConfig
@@ -34,7 +34,7 @@ def _mission(battery_minutes: float):
 
 async def _sortie(m, out, settings, **kw):
     async with MemoryFleet(start_homes(m)) as fleet:        # a new fleet: every battery full
-        s = await fly(m, [], out, "memory", settings=settings, links=fleet.links(), **kw)
+        s = await fly(FlyRequest(m, [], out, "memory", settings=settings, accept_risk=True, **kw), links=fleet.links())
         return s, fleet
 
 

@@ -80,7 +80,7 @@ async def emulator_bench(n: int = 50, seconds: float = 20.0) -> dict:
 
 
 async def bridge_bench(n: int = 20, seconds: float = 30.0) -> dict:
-    from fleet_bridge.flight import fly
+    from fleet_bridge.flight import FlyRequest, fly
     from mission.config import FlightConfig, load_mission
     from mission.frames import FieldFrame
 
@@ -95,8 +95,8 @@ async def bridge_bench(n: int = 20, seconds: float = 30.0) -> dict:
     out = Path(tempfile.mkdtemp()) / "run"
     c0, w0 = time.process_time(), time.monotonic()
     try:
-        s = await fly(m, [f"udpin://0.0.0.0:{base + i}" for i in range(n)], out, "pymavlink",
-                      settings=FlightConfig(end_fraction=0.0, time_limit=seconds))
+        s = await fly(FlyRequest(m, [f"udpin://0.0.0.0:{base + i}" for i in range(n)], out, "pymavlink",
+                                 settings=FlightConfig(end_fraction=0.0, time_limit=seconds), accept_risk=True))
     except Exception:
         p.kill()
         raise

@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from fleet_bridge.bench import stdout_to_stderr  # noqa: E402
-from fleet_bridge.flight import demo, demo_px4, fly, start_homes  # noqa: E402
+from fleet_bridge.flight import FlyRequest, demo, demo_px4, fly, start_homes  # noqa: E402
 from fleet_bridge.px4_sitl import Px4Fleet, api_url  # noqa: E402
 from fleet_bridge.rundir import RunRecorder, read_timeseries  # noqa: E402
 from mission.config import FlightConfig, load_mission  # noqa: E402
@@ -195,7 +195,8 @@ async def soak(package: str, runs: int, backends: list[str]) -> list[dict]:
             with tempfile.TemporaryDirectory() as tmp, Px4Fleet(package, start_homes(m), Path(tmp) / "px4"):
                 wall = time.time()
                 try:
-                    await fly(m, [api_url(i) for i in range(3)], Path(tmp) / "run", backend, settings=flight)
+                    await fly(FlyRequest(m, [api_url(i) for i in range(3)], Path(tmp) / "run", backend,
+                                         settings=flight, accept_risk=True))
                 except Exception as e:          # a refused preflight, a link that never came: counted
                     print(json.dumps({"backend": backend, "run": k, "error": repr(e)}), flush=True)
                     rows.append({"backend": backend, "run": k, "outcome": "error", "in_coverage": 0, "retries": {},
