@@ -8,6 +8,7 @@ import os
 import sys
 import time
 import tracemalloc
+from collections.abc import Iterator
 
 import numpy as np
 
@@ -23,7 +24,7 @@ SCENARIOS = ("ifac2022", "large")
 
 
 @contextlib.contextmanager
-def stdout_to_stderr():
+def stdout_to_stderr() -> Iterator[None]:
     """Native code (CVXOPT's, numba's) may print on file descriptor 1: send it to stderr meanwhile,
     so that a benchmark's stdout carries only its JSON."""
     sys.stdout.flush()

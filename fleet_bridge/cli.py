@@ -6,6 +6,7 @@ import json
 import logging
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from mission.config import Mission, load_mission, preset_names
 from mission.errors import FleetBridgeError
@@ -22,8 +23,11 @@ from .cli_flight import (
 )
 from .cli_types import finite_arg, latlon_arg, positive_arg, positive_or_zero_arg, size_arg
 
+if TYPE_CHECKING:
+    from mission.scenario import Scenario
 
-def _mission(args) -> Mission:
+
+def _mission(args: argparse.Namespace) -> Mission:
     overrides = {}
     if getattr(args, "duration", None) is not None:
         overrides["run"] = {"duration": args.duration}
@@ -32,7 +36,7 @@ def _mission(args) -> Mission:
     return load_mission(preset=args.preset or "ifac2022", overrides=overrides)
 
 
-def cmd_simulate(args) -> int:
+def cmd_simulate(args: argparse.Namespace) -> int:
     from sim.simulator import simulate
     from sim.sources import scenario_for
 
@@ -67,7 +71,7 @@ def _at(t: float | None) -> str:
     return "not reached" if t is None else f"at {t} s"
 
 
-def cmd_plan(args) -> int:
+def cmd_plan(args: argparse.Namespace) -> int:
     from mission.planning import Choice
     from sim.sources import scenario_for
 
@@ -89,7 +93,7 @@ def cmd_plan(args) -> int:
     return 0
 
 
-def _plan(sc, quiet: bool = False) -> None:
+def _plan(sc: Scenario, quiet: bool = False) -> None:
     """Plan before take-off (plan.planner = "auto") and say what was chosen."""
     say = None if quiet else (lambda text: print(text, file=sys.stderr, flush=True))
     choice = sc.plan_flight(say)
@@ -97,7 +101,7 @@ def _plan(sc, quiet: bool = False) -> None:
         print(choice.describe(sc.mission.plan.target), file=sys.stderr)
 
 
-def cmd_compare(args) -> int:
+def cmd_compare(args: argparse.Namespace) -> int:
     from .compare import compare, table
 
     m = _mission(args)
@@ -107,7 +111,7 @@ def cmd_compare(args) -> int:
     return 0
 
 
-def cmd_coverage_quality(args) -> int:
+def cmd_coverage_quality(args: argparse.Namespace) -> int:
     from .images import quality
 
     q = quality(args.run_dir)
@@ -119,7 +123,7 @@ def cmd_coverage_quality(args) -> int:
     return 0
 
 
-def cmd_report(args) -> int:
+def cmd_report(args: argparse.Namespace) -> int:
     from .report import report
 
     for p in report(args.run_dir):
@@ -127,7 +131,7 @@ def cmd_report(args) -> int:
     return 0
 
 
-def cmd_bench(args) -> int:
+def cmd_bench(args: argparse.Namespace) -> int:
     from .bench import run, stdout_to_stderr
 
     with stdout_to_stderr():       # stdout carries exactly one JSON object
@@ -136,7 +140,7 @@ def cmd_bench(args) -> int:
     return 0
 
 
-def cmd_priority_map(args) -> int:
+def cmd_priority_map(args: argparse.Namespace) -> int:
     from mission import prioritymap as pmap
     from mission.ortho import Ortho, parse_bands
     from mission.vegetation import INDEX_BANDS, IndexSegmenter
@@ -180,7 +184,7 @@ def cmd_priority_map(args) -> int:
     return 0
 
 
-def cmd_train_segmenter(args) -> int:
+def cmd_train_segmenter(args: argparse.Namespace) -> int:
     from mission import prioritymap as pmap
     from mission.ortho import parse_bands, read_raster
     from mission.unet import train
@@ -197,7 +201,7 @@ def cmd_train_segmenter(args) -> int:
     return 0
 
 
-def cmd_synth_orchard(args) -> int:
+def cmd_synth_orchard(args: argparse.Namespace) -> int:
     import rasterio
 
     from sim.orchard import synth_orthomosaic
@@ -215,7 +219,7 @@ def cmd_synth_orchard(args) -> int:
     return 0
 
 
-def cmd_replay(args) -> int:
+def cmd_replay(args: argparse.Namespace) -> int:
     from .replay import replay
 
     m = load_mission(path=args.mission) if args.mission else None
@@ -225,7 +229,7 @@ def cmd_replay(args) -> int:
     return 0
 
 
-def cmd_watch(args) -> int:
+def cmd_watch(args: argparse.Namespace) -> int:
     import asyncio
 
     from .watch import watch

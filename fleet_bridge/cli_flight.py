@@ -7,11 +7,18 @@ import signal
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from mission.config import MissionError, load_mission
 from mission.errors import InputError
 
 from .cli_types import fault_spec_arg, home_arg, metres_text
+
+if TYPE_CHECKING:
+    from mission.config import Mission
+
+    from .mqtt import BrokerSettings
+    from .operator import OperatorOptions
 
 
 def _print_photos(s: dict, out: Path) -> None:
@@ -28,7 +35,7 @@ EXIT_NOT_COMPLETED = 4      # 2: bad input, 3: preflight refused
 EXIT_SORTIE_DONE = 5        # the batteries' sortie is flown; fly --continue goes on
 
 
-def _console(args):
+def _console(args: argparse.Namespace) -> OperatorOptions:
     from .operator import OperatorOptions
     from .web import parse_listen, read_token
 
@@ -50,7 +57,7 @@ def _exit_for(summary: dict) -> int:
     return EXIT_NOT_COMPLETED
 
 
-def cmd_fly(args) -> int:
+def cmd_fly(args: argparse.Namespace) -> int:
     import asyncio
 
     from .flight import FlyRequest, fly
@@ -128,12 +135,12 @@ def _backend(backend: str, vehicles: int) -> str:
     return backend
 
 
-def _signing_key(args) -> bytes | None:
+def _signing_key(args: argparse.Namespace) -> bytes | None:
     from .signing import read_key
     return read_key(args.signing_key_file) if args.signing_key_file else None
 
 
-def cmd_px4_sitl(args) -> int:
+def cmd_px4_sitl(args: argparse.Namespace) -> int:
     from sim.emulator import spaced_homes
 
     from .px4_sitl import Px4Error, Px4Fleet, api_url
@@ -141,9 +148,9 @@ def cmd_px4_sitl(args) -> int:
     if not 1 <= args.vehicles <= 10:
         raise InputError(f"--vehicles {args.vehicles}: allowed 1..10 (PX4 SITL gives instances above 9 one port)")
     fleet = Px4Fleet(args.package, spaced_homes(args.vehicles, home_arg(args.home), args.spacing), args.workdir)
-    stop = {"signal": None}
+    stop: dict[str, int | None] = {"signal": None}
 
-    def on_signal(sig, _frame):
+    def on_signal(sig: int, _frame: object) -> None:
         stop["signal"] = sig
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -166,7 +173,7 @@ def cmd_px4_sitl(args) -> int:
     return 0
 
 
-def cmd_emulate(args) -> int:
+def cmd_emulate(args: argparse.Namespace) -> int:
     import asyncio
 
     from sim.emulator import EmulatedFleet
@@ -186,7 +193,7 @@ def cmd_emulate(args) -> int:
                                  (args.low_battery_at, "low_battery_at"), (args.rc_takeover_at, "rc_takeover_at"))
               for item in spec or []]
 
-    async def run():
+    async def run() -> dict:
         async with EmulatedFleet(args.vehicles, base_port=args.base_port, **where,
                                  speed_factor=args.speed_factor, loss=args.loss, latency=args.latency,
                                  listen_base=args.listen_base, camera=not args.no_camera,
@@ -212,7 +219,7 @@ def cmd_emulate(args) -> int:
     return 0
 
 
-def cmd_demo(args) -> int:
+def cmd_demo(args: argparse.Namespace) -> int:
     import asyncio
 
     from .flight import demo
@@ -237,7 +244,7 @@ def cmd_demo(args) -> int:
     return _exit_for(s)
 
 
-def broker_from_args(args, m=None):
+def broker_from_args(args: argparse.Namespace, m: Mission | None = None) -> BrokerSettings | None:
     """Broker settings from --broker and friends, else the mission file's [mqtt] (off without either)."""
     from .mqtt import BrokerSettings, read_password
 

@@ -1,6 +1,11 @@
 """`fleet-bridge compare`: planners on the same field, J(t) on one figure and a table."""
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from mission.scenario import Scenario
+
 import csv
 import json
 from pathlib import Path
@@ -25,7 +30,8 @@ def with_planner(m: Mission, planner: str, spacing: float | None = None) -> Miss
     return m.model_copy(update={"plan": m.plan.model_copy(update={"planner": planner, "spacing": spacing})})
 
 
-def planner_scenario(m: Mission, planner: str, priority=None, spacing: float | None = None):
+def planner_scenario(m: Mission, planner: str, priority: str | Path | None = None,
+                     spacing: float | None = None) -> Scenario:
     """The mission's scenario, flown as planned (auto), by the coverage controller alone or by a survey."""
     if planner in SURVEYS and spacing is None:
         raise InputError(f"a {planner} needs a lane spacing")
@@ -64,7 +70,8 @@ def _mark_best(rows: list[dict]) -> None:
             best["best_of_sweep"] = True
 
 
-def compare(m: Mission, planners: list[str], out: str | Path, priority=None, progress: bool = False) -> list[dict]:
+def compare(m: Mission, planners: list[str], out: str | Path, priority: str | Path | None = None,
+            progress: bool = False) -> list[dict]:
     import matplotlib
 
     matplotlib.use("Agg")

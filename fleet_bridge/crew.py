@@ -95,7 +95,7 @@ class Crew:
             mb.link.state.listeners.add(self.changed.set)
             mb.life.on_change = self._phase_event(mb)
 
-    def event(self, kind: str, **f) -> None:
+    def event(self, kind: str, **f: object) -> None:
         self.rec.event(kind, t=self.mission_time(), **f)
 
     def _phase_event(self, mb: Member) -> Callable[[Phase, Phase, str], None]:

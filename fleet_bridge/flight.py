@@ -8,7 +8,7 @@ import signal
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -28,7 +28,7 @@ from .operator import OperatorConsole, OperatorOptions
 from .rundir import RunRecorder
 
 if TYPE_CHECKING:
-    from .mqtt import BrokerSettings
+    from .mqtt import BrokerSettings, Telemetry
 
 log = logging.getLogger(__name__)
 
@@ -230,7 +230,9 @@ async def fly(req: FlyRequest, links: list[VehicleLink] | None = None,
             await pub.close()
 
 
-async def _connect_and_fly(sc, links, frame, rec, settings, telemetry, latest, on_manager, dry_run, tlogs,
+async def _connect_and_fly(sc: Scenario, links: list[VehicleLink], frame: FieldFrame, rec: RunRecorder,
+                           settings: FlightConfig | None, telemetry: Telemetry | None, latest: dict | None,
+                           on_manager: Callable[[MissionManager], None] | None, dry_run: bool, tlogs: Path,
                            op: OperatorConsole, risk: tuple[bool, bool], next_sortie: bool, to_plan: bool) -> dict:
     await asyncio.gather(*(ln.connect() for ln in links))
     _log_tlogs(links, tlogs, rec)
@@ -261,7 +263,9 @@ async def _connect_and_fly(sc, links, frame, rec, settings, telemetry, latest, o
 async def demo(n: int, out: Path, backend: str = "mavsdk", base_port: int = 14540,
                speed_factor: float = DEMO_SPEED_FACTOR, mission: Mission | None = None,
                settings: FlightConfig | None = None, fleet_options: dict | None = None,
-               on_fleet=None, on_manager=None, broker=None, console: OperatorOptions | None = None) -> dict:
+               on_fleet: Callable[[Any], None] | None = None,
+               on_manager: Callable[[MissionManager], None] | None = None, broker: BrokerSettings | None = None,
+               console: OperatorOptions | None = None) -> dict:
     """N emulated vehicles at the mission's start positions, flown through real MAVLink.
 
     The vehicles run in a process of their own, as autopilots do, unless ``on_fleet`` wants the fleet object
@@ -291,8 +295,8 @@ async def demo(n: int, out: Path, backend: str = "mavsdk", base_port: int = 1454
 
 
 async def demo_px4(n: int, out: Path, package: str | Path, backend: str = "mavsdk", mission: Mission | None = None,
-                   settings: FlightConfig | None = None, on_manager=None, broker=None,
-                   console: OperatorOptions | None = None) -> dict:
+                   settings: FlightConfig | None = None, on_manager: Callable[[MissionManager], None] | None = None,
+                   broker: BrokerSettings | None = None, console: OperatorOptions | None = None) -> dict:
     """The demo mission flown by N real PX4 SITL (SIH) instances started from ``package``, in real time."""
     from .px4_sitl import Px4Fleet, api_url
 

@@ -12,7 +12,7 @@ import math
 import time
 from abc import ABC, abstractmethod
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -176,13 +176,13 @@ class VehicleState:
         self.local_ned, self._local_t = (f["x"], f["y"], f["z"]), t
 
 
-def mavlink_text(v) -> str:
+def mavlink_text(v: str | bytes | bytearray | list[int]) -> str:
     """A MAVLink char[] field (bytes from pymavlink, str from MAVSDK's JSON) up to its first NUL."""
     text = v.decode(errors="replace") if isinstance(v, bytes) else str(v)
     return text.split("\x00")[0]
 
 
-def euler_deg(q) -> tuple[float, float, float]:
+def euler_deg(q: Sequence[float]) -> tuple[float, float, float]:
     """(yaw 0..360, pitch, roll) in degrees of a MAVLink (w, x, y, z) attitude quaternion (NED, ZYX order)."""
     w, x, y, z = (float(v) for v in q)
     yaw = math.degrees(math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))) % 360.0

@@ -10,11 +10,14 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .lifecycle import Phase
+
+if TYPE_CHECKING:
+    from mission.grid import Grid
 
 PHASES = frozenset(p.value for p in Phase)
 
@@ -83,7 +86,7 @@ class LiveState:
             self.trails.setdefault(vid, deque(maxlen=TRAIL_POINTS)).append((round(x, 2), round(y, 2)))
             self._last_trail[vid] = now
 
-    def psi(self, t: float, grid, psi: np.ndarray, psi0_max: float) -> None:
+    def psi(self, t: float, grid: Grid, psi: np.ndarray, psi0_max: float) -> None:
         """The importance map, at most once a second of mission time (the page redraws it every 2 s)."""
         if t - self._last_psi < PSI_EVERY_S:
             return

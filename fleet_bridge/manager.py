@@ -70,7 +70,7 @@ class MissionManager:
         self._no_vehicles = False                     # the coverage ended because no vehicle was left to fly it
 
     # -- events and time -------------------------------------------------------
-    def event(self, kind: str, **f) -> None:
+    def event(self, kind: str, **f: object) -> None:
         self.crew.event(kind, **f)
 
     def _event_time(self) -> float | None:

@@ -6,6 +6,8 @@ import math
 import struct
 from collections.abc import Callable
 from functools import partial
+from pathlib import Path
+from typing import Any
 from urllib.parse import urlparse
 
 from pymavlink.dialects.v20 import common as mav
@@ -46,7 +48,8 @@ def parse_udp(url: str) -> tuple[str, str, int]:
 class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
     backend = "pymavlink"
 
-    def __init__(self, url: str, sysid: int | None = None, tlog=None, signing_key: bytes | None = None):
+    def __init__(self, url: str, sysid: int | None = None, tlog: Path | None = None,
+                 signing_key: bytes | None = None) -> None:
         """``signing_key``: MAVLink 2 signing, every message out signed and only messages signed with it in."""
         VehicleLink.__init__(self, url, sysid, tlog)
         self.scheme, self.host, self.port = parse_udp(url)
@@ -66,14 +69,14 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
         self._mission: asyncio.Queue | None = None     # mission-protocol messages while a transfer runs
 
     # -- transport ---------------------------------------------------------
-    def connection_made(self, transport):
+    def connection_made(self, transport: Any) -> None:
         self.transport = transport
 
     def write(self, buf: bytes) -> None:
         if self.transport is not None and self.remote is not None:
             self.transport.sendto(buf, self.remote)
 
-    def datagram_received(self, data, addr):
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
         try:
             msgs = self.rx.parse_buffer(data) or []
         except Exception:
@@ -104,7 +107,7 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
                 self.tlog.write_packet(m.get_msgbuf())
             self._take(m, comp, now)
 
-    def _take(self, m, comp: int, now: float) -> None:
+    def _take(self, m: Any, comp: int, now: float) -> None:
         """A message believed to come from the vehicle: to the command, parameter or mission waiter, or the state."""
         name = m.get_type()
         if name == "COMMAND_ACK":
@@ -148,7 +151,7 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
         if self.tlog:
             self.tlog.close()
 
-    async def _heartbeats(self):
+    async def _heartbeats(self) -> None:
         while True:
             self.tx.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE)
             await asyncio.sleep(1.0)
@@ -176,33 +179,33 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
             raise LinkError(f"{self}: command {cmd} refused: {RESULTS.get(result, result)}")
         raise LinkError(f"{self}: command {cmd} not acknowledged")
 
-    async def _mode(self, main: int, sub: int = 0):
+    async def _mode(self, main: int, sub: int = 0) -> None:
         await self.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub)
 
-    async def arm(self):
+    async def arm(self) -> None:
         await self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
 
-    async def disarm(self):
+    async def disarm(self) -> None:
         await self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0)
 
-    async def takeoff(self, alt_rel: float):
+    async def takeoff(self, alt_rel: float) -> None:
         home = self.state.home
         await self.command(mav.MAV_CMD_NAV_TAKEOFF, math.nan, 0, 0, math.nan, math.nan, math.nan,
                            home[2] + alt_rel if home else math.nan)
 
-    async def land(self):
+    async def land(self) -> None:
         self.streaming = False
         await self.command(mav.MAV_CMD_NAV_LAND)
 
-    async def return_home(self):
+    async def return_home(self) -> None:
         self.streaming = False
         await self.command(mav.MAV_CMD_NAV_RETURN_TO_LAUNCH)
 
-    async def hold(self):
+    async def hold(self) -> None:
         await self._mode(4, 3)
         self.streaming = False
 
-    async def start_offboard(self):
+    async def start_offboard(self) -> None:
         self.streaming = True
         self._send(self.current_setpoint())
         await asyncio.sleep(0.1)
@@ -218,7 +221,7 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
         await self.command(mav.MAV_CMD_DO_SET_CAM_TRIGG_DIST, distance_m, 0, 1 if distance_m > 0 else 0)
 
     # -- the mission protocol, for the fence (MAV_MISSION_TYPE_FENCE) ------------------------------------------
-    async def _exchange(self, send, want: tuple[str, ...], seq: int | None = None):
+    async def _exchange(self, send: Callable[[], None], want: tuple[str, ...], seq: int | None = None) -> Any:
         """Send (and re-send on silence) until the autopilot answers with one of ``want`` (item ``seq``)."""
         assert self._mission is not None
         for _ in range(TRANSFER_RETRIES + 1):

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import asyncio
 import json
+from collections.abc import Awaitable
+from pathlib import Path
 from typing import Any
 
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
@@ -47,7 +49,7 @@ def _packet(name: str, f: dict, sysid: int, encoder: mav.MAVLink) -> bytes | Non
 class MavsdkLink(VehicleLink):
     backend = "mavsdk"
 
-    def __init__(self, url: str, sysid: int | None = None, tlog=None):
+    def __init__(self, url: str, sysid: int | None = None, tlog: Path | None = None) -> None:
         super().__init__(url, sysid, tlog)
         self.system: Any = None
         self._tasks: list[asyncio.Task] = []
@@ -104,7 +106,7 @@ class MavsdkLink(VehicleLink):
         except LinkError:
             pass
 
-    async def _listen(self):
+    async def _listen(self) -> None:
         sysid = self.state.sysid
         async for m in self.direct.subscribe_message(""):
             if m.system_id != sysid or not (m.component_id == 1 or (
@@ -137,35 +139,35 @@ class MavsdkLink(VehicleLink):
         else:
             await self.offboard.set_position_velocity_ned(PositionNedYaw(*target.pos, 0.0), vel)
 
-    async def _call(self, what: str, coro):
+    async def _call(self, what: str, coro: Awaitable[Any]) -> Any:
         try:
             return await coro
         except Exception as e:
             raise LinkError(f"{self}: {what} failed: {e}") from None
 
-    async def arm(self):
+    async def arm(self) -> None:
         await self._call("arm", self.action.arm())
 
-    async def disarm(self):
+    async def disarm(self) -> None:
         await self._call("disarm", self.action.disarm())
 
-    async def takeoff(self, alt_rel: float):
+    async def takeoff(self, alt_rel: float) -> None:
         await self._call("set takeoff altitude", self.action.set_takeoff_altitude(float(alt_rel)))
         await self._call("takeoff", self.action.takeoff())
 
-    async def land(self):
+    async def land(self) -> None:
         self.streaming = False
         await self._call("land", self.action.land())
 
-    async def return_home(self):
+    async def return_home(self) -> None:
         self.streaming = False
         await self._call("return", self.action.return_to_launch())
 
-    async def hold(self):
+    async def hold(self) -> None:
         await self._call("hold", self.action.hold())
         self.streaming = False
 
-    async def start_offboard(self):
+    async def start_offboard(self) -> None:
         self.streaming = True
         await self._push(self.current_setpoint())
         await self._call("offboard start", self.offboard.start())

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import random
+from collections.abc import Callable
 
 from sim.fence import local_polygon
 from sim.px4 import Mode
@@ -55,7 +56,7 @@ class MemoryFleet:
         self._task = asyncio.create_task(self._run())
         return self
 
-    async def __aexit__(self, *exc) -> None:
+    async def __aexit__(self, *exc: object) -> None:
         if self._task:
             self._task.cancel()
             await asyncio.gather(self._task, return_exceptions=True)
@@ -137,7 +138,7 @@ class MemoryLink(VehicleLink):
         if self.mv.faults.silent(self.mv.model.t):
             raise LinkError(f"{self}: command not acknowledged")
 
-    def _do(self, what: str, fn, *args) -> None:
+    def _do(self, what: str, fn: Callable[..., object], *args: object) -> None:
         self._reachable()
         try:
             fn(*args)

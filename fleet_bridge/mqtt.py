@@ -23,11 +23,18 @@ import ssl
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from mission.errors import InputError
 from mission.step import TickRecord
+
+if TYPE_CHECKING:
+    from mission.grid import Grid
+    from mission.scenario import Scenario
+
+    from .rundir import RunRecorder
 
 SCHEMA = Path(__file__).parent / "schema" / "mqtt-v1.json"
 PREFIX = "fleet-bridge/v1"
@@ -73,7 +80,7 @@ class BrokerSettings:
                 "tls_context": tls}
 
     @classmethod
-    def parse(cls, spec: str, **kw) -> BrokerSettings:
+    def parse(cls, spec: str, **kw: Any) -> BrokerSettings:
         host, _, port = spec.rpartition(":") if ":" in spec else (spec, "", "")
         if not host:
             raise InputError(f"--broker {spec!r}: expected HOST[:PORT]")
@@ -87,7 +94,7 @@ _KINDS = {"status": "status", "coverage": "coverage", "events": "event", "psi": 
 _VALIDATORS: dict = {}
 
 
-def valid_payload(topic: str, payload) -> bool:
+def valid_payload(topic: str, payload: object) -> bool:
     """A received message against fleet_bridge/schema/mqtt-v1.json (for its topic kind)."""
     import jsonschema
 
@@ -102,7 +109,7 @@ def valid_payload(topic: str, payload) -> bool:
     return _VALIDATORS[kind].is_valid(payload)
 
 
-def _clean(x):
+def _clean(x: Any) -> Any:
     """JSON-safe: NaN/inf become null, numpy scalars become numbers."""
     if isinstance(x, dict):
         return {k: _clean(v) for k, v in x.items()}
@@ -138,7 +145,7 @@ class Publisher:
         self._task: asyncio.Task | None = None
         self._stop = asyncio.Event()
 
-    def topic(self, *parts) -> str:
+    def topic(self, *parts: object) -> str:
         return "/".join([self.base, *map(str, parts)])
 
     def publish(self, topic: str, payload: dict, qos: int = 0, retain: bool = False) -> None:
@@ -165,7 +172,7 @@ class Publisher:
             self._task.cancel()
             await asyncio.gather(self._task, return_exceptions=True)
 
-    def _client(self):
+    def _client(self) -> Any:
         import aiomqtt
 
         will = aiomqtt.Will(self.topic("status"), json.dumps({"v": 1, "state": "offline"}), qos=1, retain=True)
@@ -222,7 +229,8 @@ class Telemetry:
     def event(self, rec: dict) -> None:
         self.pub.publish(self.pub.topic("events"), rec, qos=1)
 
-    def tick(self, t: float, J: float, J0: float, vehicles: list[dict], I, h, slack, speed) -> None:
+    def tick(self, t: float, J: float, J0: float, vehicles: list[dict], I: np.ndarray, h: np.ndarray,
+             slack: np.ndarray, speed: np.ndarray) -> None:
         if t - self._last < self.period:
             return
         self._last = t
@@ -232,7 +240,7 @@ class Telemetry:
                                                       "I": list(I), "h": list(h), "slack": list(slack),
                                                       "speed": list(speed)})
 
-    def psi(self, t: float, grid, psi: np.ndarray, psi0_max: float) -> None:
+    def psi(self, t: float, grid: Grid, psi: np.ndarray, psi0_max: float) -> None:
         if t - self._last_psi < self.psi_period:
             return
         self._last_psi = t
@@ -250,7 +258,7 @@ class Telemetry:
 class _SimTelemetry:
     """Simulator observer that publishes like a flight (simulated time stamps)."""
 
-    def __init__(self, tel: Telemetry, sc, J0: float):
+    def __init__(self, tel: Telemetry, sc: Scenario, J0: float) -> None:
         self.tel, self.sc, self.J0 = tel, sc, J0
 
     def record(self, rec: TickRecord, psi: np.ndarray | None) -> None:
@@ -263,16 +271,18 @@ class _SimTelemetry:
             self.tel.psi(rec.t, self.sc.grid, psi, float(self.sc.state.psi0.max()))
 
 
-def live_simulation(sc, rec, broker: BrokerSettings, progress: bool = False) -> dict:
+def live_simulation(sc: Scenario, rec: RunRecorder, broker: BrokerSettings, progress: bool = False) -> dict:
     """`simulate --broker`: the simulator in a worker thread, its telemetry published from the loop."""
     from sim.simulator import simulate
 
-    async def run():
+    async def run() -> dict:
         pub = Publisher(broker, sc.mission.name)
         pub.start()
         tel = Telemetry(pub)
         loop = asyncio.get_running_loop()
-        rec.on_event = lambda r: loop.call_soon_threadsafe(tel.event, r)
+        def on_event(r: dict) -> None:
+            loop.call_soon_threadsafe(tel.event, r)
+        rec.on_event = on_event
         obs = _SimTelemetry(tel, sc, sc.state.J0)
 
         class Bridge:      # hands every record (and psi when a snapshot is due) over to the event loop

@@ -19,6 +19,7 @@ from .status import StatusLine
 log = logging.getLogger(__name__)
 
 if TYPE_CHECKING:
+    from .manager import MissionManager
     from .web import WebView
 
 FEED_S = 0.5
@@ -64,7 +65,7 @@ class OperatorConsole:
             self._tasks.append(asyncio.create_task(StatusLine(self.live).run()))
         return self
 
-    def attach(self, manager) -> None:
+    def attach(self, manager: MissionManager) -> None:
         """The manager exists once the vehicles answered: commands and vehicle reports go through it."""
         self.manager = manager
         manager.live = self.live
@@ -81,7 +82,7 @@ class OperatorConsole:
             return "no vehicles connected yet: nothing to command"
         return await self.manager.operator(action)
 
-    async def __aexit__(self, *exc) -> None:
+    async def __aexit__(self, *exc: object) -> None:
         for t in self._tasks:
             t.cancel()
         for t in self._tasks:

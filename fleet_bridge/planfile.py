@@ -12,6 +12,7 @@ import hashlib
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -79,7 +80,7 @@ def read(path: Path, sc: Scenario, flight: FlightConfig) -> Choice:
                   cands, 0.0)
 
 
-def _lane_plan(path: Path, p, n: int) -> LanePlan | None:
+def _lane_plan(path: Path, p: Any, n: int) -> LanePlan | None:
     if p is None:
         return None
     try:

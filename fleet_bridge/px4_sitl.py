@@ -190,5 +190,5 @@ class Px4Fleet:
     def __enter__(self) -> Px4Fleet:
         return self.start()
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.stop()

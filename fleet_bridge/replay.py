@@ -24,8 +24,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from mission.config import Mission, load_mission
 from mission.errors import FleetBridgeError
@@ -90,7 +92,7 @@ class Track:
             self.rel = self.rel[keep]
 
 
-def valid_fix(lat, lon) -> np.ndarray:
+def valid_fix(lat: ArrayLike, lon: ArrayLike) -> np.ndarray:
     """Not the (0, 0) of no lock, inside the globe, finite."""
     lat, lon = np.asarray(lat, float), np.asarray(lon, float)
     return np.isfinite(lat) & np.isfinite(lon) & (np.abs(lat) <= 90) & (np.abs(lon) <= 180) & \
@@ -154,7 +156,7 @@ class _TlogReader:
         self.local_z: dict[int, list] = {}         # (t, LOCAL_POSITION_NED z)
         self.home_z: dict[int, float] = {}         # HOME_POSITION z, the same local frame
 
-    def take(self, m) -> None:
+    def take(self, m: Any) -> None:
         sid, kind = m.get_srcSystem(), m.get_type()
         if kind == "HOME_POSITION":
             if valid_fix([m.latitude * 1e-7], [m.longitude * 1e-7])[0]:
@@ -169,14 +171,14 @@ class _TlogReader:
         else:
             self._position(sid, m, float(getattr(m, "_timestamp", 0.0) or 0.0))
 
-    def _photo(self, sid: int, m) -> None:
+    def _photo(self, sid: int, m: Any) -> None:
         if m.capture_result != 1 or not valid_fix([m.lat * 1e-7], [m.lon * 1e-7])[0]:
             return
         self.photos.setdefault(sid, []).append({
             "t": m.time_boot_ms / 1000.0 + self.offset.get(sid, 0.0), "lat": m.lat * 1e-7, "lon": m.lon * 1e-7,
             "alt": m.alt / 1000.0, "q": list(m.q), "index": m.image_index + 1, "file": mavlink_text(m.file_url)})
 
-    def _position(self, sid: int, m, t_log: float) -> None:
+    def _position(self, sid: int, m: Any, t_log: float) -> None:
         tb = m.time_boot_ms / 1000.0
         if sid in self.boot and tb < self.boot[sid] - REBOOT_BACK_S:
             # a reboot: the new boot's clock continues after the old one, bridged by the log's own clock

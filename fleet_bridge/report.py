@@ -6,6 +6,7 @@ import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -50,7 +51,7 @@ class Run:
         return np.load(self.snap_files[k]).astype(float)
 
 
-def _grid(a) -> Grid:
+def _grid(a: Any) -> Grid:
     return Grid(float(a[0]), float(a[1]), float(a[2]), float(a[3]), int(a[4]), int(a[5]))
 
 
@@ -77,7 +78,7 @@ def load_run(path: str | Path) -> Run:
                np.load(d / "psi" / "psi0.npy").astype(float), vfield)
 
 
-def _extent(g: Grid):
+def _extent(g: Grid) -> tuple[float, float, float, float]:
     b = g.box
     return (b.x0, b.x1, b.y0, b.y1)
 
@@ -119,7 +120,7 @@ def _pick(n: int, k: int) -> list[int]:
     return sorted(set(np.linspace(0, n - 1, min(k, n)).round().astype(int).tolist()))
 
 
-def _draw_psi(ax, run: Run, k: int, vmax: float, pos: np.ndarray):
+def _draw_psi(ax: Any, run: Run, k: int, vmax: float, pos: np.ndarray) -> Any:
     g = run.grid
     im = ax.imshow(run.psi(k).T, origin="lower", extent=_extent(g), vmin=0, vmax=vmax, cmap="viridis")
     ti = int(np.argmin(np.abs(run.ts["t"] - run.snap_t[k])))
@@ -195,7 +196,7 @@ def animation(run: Run, out: Path, frames: int = 60) -> Path:
     pos = run.positions()
     fig, ax = plt.subplots(figsize=(3.6, 5))
 
-    def draw(j):
+    def draw(j: int) -> None:
         ax.clear()
         _draw_psi(ax, run, ks[j], vmax, pos)
 

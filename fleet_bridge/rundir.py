@@ -149,7 +149,7 @@ class RunRecorder:
             self.event("warning", message=f"{100 * comp.dropped_fraction:.2f} % of the importance is seen from "
                                           "outside the drone grid and cannot be covered")
 
-    def _write_field(self):
+    def _write_field(self) -> None:
         sc = self.sc
         g = sc.grid
         data: dict[str, Any] = {"grid": np.array([g.x0, g.y0, g.cx, g.cy, g.nx, g.ny], float),
@@ -165,7 +165,7 @@ class RunRecorder:
         (self.dir / "plan.json").write_text(json.dumps(plan.summary(), indent=2))
         self.event("plan", chosen=plan.label, t_target_s=plan.t_target, wall_s=round(plan.wall_s, 2))
 
-    def event(self, kind: str, t: float | None = None, **fields) -> None:
+    def event(self, kind: str, t: float | None = None, **fields: object) -> None:
         rec = {"wall": time.time(), "event": kind}
         if t is not None:
             rec["t"] = t
@@ -227,7 +227,7 @@ class RunRecorder:
             f.flush()
         self.write_summary()
 
-    def write_summary(self, **extra) -> dict:
+    def write_summary(self, **extra: object) -> dict:
         comp = self.sc.compression
         s = self.summary.as_dict()
         s.update(dropped_mass=comp.dropped, dropped_fraction=comp.dropped_fraction, mass_total=comp.total,
@@ -266,7 +266,7 @@ class RunRecorder:
         return {"photos": len(ph), "photos_virtual": len(self.camera.rows), "photos_captured": len(self.captures),
                 "coverage_quality": {k: q[k] for k in QUALITY_KEYS}}
 
-    def close(self, **extra) -> dict:
+    def close(self, **extra: object) -> dict:
         if self._last_t is not None:
             self.save_latest(self._last_t)     # the next sortie (fly --continue) starts from the last tick
             if not self._snapped:              # the final psi is always on disk
@@ -283,10 +283,10 @@ class RunRecorder:
     def closed(self) -> bool:
         return self._log.closed
 
-    def __enter__(self):
+    def __enter__(self) -> RunRecorder:
         return self
 
-    def __exit__(self, *exc):
+    def __exit__(self, *exc: object) -> None:
         if not self.closed:
             if exc[0] is not None:
                 self.event("error", message=repr(exc[1]))

@@ -12,6 +12,7 @@ import logging
 import stat
 import time
 from pathlib import Path
+from typing import Any
 
 from mission.errors import InputError
 
@@ -44,7 +45,7 @@ def timestamp_now() -> int:
     return int((time.time() - EPOCH_2015) * 1e5)
 
 
-def secure(mav, key: bytes, link_id: int = 0) -> None:
+def secure(mav: Any, key: bytes, link_id: int = 0) -> None:
     """Sign everything ``mav`` packs, and make it refuse (as BAD_DATA) anything unsigned or signed otherwise."""
     s = mav.signing
     s.secret_key = key
@@ -54,6 +55,6 @@ def secure(mav, key: bytes, link_id: int = 0) -> None:
     s.allow_unsigned_callback = None
 
 
-def refused(m) -> bool:
+def refused(m: Any) -> bool:
     """A parsed message that is the codec's refusal of a signature (none, wrong, or replayed)."""
     return m.get_type() == "BAD_DATA" and "signature" in str(getattr(m, "reason", ""))

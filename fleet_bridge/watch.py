@@ -7,6 +7,7 @@ import logging
 import re
 import sys
 import time
+from typing import Any, TextIO
 
 from mission.errors import FleetBridgeError, InputError
 
@@ -18,7 +19,7 @@ log = logging.getLogger(__name__)
 CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f]")
 
 
-def printable(x) -> str:
+def printable(x: object) -> str:
     """Text from the broker as the terminal may show it: no escape sequences or other control characters."""
     return CONTROL.sub("?", str(x))
 
@@ -47,7 +48,7 @@ def render(missions: dict, invalid: int = 0) -> str:
 
 
 async def watch(broker: BrokerSettings | None, mission: str = "+", seconds: float | None = None,
-                out=sys.stdout, web: tuple[str, int] | None = None) -> dict:
+                out: TextIO = sys.stdout, web: tuple[str, int] | None = None) -> dict:
     """The terminal view; with ``web``, also the operator page fed from the same messages (read-only)."""
     if broker is None:
         raise InputError("watch needs --broker HOST[:PORT]")
@@ -65,7 +66,8 @@ async def watch(broker: BrokerSettings | None, mission: str = "+", seconds: floa
         await view.stop()
 
 
-async def _watch(broker: BrokerSettings, mission: str, seconds: float | None, out, live: LiveState | None) -> dict:
+async def _watch(broker: BrokerSettings, mission: str, seconds: float | None, out: TextIO,
+                 live: LiveState | None) -> dict:
     import aiomqtt
 
     check_mission_name(mission, wildcard=True)
@@ -75,7 +77,8 @@ async def _watch(broker: BrokerSettings, mission: str, seconds: float | None, ou
         raise FleetBridgeError(f"--broker {broker.host}:{broker.port}: cannot reach the broker: {e}") from None
 
 
-async def _listen(client, mission: str, seconds: float | None, out, live: LiveState | None) -> dict:
+async def _listen(client: Any, mission: str, seconds: float | None, out: TextIO,
+                  live: LiveState | None) -> dict:
     missions: dict = {}
     invalid = 0
     end = time.monotonic() + seconds if seconds else None

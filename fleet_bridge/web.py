@@ -72,7 +72,7 @@ def _plotly_js() -> Path:
     return Path(plotly.__file__).parent / "package_data" / "plotly.min.js"
 
 
-def _command_handler(token: str, commander: Commander | None):
+def _command_handler(token: str, commander: Commander | None) -> Callable[[web.Request], Awaitable[web.Response]]:
     """POST /api/command: a read-only view answers 501; else the bearer token, then the action."""
 
     async def command(req: web.Request) -> web.Response:

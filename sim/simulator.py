@@ -6,6 +6,7 @@ and run directories.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -47,7 +48,7 @@ class Trace:
         return {k: np.asarray(getattr(self, k)) for k in ("t", "J", "j_near", "p", "v", "I", "slack")}
 
 
-def simulate(sc: Scenario, observers: list[Observer], duration: float | None = None,
+def simulate(sc: Scenario, observers: Sequence[Observer], duration: float | None = None,
              progress: bool = False) -> int:
     """Fly the scenario; returns the number of ticks. psi integrates over each tick's dt."""
     m = sc.mission
