@@ -10,7 +10,7 @@ import math
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import tomli_w
 import yaml
@@ -49,14 +49,14 @@ class FieldConfig(_Model):
 
     @field_validator("flight_box")
     @classmethod
-    def _box(cls, v):
+    def _box(cls, v: Any) -> Any:
         if v is not None and not (v[1] > v[0] and v[3] > v[2] and all(math.isfinite(x) for x in v)):
             raise ValueError(f"needs [x0, x1, y0, y1] with x1 > x0 and y1 > y0, got {list(v)}")
         return v
 
     @field_validator("flight_margin")
     @classmethod
-    def _margin(cls, v):
+    def _margin(cls, v: Any) -> Any:
         if v != "auto" and v < 0:
             raise ValueError("must be >= 0 or 'auto'")
         return v
@@ -81,7 +81,7 @@ class SensingConfig(_Model):
 class ControllerConfig(_Model):
     @field_validator("gamma")
     @classmethod
-    def _gamma(cls, v):
+    def _gamma(cls, v: Any) -> Any:
         if v != "auto" and v < 0:
             raise ValueError("must be >= 0 or 'auto'")
         return v
@@ -115,7 +115,7 @@ class VirtualFieldConfig(_Model):
     target_z: float = 0.0
 
     @model_validator(mode="after")
-    def _above_horizon(self):
+    def _above_horizon(self) -> VirtualFieldConfig:
         if self.elevation_top_deg - self.elevation_bins * self.elevation_step_deg < -1e-9:
             raise ValueError(
                 f"elevation_bins * elevation_step_deg = {self.elevation_bins * self.elevation_step_deg} "
@@ -153,7 +153,7 @@ class ImportanceConfig(_Model):
     seed: int = 0
 
     @model_validator(mode="after")
-    def _source_given(self):
+    def _source_given(self) -> ImportanceConfig:
         if self.source == "raster" and not self.raster:
             raise ValueError("source = 'raster' needs importance.raster (a GeoTIFF, .npy or PNG)")
         if self.source == "psi0" and self.psi0 is None:
@@ -221,7 +221,7 @@ class CameraConfig(_Model):
     distance_m: float | None = Field(None, gt=0)    # when set, triggers by distance (interval_s is ignored)
 
     @model_validator(mode="after")
-    def _one_trigger(self):
+    def _one_trigger(self) -> CameraConfig:
         if self.interval_s is None and self.distance_m is None:
             raise ValueError("give camera.interval_s or camera.distance_m")
         if min(self.resolution) < 1:
@@ -255,7 +255,7 @@ class Mission(_Model):
     camera: CameraConfig | None = None      # photos and their coverage quality when set
 
     @model_validator(mode="after")
-    def _consistent(self):
+    def _consistent(self) -> Mission:
         dt = self.run.dt
         # Discrete-time forward invariance of the box and collision barriers at the tick rate.
         if self.controller.box_gain * dt > 1:
@@ -301,7 +301,7 @@ MAX_MISSION_BYTES = 1 << 20     # a mission file is a page of settings, not data
 class _NoAliasLoader(yaml.SafeLoader):
     """YAML without anchors and aliases: a mission needs none, and they make "billion laughs" files possible."""
 
-    def compose_node(self, parent, index):
+    def compose_node(self, parent: Any, index: Any) -> Any:
         if self.check_event(yaml.AliasEvent):
             raise yaml.YAMLError(f"aliases (*name) are not allowed in mission files, {self.peek_event().start_mark}")
         return super().compose_node(parent, index)

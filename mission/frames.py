@@ -9,6 +9,7 @@ import functools
 import math
 
 import numpy as np
+from numpy.typing import ArrayLike
 from pyproj import Transformer
 
 
@@ -24,7 +25,7 @@ def _topocentric(origin: tuple[float, float, float]) -> Transformer:
         f"+h_0={h0!r}")
 
 
-def _convert(a, b, c, origin: tuple[float, float, float], direction: str) -> tuple:
+def _convert(a: ArrayLike, b: ArrayLike, c: ArrayLike, origin: tuple[float, float, float], direction: str) -> tuple:
     lat0, lon0, h0 = origin
     t = _topocentric((float(lat0), float(lon0), float(h0)))
     if all(isinstance(v, float | int) for v in (a, b, c)):
@@ -33,13 +34,13 @@ def _convert(a, b, c, origin: tuple[float, float, float], direction: str) -> tup
     return t.transform(a, b, c, direction=direction)
 
 
-def geodetic_to_enu(lat, lon, alt, origin: tuple[float, float, float]) -> tuple:
+def geodetic_to_enu(lat: ArrayLike, lon: ArrayLike, alt: ArrayLike, origin: tuple[float, float, float]) -> tuple:
     """East, north, up (m) of WGS84 points (degrees, m above the ellipsoid) from ``origin`` (lat, lon, alt);
     scalars or arrays that broadcast."""
     return _convert(lat, lon, alt, origin, "FORWARD")
 
 
-def enu_to_geodetic(e, n, u, origin: tuple[float, float, float]) -> tuple:
+def enu_to_geodetic(e: ArrayLike, n: ArrayLike, u: ArrayLike, origin: tuple[float, float, float]) -> tuple:
     """The inverse of geodetic_to_enu: (lat, lon, alt)."""
     return _convert(e, n, u, origin, "INVERSE")
 
@@ -53,14 +54,14 @@ class FieldFrame:
         # rows: field (x, y) -> (east, north)
         self._R = np.array([[c, s], [-s, c]])
 
-    def to_field(self, lat, lon, alt) -> np.ndarray:
+    def to_field(self, lat: ArrayLike, lon: ArrayLike, alt: ArrayLike) -> np.ndarray:
         """(..., 3) field coordinates (x, y, z up) of WGS84 points."""
         e, n, u = geodetic_to_enu(lat, lon, alt, self.origin)
         en = np.stack([np.asarray(e, float), np.asarray(n, float)], axis=-1)
         xy = en @ self._R        # inverse rotation (R is orthonormal)
         return np.concatenate([xy, np.asarray(u, float)[..., None]], axis=-1)
 
-    def to_geodetic(self, x, y, z=0.0) -> tuple:
+    def to_geodetic(self, x: ArrayLike, y: ArrayLike, z: ArrayLike = 0.0) -> tuple:
         en = np.stack([np.asarray(x, float), np.asarray(y, float)], axis=-1) @ self._R.T
         return enu_to_geodetic(en[..., 0], en[..., 1], z, self.origin)
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -43,7 +44,7 @@ class RunningSummary:
             self.distance += float(np.nansum(np.hypot(*(p - self._last_p).T)))
         self._last_p = p.copy()
 
-    def resume_from(self, path) -> None:
+    def resume_from(self, path: str | Path) -> None:
         """Carry a crashed run's summary (JSON) over, so the resumed summary covers the whole mission."""
         import json
         from pathlib import Path

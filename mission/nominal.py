@@ -8,10 +8,15 @@ per tick bounded on large fields.
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from scipy.spatial import cKDTree
 
 from .grid import Grid
+
+if TYPE_CHECKING:
+    from .importance import ImportanceState
 
 
 class CentroidNominal:
@@ -55,7 +60,7 @@ class CentroidNominal:
         c[has, 1] = sy[has] / m[has]
         return c, m
 
-    def command(self, positions: np.ndarray, state) -> np.ndarray:
+    def command(self, positions: np.ndarray, state: ImportanceState) -> np.ndarray:
         c, _ = self.centroids(positions, state.psi)
         d = c - np.asarray(positions, dtype=float)
         norm = np.hypot(d[:, 0], d[:, 1])

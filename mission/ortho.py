@@ -51,7 +51,7 @@ class Raster:
         return pixel_size(self.transform)
 
 
-def pixel_size(t) -> float:
+def pixel_size(t: Any) -> float:
     """Ground size of a pixel side of an affine transform, m (square pixels assumed; rotation allowed)."""
     return math.sqrt(abs(t.a * t.e - t.b * t.d))
 
@@ -135,7 +135,7 @@ class Ortho:
     def __enter__(self) -> Ortho:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
     def _validity(self, data: np.ndarray, masks: np.ndarray, alpha: np.ndarray | None) -> np.ndarray:
@@ -146,7 +146,7 @@ class Ortho:
             valid &= ~np.all(data == self.nodata, axis=0)
         return valid
 
-    def _raster(self, data: np.ndarray, valid: np.ndarray, transform) -> Raster:
+    def _raster(self, data: np.ndarray, valid: np.ndarray, transform: Any) -> Raster:
         data[:, ~valid] = 0.0 if self.is_mask else np.nan        # in place: windows are large
         return Raster({n: data[i] for i, n in enumerate(self.names)}, valid, self.crs, transform, self.path)
 

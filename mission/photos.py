@@ -17,6 +17,7 @@ degrees of it otherwise).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -136,7 +137,7 @@ def _camera_axes(ph: Photos, heading_deg: float) -> tuple[np.ndarray, np.ndarray
     return axis, right, img_up
 
 
-def _chunks(n: int):
+def _chunks(n: int) -> Iterator[slice]:
     for a in range(0, n, CHUNK):
         yield slice(a, min(n, a + CHUNK))
 
@@ -154,7 +155,7 @@ def coverage_quality(points: np.ndarray, ph: Photos, cam: CameraConfig, heading_
     cos_min = math.cos(math.radians(MIN_OFF_NADIR_DEG))
     rays_sum = np.zeros((P, 3))
 
-    def visible(sl):
+    def visible(sl: slice) -> tuple[np.ndarray, np.ndarray]:
         d = points[None, :, :] - cams[sl, None, :]                  # (m, P, 3) camera -> point
         depth = np.einsum("mpk,mk->mp", d, axis[sl])
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -181,7 +182,8 @@ def coverage_quality(points: np.ndarray, ph: Photos, cam: CameraConfig, heading_
     return _summary(points, views, sectors, tri, len(ph))
 
 
-def _farthest(points, cams, visible, ref: np.ndarray, m: int) -> np.ndarray:
+def _farthest(points: np.ndarray, cams: np.ndarray, visible: Callable[[slice], tuple[np.ndarray, np.ndarray]],
+              ref: np.ndarray, m: int) -> np.ndarray:
     """Per point, the visible ray with the smallest dot product with ``ref`` (P, 3)."""
     best = np.full(len(points), np.inf)
     out = ref.copy()

@@ -66,7 +66,8 @@ def mean_filter(mask: np.ndarray, valid: np.ndarray, radius: int) -> np.ndarray:
     return np.where(valid, out, np.nan)
 
 
-def row_heading(mask: np.ndarray, valid: np.ndarray, transform, max_side: int = 512, pad: int = 4) -> float:
+def row_heading(mask: np.ndarray, valid: np.ndarray, transform: Any, max_side: int = 512,
+                pad: int = 4) -> float:
     """Bearing of the crop rows (degrees clockwise from grid north, in [0, 180)).
 
     The rows are the strongest periodic structure of the canopy mask: the peak of
@@ -85,7 +86,7 @@ def row_heading(mask: np.ndarray, valid: np.ndarray, transform, max_side: int = 
     P[r < 2.0 / max(h, w)] = 0       # below two periods across the image: not rows
     iy, ix = np.unravel_index(np.argmax(P), P.shape)
     # parabolic refinement of the peak
-    def sub(a, i, axis):
+    def sub(a: np.ndarray, i: int | np.integer, axis: int) -> float:
         if 0 < i < n - 1:
             l_, c_, r_ = (a[i - 1, ix], a[i, ix], a[i + 1, ix]) if axis == 0 else (a[iy, i - 1], a[iy, i], a[iy, i + 1])
             den = l_ - 2 * c_ + r_
@@ -109,7 +110,7 @@ class FieldGrid:
     extent: tuple[float, float]      # (width across rows, length along rows), m
 
 
-def field_grid(valid: np.ndarray, transform, heading: float, cell: float) -> FieldGrid:
+def field_grid(valid: np.ndarray, transform: Any, heading: float, cell: float) -> FieldGrid:
     """The smallest field-frame grid of ``cell`` metres covering the valid pixels."""
     from affine import Affine
 
@@ -170,7 +171,7 @@ class PriorityResult:
     windows: int
 
 
-def _field_mean(fg: FieldGrid, src_transform, values: np.ndarray, valid: np.ndarray, pixel: float,
+def _field_mean(fg: FieldGrid, src_transform: Any, values: np.ndarray, valid: np.ndarray, pixel: float,
                 acc: tuple[np.ndarray, np.ndarray], rows_per_chunk: int = 256) -> None:
     """Accumulate valid pixels into the field cells their area falls in (k x k sub-points per pixel).
 

@@ -17,8 +17,12 @@ z_c exactly (weight 1).
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from .config import Mission
 
 ALTITUDE_BAND = 2.0     # m off z_c: beyond, a drone adds nothing
 
@@ -36,7 +40,7 @@ def exposure(z: np.ndarray, z_c: float, sigma: float, lowest_deg: float = 60.0) 
     return np.where(dz <= ALTITUDE_BAND, w, 0.0)
 
 
-def lowest_for(m) -> float:
+def lowest_for(m: Mission) -> float:
     """The mission's worst-case view elevation, for ``exposure`` (m: a mission.config.Mission)."""
     vf = m.virtual_field
     return lowest_elevation_deg(vf.elevation_top_deg, vf.elevation_bins, vf.elevation_step_deg)

@@ -10,19 +10,23 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .priority import PriorityError
 
+if TYPE_CHECKING:
+    from .ortho import Raster
+
 BANDS = ("B", "G", "R", "RE", "NIR")
 
 
-def _net():
+def _net() -> Any:
     import torch
     from torch import nn
 
-    def block(i, o):
+    def block(i: int, o: int) -> Any:
         return nn.Sequential(nn.Conv2d(i, o, 3, padding=1), nn.BatchNorm2d(o), nn.ReLU(inplace=True),
                              nn.Conv2d(o, o, 3, padding=1), nn.BatchNorm2d(o), nn.ReLU(inplace=True))
 
@@ -35,7 +39,7 @@ def _net():
             self.u1, self.d1 = nn.ConvTranspose2d(2 * c, c, 2, stride=2), block(2 * c, c)
             self.out = nn.Conv2d(c, 1, 1)
 
-        def forward(self, x):
+        def forward(self, x: Any) -> Any:
             a = self.e1(x)
             b = self.e2(self.pool(a))
             m = self.mid(self.pool(b))
@@ -46,14 +50,14 @@ def _net():
     return UNet
 
 
-def _stack(r) -> np.ndarray:
+def _stack(r: Raster) -> np.ndarray:
     missing = [b for b in BANDS if b not in r.data]
     if missing:
         raise PriorityError(f"{r.path}: the U-Net needs bands {','.join(BANDS)}; missing {','.join(missing)}")
     return np.stack([np.where(r.valid, r.data[b], 0.0) for b in BANDS]).astype(np.float32)
 
 
-def train(r, labels: np.ndarray, out: str | Path, steps: int = 300, tile: int = 64, batch: int = 16,
+def train(r: Raster, labels: np.ndarray, out: str | Path, steps: int = 300, tile: int = 64, batch: int = 16,
           seed: int = 0, source: str = "") -> dict:
     """Train on random tiles of a raster with per-pixel labels (valid pixels only); export ONNX."""
     try:
@@ -111,7 +115,7 @@ def train(r, labels: np.ndarray, out: str | Path, steps: int = 300, tile: int = 
             "loss_last": float(np.mean(losses[-20:])), "tiles": len(keep)}
 
 
-def segment_unet(r, model: str | Path, tile: int = 512) -> np.ndarray:
+def segment_unet(r: Raster, model: str | Path, tile: int = 512) -> np.ndarray:
     """Canopy mask from an ONNX U-Net (no torch): onnxruntime, or OpenCV DNN without it."""
     model = Path(model)
     if not model.exists():
@@ -130,7 +134,7 @@ def segment_unet(r, model: str | Path, tile: int = 512) -> np.ndarray:
         meta = {p.key: p.value for p in onnx.load(str(model)).metadata_props}
         dnn = cv2.dnn.readNetFromONNX(str(model))
 
-        def run(a):
+        def run(a: np.ndarray) -> np.ndarray:
             dnn.setInput(a)
             return dnn.forward()
     mean = np.array(json.loads(meta["mean"]), np.float32)[:, None, None]

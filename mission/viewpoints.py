@@ -30,7 +30,7 @@ class AngleBins:
     elevation_step: float = np.pi / 30
     elevation_top: float = np.pi / 2
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.elevation_top - self.n_elevation * self.elevation_step <= 0:
             raise ValueError("elevation bins must stay above the horizon (theta_v > 0)")
 
@@ -57,7 +57,8 @@ class AngleBins:
         return self.n_azimuth * self.n_elevation
 
 
-def zeta(x, y, z, theta_h, theta_v, z_c: float):
+def zeta(x: np.ndarray | float, y: np.ndarray | float, z: np.ndarray | float, theta_h: np.ndarray | float,
+         theta_v: np.ndarray | float, z_c: float) -> tuple[np.ndarray, np.ndarray]:
     """Drone-plane position from which target (x, y, z) is seen at angles (theta_h, theta_v)."""
     r = (z_c - np.asarray(z, dtype=float)) / np.tan(theta_v)
     return x + r * np.cos(theta_h), y + r * np.sin(theta_h)
@@ -101,7 +102,7 @@ class VirtualField:
     z_c: float
     target_z: float | np.ndarray = 0.0
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.phi0.shape != self.ground.shape:
             raise ValueError(f"phi0 has shape {self.phi0.shape}, the ground grid {self.ground.shape}")
         if np.any(np.asarray(self.target_z) >= self.z_c):

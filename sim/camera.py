@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import ClassVar, Protocol
+from typing import Any, ClassVar, Protocol
 
 from pymavlink.dialects.v20 import common as mav
 
@@ -77,7 +77,7 @@ class EmulatedCamera:
         return int(self.v.model.t * 1000) & 0xFFFFFFFF
 
     # -- commands --------------------------------------------------------------
-    def command(self, m, p: list[float]) -> None:
+    def command(self, m: Any, p: list[float]) -> None:
         cmd = m.command
         result, follow = mav.MAV_RESULT_ACCEPTED, None
         if cmd == mav.MAV_CMD_REQUEST_MESSAGE:

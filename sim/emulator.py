@@ -14,7 +14,9 @@ import random
 import struct
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 from pymavlink.dialects.v20 import common as mav
 
@@ -103,7 +105,7 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
             codec.signing.sign_outgoing = True
             codec.signing.timestamp = int((time.time() - 1420070400) * 1e5)
 
-    def connection_made(self, transport):
+    def connection_made(self, transport: Any) -> None:
         self.transport = transport
 
     @property
@@ -133,7 +135,7 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
         if self.transport is not None and not self.transport.is_closing():
             self.transport.sendto(buf, self.target)
 
-    def datagram_received(self, data: bytes, addr) -> None:
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
         self.stats.rx_packets += 1
         if self.silent:
             return
@@ -165,10 +167,10 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
                 self.stats.rx_bad += 1
 
     # -- incoming ------------------------------------------------------------
-    def _for_me(self, m) -> bool:
+    def _for_me(self, m: Any) -> bool:
         return getattr(m, "target_system", 0) in (0, self.sysid)
 
-    def _handle(self, m) -> None:
+    def _handle(self, m: Any) -> None:
         kind = m.get_type()
         if kind == "PING" and m.target_system == 0:
             self.tx.ping_send(m.time_usec, m.seq, m.get_srcSystem(), m.get_srcComponent())
@@ -177,13 +179,13 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
         elif kind in _HANDLERS and self._for_me(m):
             _HANDLERS[kind](self, m)
 
-    def _command_long(self, m) -> None:
+    def _command_long(self, m: Any) -> None:
         self._route_command(m, False)
 
-    def _command_int(self, m) -> None:
+    def _command_int(self, m: Any) -> None:
         self._route_command(m, True)
 
-    def _ftp(self, m) -> None:
+    def _ftp(self, m: Any) -> None:
         """MAVLink FTP as this PX4 build answers a ground station: no file system behind it, so every open is
         NAK FileNotFound (MAVProxy then reads the parameters with PARAM_REQUEST_LIST) and a session that
         was never opened is NAK InvalidSession; other requests are NAK UnknownCommand."""
@@ -209,7 +211,7 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
             target = (float(n), float(e))
         self.model.takeoff(alt, target)
 
-    def _route_command(self, m, is_int: bool) -> None:
+    def _route_command(self, m: Any, is_int: bool) -> None:
         """Commands to the camera component go to it (or nowhere, without one); the rest to the autopilot."""
         if getattr(m, "target_component", 0) != CAMERA_ID:
             self._command(m, is_int)
@@ -217,7 +219,7 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
             self.camera.command(m, [m.param1, m.param2, m.param3, m.param4, m.x if is_int else m.param5,
                                     m.y if is_int else m.param6, m.z if is_int else m.param7])
 
-    def _setpoint(self, m) -> None:
+    def _setpoint(self, m: Any) -> None:
         now = time.monotonic()
         if self._pending_sp is None:
             self._pending_sp = now
@@ -229,7 +231,7 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
         except Refused:
             pass
 
-    def _command(self, m, is_int: bool) -> None:
+    def _command(self, m: Any, is_int: bool) -> None:
         cmd = m.command
         self.stats.commands[cmd] = self.stats.commands.get(cmd, 0) + 1
         p = [m.param1, m.param2, m.param3, m.param4, m.x if is_int else m.param5,
@@ -321,7 +323,7 @@ _HANDLERS = {"COMMAND_LONG": EmulatedVehicle._command_long, "COMMAND_INT": Emula
              "MISSION_CLEAR_ALL": lambda ev, m: ev.fence.clear(m)}
 
 
-def _factory(ev: EmulatedVehicle):
+def _factory(ev: EmulatedVehicle) -> Callable[[], EmulatedVehicle]:
     """The protocol factory create_datagram_endpoint wants, for an endpoint made beforehand."""
     return lambda: ev
 
@@ -386,10 +388,10 @@ class EmulatedFleet:
             if ev.transport:
                 ev.transport.close()
 
-    async def __aenter__(self):
+    async def __aenter__(self) -> EmulatedFleet:
         return await self.start()
 
-    async def __aexit__(self, *exc):
+    async def __aexit__(self, *exc: object) -> None:
         await self.stop()
 
     async def _run(self) -> None:

@@ -53,7 +53,7 @@ class EmulatorProcess:
         except EOFError:
             return f"the emulator process exited at start (exit code {self._proc.exitcode})"
 
-    async def __aexit__(self, *exc) -> None:
+    async def __aexit__(self, *exc: object) -> None:
         if self._conn is not None:
             self._conn.close()                           # the vehicles stop on its end of file
         if self._proc is not None:

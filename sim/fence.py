@@ -55,7 +55,7 @@ class FenceStore:
         self._ended: tuple[int, int] | None = None     # (last item's seq, result) of the last upload
 
     # -- upload ------------------------------------------------------------
-    def count(self, m) -> None:
+    def count(self, m: Any) -> None:
         peer = (m.get_srcSystem(), m.get_srcComponent())
         if m.mission_type != FENCE:
             self._ack(peer, m.mission_type, mav.MAV_MISSION_UNSUPPORTED)
@@ -66,7 +66,7 @@ class FenceStore:
         self.upload = Upload(m.count, peer)
         self._ask()
 
-    def item(self, m) -> None:
+    def item(self, m: Any) -> None:
         up = self.upload
         if m.mission_type != FENCE:
             return
@@ -121,17 +121,17 @@ class FenceStore:
         self.model.fence = local_polygon([(it.x * 1e-7, it.y * 1e-7) for it in items], self.home)
         self._ack(peer, FENCE, mav.MAV_MISSION_ACCEPTED)
 
-    def clear(self, m) -> None:
+    def clear(self, m: Any) -> None:
         if m.mission_type in (FENCE, mav.MAV_MISSION_TYPE_ALL):
             self.items, self.model.fence = [], None
         self._ack((m.get_srcSystem(), m.get_srcComponent()), m.mission_type, mav.MAV_MISSION_ACCEPTED)
 
     # -- download ------------------------------------------------------------
-    def request_list(self, m) -> None:
+    def request_list(self, m: Any) -> None:
         n = len(self.items) if m.mission_type == FENCE else 0
         self.tx.mission_count_send(m.get_srcSystem(), m.get_srcComponent(), n, m.mission_type)
 
-    def request(self, m) -> None:
+    def request(self, m: Any) -> None:
         if m.mission_type != FENCE or not 0 <= m.seq < len(self.items):
             self._ack((m.get_srcSystem(), m.get_srcComponent()), m.mission_type, mav.MAV_MISSION_INVALID_SEQUENCE)
             return

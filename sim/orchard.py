@@ -82,7 +82,7 @@ BANDS = ("B", "G", "R", "RE", "NIR")
 
 def synth_orthomosaic(size: tuple[float, float] = (30.0, 40.0), pixel: float = 0.05, heading_deg: float = 0.0,
                       origin: tuple[float, float] = (44.590556, 7.491667), crs: str = "utm", seed: int = 0,
-                      margin: float = 4.0):
+                      margin: float = 4.0) -> tuple[np.ndarray, np.ndarray, dict, OrchardLayout]:
     """A multispectral orthomosaic of a synthetic orchard, its canopy mask and where it lies.
 
     The field (``size`` m, rows along its long side at ``heading_deg`` clockwise from north) is a
@@ -153,7 +153,7 @@ def _canopy_at(layout: OrchardLayout, x: np.ndarray, y: np.ndarray) -> np.ndarra
     return out
 
 
-def _to_wgs84(bands, mask, profile):
+def _to_wgs84(bands: np.ndarray, mask: np.ndarray, profile: dict) -> tuple[np.ndarray, np.ndarray, dict]:
     from rasterio.warp import Resampling, calculate_default_transform, reproject
 
     src_crs, t = profile["crs"], profile["transform"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import struct
+from typing import Any
 
 from pymavlink.dialects.v20 import common as mav
 
@@ -21,18 +22,18 @@ class ParamServer:
     def __init__(self, tx: mav.MAVLink, model: Vehicle):
         self.tx, self.model = tx, model
 
-    def request_list(self, _m) -> None:
+    def request_list(self, _m: Any) -> None:
         for i, name in enumerate(PARAMS):
             self._value(name, i)
 
-    def read(self, m) -> None:
+    def read(self, m: Any) -> None:
         names = list(PARAMS)
         wanted = param_name(m.param_id) if m.param_index < 0 else (
             names[m.param_index] if m.param_index < len(names) else None)
         if wanted in PARAMS:
             self._value(wanted, names.index(wanted))
 
-    def set(self, m) -> None:
+    def set(self, m: Any) -> None:
         name = param_name(m.param_id)
         if name in PARAMS:
             value = m.param_value

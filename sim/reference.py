@@ -15,7 +15,8 @@ from mission.nominal import CentroidNominal
 from mission.scenario import Scenario
 
 
-def dense_terms(p: np.ndarray, X: np.ndarray, psi: np.ndarray, sigma: float, delta: float):
+def dense_terms(p: np.ndarray, X: np.ndarray, psi: np.ndarray, sigma: float,
+                delta: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """I, g, drift and max_i l over all cells: the distance of every cell to every drone, its Voronoi owner
     by argmin, and the owner's sensing (the largest, all drones having one sigma) summed per owner."""
     dx = p[:, 0, None] - X[None, :, 0]
@@ -34,7 +35,7 @@ def dense_terms(p: np.ndarray, X: np.ndarray, psi: np.ndarray, sigma: float, del
 
 
 def reference_command(ctrl: CoverageController, p: np.ndarray, state: ImportanceState, X: np.ndarray,
-                      u_nom: np.ndarray | None = None, terms: tuple | None = None):
+                      u_nom: np.ndarray | None = None, terms: tuple | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Velocities (N, 2) and slacks (N,) from per-drone CVXOPT QPs; ``terms``: this tick's dense_terms, when
     the caller has them (a tick needs them once, for the QPs and the decay)."""
     from cvxopt import matrix, solvers

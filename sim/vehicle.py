@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -240,7 +241,7 @@ class Vehicle:
         last = self.stats.last_t
         return last is not None and self.t - last < 0.5
 
-    def offboard_setpoint(self, frame: int, type_mask: int, pos, vel) -> None:
+    def offboard_setpoint(self, frame: int, type_mask: int, pos: Sequence[float], vel: Sequence[float]) -> None:
         """SET_POSITION_TARGET_LOCAL_NED; body frames are turned by the current yaw."""
         if frame not in (FRAME_LOCAL_NED, FRAME_LOCAL_OFFSET_NED, FRAME_BODY_NED, FRAME_BODY_OFFSET_NED):
             raise Refused(DENIED, f"frame {frame} unsupported")
