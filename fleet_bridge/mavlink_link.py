@@ -148,6 +148,7 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
         await asyncio.gather(*self._tasks, return_exceptions=True)
         if self.transport:
             self.transport.close()
+            await asyncio.sleep(0)     # the socket closes on the loop's next turn: closed when close returns
         if self.tlog:
             self.tlog.close()
 

@@ -274,6 +274,9 @@ FENCE_TOLERANCES = {
     "offboard": ("same", None),
     "breach_mode": ("same", None),
     "geofence_said": ("same", None),
-    "stopped_past_fence_m": ("abs", 1.5),
+    # PX4 SIH's own spread from the same 3 m/s breach, 11 runs (tests/bench/px4.py fence, 2026-12-17/18): 1.9,
+    # 1.9, 1.9, 2.0, 2.1, 2.1, 3.3, 4.0, 4.9, 5.1, 5.2 m (two modes: about 2 m, and 4-5 m); the emulator stops
+    # 2.5 m past, inside it. The tolerance is that spread, so PX4's far mode is not a failure
+    "stopped_past_fence_m": ("abs", 3.0),
     "land": ("same", None),
 }

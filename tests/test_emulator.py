@@ -24,14 +24,6 @@ from sim.px4 import Mode
 
 from .conftest import free_udp_base
 
-# real-time UDP with injected loss (20 %): one more try, as for the real autopilot (the race that needed it last,
-# OFFBOARD asked for before a lossy link had carried any setpoint, is fixed in _fly)
-pytestmark = pytest.mark.flaky(reruns=1)
-
-# Real-time flights over UDP on a shared 2-core machine: a test that loses a race with the scheduler is
-# run once more (the same assertions); a real defect fails both times.
-
-
 
 async def _mavsdk_system(port: int):
     sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))

@@ -416,7 +416,7 @@ async def test_a_setpoint_send_that_fails_is_reported_and_the_stream_goes_on(tmp
     and the stream keeps going: the vehicle stays in OFFBOARD and in the mission."""
     m = small_mission()
 
-    def flaky_send(mgr):
+    def failing_send(mgr):
         ln = mgr.fleet[1].link
         real, calls = ln._send, {"n": 0}
 
@@ -427,7 +427,7 @@ async def test_a_setpoint_send_that_fails_is_reported_and_the_stream_goes_on(tmp
             real(target)
         ln._send = send
     s = await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.3, time_limit=60),
-                   on_manager=flaky_send)
+                   on_manager=failing_send)
     ev = events(tmp_path)
     faults = [e for e in ev if e["event"] == "stream_fault"]
     assert faults and faults[0]["vehicle"] == 2 and "send failed" in faults[0]["error"]

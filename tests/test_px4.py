@@ -37,10 +37,6 @@ pytestmark = [
     pytest.mark.skipif(not PACKAGE or not Path(PACKAGE).exists(),
                        reason="no PX4 SITL package: set FLEET_BRIDGE_PX4_SITL to a PX4 SITL tree or its .tar.gz"),
     pytest.mark.xdist_group("px4-ports"),      # PX4 SITL's fixed ports: one test at a time on one worker
-    # the real autopilot varies run to run beyond the conformance tolerances (PX4 SIH stopped 3.3 m and once
-    # 4.9 m past the fence from the same 3 m/s breach): one more flight for its tests, until those tolerances
-    # come from a measured spread of PX4's own runs
-    pytest.mark.flaky(reruns=1),
 ]
 
 
