@@ -3,7 +3,7 @@ conformance session (tests/conformance.py) against PX4 and the emulator.
 
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py            # the three-way mission (about 2 min)
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py setpoints  # the probe mission per setpoint mode
-    FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py orchard    # the orchard preset per mode (25 min)
+    FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py orchard [velocity]   # the orchard per mode (25 min)
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py conformance
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py soak --runs 20   # 20 small missions per backend
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py fence --runs 8   # PX4's spread at a geofence
@@ -81,10 +81,10 @@ def orchard_row(kind: str, run: Path) -> dict:
     return row
 
 
-async def orchard(package: str) -> list[dict]:
+async def orchard(package: str, modes: tuple[str, ...] = ("trajectory", "velocity")) -> list[dict]:
     """The orchard preset (300 s) on 3 PX4 SIH vehicles and on the emulator (2x), per setpoint mode."""
     m = load_mission(preset="orchard", overrides={"run": {"duration": 300.0}})
-    return await per_mode(package, m, m.flight.model_copy(update={"end_fraction": 0.0}), 2.0, orchard_row)
+    return await per_mode(package, m, m.flight.model_copy(update={"end_fraction": 0.0}), 2.0, orchard_row, modes)
 
 
 async def setpoint_modes(package: str) -> list[dict]:
@@ -93,11 +93,12 @@ async def setpoint_modes(package: str) -> list[dict]:
     return await per_mode(package, m, FlightConfig(end_fraction=0.0, time_limit=SECONDS), 1.0, summary_row)
 
 
-async def per_mode(package: str, m, flight: FlightConfig, speed: float, row) -> list[dict]:
+async def per_mode(package: str, m, flight: FlightConfig, speed: float, row,
+                   modes: tuple[str, ...] = ("trajectory", "velocity")) -> list[dict]:
     """The mission with each setpoint mode, on the emulator at ``speed`` and on 3 PX4 SITL vehicles."""
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for mode in ("trajectory", "velocity"):
+        for mode in modes:
             fs = flight.model_copy(update={"setpoint": mode})
             out = Path(tmp) / mode
             await demo(3, out / "emu", "mavsdk", free_udp_base(3), speed_factor=speed, mission=m, settings=fs)
@@ -237,8 +238,9 @@ if __name__ == "__main__":
     with stdout_to_stderr():
         if sys.argv[1:] == ["conformance"]:
             out = [asyncio.run(conformance_run(package))]
-        elif sys.argv[1:] == ["orchard"]:
-            out = [{"bench": "px4-orchard", **row} for row in asyncio.run(orchard(package))]
+        elif sys.argv[1:2] == ["orchard"]:      # orchard [MODE ...]: the setpoint modes to fly (default both)
+            out = [{"bench": "px4-orchard", **row} for row in asyncio.run(orchard(package, tuple(sys.argv[2:])
+                                                                                   or ("trajectory", "velocity")))]
         elif sys.argv[1:] == ["setpoints"]:
             out = [{"bench": "px4-setpoints", **row} for row in asyncio.run(setpoint_modes(package))]
         else:
