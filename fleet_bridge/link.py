@@ -261,11 +261,12 @@ class VehicleLink(ABC):
         """Put one setpoint on the link (the backends' offboard message)."""
         raise LinkError(f"{self}: this link cannot stream setpoints")
 
-    def _send_counted(self, target: Target) -> None:
-        """One send; a fault in it is counted and kept in ``stream_error`` for the manager to report, and
-        the stream goes on (a silent stream would hand the vehicle to its offboard-loss failsafe)."""
+    def _send_counted(self, target: Target | None = None) -> None:
+        """One send (the current setpoint by default); a fault in it, or in working out what to send, is
+        counted and kept in ``stream_error`` for the manager to report, and the stream goes on (a silent
+        stream would hand the vehicle to its offboard-loss failsafe)."""
         try:
-            self._send(target)
+            self._send(self.current_setpoint() if target is None else target)
         except Exception as e:
             self.stream_faults += 1
             self.stream_error = repr(e)
@@ -274,7 +275,7 @@ class VehicleLink(ABC):
         """The setpoint stream, while ``streaming``."""
         while True:
             if self.streaming:
-                self._send_counted(self.current_setpoint())
+                self._send_counted()
             await asyncio.sleep(1.0 / SETPOINT_STREAM_HZ)
 
     async def wait_for(self, cond: Callable[[], bool], timeout: float, what: str) -> None:

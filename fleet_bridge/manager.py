@@ -194,9 +194,9 @@ class MissionManager:
                 up = True
             else:
                 up = await takeoff.take_off(self.crew, self.m.fleet.z_c)
-            if up:
-                await takeoff.offboard(self.crew, self.steering)
-                await takeoff.cameras_on(self.crew, self.m.camera, self.rec)
+            if up:      # the cameras start while offboard is entered (a vehicle without one costs 2 s)
+                await asyncio.gather(takeoff.offboard(self.crew, self.steering),
+                                     takeoff.cameras_on(self.crew, self.m.camera, self.rec))
                 await self._cover()
         finally:
             await self._cameras_off()

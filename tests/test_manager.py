@@ -34,8 +34,12 @@ async def test_mission_flies_lands_and_keeps_its_guarantees(tmp_path):
     fleets = []
     await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.3, time_limit=120),
                on_fleet=fleets.append)
-    kinds = [e["event"] for e in events(tmp_path) if e["event"] != "phase"]
+    every = [e["event"] for e in events(tmp_path)]
+    kinds = [k for k in every if k not in ("phase", "camera_virtual", "camera_start")]
     assert kinds[:7] == ["start", "preflight", "fence", "arming", "takeoff", "at_altitude", "offboard"]
+    # the cameras start while offboard is entered, and before the coverage
+    cams = [i for i, k in enumerate(every) if k.startswith("camera_")]
+    assert cams and max(cams) < every.index("coverage_start") and min(cams) > every.index("at_altitude")
     assert "coverage_done" in kinds and kinds[-2:] == ["landed", "end"]
     for sysid in (1, 2, 3):       # every vehicle through the whole lifecycle, in order
         assert phases(tmp_path, sysid) == ["ready", "armed", "taking_off", "at_altitude", "in_coverage", "ending",
