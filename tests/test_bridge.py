@@ -3,6 +3,7 @@
 The manager's fault logic is tested in virtual time on in-memory vehicles (test_manager.py);
 these flights prove the real backends, the emulator and the sockets together.
 """
+import contextlib
 import csv
 import json
 import signal
@@ -46,6 +47,23 @@ def events(out):
 def phases(out, sysid: int) -> list[str]:
     """One vehicle's lifecycle phases, in the order the run's events record them."""
     return [e["phase"] for e in events(out) if e["event"] == "phase" and e["vehicle"] == sysid]
+
+
+@contextlib.contextmanager
+def emulate_process(*args: str):
+    """`fleet-bridge emulate --vehicles 3 ARGS` in a process of its own, as a user starts it; yields the three
+    `--vehicle` options that reach it, and stops it with SIGINT at the end."""
+    base = free_udp_base(3)
+    emu = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "emulate", "--vehicles", "3", "--listen-base",
+                            "0", "--base-port", str(base), *args], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                           text=True)
+    try:
+        for _ in range(4):
+            emu.stdout.readline()
+        yield [a for i in range(3) for a in ("--vehicle", f"udpin://0.0.0.0:{base + i}")]
+    finally:
+        emu.send_signal(signal.SIGINT)
+        emu.wait(timeout=30)
 
 
 def check_flight(out, fleet, m, end_fraction, settings_margin=0.0):
@@ -232,14 +250,7 @@ def test_fly_refuses_risky_autopilot_settings_unless_accepted_or_fixed(tmp_path)
     recommended value on each autopilot and reads it back, after which a plain `fly` passes."""
     m = tmp_path / "m.toml"
     m.write_text('preset = "ifac2022"\n')
-    base = free_udp_base(3)
-    emu = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "emulate", "--vehicles", "3", "--listen-base", "0", "--base-port",
-                            str(base), "--home", "44.590556,7.491717,0", "--spacing", "2.5"],
-                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    try:
-        for _ in range(4):
-            emu.stdout.readline()
-        vehicles = [a for i in range(3) for a in ("--vehicle", f"udpin://0.0.0.0:{base + i}")]
+    with emulate_process("--home", "44.590556,7.491717,0", "--spacing", "2.5") as vehicles:
         refused = subprocess.run([sys.executable, "-m", "fleet_bridge.cli", "fly", str(m), *vehicles, "--backend",
                                   "pymavlink", "--dry-run", "--out", str(tmp_path / "a")],
                                  capture_output=True, text=True, timeout=90)
@@ -250,9 +261,6 @@ def test_fly_refuses_risky_autopilot_settings_unless_accepted_or_fixed(tmp_path)
                                         "pymavlink", "--dry-run", *flag, "--out", str(tmp_path / d)],
                                        capture_output=True, text=True, timeout=90)
                         for flag, d in ((["--set-params"], "c"), ([], "d")))
-    finally:
-        emu.send_signal(signal.SIGINT)
-        emu.wait(timeout=30)
     assert refused.returncode == 3, refused.stdout + refused.stderr
     assert "FAIL vehicle 1 COM_OBL_RC_ACT: 0; RISK: a lost offboard link" in refused.stdout
     assert "fly --accept-risk" in refused.stdout
@@ -312,21 +320,12 @@ def test_a_pilot_who_takes_over_during_take_off_keeps_the_vehicle(tmp_path):
     m = tmp_path / "m.toml"
     m.write_text('preset = "ifac2022"\nname = "small"\n[field]\nx = [0.0, 20.0]\ny = [0.0, 20.0]\n'
                  '[fleet]\nstart = [[4.0, 2.0], [8.0, 2.0], [12.0, 2.0]]\n[run]\nduration = 40.0\n')
-    base, stats = free_udp_base(3), tmp_path / "stats.json"
-    emu = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "emulate", "--vehicles", "3", "--listen-base",
-                            "0", "--base-port", str(base), "--mission", str(m), "--speed-factor", "2",
-                            "--rc-takeover-at", "1:15", "--stats-json", str(stats)],
-                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    try:
-        for _ in range(4):
-            emu.stdout.readline()
-        vehicles = [a for i in range(3) for a in ("--vehicle", f"udpin://0.0.0.0:{base + i}")]
+    stats = tmp_path / "stats.json"
+    with emulate_process("--mission", str(m), "--speed-factor", "2", "--rc-takeover-at", "1:15", "--stats-json",
+                         str(stats)) as vehicles:
         r = subprocess.run([sys.executable, "-m", "fleet_bridge.cli", "fly", str(m), *vehicles, "--backend",
                             "pymavlink", "--accept-risk", "--no-status", "--out", str(tmp_path / "run")],
                            capture_output=True, text=True, timeout=240)
-    finally:
-        emu.send_signal(signal.SIGINT)
-        emu.wait(timeout=30)
     assert r.returncode == 0, r.stdout + r.stderr
     last = r.stdout.strip().splitlines()[-1]
     assert last.startswith("outcome completed") and "vehicle 1 pilot" in last, last

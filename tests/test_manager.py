@@ -319,24 +319,32 @@ async def test_a_vehicle_that_never_enters_offboard_is_given_up_after_three_requ
     assert s["outcome"] == "incomplete"
 
 
+async def fly_with_faults(tmp_path, faults: dict[int, dict], end_fraction: float = 0.3, time_limit: float = 60):
+    """The small mission on the in-memory fleet, ``faults`` ({vehicle index: {Faults field: value}}) set before
+    it starts; the summary and the fleet."""
+    fleets = []
+
+    def arm(fleet):
+        fleets.append(fleet)
+        for k, fs in faults.items():
+            for name, value in fs.items():
+                setattr(fleet.vehicles[k].faults, name, value)
+    s = await demo(3, tmp_path, "memory", mission=small_mission(), on_fleet=arm,
+                   settings=FlightConfig(end_fraction=end_fraction, time_limit=time_limit))
+    return s, fleets[0]
+
+
 async def test_a_link_that_fades_out_for_3_s_leaves_the_vehicle_to_its_failsafe(tmp_path):
     """Vehicle 2's link drops both ways for 3 s mid-coverage: it is lost after silent_after, its autopilot's
     offboard-loss failsafe takes it (RTL, no RC), and when it reports again it is that failsafe's, never the
     bridge's again; the others finish and the run is not called lost."""
-    m = small_mission()
-    fleets = []
-
-    def drop(fleet):
-        fleets.append(fleet)
-        fleet.vehicles[1].faults.silent_at, fleet.vehicles[1].faults.silent_for = 20.0, 3.0
-    s = await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.0, time_limit=40),
-                   on_fleet=drop)
+    s, fleet = await fly_with_faults(tmp_path, {1: {"silent_at": 20.0, "silent_for": 3.0}}, 0.0, 40)
     ev = events(tmp_path)
     back = [e for e in ev if e["event"] == "vehicle_back"]
     assert len(back) == 1 and back[0]["vehicle"] == 2 and back[0]["mode"] == "RTL" and back[0]["armed"]
     assert phases(tmp_path, 2)[-3:] == ["in_coverage", "lost", "failsafe"]
     assert 2 not in next(e for e in ev if e["event"] == "ending")["vehicles"]
-    v = fleets[0].vehicles[1].model
+    v = fleet.vehicles[1].model
     assert v.mode is Mode.RTL or (v.landed and not v.armed)        # its failsafe flew it home, not the bridge
     assert s["outcome"] == "completed"
 
@@ -344,19 +352,12 @@ async def test_a_link_that_fades_out_for_3_s_leaves_the_vehicle_to_its_failsafe(
 async def test_a_gps_lost_in_coverage_lands_that_vehicle_as_px4_would(tmp_path):
     """Vehicle 1's GPS fails mid-coverage. PX4 dead-reckons on (positions keep coming) and lands it by itself
     5.5 s later; the bridge does not fly on those positions: it takes the vehicle out and lands it at once."""
-    m = small_mission()
-    fleets = []
-
-    def gps(fleet):
-        fleets.append(fleet)
-        fleet.vehicles[0].faults.gps_loss_at = 20.0
-    s = await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.0, time_limit=40),
-                   on_fleet=gps)
+    s, fleet = await fly_with_faults(tmp_path, {0: {"gps_loss_at": 20.0}}, 0.0, 40)
     ev = events(tmp_path)
     out = [e for e in ev if e["event"] == "vehicle_out"]
     assert len(out) == 1 and out[0]["vehicle"] == 1 and "GPS lost" in out[0]["reason"]
     assert phases(tmp_path, 1)[-3:] == ["in_coverage", "out", "landed"]
-    assert all(w.model.landed and not w.model.armed for w in fleets[0].vehicles)
+    assert all(w.model.landed and not w.model.armed for w in fleet.vehicles)
     assert s["outcome"] == "completed"
 
 
@@ -365,13 +366,7 @@ async def test_a_pilot_who_takes_a_climbing_vehicle_keeps_it(tmp_path):
     (pilot_takeover, not "did not reach z_c"), never commanded again (still armed and airborne in Position at
     the end), and the other two fly the mission."""
     m = small_mission()
-    fleets = []
-
-    def pilot(fleet):
-        fleets.append(fleet)
-        fleet.vehicles[0].faults.rc_takeover_at = 10.0
-    s = await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.3, time_limit=60),
-                   on_fleet=pilot)
+    s, fleet = await fly_with_faults(tmp_path, {0: {"rc_takeover_at": 10.0}})
     ev = events(tmp_path)
     take = [e for e in ev if e["event"] == "pilot_takeover"]
     assert len(take) == 1 and take[0]["vehicle"] == 1 and take[0]["mode"] == "POSCTL"
@@ -379,7 +374,7 @@ async def test_a_pilot_who_takes_a_climbing_vehicle_keeps_it(tmp_path):
     assert kinds.index("pilot_takeover") < kinds.index("at_altitude")
     assert not any("did not reach" in e.get("reason", "") for e in ev)
     assert 1 not in next(e for e in ev if e["event"] == "ending")["vehicles"]
-    v = fleets[0].vehicles[0].model
+    v = fleet.vehicles[0].model
     assert v.armed and not v.landed and v.mode is Mode.POSCTL and 0.5 < v.altitude < m.fleet.z_c - 1.0
     assert s["outcome"] == "completed" and "coverage_done" in kinds
     assert s["vehicles"]["1"] == {"phase": "pilot", "why": "handed over: pilot_takeover (POSCTL)"}
