@@ -9,6 +9,7 @@ conformance session (tests/conformance.py) against PX4 and the emulator.
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py fence --runs 8   # PX4's spread at a geofence
 
 Prints one JSON object per run (and, for conformance, the README's markdown table on stderr).
+FLEET_BRIDGE_BENCH_KEEP=DIR keeps the setpoint and orchard modes' run directories in DIR.
 """
 import argparse
 import asyncio
@@ -97,7 +98,9 @@ async def per_mode(package: str, m, flight: FlightConfig, speed: float, row,
                    modes: tuple[str, ...] = ("trajectory", "velocity")) -> list[dict]:
     """The mission with each setpoint mode, on the emulator at ``speed`` and on 3 PX4 SITL vehicles."""
     rows = []
-    with tempfile.TemporaryDirectory() as tmp:
+    keep = os.environ.get("FLEET_BRIDGE_BENCH_KEEP")      # a directory: the run directories are kept there
+    with tempfile.TemporaryDirectory() as scratch:
+        tmp = keep or scratch
         for mode in modes:
             fs = flight.model_copy(update={"setpoint": mode})
             out = Path(tmp) / mode
