@@ -36,7 +36,8 @@ class Member:
     life: Lifecycle = field(default_factory=Lifecycle)
     offboard_wall: float = 0.0          # clock() when offboard was last (re)started: older heartbeats say nothing
     offboard_tries: int = 0             # offboard requests so far
-    mode_wall: float = 0.0              # clock() of the bridge's last mode request (take-off, land, return)
+    mode_wall: float = 0.0              # clock() of the bridge's last mode request (take-off, land, return) ...
+    mode_asked_from: str = ""           # ... and the mode the vehicle showed then
     seen_untrusted: int = 0             # dropped messages already reported ...
     seen_rejected: int = 0              # ... and positions not believed
     seen_stream_faults: int = 0         # ... and setpoint sends that failed
@@ -56,6 +57,10 @@ class Member:
     @property
     def sysid(self) -> int:
         return self.link.state.sysid
+
+    def asked(self) -> None:
+        """The bridge has just had a mode request accepted: later heartbeats are judged against it."""
+        self.mode_wall, self.mode_asked_from = clock(), self.link.state.mode
 
     @property
     def active(self) -> bool:
@@ -181,9 +186,16 @@ class Crew:
 
     def taken(self, expected: tuple[str, ...], members: list[Member] | None = None) -> list[Member]:
         """Armed vehicles still the bridge's in a mode it did not ask for (a pilot's switch, a ground station,
-        the autopilot's failsafe), judged on a heartbeat newer than the bridge's last request."""
+        the autopilot's failsafe), judged on a heartbeat newer than the bridge's last request. For ACK_GRACE
+        after the request the mode it was asked from still counts: PX4 acknowledges and may show the old
+        mode for a heartbeat more (seen leaving OFFBOARD for Land with its GPS lost)."""
+        now = clock()
+
+        def unasked(mb: Member) -> bool:
+            mode = mb.st.mode
+            return mode not in expected and not (mode == mb.mode_asked_from and now - mb.mode_wall < ACK_GRACE)
         return [mb for mb in (self.fleet if members is None else members) if mb.life.commanded
-                and mb.st.armed and mb.st.heartbeat_wall > mb.mode_wall and mb.st.mode not in expected]
+                and mb.st.armed and mb.st.heartbeat_wall > mb.mode_wall and unasked(mb)]
 
     def hand_over(self, mb: Member) -> None:
         """A mode change the bridge did not command: the pilot (RC) or the autopilot's own failsafe has the

@@ -7,7 +7,7 @@ import asyncio
 
 import numpy as np
 
-from .crew import ACK_GRACE, Crew, Member
+from .crew import Crew, Member
 from .lifecycle import Phase
 from .link import clock
 from .steering import Steering
@@ -44,7 +44,7 @@ async def come_home(crew: Crew, steering: Steering, ending: Ending) -> None:
     await asyncio.gather(*(crew.attempt(mb.link.return_home() if action == "return" else mb.link.land())
                            for mb in flying))
     for mb in flying:
-        mb.mode_wall = clock()
+        mb.asked()
         mb.life.to(Phase.LANDING, action)
     await _landed(crew, flying, ("RTL", "HOLD") if action == "return" else ("LAND", "HOLD"))
 
@@ -93,13 +93,9 @@ async def _stop_and_hold(crew: Crew, steering: Steering, ending: Ending, flying:
 
 async def _landed(crew: Crew, flying: list[Member], home_modes: tuple[str, ...]) -> None:
     """Wait until every vehicle sent down is disarmed, taken by a pilot, or silent (lost)."""
-    sent = clock()
-
     def waiting() -> list[Member]:   # a vehicle that stopped reporting cannot be watched any longer
         now = clock()
-        # PX4 acknowledges Land and may show OFFBOARD for a heartbeat more (seen with its GPS lost)
-        expected = home_modes + (("OFFBOARD",) if now - sent < ACK_GRACE else ())
-        for mb in crew.taken(expected, flying):      # a pilot took it on its way down: theirs
+        for mb in crew.taken(home_modes, flying):    # a pilot took it on its way down: theirs
             crew.hand_over(mb)
         for mb in flying:
             if not mb.st.armed:

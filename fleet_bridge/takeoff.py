@@ -69,7 +69,7 @@ async def take_off(crew: Crew, z_c: float) -> bool:
         mb.life.to(Phase.ARMED)
         await crew.retrying(mb, "takeoff", lambda: mb.link.takeoff(z_c),
                             lambda st: st.mode == "TAKEOFF" or st.height > 0.5)
-        mb.mode_wall = clock()
+        mb.asked()
         mb.life.to(Phase.TAKING_OFF)
     await crew.all(up, what="arm and take off")
     crew.event("takeoff", altitude=z_c)
