@@ -100,8 +100,6 @@ class Lifecycle:
             return False                  # silent: nothing but its own reports moves it
         if phase not in ESCAPES and phase not in _NEXT.get(self.phase, ()):
             raise LifecycleError(f"no transition {self.phase} -> {phase}")
-        if self.phase is P.OUT and phase is P.OUT:
-            return False
         old, self.phase = self.phase, phase
         if phase is P.OUT:
             self.out = out or Out.REFUSED
