@@ -54,6 +54,7 @@ class MissionManager:
         self.time_limit = self.s.time_limit if self.s.time_limit is not None else self.m.run.duration
         self._controllers: dict[tuple[int, ...], CoverageController] = {}
         self._step: CoverageStep | None = None
+        self._lowest = lowest_for(self.m)       # deg: the view that shifts most with a height error
         self._last_tick_wall: float | None = None
         self.t0: float | None = None            # the first reference's vehicle time at the coverage start
         self._t0s: dict[int, float] = {}        # every vehicle's own time then: PX4 instances' clocks differ
@@ -350,8 +351,7 @@ class MissionManager:
         V = np.array([mb.v for mb in members])
         # the command takes effect after the link latency and the vehicle's velocity lag
         ahead = np.clip(P + self.s.lookahead * V, [box.x0, box.y0], [box.x1, box.y1])
-        obs = exposure(np.array([mb.z for mb in members]), self.m.fleet.z_c, self.m.sensing.sigma,
-                       lowest_for(self.m))
+        obs = exposure(np.array([mb.z for mb in members]), self.m.fleet.z_c, self.m.sensing.sigma, self._lowest)
         c0 = time.perf_counter()
         try:
             rec = self._step(t, dt, P, V, steer=ahead, observing=obs,
