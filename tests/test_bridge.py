@@ -313,8 +313,8 @@ async def test_losing_every_link_ends_the_run_within_seconds(tmp_path, backend):
 
 
 def test_a_pilot_who_takes_over_during_take_off_keeps_the_vehicle(tmp_path):
-    """The lifecycle issue's report, as a user runs it: `emulate --rc-takeover-at 1:15` (vehicle 1 climbing
-    or just up) and `fly` of a 20 x 20 m, 40 s mission. Vehicle 1 is the pilot's from then on: still armed and
+    """The lifecycle issue's report, as a user runs it: `emulate --rc-takeover-at 1:15` (vehicle 1 climbing,
+    just up, or just into coverage) and `fly` of a 20 x 20 m, 40 s mission. Vehicle 1 is the pilot's from then on: still armed and
     airborne in Position at the end, never told to land; the others fly and land; the mission completes and
     the last line says where vehicle 1 is."""
     m = tmp_path / "m.toml"
@@ -333,10 +333,11 @@ def test_a_pilot_who_takes_over_during_take_off_keeps_the_vehicle(tmp_path):
     take = [e for e in ev if e["event"] == "pilot_takeover"]
     assert len(take) == 1 and take[0]["vehicle"] == 1 and take[0]["mode"] == "POSCTL"
     assert 1 not in next(e for e in ev if e["event"] == "ending")["vehicles"]
-    # at 2x the switch comes during the climb or just after it (the deterministic in-climb case is
-    # test_manager's): before coverage either way
+    # at 2x the switch at vehicle time 15 s comes during the climb, just after it or, when the bridge starts
+    # slowly on a loaded machine, in the first seconds of coverage (seen in a fresh clone): the CLI can only
+    # time it. Each phase is held deterministically by test_manager's in-climb, in-coverage and landing cases
     ph = phases(tmp_path / "run", 1)
-    assert ph[-1] == "pilot" and ph[-2] in ("taking_off", "at_altitude"), ph
+    assert ph[-1] == "pilot" and ph[-2] in ("taking_off", "at_altitude", "in_coverage"), ph
     v = {x["sysid"]: x for x in json.loads(stats.read_text())["vehicles"]}
     assert v[1]["armed"] and v[1]["mode"] == "POSCTL" and v[1]["altitude"] > 1.0, v[1]
     assert not v[2]["armed"] and not v[3]["armed"]
