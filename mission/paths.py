@@ -1,25 +1,78 @@
 """Waypoint following at the speed limit: how a lane plan (a survey, a chosen plan) is flown."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from numba import njit
+
+# A vehicle off its leg's line is steered back onto it at CROSS_GAIN times the distance, at most CROSS_SHARE
+# of u_max, the rest of u_max along the leg. Heading for the leg's end alone pulls a drift back only as the
+# end comes near (u_max / 40 m on a 40 m lane: 8 s), and PX4 SIH's position estimate wanders 1-2 m in 10 s
+# on a lane (README, issue 26): the tracks bowed up to 2.9 m off their lanes and left stripes. 1/s against
+# the velocity response's lag (about 0.8 s on SIH, part of it taken by the controller's look-ahead) is
+# damped; flown exactly (single integrators) the drone stays on the line and this changes nothing.
+CROSS_GAIN = 1.0      # 1/s
+CROSS_SHARE = 0.5
+
+
+@njit("void(f8[:, :, ::1], i8[::1], f8[:, ::1], i8[::1], f8[:, ::1], f8, f8, f8[:, ::1])", cache=True)
+def steer(way, lengths, frm, nxt, q, u_max, dt, u):
+    """The velocity ``u`` (N, 2) for drones at ``q`` flying the padded waypoints ``way`` (N, W, 2) with
+    ``lengths`` of them each, the current leg from ``frm`` to way[nxt]; frm and nxt move on in place as
+    waypoints are reached (within half a tick's step) or passed along their leg (a vehicle that lags
+    overshoots a turn: it goes on, it does not turn back, and holds the plan's next line). A drone with
+    no waypoint left is given 0. Compiled: the flight's follower and the planner's rollouts
+    (mission.response.fly_lanes) share it."""
+    width = way.shape[1]
+    reach = u_max * dt * 0.5
+    for i in range(way.shape[0]):
+        while True:
+            live = nxt[i] < lengths[i]
+            j = min(nxt[i], width - 1)
+            dx, dy = way[i, j, 0] - q[i, 0], way[i, j, 1] - q[i, 1]
+            lx, ly = way[i, j, 0] - frm[i, 0], way[i, j, 1] - frm[i, 1]
+            near = math.hypot(dx, dy) <= reach
+            if not (live and (near or dx * lx + dy * ly < 0)):
+                break
+            if near:      # the next leg runs from here, as the exact flight (``track``) flies it
+                frm[i, 0], frm[i, 1] = q[i, 0], q[i, 1]
+            else:         # overshot: the next leg's line is the plan's
+                frm[i, 0], frm[i, 1] = way[i, j, 0], way[i, j, 1]
+            nxt[i] += 1
+        u[i, 0] = u[i, 1] = 0.0
+        if not live:
+            continue
+        leg = math.hypot(lx, ly)
+        if leg <= reach:                  # no line to hold (a leg from where the drone was): at the waypoint
+            lx, ly, leg = dx, dy, max(math.hypot(dx, dy), 1e-300)
+        tx, ty = lx / leg, ly / leg
+        along = dx * tx + dy * ty          # >= 0: not passed
+        cx, cy = dx - along * tx, dy - along * ty
+        off = math.hypot(cx, cy)
+        cross = min(CROSS_GAIN * off, CROSS_SHARE * u_max)
+        if off > 0.0:
+            u[i, 0], u[i, 1] = cx * cross / off, cy * cross / off
+        speed = min(math.sqrt(u_max * u_max - cross * cross), along / dt)
+        u[i, 0] += tx * speed
+        u[i, 1] += ty * speed
 
 
 class PathFollower:
     """Each drone flies its waypoints in turn at u_max: the kinematics every lane plan shares.
 
-    ``command`` gives the velocity towards the current waypoint (slowing to land on it within a
-    tick) and moves on to the next once it is reached or passed (a vehicle that lags its setpoints,
-    or ticks slower than dt, overshoots a turn: it goes on, it does not turn back); a drone with no
-    waypoint left is given 0. All drones are served at once (the paths are held padded in one array).
+    ``command`` gives the velocity along the current leg, holding its line (``steer``), and moves on to
+    the next waypoint once one is reached or passed. All drones are served at once (the paths are held
+    padded in one array).
     """
 
     def __init__(self, paths: list[np.ndarray], u_max: float, dt: float):
         self.paths = [np.asarray(w, float).reshape(-1, 2) for w in paths]
-        self.lengths = np.array([len(w) for w in self.paths], dtype=int)
+        self.lengths = np.array([len(w) for w in self.paths], dtype=np.int64)
         self.way = np.zeros((len(self.paths), max(1, int(self.lengths.max(initial=0))), 2))   # padded
         for i, w in enumerate(self.paths):
             self.way[i, :len(w)] = w
-        self.next = np.zeros(len(self.paths), dtype=int)
+        self.next = np.zeros(len(self.paths), dtype=np.int64)
         self.u_max, self.dt = u_max, dt
         self._reach = u_max * dt * 0.5
         self._from: np.ndarray | None = None        # where each drone's current leg starts
@@ -28,24 +81,12 @@ class PathFollower:
         return bool(np.all(self.next >= self.lengths))
 
     def command(self, positions: np.ndarray) -> np.ndarray:
-        p = np.asarray(positions, float)
-        rows = np.arange(len(self.paths))
+        p = np.ascontiguousarray(positions, dtype=float)
         if self._from is None:
             self._from = p.copy()
-        while True:
-            live = self.next < self.lengths
-            w = self.way[rows, np.minimum(self.next, self.way.shape[1] - 1)]
-            d = w - p
-            dist = np.hypot(d[:, 0], d[:, 1])
-            leg = w - self._from
-            passed = np.einsum("nd,nd->n", -d, leg) > 0           # beyond the waypoint along its leg
-            reached = live & ((dist <= self._reach) | passed)
-            if not reached.any():
-                break
-            self._from[reached] = w[reached]
-            self.next[reached] += 1
-        scale = np.where(live, np.minimum(self.u_max, dist / self.dt) / np.maximum(dist, 1e-300), 0.0)
-        return d * scale[:, None]
+        u = np.empty_like(p)
+        steer(self.way, self.lengths, self._from, self.next, p, self.u_max, self.dt, u)
+        return u
 
     def track(self, start: np.ndarray, n_ticks: int) -> tuple[np.ndarray, int]:
         """Positions (n_ticks, N, 2) at each tick of flying the paths from ``start`` with ``command`` and

@@ -11,6 +11,8 @@ import math
 import numpy as np
 from numba import njit
 
+from .paths import steer
+
 TAU = 0.35            # s, velocity response
 # Measured on the PX4 SITL (SIH) build with the same scripted session (tests/conformance.py):
 VEL_FF = 0.75         # a horizontal velocity target is first reached to this fraction (2.3 of 3 m/s in 2 s) ...
@@ -67,35 +69,22 @@ class OffboardResponse:
 @njit("i8(f8[:, :, ::1], i8[::1], f8[:, ::1], f8, f8, f8, f8, f8, b1, f8[:, ::1], f8[:, :, ::1])", cache=True)
 def fly_lanes(way, lengths, start, u_max, dt, lookahead, acc, vmax, velocity_only, vint, track):
     """The flight of a lane plan by vehicles with this response, steered on p + v lookahead, written into
-    ``track`` (n_ticks, N, 2); returns the tick after which every drone is done (n_ticks if not). The same
-    arithmetic as mission.paths.PathFollower.command and OffboardResponse tick by tick, compiled (the
-    planner screens dozens of plans this way before take-off)."""
-    n, width = way.shape[0], way.shape[1]
-    reach = u_max * dt * 0.5
+    ``track`` (n_ticks, N, 2); returns the tick after which every drone is done (n_ticks if not). The
+    flight's own follower (mission.paths.steer) and OffboardResponse tick by tick, compiled (the planner
+    screens dozens of plans this way before take-off)."""
+    n = way.shape[0]
     p = start.copy()
     v = np.zeros((n, 2))
     u = np.zeros((n, 2))
+    q = np.zeros((n, 2))
     frm = start.copy()
     nxt = np.zeros(n, np.int64)
     for k in range(track.shape[0]):
         track[k] = p
-        done = True
         for i in range(n):
-            qx, qy = p[i, 0] + lookahead * v[i, 0], p[i, 1] + lookahead * v[i, 1]
-            while True:
-                live = nxt[i] < lengths[i]
-                j = min(nxt[i], width - 1)
-                dx, dy = way[i, j, 0] - qx, way[i, j, 1] - qy
-                dist = math.hypot(dx, dy)
-                passed = -dx * (way[i, j, 0] - frm[i, 0]) + -dy * (way[i, j, 1] - frm[i, 1]) > 0
-                if not (live and (dist <= reach or passed)):
-                    break
-                frm[i, 0], frm[i, 1] = way[i, j, 0], way[i, j, 1]
-                nxt[i] += 1
-            scale = min(u_max, dist / dt) / max(dist, 1e-300) if live else 0.0
-            u[i, 0], u[i, 1] = dx * scale, dy * scale
-            done = done and nxt[i] >= lengths[i]
-        if done:
+            q[i, 0], q[i, 1] = p[i, 0] + lookahead * v[i, 0], p[i, 1] + lookahead * v[i, 1]
+        steer(way, lengths, frm, nxt, q, u_max, dt, u)
+        if np.all(nxt >= lengths):
             return k + 1
         horizontal_step(v, vint, u, dt, acc, vmax, velocity_only)
         for i in range(n):
