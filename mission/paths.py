@@ -17,7 +17,8 @@ CROSS_SHARE = 0.5
 
 
 @njit("void(f8[:, :, ::1], i8[::1], f8[:, ::1], i8[::1], f8[:, ::1], f8, f8, f8[:, ::1])", cache=True)
-def steer(way, lengths, frm, nxt, q, u_max, dt, u):
+def steer(way: np.ndarray, lengths: np.ndarray, frm: np.ndarray, nxt: np.ndarray, q: np.ndarray, u_max: float,
+          dt: float, u: np.ndarray) -> None:
     """The velocity ``u`` (N, 2) for drones at ``q`` flying the padded waypoints ``way`` (N, W, 2) with
     ``lengths`` of them each, the current leg from ``frm`` to way[nxt]; frm and nxt move on in place as
     waypoints are reached (within half a tick's step) or passed along their leg (a vehicle that lags
