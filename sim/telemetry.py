@@ -99,8 +99,8 @@ class Streams:
 
 
 def geodetic(v: Vehicle, home: tuple[float, float, float]) -> tuple[float, float, float]:
-    """Where the vehicle's global estimate says it is: its altitude off the local one (HeightEstimate)."""
-    n, e, _ = v.pos
+    """Where the vehicle's global estimate says it is: its altitude off the local one (sim.estimate)."""
+    n, e, _ = v.estimated
     return enu_to_geodetic(float(e), float(n), v.reported_altitude + v.estimate.global_offset, home)
 
 
@@ -143,7 +143,7 @@ def message(v: Vehicle, home: tuple[float, float, float], msg_id: int) -> tuple[
                                        "relative_alt": int(round((alt - home[2]) * 1000)),
                                        "vx": vn, "vy": ve, "vz": vd, "hdg": int(math.degrees(v.yaw) % 360 * 100)}
     if msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-        x, y = map(float, v.pos[:2])
+        x, y = map(float, v.estimated[:2])
         z = -v.reported_altitude
         vx, vy, vz = map(float, v.vel)
         return "LOCAL_POSITION_NED", {"time_boot_ms": tb, "x": x, "y": y, "z": z, "vx": vx, "vy": vy, "vz": vz}

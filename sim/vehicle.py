@@ -19,7 +19,7 @@ import numpy as np
 from mission.geometry import inside_polygon
 from mission.response import TAU, horizontal_step
 
-from .height import HeightEstimate
+from .estimate import Estimate
 from .px4 import FENCE_ACTIONS, OFFBOARD_LOSS_ACTIONS, PARAMS, Mode
 
 SPOOLUP_S = 2.5       # s from the take-off command to leaving the ground
@@ -94,7 +94,7 @@ class Vehicle:
         self._takeoff_t0 = 0.0
         self._vint = np.zeros((1, 2))      # the slow part of the horizontal velocity response
         self.stats = SetpointStats()
-        self.estimate = HeightEstimate(sysid)
+        self.estimate = Estimate(sysid)
         self.not_ready = {"arm": 0, "offboard": 0}   # requests to refuse or ignore before it takes them (tests)
         self._landed_since: float | None = 0.0
         self._armed_at = 0.0
@@ -113,6 +113,13 @@ class Vehicle:
     @property
     def altitude(self) -> float:
         return -self.pos[2]
+
+    @property
+    def estimated(self) -> np.ndarray:
+        """Where its estimator puts it (NED from home): what it reports and what its position loops hold, as
+        PX4's do; the height it holds is its own (the reported one wanders off it: ``reported_altitude``)."""
+        return np.array([self.pos[0] + self.estimate.north_east[0], self.pos[1] + self.estimate.north_east[1],
+                         self.pos[2]])
 
     @property
     def reported_altitude(self) -> float:
@@ -146,7 +153,7 @@ class Vehicle:
     def _set_mode(self, mode: Mode, why: str = "") -> None:
         if mode is not self.mode:
             self.mode = mode
-            self.hold_point = self.pos.copy()
+            self.hold_point = self.estimated
             if mode in (Mode.HOLD, Mode.LAND, Mode.RTL) and not self.landed:
                 vh = self.vel[:2]
                 self.hold_point[:2] += vh * (BRAKE_DELAY_S + float(np.hypot(*vh)) / (2 * self.params["MPC_ACC_HOR"]))
@@ -257,7 +264,7 @@ class Vehicle:
             v = rot @ v if v is not None else None
             p = rot @ p if p is not None else None
         if p is not None and frame != FRAME_LOCAL_NED:
-            p = self.pos + p
+            p = self.estimated + p
         st = self.stats
         if st.last_t is not None:
             gap = self.t - st.last_t
@@ -306,7 +313,7 @@ class Vehicle:
         "Geofence: approaching or outside geofence" and "Failsafe activated" (severity 2)."""
         if self.fence is None or not self.armed or self.landed:
             return
-        if inside_polygon(self.fence, self.pos[:2]):
+        if inside_polygon(self.fence, self.estimated[:2]):
             self._outside = False
             return
         if self._outside:
@@ -325,7 +332,7 @@ class Vehicle:
             self.say(CRITICAL, "Failsafe activated")        # PX4's words after the breach message (measured)
 
     def _hold(self, point: np.ndarray) -> np.ndarray:
-        return POS_GAIN * (point - self.pos)
+        return POS_GAIN * (point - self.estimated)
 
     def _velocity_target(self) -> np.ndarray:
         P = self.params
@@ -353,7 +360,7 @@ class Vehicle:
             sp = self.setpoint
             v = np.zeros(3) if sp.vel is None else sp.vel.copy()
             if sp.pos is not None:
-                v += POS_GAIN * (sp.pos - self.pos)
+                v += POS_GAIN * (sp.pos - self.estimated)
             return v
         return self._hold(self.hold_point)       # HOLD, POSCTL, ALTCTL, READY
 
@@ -361,7 +368,7 @@ class Vehicle:
         """PX4's RTL: within RTL_MIN_DIST of home it returns at the altitude it has, else at RTL_RETURN_ALT or
         higher (measured on PX4 SIH from a 2.5 m hover: "start return at 491 m (4 m above destination)")."""
         P = self.params
-        if float(np.hypot(*self.pos[:2])) < P["RTL_MIN_DIST"]:
+        if float(np.hypot(*self.estimated[:2])) < P["RTL_MIN_DIST"]:
             return self.altitude
         return max(P["RTL_RETURN_ALT"], self.altitude)
 
@@ -378,10 +385,10 @@ class Vehicle:
             v[2] = -P["MPC_Z_VEL_MAX_UP"] if self.altitude < ret - 0.3 else 0.0
             if self.altitude >= ret - 0.3:
                 self._rtl_phase = 1
-                self.hold_point = self.pos.copy()
+                self.hold_point = self.estimated
             return v
         if self._rtl_phase == 1:                  # fly home at cruise speed
-            d = -self.pos[:2]
+            d = -self.estimated[:2]
             dist = float(np.hypot(*d))
             v = np.zeros(3)
             v[:2] = d / max(dist, 1e-9) * min(P["MPC_XY_CRUISE"], POS_GAIN * dist)

@@ -279,7 +279,7 @@ def test_position_and_mixed_setpoints_in_local_and_body_frames():
     for _ in range(600):
         v.offboard_setpoint(FRAME_LOCAL_NED, pos_only, (3.0, -2.0, -5.0), (0, 0, 0))
         v.step(0.02)
-    assert np.allclose(v.pos, [3.0, -2.0, -5.0], atol=0.05)
+    assert np.allclose(v.estimated, [3.0, -2.0, -5.0], atol=0.05)     # PX4 holds its estimate there
     # body frame velocity: forward along the current yaw
     v.yaw = np.pi / 2                  # facing east
     for _ in range(150):
@@ -289,7 +289,7 @@ def test_position_and_mixed_setpoints_in_local_and_body_frames():
     # mixed: position with a velocity feed-forward
     mixed = 0b110111000000
     for _ in range(300):
-        v.offboard_setpoint(FRAME_LOCAL_NED, mixed, (v.pos[0], 10.0, -5.0), (0.0, 1.0, 0.0))
+        v.offboard_setpoint(FRAME_LOCAL_NED, mixed, (v.estimated[0], 10.0, -5.0), (0.0, 1.0, 0.0))
         v.step(0.02)
     assert v.pos[1] > 5.0 and abs(v.vel[0]) < 0.2
 
@@ -326,7 +326,7 @@ def test_takeoff_targets_and_rtl_as_px4_reads_them():
     w.arm()
     w.takeoff(5.0, (20.0, -10.0))                      # to 5 m, then to 20 m north, 10 m west
     run(w, 25)
-    assert abs(w.altitude - 5.0) < 0.3 and abs(w.pos[0] - 20.0) < 0.5 and abs(w.pos[1] + 10.0) < 0.5
+    assert abs(w.altitude - 5.0) < 0.3 and abs(w.estimated[0] - 20.0) < 0.5 and abs(w.estimated[1] + 10.0) < 0.5
 
 
 async def test_the_fleet_in_a_process_of_its_own_flies_and_stops_with_the_bridge():
