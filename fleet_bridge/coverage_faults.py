@@ -2,7 +2,8 @@
 setpoints it could not send, a GPS lost, a low battery, OFFBOARD confirmed, left or never shown."""
 from __future__ import annotations
 
-from .crew import PILOT_MODES, Crew, Member
+from .autopilots import Role
+from .crew import Crew, Member
 from .lifecycle import Out, Phase
 from .link import TIME_JUMP_S, clock
 
@@ -52,11 +53,11 @@ async def check(crew: Crew, members: list[Member]) -> None:
             await crew.attempt(mb.link.return_home())
         elif st.heartbeat_wall <= mb.offboard_wall:
             continue                      # no heartbeat since offboard was requested: nothing to judge
-        elif st.mode == "OFFBOARD":
+        elif st.in_role(Role.OFFBOARD):
             mb.life.to(Phase.IN_COVERAGE)
         elif mb.life.phase is Phase.IN_COVERAGE:   # it was in OFFBOARD and left it without the bridge asking
             crew.hand_over(mb)
-        elif clock() - mb.offboard_wall > OFFBOARD_CONFIRM_S and st.mode in PILOT_MODES:
+        elif clock() - mb.offboard_wall > OFFBOARD_CONFIRM_S and st.in_role(Role.PILOT):
             crew.hand_over(mb)            # a pilot took it before it ever showed OFFBOARD
         elif clock() - mb.offboard_wall > OFFBOARD_CONFIRM_S and mb.offboard_tries < OFFBOARD_TRIES:
             mb.offboard_tries += 1        # accepted but not shown (PX4 SITL left one in HOLD): ask again

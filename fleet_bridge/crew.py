@@ -15,12 +15,12 @@ import numpy as np
 from mission.config import FlightConfig
 from mission.frames import FieldFrame
 
+from .autopilots import Role
 from .lifecycle import ESCAPES, Lifecycle, Out, Phase
 from .link import LinkError, VehicleLink, VehicleState, clock
 from .rundir import RunRecorder
 
 WAKE_S = 0.5       # s: waits on vehicle messages also wake this often (a silent fleet sends none)
-PILOT_MODES = ("POSCTL", "ALTCTL", "MANUAL", "STABILIZED", "ACRO")   # modes only an RC pilot flies
 STEP_DEADLINE_S = 15.0     # s per vehicle for arming, take-off or offboard to be accepted, tried again meanwhile:
 RETRY_BACKOFF_S = (0.5, 1.0, 2.0, 4.0)   # PX4 answers TEMPORARILY_REJECTED until its checks pass
 ACK_GRACE = 3.0    # s: how long a command without acknowledgement may take to show in telemetry
@@ -184,7 +184,7 @@ class Crew:
         if mb.active:
             mb.life.to(Phase.LOST if out is None else Phase.OUT, why, out)
 
-    def taken(self, expected: tuple[str, ...], members: list[Member] | None = None) -> list[Member]:
+    def taken(self, expected: tuple[Role, ...], members: list[Member] | None = None) -> list[Member]:
         """Armed vehicles still the bridge's in a mode it did not ask for (a pilot's switch, a ground station,
         the autopilot's failsafe), judged on a heartbeat newer than the bridge's last request. For ACK_GRACE
         after the request the mode it was asked from still counts: PX4 acknowledges and may show the old
@@ -193,7 +193,7 @@ class Crew:
 
         def unasked(mb: Member) -> bool:
             mode = mb.st.mode
-            return mode not in expected and not (mode == mb.mode_asked_from and now - mb.mode_wall < ACK_GRACE)
+            return not mb.st.in_role(*expected) and not (mode == mb.mode_asked_from and now - mb.mode_wall < ACK_GRACE)
         return [mb for mb in (self.fleet if members is None else members) if mb.life.commanded
                 and mb.st.armed and mb.st.heartbeat_wall > mb.mode_wall and unasked(mb)]
 
@@ -202,7 +202,7 @@ class Crew:
         vehicle. PX4's rule for companion computers: never switch back, never command it again. The
         bridge stops streaming to it (commanding no mode) and goes on with the others."""
         st = mb.st
-        kind = "pilot_takeover" if st.mode in PILOT_MODES else "autopilot_failsafe"
+        kind = "pilot_takeover" if st.in_role(Role.PILOT) else "autopilot_failsafe"
         stall = self.last_tick_gap > self.s.own_stall_s
         said = st.warnings(since=clock() - FAILSAFE_TEXT_S)    # e.g. "Geofence: approaching or outside geofence"
         mb.link.streaming = False
@@ -220,7 +220,7 @@ class Crew:
             st = mb.st
             if mb.life.phase is not Phase.LOST or now - st.position_wall > self.s.silent_after:
                 continue
-            whose = Phase.LANDED if not st.armed else Phase.PILOT if st.mode in PILOT_MODES else Phase.FAILSAFE
+            whose = Phase.LANDED if not st.armed else Phase.PILOT if st.in_role(Role.PILOT) else Phase.FAILSAFE
             self.event("vehicle_back", vehicle=st.sysid, mode=st.mode, armed=st.armed, height=round(st.height, 2),
                        detail="it reports again: no longer commanded")
             mb.life.to(whose, f"back in {st.mode}" + ("" if st.armed else ", disarmed"))

@@ -145,7 +145,7 @@ class FlyRequest:
     batteries and the run's next sortie takes off. ``plan_file``: a plan.json from ``fleet-bridge plan``,
     flown without planning again once it is found to be made for this mission. ``accept_risk``: risky
     autopilot settings warn instead of refusing (refused by default, as on the command line).
-    ``set_params``: risky autopilot settings are written with the recommended values (preflight.SETTINGS)
+    ``set_params``: risky autopilot settings are written with the recommended values (preflight.settings)
     and read back before they are judged. ``signing_key``: MAVLink 2 signing on every link (pymavlink
     backend). ``console``: the operator's web view and status line.
     """

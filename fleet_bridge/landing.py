@@ -7,6 +7,7 @@ import asyncio
 
 import numpy as np
 
+from .autopilots import Role
 from .crew import Crew, Member
 from .lifecycle import Phase
 from .link import clock
@@ -46,7 +47,7 @@ async def come_home(crew: Crew, steering: Steering, ending: Ending) -> None:
     for mb in flying:
         mb.asked()
         mb.life.to(Phase.LANDING, action)
-    await _landed(crew, flying, ("RTL", "HOLD") if action == "return" else ("LAND", "HOLD"))
+    await _landed(crew, flying, (Role.RETURN, Role.HOLD) if action == "return" else (Role.LAND, Role.HOLD))
 
 
 def report_lost(crew: Crew) -> None:
@@ -73,7 +74,7 @@ async def _stop_and_hold(crew: Crew, steering: Steering, ending: Ending, flying:
         steering.stop(mb)
 
     def taken() -> bool:
-        for mb in crew.taken(("OFFBOARD", "HOLD"), stopping):
+        for mb in crew.taken((Role.OFFBOARD, Role.HOLD), stopping):
             crew.hand_over(mb)
         return False
     await crew.until(lambda: taken() or all(float(np.hypot(*mb.st.vel_ned[:2])) < STOP_SPEED
@@ -91,7 +92,7 @@ async def _stop_and_hold(crew: Crew, steering: Steering, ending: Ending, flying:
     return action
 
 
-async def _landed(crew: Crew, flying: list[Member], home_modes: tuple[str, ...]) -> None:
+async def _landed(crew: Crew, flying: list[Member], home_modes: tuple[Role, ...]) -> None:
     """Wait until every vehicle sent down is disarmed, taken by a pilot, or silent (lost)."""
     def waiting() -> list[Member]:   # a vehicle that stopped reporting cannot be watched any longer
         now = clock()

@@ -19,7 +19,8 @@ from pathlib import Path
 from pymavlink.dialects.v20 import common as mav
 
 from mission.errors import FleetBridgeError
-from sim.px4 import mode_name
+
+from .autopilots import Family, Role, family
 
 SETPOINT_TTL = 0.5        # s wall: a setpoint not refreshed within this is replaced by a stop (zero velocity)
 SETPOINT_STREAM_HZ = 20.0
@@ -85,6 +86,15 @@ class VehicleState:
         return self.alt_rel
 
     @property
+    def family(self) -> Family:
+        """Its autopilot's family (PX4 until a heartbeat says otherwise)."""
+        return family(self.autopilot)
+
+    def in_role(self, *roles: Role) -> bool:
+        """Its mode plays one of ``roles`` for its autopilot."""
+        return self.family.is_(self.mode, *roles)
+
+    @property
     def landed(self) -> bool:
         return self.landed_state == mav.MAV_LANDED_STATE_ON_GROUND
 
@@ -127,7 +137,7 @@ class VehicleState:
             self.autopilot = f["autopilot"]
             self.armed = bool(f["base_mode"] & mav.MAV_MODE_FLAG_SAFETY_ARMED)
             cm = f["custom_mode"]
-            self.mode = mode_name(cm)
+            self.mode = self.family.mode_name(cm)
         elif name == "EXTENDED_SYS_STATE":
             self.landed_state = f["landed_state"]
         elif name == "SYS_STATUS":

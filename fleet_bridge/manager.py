@@ -154,7 +154,7 @@ class MissionManager:
         risky one written with the recommended value and read back). A risky value fails its check unless the
         operator accepted the risk (fly --accept-risk); it is reported either way."""
         sysid, u_max, rows = mb.sysid, self.m.fleet.u_max, []
-        for st in preflight.SETTINGS:
+        for st in preflight.settings(mb.st.family):
             try:
                 val = await mb.link.get_param(st.name, st.integer)
                 was = None
@@ -166,7 +166,7 @@ class MissionManager:
             except LinkError as e:
                 rows.append(preflight.row(f"vehicle {sysid} {st.name}", False, str(e)))
                 continue
-            mb.params[st.name] = val
+            mb.params[st.key or st.name] = val * st.scale
             rows.append(preflight.setting_row(sysid, st, val, u_max, self.accept_risk, was))
         return rows
 

@@ -12,6 +12,7 @@ from urllib.parse import urlparse
 
 from pymavlink.dialects.v20 import common as mav
 
+from .autopilots import ARDUCOPTER, Role
 from .link import LinkError, Target, VehicleLink, clock, mavlink_text
 from .signing import refused, secure
 
@@ -23,6 +24,10 @@ TRAJECTORY = 0xDC0      # position with velocity feed-forward: ignore accelerati
 # (LOCAL_POSITION_NED: the height, see VehicleState.height)
 POSITION_RATES = ((mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 50_000), (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 50_000),
                   (mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 200_000))
+# ArduPilot streams little on a new link until asked (measured on its SITL: heartbeats only): what the preflight
+# and the lifecycle read
+ARDUPILOT_RATES = ((mav.MAVLINK_MSG_ID_SYS_STATUS, 500_000), (mav.MAVLINK_MSG_ID_GPS_RAW_INT, 500_000),
+                   (mav.MAVLINK_MSG_ID_BATTERY_STATUS, 1_000_000))
 RESULTS = {v: k for k, v in vars(mav).items() if k.startswith("MAV_RESULT_") and isinstance(v, int)}
 MISSION_RESULTS = {v: k for k, v in vars(mav).items() if k.startswith("MAV_MISSION_") and isinstance(v, int)
                    and not k.startswith("MAV_MISSION_TYPE")}
@@ -134,7 +139,8 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
             raise LinkError(f"{self.url}: cannot open: {e}") from None
         self._tasks = [asyncio.create_task(self._heartbeats()), asyncio.create_task(self._stream())]
         await self.wait_for(lambda: self.state.heartbeat_wall > 0, timeout, "a heartbeat")
-        for msg_id, interval_us in POSITION_RATES:
+        rates = POSITION_RATES + (ARDUPILOT_RATES if self.state.family is ARDUCOPTER else ())
+        for msg_id, interval_us in rates:
             await self.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval_us)
         await self.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_HOME_POSITION)
         try:    # a vehicle without GPS has no position: the preflight gate reports it
@@ -165,7 +171,7 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
     # -- commands -------------------------------------------------------------
     async def command(self, cmd: int, *params: float, retries: int = 3, timeout: float = 0.5,
                       component: int = 1) -> None:
-        p = list(params) + [math.nan] * (7 - len(params))
+        p = list(params) + [self.state.family.unused_param] * (7 - len(params))
         loop = asyncio.get_running_loop()
         for _ in range(retries + 1):
             fut = loop.create_future()
@@ -180,10 +186,13 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
             raise LinkError(f"{self}: command {cmd} refused: {RESULTS.get(result, result)}")
         raise LinkError(f"{self}: command {cmd} not acknowledged")
 
-    async def _mode(self, main: int, sub: int = 0) -> None:
+    async def _mode(self, role: Role) -> None:
+        main, sub = self.state.family.asks[role]
         await self.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub)
 
     async def arm(self) -> None:
+        if self.state.family.takeoff_needs_mode:     # ArduCopter arms and takes off in GUIDED
+            await self._mode(Role.OFFBOARD)
         await self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
 
     async def disarm(self) -> None:
@@ -191,8 +200,8 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
 
     async def takeoff(self, alt_rel: float) -> None:
         home = self.state.home
-        await self.command(mav.MAV_CMD_NAV_TAKEOFF, math.nan, 0, 0, math.nan, math.nan, math.nan,
-                           home[2] + alt_rel if home else math.nan)
+        alt = alt_rel if self.state.family.takeoff_alt_relative else home[2] + alt_rel if home else math.nan
+        await self.command(mav.MAV_CMD_NAV_TAKEOFF, math.nan, 0, 0, math.nan, math.nan, math.nan, alt)
 
     async def land(self) -> None:
         self.streaming = False
@@ -203,14 +212,14 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
         await self.command(mav.MAV_CMD_NAV_RETURN_TO_LAUNCH)
 
     async def hold(self) -> None:
-        await self._mode(4, 3)
+        await self._mode(Role.HOLD)
         self.streaming = False
 
     async def start_offboard(self) -> None:
         self.streaming = True
         self._send(self.current_setpoint())
         await asyncio.sleep(0.1)
-        await self._mode(6)
+        await self._mode(Role.OFFBOARD)
 
     async def start_capture(self, interval_s: float) -> None:
         await self.command(mav.MAV_CMD_IMAGE_START_CAPTURE, 0, interval_s, 0, component=CAMERA_ID)
@@ -252,12 +261,14 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
                 if m.get_type() == "MISSION_ACK":
                     if m.type != mav.MAV_MISSION_ACCEPTED:
                         raise LinkError(f"{self}: geofence refused: {MISSION_RESULTS.get(m.type, m.type)}")
-                    return
+                    break
                 if not 0 <= m.seq < n:
                     raise LinkError(f"{self}: geofence upload: the autopilot asked for item {m.seq} of {n}")
                 last = partial(item, m.seq)
         finally:
             self._mission = None
+        if self.state.family is ARDUCOPTER:      # PX4 keeps an uploaded fence; ArduCopter's is off until enabled
+            await self.command(mav.MAV_CMD_DO_FENCE_ENABLE, 1)
 
     async def download_fence(self) -> list[tuple[float, float]]:
         sid = self.state.sysid
@@ -285,12 +296,15 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
                 value, _ = await asyncio.wait_for(fut, 1.0)
             except TimeoutError:
                 continue
-            return struct.unpack("<i", struct.pack("<f", value))[0] if integer else value
+            if integer and self.state.family.bytewise_params:
+                return struct.unpack("<i", struct.pack("<f", value))[0]
+            return round(value) if integer else value
         raise LinkError(f"{self}: parameter {name} not answered")
 
     async def set_param(self, name: str, value: float, integer: bool) -> None:
         loop = asyncio.get_running_loop()
-        wire = struct.unpack("<f", struct.pack("<i", int(value)))[0] if integer else float(value)
+        bytewise = integer and self.state.family.bytewise_params
+        wire = struct.unpack("<f", struct.pack("<i", int(value)))[0] if bytewise else float(value)
         ptype = mav.MAV_PARAM_TYPE_INT32 if integer else mav.MAV_PARAM_TYPE_REAL32
         for _ in range(3):
             fut = loop.create_future()

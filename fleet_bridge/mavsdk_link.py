@@ -24,6 +24,7 @@ from mavsdk.plugins.mavlink_direct import MavlinkMessage
 from mavsdk.plugins.offboard import PositionNedYaw, VelocityNedYaw
 from pymavlink.dialects.v20 import common as mav
 
+from .autopilots import PX4
 from .link import LinkError, Target, VehicleLink, clock
 from .mavlink_link import CAMERA_ID
 
@@ -101,6 +102,10 @@ class MavsdkLink(VehicleLink):
         await self.telemetry.set_rate_position(20.0)               # GLOBAL_POSITION_INT: the tick ...
         await self.telemetry.set_rate_position_velocity_ned(20.0)  # ... LOCAL_POSITION_NED: the height
         await self.wait_for(lambda: self.state.heartbeat_wall > 0, timeout, "a heartbeat")
+        if self.state.family is not PX4:
+            raise LinkError(f"{self.url}: vehicle {self.state.sysid} runs {self.state.family.name}; MAVSDK's "
+                            "support for it is partial (its offboard and take-off are PX4's): fly it with "
+                            "--backend pymavlink")
         try:    # a vehicle without GPS has no position: the preflight gate reports it
             await self.wait_for(lambda: self.state.t is not None and self.state.home is not None, 5.0, "position")
         except LinkError:

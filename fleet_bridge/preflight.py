@@ -17,6 +17,7 @@ from mission.geometry import closest_pair
 from mission.grid import Box
 from mission.sorties import SortiePlan, overhead_s, plan
 
+from .autopilots import ARDUCOPTER, Family
 from .link import VehicleState
 
 
@@ -39,17 +40,20 @@ def _loss_to_rc(v: float, _u: float) -> str | None:
 
 @dataclass(frozen=True)
 class Setting:
-    """An autopilot parameter every preflight reads (PX4 names): what makes a value risky, and the value
-    ``fly --set-params`` writes instead."""
+    """An autopilot parameter every preflight reads: what makes a value risky, and the value ``fly
+    --set-params`` writes instead. ``key``: the name the sortie estimate knows it by, in SI units (the value
+    times ``scale``)."""
 
     name: str
     integer: bool
     risk: Callable[[float, float], str | None] | None = None     # (value, u_max) -> why it is risky
     fix: Callable[[float, float], float] | None = None           # (value, u_max) -> the recommended value
     why_fix: str = ""
+    key: str | None = None
+    scale: float = 1.0
 
 
-SETTINGS: tuple[Setting, ...] = (
+PX4_SETTINGS: tuple[Setting, ...] = (
     Setting("COM_OBL_RC_ACT", True, _loss_to_rc, lambda _v, _u: 4.0,
             "Land: each vehicle descends where it is, so no two vehicles' paths home cross"),
     Setting("COM_OF_LOSS_T", False, lambda v, _u: f"offboard loss is noticed only after {v:g} s" if v > 2.0 else None,
@@ -65,9 +69,34 @@ SETTINGS: tuple[Setting, ...] = (
             lambda _v, _u: 3.0, "Return at the critical level, land at the emergency level"),
     Setting("BAT_LOW_THR", False),
     Setting("BAT_CRIT_THR", False),
-    Setting("MPC_TKO_SPEED", False),          # the sortie estimate's climb ...
-    Setting("MPC_LAND_SPEED", False),         # ... and landing speeds
+    Setting("MPC_TKO_SPEED", False, key="climb_speed"),      # the sortie estimate's climb ...
+    Setting("MPC_LAND_SPEED", False, key="land_speed"),      # ... and landing speeds
 )
+
+# ArduCopter's (its docs; defaults read off its SITL): the ground-station failsafe is off by default
+ARDUCOPTER_SETTINGS: tuple[Setting, ...] = (
+    Setting("FS_GCS_ENABLE", True, lambda v, _u: "a lost ground-station link does nothing: GUIDED drops the last "
+                                                 "velocity after GUID_TIMEOUT and the vehicle hovers until its "
+                                                 "battery fails" if int(v) == 0 else None,
+            lambda _v, _u: 5.0, "Land: each vehicle descends where it is, so no two vehicles' paths home cross"),
+    Setting("FS_GCS_TIMEOUT", False, lambda v, _u: f"a lost link is noticed only after {v:g} s" if v > 5.0 else None,
+            lambda _v, _u: 5.0, "ArduCopter's default"),
+    Setting("GUID_TIMEOUT", False),
+    Setting("FENCE_ACTION", True, lambda v, _u: "a geofence breach only reports" if int(v) == 0 else None,
+            lambda _v, _u: 4.0, "Brake at the fence (Land where braking cannot)"),
+    Setting("WPNAV_SPEED", False, lambda v, u: f"GUIDED caps speed at {v / 100:g} m/s, below the mission's u_max "
+                                               f"{u:g} m/s" if v < 100 * u else None,
+            lambda _v, u: 100 * u, "the mission's u_max (cm/s)"),
+    Setting("BATT_FS_LOW_ACT", True, lambda v, _u: "a low battery only warns" if int(v) == 0 else None,
+            lambda _v, _u: 2.0, "Return (RTL) at the low level"),
+    Setting("WPNAV_SPEED_UP", False, key="climb_speed", scale=0.01),
+    Setting("LAND_SPEED", False, key="land_speed", scale=0.01),
+)
+
+
+def settings(family: Family) -> tuple[Setting, ...]:
+    """The settings the preflight reads on a vehicle of this autopilot family."""
+    return ARDUCOPTER_SETTINGS if family is ARDUCOPTER else PX4_SETTINGS
 
 
 def row(check: str, ok: bool, detail: str) -> dict:
@@ -150,7 +179,7 @@ def sortie_plan(states: list[VehicleState], params: dict[str, float], battery_mi
         elif math.isfinite(st.battery_time_s) and st.battery > 0:
             endurance[st.sysid] = st.battery_time_s * (st.battery - battery_home) / st.battery
     extra = RETURN_EXTRA_S + float(np.hypot(box.x1 - box.x0, box.y1 - box.y0)) / u_max
-    over = overhead_s(z_c, params.get("MPC_TKO_SPEED", 1.5) or 1.5, params.get("MPC_LAND_SPEED", 0.7) or 0.7) \
+    over = overhead_s(z_c, params.get("climb_speed", 1.5) or 1.5, params.get("land_speed", 0.7) or 0.7) \
         + (extra if returns else 0.0)
     return plan(max(0.0, time_left), endurance, over)
 

@@ -5,18 +5,19 @@ from __future__ import annotations
 import asyncio
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mav
 
 from mission.config import CameraConfig
 from mission.grid import Box
 
+from .autopilots import Role
 from .crew import Crew, Member
 from .lifecycle import Out, Phase
-from .link import LinkError, clock
+from .link import LinkError, VehicleState, clock
 from .preflight import PreflightError
 from .rundir import RunRecorder
 from .steering import Steering
 
-TAKEOFF_MODES = ("TAKEOFF", "HOLD", "READY")   # what PX4 shows from arming to hovering at the take-off altitude
 FENCE_ATTEMPTS = 3      # uploads (and read-backs) tried per vehicle
 FENCE_TOL_DEG = 2e-7     # deg: a fence vertex read back may differ by MISSION_ITEM_INT's rounding (1e-7)
 
@@ -57,6 +58,11 @@ async def fences(crew: Crew, flight_box: Box, required: bool = True) -> None:
         raise PreflightError(rep)
 
 
+def started(st: VehicleState) -> bool:
+    """A take-off under way: PX4 shows its Takeoff mode; ArduCopter stays in GUIDED, its landed state says it."""
+    return st.mode == "TAKEOFF" or st.landed_state == mav.MAV_LANDED_STATE_TAKEOFF or st.height > 0.5
+
+
 async def take_off(crew: Crew, z_c: float) -> bool:
     """Arm and take off each vehicle on its own; wait for each at z_c within its own deadline. False: the
     operator aborted meanwhile."""
@@ -68,7 +74,7 @@ async def take_off(crew: Crew, z_c: float) -> bool:
         await crew.retrying(mb, "arm", mb.link.arm, lambda st: st.armed)
         mb.life.to(Phase.ARMED)
         await crew.retrying(mb, "takeoff", lambda: mb.link.takeoff(z_c),
-                            lambda st: st.mode == "TAKEOFF" or st.height > 0.5)
+                            started)
         mb.asked()
         mb.life.to(Phase.TAKING_OFF)
     await crew.all(up, what="arm and take off")
@@ -92,8 +98,8 @@ async def take_off(crew: Crew, z_c: float) -> bool:
         return crew.aborted.is_set() or not any([climbing(mb) for mb in crew.fleet])
     while not up_or_over():
         # a pilot may take a climbing vehicle: it is theirs at once, not "did not reach z_c"
-        await crew.until(lambda: up_or_over() or bool(crew.taken(TAKEOFF_MODES)), timeout)
-        for mb in crew.taken(TAKEOFF_MODES):
+        await crew.until(lambda: up_or_over() or bool(crew.taken((Role.TAKEOFF,))), timeout)
+        for mb in crew.taken((Role.TAKEOFF,)):
             crew.hand_over(mb)
     if crew.aborted.is_set():
         return False
@@ -107,7 +113,7 @@ async def offboard(crew: Crew, steering: Steering) -> None:
         steering.stop(mb)
         mb.offboard_wall = clock()
     await crew.all(lambda mb: crew.retrying(mb, "offboard", mb.link.start_offboard,
-                                            lambda st: st.mode == "OFFBOARD"), what="offboard start")
+                                            lambda st: st.in_role(Role.OFFBOARD)), what="offboard start")
     for mb in crew.fleet:
         mb.offboard_tries = 1
     crew.event("offboard")

@@ -74,7 +74,7 @@ def test_the_fleet_size_ids_and_separation():
 
 
 def test_risky_settings_and_their_recommended_fixes():
-    by = {s.name: s for s in preflight.SETTINGS}
+    by = {s.name: s for s in preflight.PX4_SETTINGS}
     obl = by["COM_OBL_RC_ACT"]
     assert not preflight.setting_row(1, obl, 0, 5.0, accept_risk=False)["ok"]
     assert preflight.setting_row(1, obl, 0, 5.0, accept_risk=True)["ok"]          # reported, accepted
@@ -82,7 +82,7 @@ def test_risky_settings_and_their_recommended_fixes():
     assert fixed["ok"] and fixed["detail"].startswith("4 (set by --set-params, was 0: Land")
     vel = by["MPC_XY_VEL_MAX"]
     assert vel.risk(4.0, 5.0) and vel.fix(4.0, 5.0) == 5.0 and not vel.risk(vel.fix(4.0, 5.0), 5.0)
-    for s in preflight.SETTINGS:          # every fix removes its own risk, for any value that was risky
+    for s in preflight.PX4_SETTINGS + preflight.ARDUCOPTER_SETTINGS:   # every fix removes its own risk
         if s.risk is not None and s.fix is not None:
             for v in (0.0, 1.0, 2.0, 10.0):
                 if s.risk(v, 5.0):

@@ -1,0 +1,87 @@
+"""What differs between the autopilot families the bridge flies (PX4, ArduCopter), recognised from HEARTBEAT's
+``autopilot``: mode names, which mode plays which part in a flight, how a mode is asked for, how integer
+parameters travel, and the take-off. Everything else (MAVLink messages, setpoints, the fence's mission
+protocol) is shared.
+
+ArduCopter's facts are from its SITL beside the project (../shared/ardupilot, measured) and its docs: custom
+modes are plain numbers, offboard control is GUIDED, which also takes off; integer parameters are sent as
+float values (PX4 sends their bytes).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import Enum
+
+from pymavlink.dialects.v20 import common as mav
+
+from sim.px4 import MAIN_AUTO, MAIN_OFFBOARD, SUB_LOITER
+from sim.px4 import mode_name as px4_mode_name
+
+
+class Role(Enum):
+    """The part a mode plays in a flight."""
+
+    OFFBOARD = "offboard"      # the bridge's setpoints fly the vehicle
+    TAKEOFF = "takeoff"        # from arming to hovering at the take-off height
+    HOLD = "hold"              # hovering where it is, on the autopilot's own
+    RETURN = "return"
+    LAND = "land"
+    PILOT = "pilot"            # modes only an RC pilot flies
+
+
+@dataclass(frozen=True)
+class Family:
+    name: str
+    autopilot: int                                  # MAV_AUTOPILOT
+    modes: dict[Role, tuple[str, ...]]
+    asks: dict[Role, tuple[float, float]]           # DO_SET_MODE params 2 and 3 for the modes the bridge asks for
+    bytewise_params: bool                           # integers travel as their bytes in PARAM_VALUE's float
+    takeoff_needs_mode: bool                        # arm in the offboard mode, take off in it (ArduCopter)
+    takeoff_alt_relative: bool                      # MAV_CMD_NAV_TAKEOFF param 7 above home (else AMSL)
+    unused_param: float                             # what COMMAND_LONG's unused params carry (ArduPilot denies
+                                                    # SET_MESSAGE_INTERVAL with NaN there; to PX4 NaN is "as is")
+    names: dict[int, str] | None = None             # custom_mode -> name (None: PX4's main/sub encoding)
+
+    def mode_name(self, custom_mode: int) -> str:
+        if self.names is None:
+            return px4_mode_name(custom_mode)
+        return self.names.get(custom_mode, f"MODE_{custom_mode}")
+
+    def is_(self, mode: str, *roles: Role) -> bool:
+        """``mode`` plays one of ``roles``."""
+        return any(mode in self.modes.get(r, ()) for r in roles)
+
+
+PX4 = Family(
+    "PX4", mav.MAV_AUTOPILOT_PX4,
+    modes={Role.OFFBOARD: ("OFFBOARD",), Role.TAKEOFF: ("TAKEOFF", "HOLD", "READY"), Role.HOLD: ("HOLD",),
+           Role.RETURN: ("RTL",), Role.LAND: ("LAND",),
+           Role.PILOT: ("POSCTL", "ALTCTL", "MANUAL", "STABILIZED", "ACRO")},
+    asks={Role.OFFBOARD: (MAIN_OFFBOARD, 0), Role.HOLD: (MAIN_AUTO, SUB_LOITER)},
+    bytewise_params=True, takeoff_needs_mode=False, takeoff_alt_relative=False, unused_param=math.nan)
+
+ARDUCOPTER_MODES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL",
+                    7: "CIRCLE", 9: "LAND", 11: "DRIFT", 13: "SPORT", 14: "FLIP", 15: "AUTOTUNE", 16: "POSHOLD",
+                    17: "BRAKE", 18: "THROW", 19: "AVOID_ADSB", 20: "GUIDED_NOGPS", 21: "SMART_RTL",
+                    22: "FLOWHOLD", 23: "FOLLOW", 24: "ZIGZAG", 25: "SYSTEMID", 26: "AUTOROTATE", 27: "AUTO_RTL",
+                    28: "TURTLE"}
+GUIDED, BRAKE = 4, 17
+
+ARDUCOPTER = Family(
+    "ArduCopter", mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
+    modes={Role.OFFBOARD: ("GUIDED",), Role.TAKEOFF: ("GUIDED", "BRAKE"), Role.HOLD: ("BRAKE",),
+           Role.RETURN: ("RTL", "SMART_RTL", "AUTO_RTL"), Role.LAND: ("LAND",),
+           Role.PILOT: ("STABILIZE", "ACRO", "ALT_HOLD", "LOITER", "POSHOLD", "SPORT", "DRIFT", "FLOWHOLD",
+                        "ZIGZAG")},
+    asks={Role.OFFBOARD: (GUIDED, 0), Role.HOLD: (BRAKE, 0)},
+    bytewise_params=False, takeoff_needs_mode=True, takeoff_alt_relative=True, unused_param=0.0,
+    names=ARDUCOPTER_MODES)
+
+FAMILIES = {f.autopilot: f for f in (PX4, ARDUCOPTER)}
+
+
+def family(autopilot: int) -> Family:
+    """The family of a HEARTBEAT's ``autopilot``; an unknown one is flown as PX4 (the default before a
+    heartbeat too)."""
+    return FAMILIES.get(autopilot, PX4)
