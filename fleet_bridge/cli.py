@@ -15,6 +15,7 @@ from mission.priority import PriorityError
 from .cli_flight import (
     broker_from_args,
     broker_options,
+    cmd_ardupilot_sitl,
     cmd_demo,
     cmd_emulate,
     cmd_fly,
@@ -304,6 +305,17 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--spacing", type=float, default=2.5, help="m between homes, eastwards")
     p.add_argument("--workdir", help="instances' working directories (default: a temporary folder, removed)")
     p.set_defaults(func=cmd_px4_sitl)
+
+    p = sub.add_parser("ardupilot-sitl", help="run N ArduCopter SITL instances in the foreground (instance i sends "
+                                              "MAVLink to UDP 14540+i, as PX4 SITL does); Ctrl-C stops them")
+    p.add_argument("--vehicles", type=int, default=3)
+    p.add_argument("--package", required=True, help="ArduCopter SITL tree (bin/arducopter and params/copter.parm) "
+                                                    "or its .tar.gz")
+    p.add_argument("--home", default="47.397742,8.545594,488.0", help="LAT,LON,ALT of vehicle 1")
+    p.add_argument("--spacing", type=float, default=2.5, help="m between homes, eastwards")
+    p.add_argument("--speedup", type=float, default=1.0, help="simulation speed over real time (ArduPilot's own)")
+    p.add_argument("--workdir", help="instances' working directories (default: a temporary folder, removed)")
+    p.set_defaults(func=cmd_ardupilot_sitl)
 
     p = sub.add_parser("plan", help="plan a flight once (plan.json and each vehicle's QGroundControl .plan), to "
                                     "fly later with fly --plan")

@@ -19,6 +19,7 @@ if TYPE_CHECKING:
 
     from .mqtt import BrokerSettings
     from .operator import OperatorOptions
+    from .sitl import SitlFleet
 
 
 def _print_photos(s: dict, out: Path) -> None:
@@ -143,11 +144,30 @@ def _signing_key(args: argparse.Namespace) -> bytes | None:
 def cmd_px4_sitl(args: argparse.Namespace) -> int:
     from sim.emulator import spaced_homes
 
-    from .px4_sitl import Px4Error, Px4Fleet, api_url
+    from .px4_sitl import Px4Fleet
 
     if not 1 <= args.vehicles <= 10:
         raise InputError(f"--vehicles {args.vehicles}: allowed 1..10 (PX4 SITL gives instances above 9 one port)")
-    fleet = Px4Fleet(args.package, spaced_homes(args.vehicles, home_arg(args.home), args.spacing), args.workdir)
+    return _run_sitl(Px4Fleet(args.package, spaced_homes(args.vehicles, home_arg(args.home), args.spacing),
+                              args.workdir), "PX4")
+
+
+def cmd_ardupilot_sitl(args: argparse.Namespace) -> int:
+    from sim.emulator import spaced_homes
+
+    from .ardupilot_sitl import ArduCopterFleet
+
+    if not 1 <= args.vehicles <= 10:
+        raise InputError(f"--vehicles {args.vehicles}: allowed 1..10 (the ports of PX4 SITL's 10 instances)")
+    return _run_sitl(ArduCopterFleet(args.package, spaced_homes(args.vehicles, home_arg(args.home), args.spacing),
+                                     args.workdir, speedup=args.speedup), "ArduCopter")
+
+
+def _run_sitl(fleet: SitlFleet, name: str) -> int:
+    """Run the instances in the foreground until Ctrl-C or SIGTERM, then stop every one of them."""
+    from .px4_sitl import GCS_LISTEN, api_url
+    from .sitl import SitlError
+
     stop: dict[str, int | None] = {"signal": None}
 
     def on_signal(sig: int, _frame: object) -> None:
@@ -156,20 +176,21 @@ def cmd_px4_sitl(args: argparse.Namespace) -> int:
     try:
         fleet.start()
         for i, home in enumerate(fleet.homes):
-            print(f"vehicle {i + 1}: PX4 SITL instance {i}, {api_url(i)} (GCS UDP {18570 + i}), home "
+            print(f"vehicle {i + 1}: {name} SITL instance {i}, {api_url(i)} (GCS UDP {GCS_LISTEN + i}), home "
                   f"{home[0]:.7f}, {home[1]:.7f}, {home[2]:.1f}", flush=True)
-        print(f"{fleet.n} PX4 instances running in {fleet.workdir}; Ctrl-C stops them", flush=True)
+        print(f"{fleet.n} {name} instances running in {fleet.workdir}; Ctrl-C stops them", flush=True)
         while stop["signal"] is None:
             dead = fleet.dead()
             if dead:
                 tail = fleet.log(dead[0]).strip().splitlines()[-5:]
-                raise Px4Error(f"PX4 instance {dead[0]} stopped on its own; its log ends:\n  " + "\n  ".join(tail))
+                raise SitlError(f"{name} instance {dead[0]} stopped on its own; its log ends:\n  "
+                                + "\n  ".join(tail))
             time.sleep(0.2)
     finally:
         fleet.stop()
         for s, h in old.items():
             signal.signal(s, h)
-    print("PX4 instances shut down", flush=True)
+    print(f"{name} instances shut down", flush=True)
     return 0
 
 

@@ -3,7 +3,8 @@ import socket
 
 import pytest
 
-from fleet_bridge.px4_sitl import Px4Error, Px4Fleet
+from fleet_bridge.px4_sitl import Px4Fleet
+from fleet_bridge.sitl import SitlError
 
 pytestmark = pytest.mark.xdist_group("px4-ports")    # binds PX4 SITL's fixed ports
 
@@ -11,16 +12,16 @@ HOME = [(47.0, 8.0, 400.0)]
 
 
 def test_unusable_packages_are_refused_clearly(tmp_path):
-    with pytest.raises(Px4Error, match="not found"):
+    with pytest.raises(SitlError, match="not found"):
         Px4Fleet(tmp_path / "missing.tar.gz", HOME)
     (tmp_path / "junk.tar.gz").write_bytes(b"not an archive")
-    with pytest.raises(Px4Error, match="not a readable PX4 SITL archive"):
+    with pytest.raises(SitlError, match="not a readable PX4 SITL archive"):
         Px4Fleet(tmp_path / "junk.tar.gz", HOME, tmp_path / "w").start()
     tree = tmp_path / "tree"
     (tree / "bin").mkdir(parents=True)
     (tree / "etc").mkdir()
     (tree / "bin" / "px4").write_text("#!/bin/sh\n")
-    with pytest.raises(Px4Error, match="not executable"):
+    with pytest.raises(SitlError, match="not executable"):
         Px4Fleet(tree, HOME, tmp_path / "w2").start()
 
 
@@ -36,7 +37,7 @@ def test_ports_taken_are_named(tmp_path):
     except OSError:
         pytest.skip("UDP 14580 is in use on this machine already")
     try:
-        with pytest.raises(Px4Error, match="14580 already in use"):
+        with pytest.raises(SitlError, match="14580 already in use"):
             Px4Fleet(tree, HOME, tmp_path / "w").start()
     finally:
         s.close()
