@@ -6,13 +6,24 @@ to UDP 14540+i, the port PX4 SITL's offboard link uses, so ``fly --vehicle udpin
 unchanged; its second MAVLink port sends to UDP 18570+i (PX4's GCS port number: a ground station or a
 pilot listens there). ArduPilot's serial ports would otherwise listen on TCP on every address; its RC
 input (UDP 5501+10i) still does, as ArduPilot's SITL always binds it.
+
+At 1x ArduCopter's EKF takes about 41 s to use GPS (arming is refused until then). The instances boot at
+BOOT_SPEEDUP, and once each one's EKF uses GPS (EKF_STATUS_REPORT, read on its second port) its
+SIM_SPEEDUP is set to the speed asked for: ready in about 5 s, then flown at that speed.
 """
 from __future__ import annotations
 
+import time
 from pathlib import Path
+
+from pymavlink import mavutil
 
 from .px4_sitl import API_PORT, GCS_LISTEN
 from .sitl import SitlError, SitlFleet
+
+BOOT_SPEEDUP = 10.0
+READY_TIMEOUT_S = 60.0     # wall s for an instance's EKF to use GPS at BOOT_SPEEDUP (about 4 s here)
+EKF_POS_HORIZ_ABS, EKF_CONST_POS_MODE = 16, 128     # EKF_STATUS_REPORT flags
 
 
 class ArduCopterFleet(SitlFleet):
@@ -22,12 +33,58 @@ class ArduCopterFleet(SitlFleet):
     missing = "no bin/arducopter with its params/copter.parm inside (an ArduCopter SITL build, or its .tar.gz)"
 
     def __init__(self, package: str | Path, homes: list[tuple[float, float, float]], workdir: str | Path | None = None,
-                 speedup: float = 1.0, api_port: int = API_PORT, gcs_port: int = GCS_LISTEN):
-        """``api_port``, ``gcs_port``: instance 0's (tests move them off PX4's)."""
+                 speedup: float = 1.0, first: int = 0, api_port: int = API_PORT, gcs_port: int = GCS_LISTEN):
+        """``first``: the number of the first instance (system id first+1, ports +first): beside PX4 SITL
+        instances 0..first-1 in one fleet. ``api_port``, ``gcs_port``: instance 0's (tests move them off PX4's)."""
         super().__init__(package, homes, workdir)
         if not 0.1 <= speedup <= 100:
             raise SitlError(f"--speedup {speedup:g}: allowed 0.1..100")
-        self.speedup, self.api_port, self.gcs_port = speedup, api_port, gcs_port
+        self.speedup, self.first, self.api_port, self.gcs_port = speedup, first, api_port, gcs_port
+        self.boot_speedup = max(speedup, BOOT_SPEEDUP)
+
+    def start(self) -> ArduCopterFleet:
+        super().start()
+        try:
+            for i in range(self.n):
+                self._ready(i)
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def _ready(self, i: int) -> None:
+        """Wait on instance i's second port until its EKF uses GPS, then set its speed to the one asked for."""
+        j = self.first + i
+        conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{self.gcs_port + j}", source_system=250,
+                                          source_component=mavutil.mavlink.MAV_COMP_ID_MISSIONPLANNER)
+        try:
+            end, asked = time.monotonic() + READY_TIMEOUT_S, 0.0
+            while True:
+                if time.monotonic() > end or self.dead():
+                    raise SitlError(f"ArduCopter instance {i}: its EKF did not use GPS within {READY_TIMEOUT_S:g} s"
+                                    + ("; it stopped, its log ends: " + self.log(i).strip()[-300:]
+                                       if self.dead() else ""))
+                if time.monotonic() - asked > 1.0:      # a ground station's heartbeat opens the channel
+                    conn.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID,
+                                            0, 0, 0)
+                    conn.mav.command_long_send(j + 1, 1, mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                               mavutil.mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 200_000, 0, 0, 0,
+                                               0, 0)
+                    asked = time.monotonic()
+                m = conn.recv_match(type="EKF_STATUS_REPORT", blocking=True, timeout=0.5)
+                if m is not None and m.flags & EKF_POS_HORIZ_ABS and not m.flags & EKF_CONST_POS_MODE:
+                    break
+            if self.boot_speedup != self.speedup:
+                for _ in range(10):
+                    conn.mav.param_set_send(j + 1, 1, b"SIM_SPEEDUP", self.speedup,
+                                            mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
+                    m = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.5)
+                    if m is not None and m.param_id == "SIM_SPEEDUP" and abs(m.param_value - self.speedup) < 1e-3:
+                        break
+                else:
+                    raise SitlError(f"ArduCopter instance {i}: SIM_SPEEDUP {self.speedup:g} not taken")
+        finally:
+            conn.close()
 
     def find_tree(self, root: Path) -> Path | None:
         for cand in [root, *sorted(p.parent.parent for p in root.glob("*/bin/arducopter"))]:
@@ -41,7 +98,8 @@ class ArduCopterFleet(SitlFleet):
     def command(self, i: int, home: tuple[float, float, float], wd: Path) -> tuple[list[str], dict[str, str]]:
         assert self.tree is not None
         lat, lon, alt = home
+        j = self.first + i
         return [str(self.binary(self.tree)), "--model", "quad", "--home", f"{lat:.8f},{lon:.8f},{alt:.2f},0",
-                "--defaults", str(self.tree / "params" / "copter.parm"), "-I", str(i), "--sysid", str(i + 1), "-w",
-                "--speedup", f"{self.speedup:g}", "--serial0", f"udpclient:127.0.0.1:{self.api_port + i}",
-                "--serial1", f"udpclient:127.0.0.1:{self.gcs_port + i}", "--serial2", "none"], {}
+                "--defaults", str(self.tree / "params" / "copter.parm"), "-I", str(j), "--sysid", str(j + 1), "-w",
+                "--speedup", f"{self.boot_speedup:g}", "--serial0", f"udpclient:127.0.0.1:{self.api_port + j}",
+                "--serial1", f"udpclient:127.0.0.1:{self.gcs_port + j}", "--serial2", "none"], {}

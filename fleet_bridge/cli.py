@@ -289,11 +289,14 @@ def parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="the main job: fly the ifac2022 mission with emulated vehicles over MAVLink")
     p.add_argument("--vehicles", type=int, default=3)
     p.add_argument("--out", default="runs/demo")
-    p.add_argument("--backend", choices=["mavsdk", "pymavlink"], default="mavsdk")
+    p.add_argument("--backend", choices=["mavsdk", "pymavlink"],
+                   help="default mavsdk (pymavlink with --ardupilot)")
     p.add_argument("--base-port", type=int, default=14540)
     p.add_argument("--speed-factor", type=float, default=2.5, help="simulated time per wall second")
     p.add_argument("--px4", metavar="PACKAGE", help="fly real PX4 SITL (SIH) instances from this package "
                    "(a PX4 SITL tree or its .tar.gz) instead of the emulator; real time")
+    p.add_argument("--ardupilot", metavar="PACKAGE", help="fly real ArduCopter SITL instances from this package "
+                   "(bin/arducopter and params/copter.parm, or its .tar.gz) instead of the emulator; pymavlink, 2x")
     broker_options(p)
     console_options(p)
     p.set_defaults(func=cmd_demo)
@@ -314,6 +317,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--home", default="47.397742,8.545594,488.0", help="LAT,LON,ALT of vehicle 1")
     p.add_argument("--spacing", type=float, default=2.5, help="m between homes, eastwards")
     p.add_argument("--speedup", type=float, default=1.0, help="simulation speed over real time (ArduPilot's own)")
+    p.add_argument("--first-instance", type=int, default=0, metavar="K",
+                   help="number the instances from K (system id K+1, UDP 14540+K): beside PX4 SITL instances 0..K-1")
     p.add_argument("--workdir", help="instances' working directories (default: a temporary folder, removed)")
     p.set_defaults(func=cmd_ardupilot_sitl)
 

@@ -157,13 +157,15 @@ def cmd_ardupilot_sitl(args: argparse.Namespace) -> int:
 
     from .ardupilot_sitl import ArduCopterFleet
 
-    if not 1 <= args.vehicles <= 10:
-        raise InputError(f"--vehicles {args.vehicles}: allowed 1..10 (the ports of PX4 SITL's 10 instances)")
+    if not 1 <= args.vehicles <= 10 or not 0 <= args.first_instance <= 10 - args.vehicles:
+        raise InputError(f"--vehicles {args.vehicles} from --first-instance {args.first_instance}: instances 0..9 "
+                         "(the ports of PX4 SITL's 10)")
     return _run_sitl(ArduCopterFleet(args.package, spaced_homes(args.vehicles, home_arg(args.home), args.spacing),
-                                     args.workdir, speedup=args.speedup), "ArduCopter")
+                                     args.workdir, speedup=args.speedup, first=args.first_instance), "ArduCopter",
+                     args.first_instance)
 
 
-def _run_sitl(fleet: SitlFleet, name: str) -> int:
+def _run_sitl(fleet: SitlFleet, name: str, first: int = 0) -> int:
     """Run the instances in the foreground until Ctrl-C or SIGTERM, then stop every one of them."""
     from .px4_sitl import GCS_LISTEN, api_url
     from .sitl import SitlError
@@ -175,7 +177,7 @@ def _run_sitl(fleet: SitlFleet, name: str) -> int:
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         fleet.start()
-        for i, home in enumerate(fleet.homes):
+        for i, home in enumerate(fleet.homes, start=first):
             print(f"vehicle {i + 1}: {name} SITL instance {i}, {api_url(i)} (GCS UDP {GCS_LISTEN + i}), home "
                   f"{home[0]:.7f}, {home[1]:.7f}, {home[2]:.1f}", flush=True)
         print(f"{fleet.n} {name} instances running in {fleet.workdir}; Ctrl-C stops them", flush=True)
@@ -247,15 +249,23 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from .report import report
 
     console = _console(args)
-    if args.px4:
+    if args.px4 and args.ardupilot:
+        raise InputError("--px4 and --ardupilot: one of them")
+    if args.ardupilot:
+        from .flight import demo_ardupilot
+        if args.backend == "mavsdk":
+            raise InputError("--ardupilot flies with --backend pymavlink (MAVSDK's ArduPilot support is partial)")
+        s = asyncio.run(demo_ardupilot(args.vehicles, Path(args.out), args.ardupilot, broker=broker_from_args(args),
+                                       console=console))
+    elif args.px4:
         from .flight import demo_px4
-        s = asyncio.run(demo_px4(args.vehicles, Path(args.out), args.px4, _backend(args.backend, args.vehicles),
-                                 broker=broker_from_args(args), console=console))
+        s = asyncio.run(demo_px4(args.vehicles, Path(args.out), args.px4, _backend(args.backend or "mavsdk",
+                                 args.vehicles), broker=broker_from_args(args), console=console))
     else:
-        s = asyncio.run(demo(args.vehicles, Path(args.out), _backend(args.backend, args.vehicles), args.base_port,
-                             args.speed_factor, broker=broker_from_args(args), console=console))
+        s = asyncio.run(demo(args.vehicles, Path(args.out), _backend(args.backend or "mavsdk", args.vehicles),
+                             args.base_port, args.speed_factor, broker=broker_from_args(args), console=console))
     figs = report(args.out)
-    kind = "PX4 SITL" if args.px4 else "emulated"
+    kind = "PX4 SITL" if args.px4 else "ArduCopter SITL" if args.ardupilot else "emulated"
     print(f"demo: {args.vehicles} {kind} vehicles, J {s['J0']:.4g} -> {s['J_final']:.4g} "
           f"({100 * s['J_final_fraction']:.1f} % of J0) in {s['t_final']:.0f} s of flight; "
           f"max speed {s['max_speed']:.2f} m/s, min separation {metres_text(s['min_separation'])}")

@@ -268,7 +268,9 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
         finally:
             self._mission = None
         if self.state.family is ARDUCOPTER:      # PX4 keeps an uploaded fence; ArduCopter's is off until enabled
-            await self.command(mav.MAV_CMD_DO_FENCE_ENABLE, 1)
+            await self.set_param("FENCE_ENABLE", 1, True)
+            if await self.get_param("FENCE_ENABLE", True) != 1:
+                raise LinkError(f"{self}: geofence uploaded but FENCE_ENABLE did not take 1")
 
     async def download_fence(self) -> list[tuple[float, float]]:
         sid = self.state.sysid

@@ -1,8 +1,10 @@
-"""px4-sitl's checks of a package, without PX4 itself: what a user with a wrong package is told."""
+"""px4-sitl's and ardupilot-sitl's checks of a package, without the autopilot itself: what a user with a wrong
+package is told."""
 import socket
 
 import pytest
 
+from fleet_bridge.ardupilot_sitl import ArduCopterFleet
 from fleet_bridge.px4_sitl import Px4Fleet
 from fleet_bridge.sitl import SitlError
 
@@ -41,3 +43,18 @@ def test_ports_taken_are_named(tmp_path):
             Px4Fleet(tree, HOME, tmp_path / "w").start()
     finally:
         s.close()
+
+
+def test_unusable_ardupilot_packages_are_refused_clearly(tmp_path):
+    tree = tmp_path / "tree"
+    (tree / "bin").mkdir(parents=True)
+    (tree / "params").mkdir()
+    (tree / "params" / "copter.parm").write_text("")
+    (tree / "bin" / "arducopter").write_text("#!/bin/sh\n")
+    with pytest.raises(SitlError, match="not executable"):
+        ArduCopterFleet(tree, HOME, tmp_path / "w").start()
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SitlError, match="no bin/arducopter"):
+        ArduCopterFleet(tmp_path / "empty", HOME, tmp_path / "w2").start()
+    with pytest.raises(SitlError, match="--speedup 0: allowed"):
+        ArduCopterFleet(tree, HOME, tmp_path / "w3", speedup=0)

@@ -1,0 +1,207 @@
+"""The bridge against the real ArduCopter SITL (its built-in physics), GUIDED mode, pymavlink.
+
+Skipped unless FLEET_BRIDGE_ARDUPILOT_SITL names an ArduCopter SITL tree or its .tar.gz (.ci/run points it at
+the shared package). The instances boot at 10x until their EKF uses GPS, then fly at the speed a test asks.
+"""
+import asyncio
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from fleet_bridge.ardupilot_sitl import ArduCopterFleet
+from fleet_bridge.flight import FlyRequest, fly, start_homes
+from fleet_bridge.link import LinkError
+from fleet_bridge.mavlink_link import MavlinkLink
+from fleet_bridge.mavsdk_link import MavsdkLink
+from fleet_bridge.px4_sitl import Px4Fleet
+from mission.config import load_mission
+
+from .test_bridge import SMALL, events, phases
+
+PACKAGE = os.environ.get("FLEET_BRIDGE_ARDUPILOT_SITL", "")
+PX4_PACKAGE = os.environ.get("FLEET_BRIDGE_PX4_SITL", "")
+pytestmark = [
+    pytest.mark.skipif(not PACKAGE or not Path(PACKAGE).exists(),
+                       reason="no ArduCopter SITL package: set FLEET_BRIDGE_ARDUPILOT_SITL to its tree or .tar.gz"),
+    pytest.mark.xdist_group("px4-ports"),      # the ports PX4 SITL uses: one test at a time on one worker
+]
+M = mavutil.mavlink
+API, GCS = 15540, 15570     # off PX4's ports unless a test says otherwise
+LOITER = 5
+
+
+def small_mission(seconds: float):
+    return load_mission(preset="ifac2022", overrides={**SMALL, "run": {"duration": seconds}})
+
+
+def urls(n: int, base: int = API) -> list[str]:
+    return [f"udpin://127.0.0.1:{base + i}" for i in range(n)]
+
+
+class ArduPilot:
+    """A pilot on an ArduCopter SITL vehicle's second MAVLink port: holds the sticks centred
+    (RC_CHANNELS_OVERRIDE, as a ground station's joystick does; throttle at mid holds the height in LOITER)
+    and switches to LOITER when ``take_when(height)`` first holds."""
+
+    def __init__(self, port: int, sysid: int, take_when):
+        # ArduCopter takes RC overrides only from SYSID_MYGCS (255), as from Mission Planner's joystick
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=191)
+        self.sysid, self.take_when = sysid, take_when
+        self.took: float | None = None
+        self.modes: list[int] = []
+        self.height = float("nan")
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join(timeout=5)
+        self.conn.close()
+
+    def _run(self) -> None:
+        beat = 0.0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now - beat > 1.0:
+                self.conn.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+                self.conn.mav.command_long_send(self.sysid, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                                M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 100_000, 0, 0, 0, 0, 0)
+                beat = now
+            if self.took is not None:
+                self.conn.mav.rc_channels_override_send(self.sysid, 1, 1500, 1500, 1500, 1500, 0, 0, 0, 0)
+            m = self.conn.recv_match(blocking=True, timeout=0.05)
+            if m is None or m.get_srcSystem() != self.sysid:
+                continue
+            if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
+                if not self.modes or self.modes[-1] != m.custom_mode:
+                    self.modes.append(m.custom_mode)
+            elif m.get_type() == "GLOBAL_POSITION_INT":
+                self.height = m.relative_alt / 1000.0
+                if self.took is None and self.take_when(self.height):
+                    self.took = time.monotonic()
+                    for _ in range(5):        # sticks centred first, then the switch
+                        self.conn.mav.rc_channels_override_send(self.sysid, 1, 1500, 1500, 1500, 1500, 0, 0, 0, 0)
+                    self.conn.mav.command_long_send(self.sysid, 1, M.MAV_CMD_DO_SET_MODE, 0,
+                                                    M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, LOITER, 0, 0, 0, 0, 0)
+
+
+def test_ardupilot_sitl_command_runs_instances_and_leaves_nothing_behind(tmp_path):
+    """As px4-sitl: instance i sends to UDP 14540+i with system id i+1, it stays in the foreground, SIGTERM
+    stops every instance; and nothing of ArduPilot listens on TCP."""
+    work = tmp_path / "work"
+    p = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "ardupilot-sitl", "--vehicles", "2", "--package",
+                          PACKAGE, "--workdir", str(work), "--speedup", "2"], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        conn = mavutil.mavlink_connection("udpin:127.0.0.1:14541")
+        lines = [p.stdout.readline() for _ in range(3)]
+        assert "udpin://0.0.0.0:14541" in lines[1] and "running" in lines[2], lines
+        hb = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=10)
+        conn.close()
+        assert hb is not None and hb.autopilot == M.MAV_AUTOPILOT_ARDUPILOTMEGA and hb.get_srcSystem() == 2
+        assert not _tcp_listeners(work), "ArduPilot listens on TCP"
+    finally:
+        p.send_signal(signal.SIGTERM)
+        out, err = p.communicate(timeout=60)
+    assert p.returncode == 0, err
+    assert "shut down" in out
+    left = [c for c in Path("/proc").glob("[0-9]*/cmdline") if str(work) in _read(c)]
+    assert not left, left
+
+
+def _tcp_listeners(work: Path) -> list[str]:
+    """The TCP sockets in LISTEN state held by processes started in ``work`` (from /proc, as ss reads it)."""
+    inodes = set()
+    for cmd in Path("/proc").glob("[0-9]*/cmdline"):
+        if str(work) in _read(cmd):
+            try:
+                inodes |= {os.readlink(fd)[8:-1] for fd in (cmd.parent / "fd").iterdir()
+                           if os.readlink(fd).startswith("socket:[")}
+            except OSError:
+                continue
+    rows = []
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for line in Path(table).read_text().splitlines()[1:]:
+            f = line.split()
+            if f[3] == "0A" and f[9] in inodes:         # 0A: LISTEN
+                rows.append(f[1])
+    return rows
+
+
+def _read(path: Path) -> str:
+    try:
+        return path.read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+async def test_fly_ardupilot_vehicles_in_guided_with_a_pilot_taking_one(tmp_path):
+    """Three ArduCopter vehicles at 2x: fence uploaded, read back and enabled; armed and taken off in GUIDED;
+    velocity setpoints; vehicle 2 switched to LOITER by its pilot during coverage is handed over and never
+    commanded again; the others land. MAVSDK refuses ArduPilot with the reason."""
+    m = small_mission(60.0)
+    with ArduCopterFleet(PACKAGE, start_homes(m), tmp_path / "ap", speedup=2.0, api_port=API, gcs_port=GCS):
+        sdk = MavsdkLink("udpin://127.0.0.1:15540")
+        with pytest.raises(LinkError, match="runs ArduCopter.*--backend pymavlink"):
+            await sdk.connect(10)
+        await sdk.close()
+        with ArduPilot(GCS + 1, 2, lambda h: False) as pilot:
+            out = tmp_path / "run"
+            task = asyncio.create_task(fly(FlyRequest(m, urls(3), out, "pymavlink", accept_risk=True)))
+            while not task.done():          # take vehicle 2 once the bridge flies coverage
+                await asyncio.sleep(0.2)
+                if any(e["event"] == "coverage_start" for e in events(out)) and pilot.took is None:
+                    await asyncio.sleep(3.0)
+                    pilot.take_when = lambda h: True
+            s = await task
+            await asyncio.sleep(2.0)
+            assert pilot.took is not None and pilot.modes[-1] == LOITER, pilot.modes
+            assert pilot.height > 5.0           # still up, in the pilot's hands
+        ev = events(out)
+        fence = next(e for e in ev if e["event"] == "fence")
+        assert all(r["ok"] and "identical" in r["detail"] for r in fence["report"]), fence
+        link = MavlinkLink("udpin://127.0.0.1:15540")
+        await link.connect(10)
+        try:
+            assert await link.get_param("FENCE_ENABLE", True) == 1
+        finally:
+            await link.close()
+    ph = {k: phases(out, k) for k in (1, 2, 3)}
+    assert ph[2][-1] == "pilot" and ph[1][-1] == "landed" and ph[3][-1] == "landed", ph
+    taken = next(e for e in ev if e["event"] == "pilot_takeover")
+    assert taken["vehicle"] == 2 and taken["mode"] == "LOITER"
+    assert s["outcome"] == "completed" and s["J_final_fraction"] < 0.4
+    assert s["min_separation"] > m.controller.d_ca
+
+
+@pytest.mark.skipif(not PX4_PACKAGE or not Path(PX4_PACKAGE).exists(), reason="no PX4 SITL package")
+async def test_a_mixed_fleet_px4_and_ardupilot(tmp_path):
+    """Vehicle 1 is PX4 SIH, vehicles 2 and 3 ArduCopter, in one mission at real time: each taken off, flown
+    and landed by its own rules."""
+    m = small_mission(40.0)
+    homes = start_homes(m)
+    with Px4Fleet(PX4_PACKAGE, homes[:1], tmp_path / "px4"), \
+            ArduCopterFleet(PACKAGE, homes[1:], tmp_path / "ap", speedup=1.0, first=1) as ap:
+        assert ap.n == 2
+        out = tmp_path / "run"
+        s = await fly(FlyRequest(m, ["udpin://0.0.0.0:14540", "udpin://0.0.0.0:14541", "udpin://0.0.0.0:14542"],
+                                 out, "pymavlink", accept_risk=True))
+    ev = events(out)
+    ph = {k: phases(out, k) for k in (1, 2, 3)}
+    assert all(ph[k][-1] == "landed" for k in (1, 2, 3)), ph
+    assert s["outcome"] == "completed" and s["J_final_fraction"] < 0.4
+    checks = {r["check"] for e in ev if e["event"] == "preflight" for r in e["report"]}
+    assert "vehicle 1 COM_OBL_RC_ACT" in checks and "vehicle 2 FS_GCS_ENABLE" in checks, sorted(checks)
+    assert np.isfinite(s["min_separation"]) and s["min_separation"] > m.controller.d_ca
