@@ -115,25 +115,29 @@ def lane_plans(field_box: Box, footprint: Footprint, n: int, sigma: float) -> li
 
 def flown_track(plan: LanePlan, start: np.ndarray, u_max: float, dt: float, n_ticks: int,
                 dynamics: Dynamics, lookahead: float) -> tuple[np.ndarray, int]:
-    """The positions (n_ticks, N, 2) of vehicles with ``dynamics`` flying the plan, steered on p + v lookahead
-    (a flight's track, not the paths'), and the tick after which the plan is done. PX4's response
-    (OffboardResponse) flies compiled, the same arithmetic (mission.response.fly_lanes)."""
+    """The positions (n_ticks, N, 2) of vehicles with ``dynamics`` flying the plan, as they report them (a
+    ``reported`` method of the dynamics: OffboardResponse's wander), steered on that + v lookahead (a flight's
+    track, not the paths'), and the tick after which the plan is done. PX4's response (OffboardResponse)
+    flies compiled, the same arithmetic (mission.response.fly_lanes)."""
     f = PathFollower(plan.paths, u_max, dt)
     if isinstance(dynamics, OffboardResponse):
         track = np.empty((n_ticks, len(f.paths), 2))
         last = fly_lanes(f.way, f.lengths.astype(np.int64), np.ascontiguousarray(start, dtype=float), u_max, dt,
-                         lookahead, dynamics.acc, dynamics.vmax, dynamics.velocity_only, dynamics.vint, track)
+                         lookahead, dynamics.acc, dynamics.vmax, dynamics.velocity_only, dynamics.vint,
+                         dynamics.wander_per_ms, dynamics.noise(n_ticks), track)
         return track[:last], last
+    report = getattr(dynamics, "reported", None)
     p = np.asarray(start, float).copy()
-    v = np.zeros_like(p)
+    seen, v = p, np.zeros_like(p)
     track = np.empty((n_ticks, len(p), 2))
     for k in range(n_ticks):
-        track[k] = p
-        u = f.command(p + lookahead * v)
+        track[k] = seen
+        u = f.command(seen + lookahead * v)
         if f.done():
             return track[:k + 1], k + 1
         v = dynamics(v, u, dt)
         p = p + v * dt
+        seen = report(p, v, dt) if report is not None else p
     return track, n_ticks
 
 
@@ -176,8 +180,9 @@ def fly_exactly(sc: Planned, plan: LanePlan | None, psi: np.ndarray, horizon: fl
     state = ImportanceState(sc.grid, psi, m.sensing.delta, m.importance.update)
     step = CoverageStep(state, sc.stencil, ctrl, ctrl.gamma, m.sensing.sigma, m.sensing.delta, 1 << 30)
     j = state.J
+    dyn = None if dynamics is None else dynamics()
     for rec in kinematic_ticks(step, sc.start, m.run.dt, int(round(horizon / m.run.dt)), m.run.velocity_lag,
-                               None if dynamics is None else dynamics(), lookahead):
+                               dyn, lookahead, getattr(dyn, "reported", None)):
         j = rec.J
         if j <= target:
             return rec.t, j

@@ -19,6 +19,28 @@ VEL_FF = 0.75         # a horizontal velocity target is first reached to this fr
 VEL_TI = 15.0         # s ... and the rest is closed slowly (2.43 m/s after 5 s)
 ACC_HOR = 3.0         # m/s2: PX4's MPC_ACC_HOR default (sim.px4.PARAMS)
 XY_VEL_MAX = 12.0     # m/s: PX4's MPC_XY_VEL_MAX default
+# PX4 SIH's horizontal position estimate wanders off the integral of its velocity: a low-passed OU error, std
+# WANDER_PER_MS per m/s of speed, time constant WANDER_TAU_S (fitted on the orchard's lanes: sim.estimate).
+# A flight steers and covers on the reported positions, so a flight's prediction flies it too.
+WANDER_PER_MS, WANDER_TAU_S = 0.29, 5.0
+WANDER_SEED = 26      # one draw for every plan the planner compares (common random numbers)
+
+
+class LowPassedOU:
+    """An Ornstein-Uhlenbeck error low-passed once, both with time constant ``tau``: smooth from message to
+    message, wandering over a few tau. ``step`` takes its std (scalar, or per row)."""
+
+    def __init__(self, tau: float, shape: tuple[int, ...]):
+        self.tau = tau
+        self.drive = np.zeros(shape)
+        self.value = np.zeros(shape)
+
+    def step(self, dt: float, std: float | np.ndarray, noise: np.ndarray) -> None:
+        """One step with standard normal ``noise`` of the value's shape."""
+        a = math.exp(-dt / self.tau)
+        # the low-pass halves the OU's variance: its std is sqrt(2) times the wander's
+        self.drive = a * self.drive + math.sqrt(2.0) * np.asarray(std) * math.sqrt(1 - a * a) * noise
+        self.value += (self.drive - self.value) * (1 - a)
 
 
 @njit("void(f8[:, ::1], f8[:, ::1], f8[:, ::1], f8, f8, f8, b1)", cache=True)
@@ -54,10 +76,27 @@ class OffboardResponse:
     setpoints first reach VEL_FF of u; trajectory setpoints (position with u fed forward) reach u, the
     position loop closing the lag."""
 
-    def __init__(self, n: int, velocity_only: bool = True, acc: float = ACC_HOR, vmax: float = XY_VEL_MAX):
+    def __init__(self, n: int, velocity_only: bool = True, acc: float = ACC_HOR, vmax: float = XY_VEL_MAX,
+                 wander: float = WANDER_PER_MS):
+        """``wander``: the reported position's wander, m per m/s of speed (0: reported where it is)."""
         self.acc, self.vmax = float(acc), float(vmax)
         self.vint = np.zeros((n, 2))
         self.velocity_only = velocity_only
+        self.wander_per_ms = float(wander)
+        self._ou = LowPassedOU(WANDER_TAU_S, (n, 2))
+        self._rng = np.random.default_rng(WANDER_SEED)
+
+    def reported(self, p: np.ndarray, v: np.ndarray, dt: float) -> np.ndarray:
+        """Where the vehicles at ``p`` flying ``v`` say they are, one tick on."""
+        if self.wander_per_ms == 0.0:
+            return p
+        speed = np.hypot(v[:, 0], v[:, 1])[:, None]
+        self._ou.step(dt, self.wander_per_ms * speed, self._rng.standard_normal(self._ou.value.shape))
+        return p + self._ou.value
+
+    def noise(self, n_ticks: int) -> np.ndarray:
+        """The standard normals ``reported`` would draw over n_ticks (for the compiled fly_lanes)."""
+        return np.random.default_rng(WANDER_SEED).standard_normal((n_ticks, *self._ou.value.shape))
 
     def __call__(self, v: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
         v = np.array(v, dtype=float)
@@ -66,23 +105,30 @@ class OffboardResponse:
         return v
 
 
-@njit("i8(f8[:, :, ::1], i8[::1], f8[:, ::1], f8, f8, f8, f8, f8, b1, f8[:, ::1], f8[:, :, ::1])", cache=True)
-def fly_lanes(way, lengths, start, u_max, dt, lookahead, acc, vmax, velocity_only, vint, track):
+@njit("i8(f8[:, :, ::1], i8[::1], f8[:, ::1], f8, f8, f8, f8, f8, b1, f8[:, ::1], f8, f8[:, :, ::1], "
+      "f8[:, :, ::1])", cache=True)
+def fly_lanes(way, lengths, start, u_max, dt, lookahead, acc, vmax, velocity_only, vint, wander, noise, track):
     """The flight of a lane plan by vehicles with this response, steered on p + v lookahead, written into
-    ``track`` (n_ticks, N, 2); returns the tick after which every drone is done (n_ticks if not). The
-    flight's own follower (mission.paths.steer) and OffboardResponse tick by tick, compiled (the planner
-    screens dozens of plans this way before take-off)."""
+    ``track`` (n_ticks, N, 2) as they report it (their position wandering ``wander`` m per m/s, driven by the
+    standard normals ``noise`` (n_ticks, N, 2), as OffboardResponse.reported); returns the tick after which
+    every drone is done (n_ticks if not). The flight's own follower (mission.paths.steer) and
+    OffboardResponse tick by tick, compiled (the planner screens dozens of plans this way before take-off)."""
     n = way.shape[0]
     p = start.copy()
+    seen = start.copy()
     v = np.zeros((n, 2))
     u = np.zeros((n, 2))
     q = np.zeros((n, 2))
+    drive = np.zeros((n, 2))
+    err = np.zeros((n, 2))
+    a = math.exp(-dt / WANDER_TAU_S)
+    gain = math.sqrt(2.0) * math.sqrt(1 - a * a)
     frm = start.copy()
     nxt = np.zeros(n, np.int64)
     for k in range(track.shape[0]):
-        track[k] = p
+        track[k] = seen
         for i in range(n):
-            q[i, 0], q[i, 1] = p[i, 0] + lookahead * v[i, 0], p[i, 1] + lookahead * v[i, 1]
+            q[i, 0], q[i, 1] = seen[i, 0] + lookahead * v[i, 0], seen[i, 1] + lookahead * v[i, 1]
         steer(way, lengths, frm, nxt, q, u_max, dt, u)
         if np.all(nxt >= lengths):
             return k + 1
@@ -90,4 +136,9 @@ def fly_lanes(way, lengths, start, u_max, dt, lookahead, acc, vmax, velocity_onl
         for i in range(n):
             p[i, 0] += v[i, 0] * dt
             p[i, 1] += v[i, 1] * dt
+            std = wander * math.hypot(v[i, 0], v[i, 1])
+            for d in range(2):
+                drive[i, d] = a * drive[i, d] + std * gain * noise[k, i, d]
+                err[i, d] += (drive[i, d] - err[i, d]) * (1 - a)
+                seen[i, d] = p[i, d] + err[i, d]
     return track.shape[0]

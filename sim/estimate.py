@@ -1,26 +1,9 @@
 """Where a PX4 SIH vehicle says it is, as against where it flies: the emulator's stand-in for its estimator."""
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
-
-class _Wander:
-    """An Ornstein-Uhlenbeck error low-passed once, both with time constant ``tau``, its std ``std`` (per axis):
-    smooth from message to message, wandering over a few tau."""
-
-    def __init__(self, tau: float, dims: int):
-        self.tau = tau
-        self._drive = np.zeros(dims)
-        self.value = np.zeros(dims)
-
-    def step(self, dt: float, std: float, rng: np.random.Generator) -> None:
-        a = math.exp(-dt / self.tau)
-        # the low-pass halves the OU's variance: its std is sqrt(2) times the wander's
-        self._drive = a * self._drive + math.sqrt(2.0) * std * math.sqrt(1 - a * a) * rng.standard_normal(
-            self._drive.shape)
-        self.value += (self._drive - self.value) * (1 - a)
+from mission.response import WANDER_PER_MS, WANDER_TAU_S, LowPassedOU
 
 
 class Estimate:
@@ -33,18 +16,18 @@ class Estimate:
       times a second (std 0.52 m, within +-1.6 m; jumps of up to 2.6 m);
     - its horizontal position wanders off the integral of the velocity it reports (the orchard's lanes at
       4 m/s: std of the change over 1, 2, 5, 10, 20 and 40 s 0.22, 0.43, 0.90, 1.25, 1.58 and 1.76 m per
-      axis): time constant HORIZONTAL_TAU_S, std 0.29 m per m/s (1.18 m at 4 m/s) fits all six within 5 %.
-      Measured on lanes only: hovering it is taken to be still, as the height's is.
+      axis): time constant 5 s, std 0.29 m per m/s (1.18 m at 4 m/s) fits all six within 5 %
+      (mission.response.WANDER_*: flights are planned with it too). Measured on lanes only: hovering it is
+      taken to be still, as the height's is.
     """
 
     HEIGHT_PER_MS, HEIGHT_TAU_S = 0.1, 1.25
-    HORIZONTAL_PER_MS, HORIZONTAL_TAU_S = 0.29, 5.0
     JUMP_RATE, JUMP_STD, JUMP_MAX = 1.2, 0.55, 1.6
 
     def __init__(self, seed: int):
         self.rng = np.random.default_rng(seed)
-        self._height = _Wander(self.HEIGHT_TAU_S, 1)
-        self._horizontal = _Wander(self.HORIZONTAL_TAU_S, 2)
+        self._height = LowPassedOU(self.HEIGHT_TAU_S, (1,))
+        self._horizontal = LowPassedOU(WANDER_TAU_S, (2,))
         self.global_offset = 0.0  # m the reported global altitude is above the reported local height
 
     @property
@@ -58,8 +41,8 @@ class Estimate:
         return self._horizontal.value
 
     def step(self, dt: float, speed: float) -> None:
-        self._height.step(dt, self.HEIGHT_PER_MS * speed, self.rng)
-        self._horizontal.step(dt, self.HORIZONTAL_PER_MS * speed, self.rng)
+        self._height.step(dt, self.HEIGHT_PER_MS * speed, self.rng.standard_normal(1))
+        self._horizontal.step(dt, WANDER_PER_MS * speed, self.rng.standard_normal(2))
         if self.rng.random() < self.JUMP_RATE * dt:
             self.global_offset = float(np.clip(self.JUMP_STD * self.rng.standard_normal(), -self.JUMP_MAX,
                                                self.JUMP_MAX))

@@ -222,11 +222,53 @@ def test_the_compiled_lane_flight_is_the_python_one(velocity_only):
     m = sc.mission
     plans = lane_plans(sc.field, sc.footprint(), m.fleet.n, m.sensing.sigma)
     assert len(plans) >= 4
-    for lp in plans:
-        resp = OffboardResponse(m.fleet.n, velocity_only)
-        fast, last = flown_track(lp, sc.start, m.fleet.u_max, m.run.dt, 900, OffboardResponse(m.fleet.n,
-                                                                                              velocity_only), 0.3)
+    for lp in plans:           # no wander: the Python stepping has none (tests/test_planning's wander test)
+        resp = OffboardResponse(m.fleet.n, velocity_only, wander=0.0)
+        fast, last = flown_track(lp, sc.start, m.fleet.u_max, m.run.dt, 900,
+                                 OffboardResponse(m.fleet.n, velocity_only, wander=0.0), 0.3)
         # its bound method is no OffboardResponse: flown_track steps it in Python
         slow, last_py = flown_track(lp, sc.start, m.fleet.u_max, m.run.dt, 900, resp.__call__, 0.3)
         assert last == last_py and fast.shape == slow.shape
         np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-9)
+
+
+def _off_path(track: np.ndarray, path: np.ndarray) -> np.ndarray:
+    """Each point's distance to the polyline ``path``."""
+    a, b = path[:-1], path[1:]
+    d = b - a
+    t = np.clip(np.einsum("pkd,kd->pk", track[:, None, :] - a[None], d) / np.maximum((d * d).sum(1), 1e-12), 0, 1)
+    near = a[None] + t[..., None] * d[None]
+    return np.min(np.hypot(*(track[:, None, :] - near).transpose(2, 0, 1)), axis=1)
+
+
+def test_the_compiled_flight_reports_the_wander_the_python_one_does():
+    """With PX4 SIH's position wander (a flight's prediction), the compiled lane flight and the Python stepping
+    of the same response and wander draw the same errors: the same reported track; and the follower holds
+    that reported track on its lanes, as in a flight (it is the true one that wanders)."""
+    from mission.planning import flown_track
+    from mission.response import OffboardResponse
+    from sim.sources import scenario_for
+
+    class Stepped:                 # stepped in Python: no OffboardResponse
+        def __init__(self, r):
+            self.r = r
+
+        def __call__(self, v, u, dt):
+            return self.r(v, u, dt)
+
+        def reported(self, p, v, dt):
+            return self.r.reported(p, v, dt)
+
+    sc = scenario_for(mission())
+    m = sc.mission
+    lp = lane_plans(sc.field, sc.footprint(), m.fleet.n, m.sensing.sigma)[0]
+    fast, last = flown_track(lp, sc.start, m.fleet.u_max, m.run.dt, 1200, OffboardResponse(m.fleet.n), 0.3)
+    slow, last_py = flown_track(lp, sc.start, m.fleet.u_max, m.run.dt, 1200, Stepped(OffboardResponse(m.fleet.n)),
+                                0.3)
+    assert last == last_py
+    np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-9)
+    calm, _ = flown_track(lp, sc.start, m.fleet.u_max, m.run.dt, 1200, OffboardResponse(m.fleet.n, wander=0.0), 0.3)
+    assert np.abs(fast[:len(calm)] - calm[:len(fast)]).max() > 0.2       # the wander moves the flight ...
+    for i, path in enumerate(lp.paths):          # ... but what it reports stays on its lanes
+        off = _off_path(fast[40:, i], path)
+        assert np.median(off) < 0.5, (i, np.median(off))     # 0.32-0.39 m; 0.13-0.2 m without the wander

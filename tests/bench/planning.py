@@ -27,6 +27,19 @@ from tests.bench.efficiency import missions, with_source  # noqa: E402
 FIELDS = ("orchard", "uniform", "psi0-133x213")
 
 
+class Stepped:
+    """An OffboardResponse that is not one: mission.planning steps it in Python."""
+
+    def __init__(self, r: OffboardResponse):
+        self.r = r
+
+    def __call__(self, v, u, dt):
+        return self.r(v, u, dt)
+
+    def reported(self, p, v, dt):
+        return self.r.reported(p, v, dt)
+
+
 def one(sc, model: str, method: str) -> dict:
     m = sc.mission
     if model == "simulate":
@@ -35,8 +48,8 @@ def one(sc, model: str, method: str) -> dict:
         velocity = model == "fly-velocity"
         if method == "compiled":
             dynamics = lambda: OffboardResponse(m.fleet.n, velocity)
-        else:                                 # the same response, stepped in Python (its bound method)
-            dynamics = lambda: OffboardResponse(m.fleet.n, velocity).__call__
+        else:                                 # the same response and wander, stepped in Python
+            dynamics = lambda: Stepped(OffboardResponse(m.fleet.n, velocity))
         look = m.flight.lookahead
     t0 = time.perf_counter()
     ch = choose(sc, None, dynamics, look)
