@@ -306,14 +306,15 @@ async def demo_px4(n: int, out: Path, package: str | Path, backend: str = "mavsd
                                     broker=broker, console=console, accept_risk=True), on_manager=on_manager)
 
 
-async def demo_ardupilot(n: int, out: Path, package: str | Path, speedup: float = 2.0,
-                         broker: BrokerSettings | None = None, console: OperatorOptions | None = None) -> dict:
+async def demo_ardupilot(n: int, out: Path, package: str | Path, speedup: float = 2.0, mission: Mission | None = None,
+                         settings: FlightConfig | None = None, broker: BrokerSettings | None = None,
+                         console: OperatorOptions | None = None) -> dict:
     """The demo mission flown by N real ArduCopter SITL instances started from ``package`` (pymavlink: MAVSDK's
     ArduPilot support is partial), at ``speedup`` once their EKFs are ready."""
     from .ardupilot_sitl import ArduCopterFleet
     from .px4_sitl import api_url
 
-    m = demo_mission(n)
+    m = mission or demo_mission(n)
     with ArduCopterFleet(package, start_homes(m), Path(out) / "ardupilot", speedup=speedup):
-        return await fly(FlyRequest(m, [api_url(i) for i in range(m.fleet.n)], out, "pymavlink", broker=broker,
-                                    console=console, accept_risk=True))
+        return await fly(FlyRequest(m, [api_url(i) for i in range(m.fleet.n)], out, "pymavlink", settings=settings,
+                                    broker=broker, console=console, accept_risk=True))
