@@ -70,7 +70,7 @@ GUIDED, BRAKE = 4, 17
 
 ARDUCOPTER = Family(
     "ArduCopter", mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
-    modes={Role.OFFBOARD: ("GUIDED",), Role.TAKEOFF: ("GUIDED", "BRAKE"), Role.HOLD: ("BRAKE",),
+    modes={Role.OFFBOARD: ("GUIDED",), Role.TAKEOFF: ("GUIDED",), Role.HOLD: ("BRAKE",),
            Role.RETURN: ("RTL", "SMART_RTL", "AUTO_RTL"), Role.LAND: ("LAND",),
            Role.PILOT: ("STABILIZE", "ACRO", "ALT_HOLD", "LOITER", "POSHOLD", "SPORT", "DRIFT", "FLOWHOLD",
                         "ZIGZAG")},

@@ -68,6 +68,7 @@ class SitlFleet:
 
     what = "SITL"          # the package's name in messages
     log_name = "sitl.log"
+    missing = "no autopilot binary inside"     # what a package without one is told
 
     def __init__(self, package: str | Path, homes: list[tuple[float, float, float]], workdir: str | Path | None = None):
         self.package = Path(package)
@@ -115,8 +116,6 @@ class SitlFleet:
         if tree is None:
             raise SitlError(f"{self.package}: {self.missing}")
         return tree
-
-    missing = "no autopilot binary inside"
 
     def start(self) -> Self:
         self.workdir.mkdir(parents=True, exist_ok=True)
