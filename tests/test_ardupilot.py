@@ -24,6 +24,7 @@ from fleet_bridge.mavsdk_link import MavsdkLink
 from fleet_bridge.px4_sitl import Px4Fleet
 from mission.config import load_mission
 
+from .relay import LinkRelay
 from .test_bridge import SMALL, events, phases
 
 PACKAGE = os.environ.get("FLEET_BRIDGE_ARDUPILOT_SITL", "")
@@ -147,24 +148,29 @@ def _read(path: Path) -> str:
         return ""
 
 
-async def test_fly_ardupilot_vehicles_in_guided_with_a_pilot_taking_one(tmp_path):
-    """Three ArduCopter vehicles at 2x: fence uploaded, read back and enabled; armed and taken off in GUIDED;
-    velocity setpoints; vehicle 2 switched to LOITER by its pilot during coverage is handed over and never
-    commanded again; the others land. MAVSDK refuses ArduPilot with the reason."""
+async def test_fly_ardupilot_vehicles_in_guided_a_pilot_taking_one_a_link_lost_on_another(tmp_path):
+    """Three ArduCopter vehicles at 2x, flown with --set-params: FS_GCS_ENABLE (0) and BATT_FS_LOW_ACT (0)
+    written and read back; fence uploaded, read back and enabled; armed and taken off in GUIDED; velocity
+    setpoints. During coverage vehicle 2's pilot switches to LOITER: handed over, never commanded again, still
+    up; vehicle 3's link fades out for 5 s: lost, then back and left to its autopilot, which lands it. MAVSDK
+    refuses ArduPilot with the reason."""
     m = small_mission(60.0)
+    bridge3 = API + 10
     with ArduCopterFleet(PACKAGE, start_homes(m), tmp_path / "ap", speedup=2.0, api_port=API, gcs_port=GCS):
         sdk = MavsdkLink("udpin://127.0.0.1:15540")
         with pytest.raises(LinkError, match="runs ArduCopter.*--backend pymavlink"):
             await sdk.connect(10)
         await sdk.close()
-        with ArduPilot(GCS + 1, 2, lambda h: False) as pilot:
+        with ArduPilot(GCS + 1, 2, lambda h: False) as pilot, LinkRelay(API + 2, bridge3) as relay:
             out = tmp_path / "run"
-            task = asyncio.create_task(fly(FlyRequest(m, urls(3), out, "pymavlink", accept_risk=True)))
-            while not task.done():          # take vehicle 2 once the bridge flies coverage
+            task = asyncio.create_task(fly(FlyRequest(m, [*urls(2), f"udpin://127.0.0.1:{bridge3}"], out,
+                                                      "pymavlink", set_params=True)))
+            while not task.done():          # vehicle 2 taken, vehicle 3's link lost, once coverage is flown
                 await asyncio.sleep(0.2)
                 if any(e["event"] == "coverage_start" for e in events(out)) and pilot.took is None:
                     await asyncio.sleep(3.0)
                     pilot.take_when = lambda h: True
+                    relay.drop(5.0)
             s = await task
             await asyncio.sleep(2.0)
             assert pilot.took is not None and pilot.modes[-1] == LOITER, pilot.modes
@@ -176,13 +182,23 @@ async def test_fly_ardupilot_vehicles_in_guided_with_a_pilot_taking_one(tmp_path
         await link.connect(10)
         try:
             assert await link.get_param("FENCE_ENABLE", True) == 1
+            assert await link.get_param("FS_GCS_ENABLE", True) == 5
         finally:
             await link.close()
+    written = {(e["vehicle"], e["name"]): (e["was"], e["value"]) for e in ev if e["event"] == "param_set"}
+    assert written[(1, "FS_GCS_ENABLE")] == (0, 5) and written[(3, "BATT_FS_LOW_ACT")] == (0, 2), written
     ph = {k: phases(out, k) for k in (1, 2, 3)}
-    assert ph[2][-1] == "pilot" and ph[1][-1] == "landed" and ph[3][-1] == "landed", ph
+    assert ph[2][-1] == "pilot" and ph[1][-1] == "landed", ph
+    assert "lost" in ph[3] and ph[3][-1] in ("failsafe", "landed"), ph
     taken = next(e for e in ev if e["event"] == "pilot_takeover")
     assert taken["vehicle"] == 2 and taken["mode"] == "LOITER"
-    assert s["outcome"] == "completed" and s["J_final_fraction"] < 0.4
+    # back, and never the bridge's again: ArduCopter's GCS failsafe (FS_GCS_ENABLE 5, Land) or the bridge's blind
+    # Land while it was lost brings it down (README: which one did is not settled)
+    back = next(e for e in ev if e["event"] == "vehicle_back" and e["vehicle"] == 3)
+    assert back["mode"] in ("GUIDED", "LAND") and relay.dropped > 0, back
+    ending = next(e for e in ev if e["event"] == "ending")
+    assert ending["vehicles"] == [1], ending           # the bridge lands its own only
+    assert s["J_final_fraction"] < 0.5
     assert s["min_separation"] > m.controller.d_ca
 
 
