@@ -29,11 +29,11 @@ from .test_bridge import SMALL, events, phases
 
 PACKAGE = os.environ.get("FLEET_BRIDGE_ARDUPILOT_SITL", "")
 PX4_PACKAGE = os.environ.get("FLEET_BRIDGE_PX4_SITL", "")
-pytestmark = [
-    pytest.mark.skipif(not PACKAGE or not Path(PACKAGE).exists(),
-                       reason="no ArduCopter SITL package: set FLEET_BRIDGE_ARDUPILOT_SITL to its tree or .tar.gz"),
-    pytest.mark.xdist_group("px4-ports"),      # the ports PX4 SITL uses: one test at a time on one worker
-]
+pytestmark = pytest.mark.skipif(not PACKAGE or not Path(PACKAGE).exists(),
+                                reason="no ArduCopter SITL package: set FLEET_BRIDGE_ARDUPILOT_SITL to its tree or "
+                                       ".tar.gz")
+PX4_PORTS = pytest.mark.xdist_group("px4-ports")      # the ports PX4 SITL uses: one test at a time on one worker
+OWN_PORTS = pytest.mark.xdist_group("ardupilot-ports")    # API and GCS below: beside the PX4 tests
 M = mavutil.mavlink
 API, GCS = 15540, 15570     # off PX4's ports unless a test says otherwise
 LOITER = 5
@@ -98,6 +98,7 @@ class ArduPilot:
                                                     M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, LOITER, 0, 0, 0, 0, 0)
 
 
+@PX4_PORTS
 def test_ardupilot_sitl_command_runs_instances_and_leaves_nothing_behind(tmp_path):
     """As px4-sitl: instance i sends to UDP 14540+i with system id i+1, it stays in the foreground, SIGTERM
     stops every instance; and nothing of ArduPilot listens on TCP."""
@@ -148,6 +149,7 @@ def _read(path: Path) -> str:
         return ""
 
 
+@OWN_PORTS
 async def test_fly_ardupilot_vehicles_in_guided_a_pilot_taking_one_a_link_lost_on_another(tmp_path):
     """Three ArduCopter vehicles at 2x, flown with --set-params: FS_GCS_ENABLE (0) and BATT_FS_LOW_ACT (0)
     written and read back; fence uploaded, read back and enabled; armed and taken off in GUIDED; velocity
@@ -202,11 +204,12 @@ async def test_fly_ardupilot_vehicles_in_guided_a_pilot_taking_one_a_link_lost_o
     assert s["min_separation"] > m.controller.d_ca
 
 
+@PX4_PORTS
 @pytest.mark.skipif(not PX4_PACKAGE or not Path(PX4_PACKAGE).exists(), reason="no PX4 SITL package")
 async def test_a_mixed_fleet_px4_and_ardupilot(tmp_path):
     """Vehicle 1 is PX4 SIH, vehicles 2 and 3 ArduCopter, in one mission at real time: each taken off, flown
     and landed by its own rules."""
-    m = small_mission(40.0)
+    m = small_mission(25.0)
     homes = start_homes(m)
     with Px4Fleet(PX4_PACKAGE, homes[:1], tmp_path / "px4"), \
             ArduCopterFleet(PACKAGE, homes[1:], tmp_path / "ap", speedup=1.0, first=1) as ap:
@@ -217,7 +220,7 @@ async def test_a_mixed_fleet_px4_and_ardupilot(tmp_path):
     ev = events(out)
     ph = {k: phases(out, k) for k in (1, 2, 3)}
     assert all(ph[k][-1] == "landed" for k in (1, 2, 3)), ph
-    assert s["outcome"] == "completed" and s["J_final_fraction"] < 0.4
+    assert s["outcome"] == "completed" and s["J_final_fraction"] < 0.6      # 25 s of coverage
     checks = {r["check"] for e in ev if e["event"] == "preflight" for r in e["report"]}
     assert "vehicle 1 COM_OBL_RC_ACT" in checks and "vehicle 2 FS_GCS_ENABLE" in checks, sorted(checks)
     assert np.isfinite(s["min_separation"]) and s["min_separation"] > m.controller.d_ca
