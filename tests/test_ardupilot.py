@@ -32,8 +32,9 @@ PX4_PACKAGE = os.environ.get("FLEET_BRIDGE_PX4_SITL", "")
 pytestmark = pytest.mark.skipif(not PACKAGE or not Path(PACKAGE).exists(),
                                 reason="no ArduCopter SITL package: set FLEET_BRIDGE_ARDUPILOT_SITL to its tree or "
                                        ".tar.gz")
-PX4_PORTS = pytest.mark.xdist_group("px4-ports")      # the ports PX4 SITL uses: one test at a time on one worker
-OWN_PORTS = pytest.mark.xdist_group("ardupilot-ports")    # API and GCS below: beside the PX4 tests
+# one SITL test at a time on one worker: beside the PX4 tests' real-time SIH, three ArduCopter instances took
+# enough of 2 cores for PX4 to miss its offboard-loss failsafe in test_faults_injected_into_px4
+SITL = pytest.mark.xdist_group("px4-ports")
 M = mavutil.mavlink
 API, GCS = 15540, 15570     # off PX4's ports unless a test says otherwise
 LOITER = 5
@@ -98,7 +99,7 @@ class ArduPilot:
                                                     M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, LOITER, 0, 0, 0, 0, 0)
 
 
-@PX4_PORTS
+@SITL
 def test_ardupilot_sitl_command_runs_instances_and_leaves_nothing_behind(tmp_path):
     """As px4-sitl: instance i sends to UDP 14540+i with system id i+1, it stays in the foreground, SIGTERM
     stops every instance; and nothing of ArduPilot listens on TCP."""
@@ -149,14 +150,14 @@ def _read(path: Path) -> str:
         return ""
 
 
-@OWN_PORTS
+@SITL
 async def test_fly_ardupilot_vehicles_in_guided_a_pilot_taking_one_a_link_lost_on_another(tmp_path):
     """Three ArduCopter vehicles at 2x, flown with --set-params: FS_GCS_ENABLE (0) and BATT_FS_LOW_ACT (0)
     written and read back; fence uploaded, read back and enabled; armed and taken off in GUIDED; velocity
     setpoints. During coverage vehicle 2's pilot switches to LOITER: handed over, never commanded again, still
     up; vehicle 3's link fades out for 5 s: lost, then back and left to its autopilot, which lands it. MAVSDK
     refuses ArduPilot with the reason."""
-    m = small_mission(60.0)
+    m = small_mission(40.0)
     bridge3 = API + 10
     with ArduCopterFleet(PACKAGE, start_homes(m), tmp_path / "ap", speedup=2.0, api_port=API, gcs_port=GCS):
         sdk = MavsdkLink("udpin://127.0.0.1:15540")
@@ -204,7 +205,7 @@ async def test_fly_ardupilot_vehicles_in_guided_a_pilot_taking_one_a_link_lost_o
     assert s["min_separation"] > m.controller.d_ca
 
 
-@PX4_PORTS
+@SITL
 @pytest.mark.skipif(not PX4_PACKAGE or not Path(PX4_PACKAGE).exists(), reason="no PX4 SITL package")
 async def test_a_mixed_fleet_px4_and_ardupilot(tmp_path):
     """Vehicle 1 is PX4 SIH, vehicles 2 and 3 ArduCopter, in one mission at real time: each taken off, flown
