@@ -188,7 +188,8 @@ TOLERANCES = {
     "t63_s": ("abs", 0.4),
     "overshoot": ("abs", 0.1),
     "rtl_max_alt": ("abs", 3.0),
-    "rtl_disarmed_s": ("abs", 20.0),    # PX4 lands slower (descent slow-down below 10 m, land detector)
+    "rtl_disarmed_s": ("abs", 30.0),    # PX4 lands slower (descent slow-down below 10 m, land detector);
+                                        # 48-52 s alone, 63 s once in CI beside other tests
 }
 
 

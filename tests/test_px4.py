@@ -242,8 +242,8 @@ async def test_faults_injected_into_px4(px4, tmp_path):
         await asyncio.sleep(6.0)
         sends_fail.append(time.time())
         await asyncio.sleep(4.0)
-        relay.drop(3.0)
-        await asyncio.sleep(4.0)
+        relay.drop(5.0)       # 3 s was enough alone; in CI, beside other tests, PX4 SIH once came back still in
+        await asyncio.sleep(4.0)  # OFFBOARD after 3 s (its 1 s offboard-loss check starved of CPU)
         gcs.gps_lost.append(time.time())
         await gcs.param("SIM_GPS_USED", 0)
     with Pilot(2, sticks=False) as gcs, LinkRelay(14541, bridge2) as relay:
