@@ -215,7 +215,7 @@ async def test_pilots_take_px4_vehicles_at_take_off_in_coverage_and_landing(px4,
 
 async def test_faults_injected_into_px4(px4, tmp_path):
     """Mid-coverage, one fault per vehicle on the real autopilot: vehicle 1's setpoint sends start failing
-    (6 s in), vehicle 2's link fades out both ways for 5 s (10 s in), vehicle 3 loses its GPS (14 s in).
+    (6 s in), vehicle 2's link fades out both ways for 3 s (10 s in), vehicle 3 loses its GPS (14 s in).
 
     PX4 SIH does not act on MAV_CMD_INJECT_FAILURE for the GPS (no acknowledgement, the fix stays 3-D:
     tried with SYS_FAILURE_EN 1 and with its `failure gps off` shell command), so the GPS is lost through
@@ -242,8 +242,8 @@ async def test_faults_injected_into_px4(px4, tmp_path):
         await asyncio.sleep(6.0)
         sends_fail.append(time.time())
         await asyncio.sleep(4.0)
-        relay.drop(5.0)       # 3 s was enough alone; in CI, beside other tests, PX4 SIH once came back still in
-        await asyncio.sleep(4.0)  # OFFBOARD after 3 s (its 1 s offboard-loss check starved of CPU)
+        relay.drop(3.0)
+        await asyncio.sleep(4.0)
         gcs.gps_lost.append(time.time())
         await gcs.param("SIM_GPS_USED", 0)
     with Pilot(2, sticks=False) as gcs, LinkRelay(14541, bridge2) as relay:
