@@ -12,6 +12,7 @@ import subprocess
 import tarfile
 import tempfile
 import time
+from abc import ABC, abstractmethod
 from pathlib import Path
 from typing import Self
 
@@ -62,7 +63,7 @@ def udp_ports_taken(ports: list[int]) -> list[int]:
     return taken
 
 
-class SitlFleet:
+class SitlFleet(ABC):
     """N instances of one autopilot; ``with Fleet(package, homes) as fleet:`` runs them, leaving keeps nothing.
     A subclass says where the binary is in a tree and how instance i is started."""
 
@@ -87,22 +88,25 @@ class SitlFleet:
         return len(self.homes)
 
     # -- what differs per autopilot ------------------------------------------------------------------------
+    @abstractmethod
     def find_tree(self, root: Path) -> Path | None:
-        raise NotImplementedError
+        """The build tree at or below ``root``, if there is one."""
 
+    @abstractmethod
     def binary(self, tree: Path) -> Path:
-        raise NotImplementedError
+        """The autopilot's executable in ``tree``."""
 
     def ports(self, i: int) -> list[int]:
         """The UDP ports instance i binds."""
         return []
 
+    @abstractmethod
     def command(self, i: int, home: tuple[float, float, float], wd: Path) -> tuple[list[str], dict[str, str]]:
         """argv and environment of instance i."""
-        raise NotImplementedError
 
     def shutdown(self, i: int, grace: float) -> None:
-        """The autopilot's own shutdown of instance i, if it has one."""
+        """The autopilot's own shutdown of instance i, if it has one (default: none, signals only)."""
+        return None
 
     # -- shared ----------------------------------------------------------------------------------------------
     def _tree(self) -> Path:

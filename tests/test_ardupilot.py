@@ -26,6 +26,7 @@ from mission.config import load_mission
 
 from .relay import LinkRelay
 from .test_bridge import SMALL, events, phases
+from .test_px4 import _read
 
 PACKAGE = os.environ.get("FLEET_BRIDGE_ARDUPILOT_SITL", "")
 PX4_PACKAGE = os.environ.get("FLEET_BRIDGE_PX4_SITL", "")
@@ -141,13 +142,6 @@ def _tcp_listeners(work: Path) -> list[str]:
             if f[3] == "0A" and f[9] in inodes:         # 0A: LISTEN
                 rows.append(f[1])
     return rows
-
-
-def _read(path: Path) -> str:
-    try:
-        return path.read_bytes().replace(b"\0", b" ").decode(errors="replace")
-    except OSError:
-        return ""
 
 
 @SITL
