@@ -214,11 +214,14 @@ class Crew:
 
     def returned(self) -> None:
         """A lost vehicle reporting again (a link that faded out and came back) is in the hands of whoever flew
-        it meanwhile: its autopilot's failsafe or a pilot; or it is down. Never the bridge's again."""
+        it meanwhile: its autopilot's failsafe or a pilot; or it is down. Never the bridge's again. Judged on a
+        heartbeat heard since it was declared lost: positions come back first (10 Hz and more, the heartbeat
+        at 1 Hz), and the mode held until then is the one it had before the silence."""
         now = clock()
         for mb in self.fleet:
             st = mb.st
-            if mb.life.phase is not Phase.LOST or now - st.position_wall > self.s.silent_after:
+            if mb.life.phase is not Phase.LOST or now - st.position_wall > self.s.silent_after \
+                    or st.heartbeat_wall <= mb.life.history[-1][1]:
                 continue
             whose = Phase.LANDED if not st.armed else Phase.PILOT if st.in_role(Role.PILOT) else Phase.FAILSAFE
             self.event("vehicle_back", vehicle=st.sysid, mode=st.mode, armed=st.armed, height=round(st.height, 2),

@@ -337,8 +337,9 @@ async def fly_with_faults(tmp_path, faults: dict[int, dict], end_fraction: float
 async def test_a_link_that_fades_out_for_3_s_leaves_the_vehicle_to_its_failsafe(tmp_path):
     """Vehicle 2's link drops both ways for 3 s mid-coverage: it is lost after silent_after, its autopilot's
     offboard-loss failsafe takes it (RTL, no RC), and when it reports again it is that failsafe's, never the
-    bridge's again; the others finish and the run is not called lost."""
-    s, fleet = await fly_with_faults(tmp_path, {1: {"silent_at": 20.0, "silent_for": 3.0}}, 0.0, 40)
+    bridge's again; the others finish and the run is not called lost. 3.05 s: positions come back 0.95 s before
+    the next heartbeat, so a mode read off the last heartbeat before the silence (OFFBOARD) would be wrong."""
+    s, fleet = await fly_with_faults(tmp_path, {1: {"silent_at": 20.0, "silent_for": 3.05}}, 0.0, 40)
     ev = events(tmp_path)
     back = [e for e in ev if e["event"] == "vehicle_back"]
     assert len(back) == 1 and back[0]["vehicle"] == 2 and back[0]["mode"] == "RTL" and back[0]["armed"]
