@@ -31,8 +31,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
+import numba
 import numpy as np
 from numba import njit
 
@@ -65,62 +66,134 @@ class Command:
     solved: bool        # False: some drone's block failed and that drone holds (u = 0)
 
 
-def coverage_terms(view: LocalView, psi: np.ndarray, sigma: float, delta: float):
-    """I_i, g_i (N, 2) and drift_i from the drones' local views."""
-    n = len(view.idx)
-    I, g, drift = np.empty(n), np.empty((n, 2)), np.empty(n)
-    psi = np.ascontiguousarray(psi, dtype=float)
-    _coverage_terms(view.idx, view.l, view.dx, view.dy, psi, sigma, delta, I, g, drift)
-    return I, g, drift
+class Terms(NamedTuple):
+    """Each drone's coverage terms (the module's docstring): the rate I_i, its gradient g_i and the drift."""
+
+    rate: np.ndarray     # (N,) I_i
+    grad: np.ndarray     # (N, 2) g_i
+    drift: np.ndarray    # (N,)
 
 
-@njit("void(i8[:, ::1], f8[:, ::1], f8[:, ::1], f8[:, ::1], f8[::1], f8, f8, f8[::1], f8[:, ::1], f8[::1])", cache=True)
-def _coverage_terms(idx, l, dx, dy, psi, sigma, delta, I, g, drift):
-    n, size = idx.shape
+class Rows(NamedTuple):
+    """Each drone's hard rows normal . u >= bound: box (4), speed polygon (m), collisions (k)."""
+
+    normal: np.ndarray   # (N, R, 2)
+    bound: np.ndarray    # (N, R)
+
+
+class Barrier(NamedTuple):
+    """The coverage row scaled to speeds: g_hat, s = |g|, b = -drift - a (I - level) and the speed c = b / s
+    it asks along g_hat, clipped to [-u_max, c_cap]."""
+
+    ghat: np.ndarray     # (N, 2)
+    c: np.ndarray        # (N,)
+    s: np.ndarray        # (N,)
+    b: np.ndarray        # (N,)
+
+
+class Setting(NamedTuple):
+    """This tick's barrier: its level, whether a plan's nominal is filtered (then no coverage demand), the
+    class-K gain a, the speed limit and the cap on c."""
+
+    level: float
+    planned: bool
+    a: float
+    u_max: float
+    c_cap: float
+
+
+class Walls(NamedTuple):
+    """The flight box's rows: the box (x0, x1, y0, y1), their gain and the most they may ask (inside the
+    polygon); the polygon's first row (-1: none) and its normals' turn (cos, sin of 2 pi j / m)."""
+
+    box: np.ndarray
+    gain: float
+    inner: float
+    first_polygon_row: int
+    cos_m: np.ndarray
+    sin_m: np.ndarray
+
+
+def _signature(*examples: object) -> tuple:
+    """numba types of example arguments: a kernel taking named groups is compiled for exactly these."""
+    return tuple(numba.typeof(e) for e in examples)
+
+
+_F1, _F2, _F3 = np.zeros(1), np.zeros((1, 2)), np.zeros((1, 1, 2))
+_I2, _B2 = np.zeros((1, 1), np.int64), np.zeros((1, 1), np.bool_)
+_COVERAGE_TERMS = numba.types.void(*_signature(LocalView(_I2, _B2, _F2, _F2, _F2, _B2), _F1, 0.0, 0.0,
+                                               Terms(_F1, _F2, _F1)))
+
+
+@njit(_COVERAGE_TERMS, cache=True)
+def _coverage_terms(view: LocalView, psi: np.ndarray, sigma: float, delta: float, out: Terms) -> None:
+    n, size = view.idx.shape
     for i in range(n):
         sw = swx = swy = swl = 0.0
         for s in range(size):
-            if l[i, s] != 0.0:
-                w = l[i, s] * psi[idx[i, s]]
+            li = view.l[i, s]
+            if li != 0.0:
+                w = li * psi[view.idx[i, s]]
                 sw += w
-                swx += w * dx[i, s]
-                swy += w * dy[i, s]
-                swl += w * l[i, s]
-        I[i] = delta * sw
-        g[i, 0] = -(delta / sigma ** 2) * swx
-        g[i, 1] = -(delta / sigma ** 2) * swy
-        drift[i] = -delta ** 2 * swl
+                swx += w * view.dx[i, s]
+                swy += w * view.dy[i, s]
+                swl += w * li
+        out.rate[i] = delta * sw
+        out.grad[i, 0] = -(delta / sigma ** 2) * swx
+        out.grad[i, 1] = -(delta / sigma ** 2) * swy
+        out.drift[i] = -delta ** 2 * swl
 
 
-@njit("void(f8[:, ::1], f8[:, ::1], f8[::1], f8[::1], f8[:, ::1], f8, b1, f8, f8, f8, f8[::1], f8[::1], f8[::1], "
-       "f8, f8, f8[:, :, ::1], f8[:, ::1], i8, f8[:, ::1], f8[::1], f8[::1], f8[::1])", cache=True)
-def _barrier_rows(p, g, I, drift, u_nom, level, planned, a_gain, u_max, c_cap, cos_m, sin_m, box, box_gain, inner,
-                  a, rows, poly, ghat, cclip, s, b):
-    """Per drone: g_hat, s = |g|, the barrier's b = -drift - a (I - level) and its demand c = b / s along g_hat
-    (at least -u_max, which changes nothing, at most c_cap); the speed polygon's rows from ``poly`` on (none
-    when < 0), turned so that an edge faces g_hat (u_nom on a plan, or where g = 0): a saturated drone then
-    moves along the gradient, not towards the nearest vertex; the box rows u_x + a_b (x - x0) >= 0,
-    -u_x + a_b (x1 - x) >= 0 (and y), their demands kept inside the polygon."""
+def coverage_terms(view: LocalView, psi: np.ndarray, sigma: float, delta: float) -> Terms:
+    """I_i, g_i (N, 2) and drift_i from the drones' local views."""
+    n = len(view.idx)
+    out = Terms(np.empty(n), np.empty((n, 2)), np.empty(n))
+    _coverage_terms(view, np.ascontiguousarray(psi, dtype=float), float(sigma), float(delta), out)
+    return out
+
+_BARRIER_ROWS = numba.types.void(*_signature(
+    _F2, _F2, Terms(_F1, _F2, _F1), Setting(0.0, False, 0.0, 0.0, 0.0), Walls(_F1, 0.0, 0.0, 0, _F1, _F1),
+    Rows(_F3, _F2), Barrier(_F2, _F1, _F1, _F1)))
+
+
+@njit(_BARRIER_ROWS, cache=True)
+def _barrier_rows(p: np.ndarray, u_nom: np.ndarray, terms: Terms, setting: Setting, walls: Walls, rows: Rows,
+                  out: Barrier) -> None:
+    """Per drone: the scaled coverage row ``out`` (Barrier); the speed polygon's rows, turned so that an edge
+    faces g_hat (u_nom on a plan, or where g = 0): a saturated drone then moves along the gradient, not
+    towards the nearest vertex; the box rows u_x + a_b (x - x0) >= 0, -u_x + a_b (x1 - x) >= 0 (and y),
+    their demands kept inside the polygon."""
+    first = walls.first_polygon_row
     for i in range(len(p)):
-        s[i] = math.hypot(g[i, 0], g[i, 1])
-        b[i] = -drift[i] - a_gain * (I[i] - level)
-        inv = 1.0 / s[i] if s[i] > 0.0 else 0.0
-        ghat[i, 0], ghat[i, 1] = g[i, 0] * inv, g[i, 1] * inv
-        cclip[i] = -u_max if planned else min(max(b[i] * inv, -u_max), c_cap)
-        if poly >= 0:
-            dx, dy = (g[i, 0], g[i, 1]) if s[i] > 0.0 and not planned else (u_nom[i, 0], u_nom[i, 1])
+        gx, gy = terms.grad[i, 0], terms.grad[i, 1]
+        out.s[i] = math.hypot(gx, gy)
+        out.b[i] = -terms.drift[i] - setting.a * (terms.rate[i] - setting.level)
+        inv = 1.0 / out.s[i] if out.s[i] > 0.0 else 0.0
+        out.ghat[i, 0], out.ghat[i, 1] = gx * inv, gy * inv
+        out.c[i] = -setting.u_max if setting.planned else min(max(out.b[i] * inv, -setting.u_max), setting.c_cap)
+        if first >= 0:
+            dx, dy = (gx, gy) if out.s[i] > 0.0 and not setting.planned else (u_nom[i, 0], u_nom[i, 1])
             r = math.hypot(dx, dy)
             cx, cy = (dx / r, dy / r) if r > 0.0 else (1.0, 0.0)
-            for j in range(len(cos_m)):               # the normal at angle(d) + 2 pi j / m, outwards: -n . u >= -b
-                a[i, poly + j, 0] = -(cx * cos_m[j] - cy * sin_m[j])
-                a[i, poly + j, 1] = -(cy * cos_m[j] + cx * sin_m[j])
+            for j in range(len(walls.cos_m)):          # the normal at angle(d) + 2 pi j / m, outwards
+                rows.normal[i, first + j, 0] = -(cx * walls.cos_m[j] - cy * walls.sin_m[j])
+                rows.normal[i, first + j, 1] = -(cy * walls.cos_m[j] + cx * walls.sin_m[j])
         for k in range(2):
-            rows[i, 2 * k] = min(-box_gain * (p[i, k] - box[2 * k]), inner)
-            rows[i, 2 * k + 1] = min(-box_gain * (box[2 * k + 1] - p[i, k]), inner)
+            rows.bound[i, 2 * k] = min(-walls.gain * (p[i, k] - walls.box[2 * k]), walls.inner)
+            rows.bound[i, 2 * k + 1] = min(-walls.gain * (walls.box[2 * k + 1] - p[i, k]), walls.inner)
+
+
+def barrier_rows(p: np.ndarray, u_nom: np.ndarray, terms: Terms, setting: Setting, walls: Walls,
+                 rows: Rows) -> Barrier:
+    """The coverage row of each drone at ``p``, and its box and polygon rows written into ``rows``."""
+    n = len(p)
+    out = Barrier(np.empty((n, 2)), np.empty(n), np.empty(n), np.empty(n))
+    _barrier_rows(p, u_nom, terms, setting, walls, rows, out)
+    return out
 
 
 @njit(cache=True)
-def _least_distance(rx, ry, ax, ay):
+def _least_distance(rx: float, ry: float, ax: float, ay: float) -> float:
     """The least |r| on the segment from r to a (at least 1e-9)."""
     ex, ey = ax - rx, ay - ry
     ee = ex * ex + ey * ey
@@ -129,7 +202,7 @@ def _least_distance(rx, ry, ax, ay):
 
 
 @njit(cache=True)
-def _demand(d, D, Ddot, gain, alone, brake, inner):
+def _demand(d: float, D: float, Ddot: float, gain: float, alone: float, brake: float, inner: float) -> float:
     """What a collision row asks of n . u_i at least distance d: -a_c (d^2 - D^2 (1 + margin)) / (2 d), inside
     the clearance D a speed to back out; a clearance growing at Ddot is kept pace with (d h / dt of D^2);
     with a finite ``brake`` (m/s2) no faster approach than stops in the drone's share of the gap (``alone``
@@ -143,7 +216,8 @@ def _demand(d, D, Ddot, gain, alone, brake, inner):
 
 @njit("void(f8[:, :, ::1], f8[:, :, ::1], f8[:, ::1], f8[:, ::1], f8[:, ::1], f8[:, ::1], f8, f8, f8[:, ::1])",
       cache=True)
-def _neighbour_demands(rel, ahead, D, Ddot, gain, alone, brake, inner, out):
+def _neighbour_demands(rel: np.ndarray, ahead: np.ndarray, D: np.ndarray, Ddot: np.ndarray, gain: np.ndarray,
+                       alone: np.ndarray, brake: float, inner: float, out: np.ndarray) -> None:
     """_demand for each drone's chosen neighbours (N, k): rel = p_i - p_j where they are, ahead the same at
     the look-ahead."""
     n, k = D.shape
@@ -154,7 +228,8 @@ def _neighbour_demands(rel, ahead, D, Ddot, gain, alone, brake, inner, out):
 
 
 @njit("void(f8[:, ::1], f8[:, ::1], f8, f8, f8, f8, f8[:, :, ::1], f8[:, ::1], i8)", cache=True)
-def _pair_rows(p, now, d_ca, gain, brake, inner, a, rows, start):
+def _pair_rows(p: np.ndarray, now: np.ndarray, d_ca: float, gain: float, brake: float, inner: float,
+               normal: np.ndarray, bound: np.ndarray, start: int) -> None:
     """The collision rows against every other drone j, from column ``start``: n_ij . u_i >= _demand(d_ij). n_ij
     is the direction from j to i where they are (``now``); d_ij the least distance on the way to where the
     command is aimed (``p``, a look-ahead): two drones closing head-on brake for where they will be, and a
@@ -167,13 +242,18 @@ def _pair_rows(p, now, d_ca, gain, brake, inner, a, rows, start):
                 rx, ry = now[i, 0] - now[j, 0], now[i, 1] - now[j, 1]
                 d = _least_distance(rx, ry, p[i, 0] - p[j, 0], p[i, 1] - p[j, 1])
                 r = max(math.hypot(rx, ry), 1e-9)
-                a[i, q, 0], a[i, q, 1] = rx / r, ry / r
-                rows[i, q] = _demand(d, d_ca, 0.0, gain, 1.0, brake, inner)
+                normal[i, q, 0], normal[i, q, 1] = rx / r, ry / r
+                bound[i, q] = _demand(d, d_ca, 0.0, gain, 1.0, brake, inner)
                 q += 1
 
 
-@njit("void(f8[:, ::1], b1[::1], f8[:, ::1], f8[::1], f8[::1], f8[::1], f8, b1, f8[::1])", cache=True)
-def _limit_speed(u, ok, ghat, cclip, s, b, u_max, planned, slack):
+_LIMIT_SPEED = numba.types.void(*_signature(_F2, np.zeros(1, np.bool_), Barrier(_F2, _F1, _F1, _F1), 0.0, False,
+                                             _F1))
+
+
+@njit(_LIMIT_SPEED, cache=True)
+def _limit_speed(u: np.ndarray, ok: np.ndarray, barrier: Barrier, u_max: float, planned: bool,
+                 slack: np.ndarray) -> None:
     """|u| <= u_max (the "clip" mode's cut; the polygon keeps it already), and the slack w = s (c - t) with
     the barrier's speed t = min(c, g_hat . u) (a drone whose rows could not be met holds: t = 0)."""
     for i in range(len(u)):
@@ -182,8 +262,16 @@ def _limit_speed(u, ok, ghat, cclip, s, b, u_max, planned, slack):
             u[i, 0] *= u_max / speed
             u[i, 1] *= u_max / speed
         if not planned:
-            t = min(cclip[i], ghat[i, 0] * u[i, 0] + ghat[i, 1] * u[i, 1]) if ok[i] else 0.0
-            slack[i] = max(b[i] - s[i] * t, 0.0)
+            gu = barrier.ghat[i, 0] * u[i, 0] + barrier.ghat[i, 1] * u[i, 1]
+            t = min(barrier.c[i], gu) if ok[i] else 0.0
+            slack[i] = max(barrier.b[i] - barrier.s[i] * t, 0.0)
+
+
+def limit_speed(u: np.ndarray, ok: np.ndarray, barrier: Barrier, u_max: float, planned: bool) -> np.ndarray:
+    """u cut to u_max in place; the slack of each drone's coverage row (0 on a plan)."""
+    slack = np.zeros(len(u))
+    _limit_speed(u, ok, barrier, float(u_max), bool(planned), slack)
+    return slack
 
 
 class CoverageController:
@@ -191,7 +279,7 @@ class CoverageController:
 
     def __init__(self, ctrl: ControllerConfig, sensing: SensingConfig, u_max: float,
                  flight_box: Box, n: int, nominal: CentroidNominal | None = None, obstacles: int = 0):
-        self.c = ctrl
+        self.config = ctrl
         self.sigma = sensing.sigma
         self.delta = sensing.delta
         self.u_max = u_max
@@ -221,21 +309,22 @@ class CoverageController:
         self._build()
 
     # -- problem structure -------------------------------------------------
-    def _build(self):
-        """Each drone's rows a . u >= b: box (x0, x1, y0, y1) | speed polygon (m, "polygon" only) | collisions (k).
+    def _build(self) -> None:
+        """Each drone's rows normal . u >= bound: box (x0, x1, y0, y1) | speed polygon (m, "polygon" only) | collisions (k).
         "clip" (the authors' code): the QP has no speed bound and the result is scaled to u_max afterwards."""
         n, k = self.n, self.k
-        m = self.c.polygon_sides if self.c.speed_limit == "polygon" else 0
+        m = self.config.polygon_sides if self.config.speed_limit == "polygon" else 0
         self._poly = slice(_ROWS_BOX, _ROWS_BOX + m)
         self._coll = slice(_ROWS_BOX + m, _ROWS_BOX + m + k)
-        self._a = np.zeros((n, _ROWS_BOX + m + k, 2))
-        self._a[:, :_ROWS_BOX] = [[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]
-        self._b = np.zeros((n, _ROWS_BOX + m + k))
-        self._b[:, self._poly] = -self._poly_b
+        self._rows = Rows(np.zeros((n, _ROWS_BOX + m + k, 2)), np.zeros((n, _ROWS_BOX + m + k)))
+        self._rows.normal[:, :_ROWS_BOX] = [[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]
+        self._rows.bound[:, self._poly] = -self._poly_b
         self._zero = np.zeros((n, 2))
-        self._box = np.array([self.box.x0, self.box.x1, self.box.y0, self.box.y1])
-        self._brake = math.inf if self.c.brake_decel is None else float(self.c.brake_decel)
+        self._brake = math.inf if self.config.brake_decel is None else float(self.config.brake_decel)
         self._inner = self._poly_b / np.sqrt(2)
+        self._walls = Walls(np.array([self.box.x0, self.box.x1, self.box.y0, self.box.y1], dtype=float),
+                            float(self.config.box_gain), float(self._inner), self._poly.start if m else -1,
+                            self._cos, self._sin)
 
     # -- one tick ----------------------------------------------------------
     def command(self, positions: np.ndarray, state: ImportanceState, view: LocalView,
@@ -243,11 +332,12 @@ class CoverageController:
         """Velocities for drones steered on ``positions`` (a flight's look-ahead) and, when it differs,
         reported at ``now``: the collision rows keep the drones apart from where they are to there."""
         p = np.ascontiguousarray(positions, dtype=float)
-        n, c = self.n, self.c
-        I, g, drift = coverage_terms(view, state.psi, self.sigma, self.delta)
+        n, cfg = self.n, self.config
+        terms = coverage_terms(view, state.psi, self.sigma, self.delta)
         planned = self.plan is not None and not self.plan.done()
         if self.plan is not None and not planned and self.hold_after_plan:       # a survey's end: hold
-            return Command(u=self._zero.copy(), I=I, h=I, slack=np.zeros(n), u_nom=self._zero.copy(), solved=True)
+            return Command(u=self._zero.copy(), I=terms.rate, h=terms.rate, slack=np.zeros(n),
+                           u_nom=self._zero.copy(), solved=True)
         level = 0.0 if planned else self.gamma(state)
         if planned:
             assert self.plan is not None
@@ -255,31 +345,30 @@ class CoverageController:
         else:
             u_nom = self.nominal.command(p, state) if self.nominal is not None else self._zero
         u_nom = np.ascontiguousarray(u_nom, dtype=float)
-        poly = self._poly.stop > self._poly.start
-        ghat, cclip, s, b = (np.empty((n, 2)), np.empty(n), np.empty(n), np.empty(n))
-        _barrier_rows(p, g, I, drift, u_nom, level, planned, c.a, self.u_max,
-                      _CLIP_CAP * self.u_max if c.speed_limit == "clip" else math.inf, self._cos, self._sin,
-                      self._box, c.box_gain, self._inner, self._a, self._b, self._poly.start if poly else -1,
-                      ghat, cclip, s, b)
+        setting = Setting(float(level), bool(planned), float(cfg.a), float(self.u_max),
+                          _CLIP_CAP * self.u_max if cfg.speed_limit == "clip" else math.inf)
+        barrier = barrier_rows(p, u_nom, terms, setting, self._walls, self._rows)
         if self.k:
             self._collision_rows(p, p if now is None else np.ascontiguousarray(now, dtype=float))
+        h = terms.rate - level
         if planned and self._admissible(u_nom):
             # a safety filter passes an admissible nominal unchanged: the plan is flown as planned
-            return Command(u=u_nom, I=I, h=I - level, slack=np.zeros(n), u_nom=u_nom, solved=True)
+            return Command(u=u_nom, I=terms.rate, h=h, slack=np.zeros(n), u_nom=u_nom, solved=True)
         # cost: eps |u - u_nom|^2 + rho s^2 (c - t)^2, each block divided by its own (eps + rho s^2).
         # Where rho s^2 / eps exceeds _CONDITION the u-curvature is raised, which shortens u by a
         # relative 1 / _CONDITION (3 mm/s at 3 m/s): it bounds the condition of the 2x2 problem, which
         # the barrier's slack weight would otherwise make as stiff as 1e20 far from unobserved cells
-        s2 = c.slack_weight * s * s
-        weight = c.nominal_weight if planned else self.weight
+        s2 = cfg.slack_weight * barrier.s * barrier.s
+        weight = cfg.nominal_weight if planned else self.weight
         kappa = 1.0 / (weight + s2)
         ps = s2 * kappa
         pe = np.maximum(weight * kappa, ps / _CONDITION)
         # with the speed polygon |u| <= u_max holds, and rows every such u meets are left out
-        u, ok = planar_qp.solve(pe, ps, u_nom, ghat, cclip, self._a, self._b, self.u_max if poly else math.inf)
-        slack = np.zeros(n)
-        _limit_speed(u, ok, ghat, cclip, s, b, self.u_max, planned, slack)
-        return Command(u=u, I=I, h=I - level, slack=slack, u_nom=u_nom, solved=bool(ok.all()))
+        poly = self._walls.first_polygon_row >= 0
+        u, ok = planar_qp.solve(pe, ps, u_nom, barrier.ghat, barrier.c, self._rows.normal, self._rows.bound,
+                                self.u_max if poly else math.inf)
+        slack = limit_speed(u, ok, barrier, self.u_max, planned)
+        return Command(u=u, I=terms.rate, h=h, slack=slack, u_nom=u_nom, solved=bool(ok.all()))
 
     def follow(self, plan: LanePlan | None, dt: float) -> None:
         """Fly ``plan`` (a survey.LanePlan: paths and what comes after them) from its first waypoint; None: AACC."""
@@ -297,16 +386,16 @@ class CoverageController:
         the README's efficiency section has the measurements against the paper's gamma = 5000
         and against a level that falls with J.
         """
-        if self.c.gamma != "auto":
-            return float(self.c.gamma)
-        return self.c.auto_gamma_factor * self.delta * 2 * np.pi * self.sigma ** 2 * state.J0 / self.box.area
+        if self.config.gamma != "auto":
+            return float(self.config.gamma)
+        return self.config.auto_gamma_factor * self.delta * 2 * np.pi * self.sigma ** 2 * state.J0 / self.box.area
 
     def _admissible(self, u: np.ndarray) -> bool:
         """u meets this tick's hard rows (box, collisions) and the speed limit, for every drone."""
         if np.any(np.hypot(u[:, 0], u[:, 1]) > self.u_max * (1 + 1e-9)):
             return False
         hard = np.r_[0:_ROWS_BOX, self._coll]
-        return bool(np.all(np.einsum("nrd,nd->nr", self._a[:, hard], u) >= self._b[:, hard]))
+        return bool(np.all(np.einsum("nrd,nd->nr", self._rows.normal[:, hard], u) >= self._rows.bound[:, hard]))
 
     def set_obstacles(self, positions: np.ndarray, radii: np.ndarray, growth: np.ndarray | None = None) -> None:
         """Vehicles out of the partition (silent, handed over) to keep ``radii`` away from, the radii growing at
@@ -317,16 +406,16 @@ class CoverageController:
         g = np.zeros(len(positions)) if growth is None else np.asarray(growth, float).reshape(-1)[:len(positions)]
         self.obstacle_growth = g
 
-    def _nearest_rows(self, p, now):
+    def _nearest_rows(self, p: np.ndarray, now: np.ndarray) -> tuple[np.ndarray, ...]:
         """The k nearest of the other drones and the obstacles where they are (``now``): unit normals, p_i - p_j
         there and at the look-ahead ``p`` (N, k, 2), clearances, their growth, the rows' gains and whose the
         gap is to brake in (1: shared with a drone, 2: ours alone), (N, k) each."""
         n = self.n
         diff, dist = pairwise(now)
         ahead = pairwise(p)[0]
-        clear = np.full((n, n), self.c.d_ca)
+        clear = np.full((n, n), self.config.d_ca)
         grow = np.zeros((n, n))
-        gain = np.full((n, n), self.c.collision_gain)
+        gain = np.full((n, n), self.config.collision_gain)
         alone = np.ones((n, n))          # 2 where the other does not brake: the whole gap is ours to stop in
         if self.n_obstacles:
             far = np.full((self.n_obstacles, 2), 1e6)            # unused obstacle slots: out of reach
@@ -341,8 +430,8 @@ class CoverageController:
             grow = np.concatenate([grow, np.broadcast_to(np.concatenate([self.obstacle_growth, pad]),
                                                          (n, self.n_obstacles))], axis=1)
             # an obstacle does not brake for us (a drone pair shares the braking): approach it gently
-            gain = np.concatenate([gain, np.full((n, self.n_obstacles), min(self.c.collision_gain, _OBSTACLE_GAIN))],
-                                  axis=1)
+            gentle = min(self.config.collision_gain, _OBSTACLE_GAIN)
+            gain = np.concatenate([gain, np.full((n, self.n_obstacles), gentle)], axis=1)
             alone = np.concatenate([alone, np.full((n, self.n_obstacles), 2.0)], axis=1)
         nb = np.argsort(dist, axis=1)[:, :self.k]
         rows = np.arange(n)[:, None]
@@ -353,21 +442,21 @@ class CoverageController:
         rel = diff[rows, nb]                                       # (N, k, 2) p_i - p_j
         return rel / r[..., None], rel, ahead[rows, nb], D, Ddot, a_c, np.take_along_axis(alone, nb, axis=1)
 
-    def _collision_rows(self, p, now):
+    def _collision_rows(self, p: np.ndarray, now: np.ndarray) -> None:
         """For the k nearest neighbours j (drones and obstacles):
         n_ij . u_i >= -a_c (d_ij^2 - D_j^2) / (2 d_ij), D_j = d_ca for a drone, an obstacle's own, d_ij the
         least distance from ``now`` to ``p`` (_pair_rows)."""
         if not self.n_obstacles and self.k == self.n - 1:    # every other drone, one clearance
-            _pair_rows(p, now, self.c.d_ca, self.c.collision_gain, self._brake, self._inner, self._a, self._b,
-                       self._coll.start)
+            _pair_rows(p, now, self.config.d_ca, self.config.collision_gain, self._brake, self._inner,
+                       self._rows.normal, self._rows.bound, self._coll.start)
             return
         unit, rel, ahead, D, Ddot, a_c, alone = self._nearest_rows(p, now)
-        self._a[:, self._coll] = unit
+        self._rows.normal[:, self._coll] = unit
         rel, ahead, D, Ddot, a_c, alone = (np.ascontiguousarray(x, dtype=float)
                                            for x in (rel, ahead, D, Ddot, a_c, alone))
         need = np.empty(D.shape)
         _neighbour_demands(rel, ahead, D, Ddot, a_c, alone, self._brake, self._inner, need)
-        self._b[:, self._coll] = need
+        self._rows.bound[:, self._coll] = need
 
 
 def safety_filter(m: Mission, flight_box: Box, n: int, nominal: CentroidNominal | None = None,

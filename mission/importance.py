@@ -57,7 +57,7 @@ class ImportanceState:
 
 
 @njit("f8(f8[::1], i8[:, ::1], b1[:, ::1], f8[:, ::1], f8, b1)", cache=True)
-def _decay(psi, idx, own, l, delta_dt, exact):
+def _decay(psi: np.ndarray, idx: np.ndarray, own: np.ndarray, l: np.ndarray, delta_dt: float, exact: bool) -> float:
     """psi_k <- psi_k exp(-delta l dt) (or the Euler step) on each drone's own cells; what it removed."""
     removed = 0.0
     n, size = idx.shape
@@ -73,7 +73,7 @@ def _decay(psi, idx, own, l, delta_dt, exact):
 
 
 @njit("void(f8[::1], i8[:, ::1], b1[:, ::1], f8[::1])", cache=True)
-def _j_near(psi, idx, near, out):
+def _j_near(psi: np.ndarray, idx: np.ndarray, near: np.ndarray, out: np.ndarray) -> None:
     n, size = idx.shape
     for i in range(n):
         acc = 0.0

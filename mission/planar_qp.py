@@ -29,7 +29,8 @@ _IMPLIED = 1e-9        # a row a . u >= b with b < -(1 + this) bound |a| is met 
 
 
 @njit(cache=True)
-def _cost(x, y, pe, ps, ux, uy, gx, gy, c, ra, rb, m):
+def _cost(x: float, y: float, pe: float, ps: float, ux: float, uy: float, gx: float, gy: float, c: float,
+          ra: np.ndarray, rb: np.ndarray, m: int) -> float:
     """f at (x, y) if it meets the first m rows, else inf (NaN candidates fail every row)."""
     for r in range(m):
         if not ra[r, 0] * x + ra[r, 1] * y - rb[r] >= -_FEASIBLE * (1.0 + abs(rb[r])):
@@ -41,7 +42,8 @@ def _cost(x, y, pe, ps, ux, uy, gx, gy, c, ra, rb, m):
 
 @njit("void(f8[::1], f8[::1], f8[:, ::1], f8[:, ::1], f8[::1], f8[:, :, ::1], f8[:, ::1], f8, f8[:, ::1], b1[::1])",
       cache=True)
-def _solve(pe, ps, u_nom, ghat, c, a, b, bound, u, ok):
+def _solve(pe: np.ndarray, ps: np.ndarray, u_nom: np.ndarray, ghat: np.ndarray, c: np.ndarray, a: np.ndarray,
+           b: np.ndarray, bound: float, u: np.ndarray, ok: np.ndarray) -> None:
     n, rows = b.shape
     ra = np.empty((rows, 2))
     rb = np.empty(rows)
@@ -55,14 +57,14 @@ def _solve(pe, ps, u_nom, ghat, c, a, b, bound, u, ok):
                 continue
             ra[m, 0], ra[m, 1], rb[m] = a[i, r, 0], a[i, r, 1], b[i, r]
             m += 1
-        ux, uy, ci, pei, psi = u_nom[i, 0], u_nom[i, 1], c[i], pe[i], ps[i]
-        gx, gy = (ghat[i, 0], ghat[i, 1]) if psi > 0.0 else (1.0, 0.0)     # any unit vector where B = A
-        theta = pei / (pei + psi)
+        ux, uy, c_i, pe_i, ps_i = u_nom[i, 0], u_nom[i, 1], c[i], pe[i], ps[i]
+        gx, gy = (ghat[i, 0], ghat[i, 1]) if ps_i > 0.0 else (1.0, 0.0)     # any unit vector where B = A
+        theta = pe_i / (pe_i + ps_i)
         gu = gx * ux + gy * uy
-        k = psi * (ci - gu) / (pei + psi)
+        k = ps_i * (c_i - gu) / (pe_i + ps_i)
         bx, by = ux + gx * k, uy + gy * k               # B's minimiser: along g_hat, c and g.u_nom averaged
-        x, y = (ux, uy) if gu >= ci or psi == 0.0 else (bx, by)     # where f itself is least
-        if _cost(x, y, pei, psi, ux, uy, gx, gy, ci, ra, rb, m) < math.inf:
+        x, y = (ux, uy) if gu >= c_i or ps_i == 0.0 else (bx, by)     # where f itself is least
+        if _cost(x, y, pe_i, ps_i, ux, uy, gx, gy, c_i, ra, rb, m) < math.inf:
             u[i, 0], u[i, 1], ok[i] = x, y, True
             continue
         best, sx, sy = math.inf, 0.0, 0.0
@@ -73,15 +75,15 @@ def _solve(pe, ps, u_nom, ghat, c, a, b, bound, u, ok):
             den = ax * ax + ay * ay
             if den > 0.0:
                 s = (br - ax * ux - ay * uy) / den
-                f = _cost(ux + ax * s, uy + ay * s, pei, psi, ux, uy, gx, gy, ci, ra, rb, m)
+                f = _cost(ux + ax * s, uy + ay * s, pe_i, ps_i, ux, uy, gx, gy, c_i, ra, rb, m)
                 if f < best:
                     best, sx, sy = f, ux + ax * s, uy + ay * s
             ag, ap = ax * gx + ay * gy, -ax * gy + ay * gx
             mx, my = -gy * ap + theta * ag * gx, gx * ap + theta * ag * gy
             den = ax * mx + ay * my
-            if den > 0.0 and psi > 0.0:
+            if den > 0.0 and ps_i > 0.0:
                 s = (br - ax * bx - ay * by) / den
-                f = _cost(bx + mx * s, by + my * s, pei, psi, ux, uy, gx, gy, ci, ra, rb, m)
+                f = _cost(bx + mx * s, by + my * s, pe_i, ps_i, ux, uy, gx, gy, c_i, ra, rb, m)
                 if f < best:
                     best, sx, sy = f, bx + mx * s, by + my * s
             for q in range(r + 1, m):
@@ -90,7 +92,7 @@ def _solve(pe, ps, u_nom, ghat, c, a, b, bound, u, ok):
                     continue
                 x = (br * ra[q, 1] - rb[q] * ay) / det
                 y = (ax * rb[q] - ra[q, 0] * br) / det
-                f = _cost(x, y, pei, psi, ux, uy, gx, gy, ci, ra, rb, m)
+                f = _cost(x, y, pe_i, ps_i, ux, uy, gx, gy, c_i, ra, rb, m)
                 if f < best:
                     best, sx, sy = f, x, y
         ok[i] = best < math.inf

@@ -32,7 +32,7 @@ from .grid import Box, Grid
 from .importance import ImportanceState
 from .neighbourhood import Stencil
 from .paths import PathFollower
-from .response import OffboardResponse, fly_lanes
+from .response import Lanes, OffboardResponse, Steering, fly_lanes
 from .step import CoverageStep, Dynamics, kinematic_ticks
 from .survey import Footprint, LanePlan, Pattern, survey_paths
 
@@ -121,10 +121,8 @@ def flown_track(plan: LanePlan, start: np.ndarray, u_max: float, dt: float, n_ti
     flies compiled, the same arithmetic (mission.response.fly_lanes)."""
     f = PathFollower(plan.paths, u_max, dt)
     if isinstance(dynamics, OffboardResponse):
-        track = np.empty((n_ticks, len(f.paths), 2))
-        last = fly_lanes(f.way, f.lengths.astype(np.int64), np.ascontiguousarray(start, dtype=float), u_max, dt,
-                         lookahead, dynamics.acc, dynamics.vmax, dynamics.velocity_only, dynamics.vint,
-                         dynamics.wander_per_ms, dynamics.noise(n_ticks), track)
+        steering = Steering(float(u_max), float(dt), float(lookahead))
+        track, last = fly_lanes(Lanes(f.way, f.lengths.astype(np.int64)), start, steering, dynamics, n_ticks)
         return track[:last], last
     report = getattr(dynamics, "reported", None)
     p = np.asarray(start, float).copy()

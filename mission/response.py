@@ -7,7 +7,9 @@ No I/O: a real flight's planner imports it as the emulator does.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
+import numba
 import numpy as np
 from numba import njit
 
@@ -44,7 +46,8 @@ class LowPassedOU:
 
 
 @njit("void(f8[:, ::1], f8[:, ::1], f8[:, ::1], f8, f8, f8, b1)", cache=True)
-def horizontal_step(vel, vint, target, dt, acc_max, vel_max, velocity_only):
+def horizontal_step(vel: np.ndarray, vint: np.ndarray, target: np.ndarray, dt: float, acc_max: float,
+                    vel_max: float, velocity_only: bool) -> None:
     """One step of the horizontal velocity response of n vehicles, in place on vel and vint (n, 2): the
     target cut to vel_max, first-order towards it with the acceleration limit. To velocity-only offboard
     setpoints PX4 SIH (measured) first reaches VEL_FF of the target and closes the rest slowly (the integral
@@ -105,14 +108,46 @@ class OffboardResponse:
         return v
 
 
-@njit("i8(f8[:, :, ::1], i8[::1], f8[:, ::1], f8, f8, f8, f8, f8, b1, f8[:, ::1], f8, f8[:, :, ::1], "
-      "f8[:, :, ::1])", cache=True)
-def fly_lanes(way, lengths, start, u_max, dt, lookahead, acc, vmax, velocity_only, vint, wander, noise, track):
+class Lanes(NamedTuple):
+    """A lane plan as the follower reads it: waypoints (N, W, 2), padded, and each path's length (N,)."""
+
+    way: np.ndarray
+    lengths: np.ndarray
+
+
+class Steering(NamedTuple):
+    """How a flight steers: the speed limit, the tick and the look-ahead on the reported velocity."""
+
+    u_max: float
+    dt: float
+    lookahead: float
+
+
+class Airframe(NamedTuple):
+    """OffboardResponse's parameters and its velocity integral (N, 2), advanced in place."""
+
+    acc: float
+    vmax: float
+    velocity_only: bool
+    vint: np.ndarray
+    wander: float
+
+
+_FLY_LANES = numba.types.int64(*(numba.typeof(e) for e in (
+    Lanes(np.zeros((1, 1, 2)), np.zeros(1, np.int64)), np.zeros((1, 2)), Steering(0.0, 0.0, 0.0),
+    Airframe(0.0, 0.0, False, np.zeros((1, 2)), 0.0), np.zeros((1, 1, 2)), np.zeros((1, 1, 2)))))
+
+
+@njit(_FLY_LANES, cache=True)
+def _fly_lanes(lanes: Lanes, start: np.ndarray, steering: Steering, airframe: Airframe, noise: np.ndarray,
+               track: np.ndarray) -> int:
     """The flight of a lane plan by vehicles with this response, steered on p + v lookahead, written into
-    ``track`` (n_ticks, N, 2) as they report it (their position wandering ``wander`` m per m/s, driven by the
-    standard normals ``noise`` (n_ticks, N, 2), as OffboardResponse.reported); returns the tick after which
-    every drone is done (n_ticks if not). The flight's own follower (mission.paths.steer) and
+    ``track`` (n_ticks, N, 2) as they report it (their position wandering ``airframe.wander`` m per m/s,
+    driven by the standard normals ``noise`` (n_ticks, N, 2), as OffboardResponse.reported); returns the tick
+    after which every drone is done (n_ticks if not). The flight's own follower (mission.paths.steer) and
     OffboardResponse tick by tick, compiled (the planner screens dozens of plans this way before take-off)."""
+    way, lengths = lanes.way, lanes.lengths
+    u_max, dt, lookahead = steering.u_max, steering.dt, steering.lookahead
     n = way.shape[0]
     p = start.copy()
     seen = start.copy()
@@ -132,13 +167,24 @@ def fly_lanes(way, lengths, start, u_max, dt, lookahead, acc, vmax, velocity_onl
         steer(way, lengths, frm, nxt, q, u_max, dt, u)
         if np.all(nxt >= lengths):
             return k + 1
-        horizontal_step(v, vint, u, dt, acc, vmax, velocity_only)
+        horizontal_step(v, airframe.vint, u, dt, airframe.acc, airframe.vmax, airframe.velocity_only)
         for i in range(n):
             p[i, 0] += v[i, 0] * dt
             p[i, 1] += v[i, 1] * dt
-            std = wander * math.hypot(v[i, 0], v[i, 1])
+            std = airframe.wander * math.hypot(v[i, 0], v[i, 1])
             for d in range(2):
                 drive[i, d] = a * drive[i, d] + std * gain * noise[k, i, d]
                 err[i, d] += (drive[i, d] - err[i, d]) * (1 - a)
                 seen[i, d] = p[i, d] + err[i, d]
     return track.shape[0]
+
+
+def fly_lanes(lanes: Lanes, start: np.ndarray, steering: Steering, response: OffboardResponse,
+              n_ticks: int) -> tuple[np.ndarray, int]:
+    """The reported track (n_ticks, N, 2) of ``response``'s vehicles flying the lanes from ``start``, and the
+    tick after which every one is done (n_ticks if not); response.vint is advanced."""
+    track = np.empty((n_ticks, len(start), 2))
+    airframe = Airframe(response.acc, response.vmax, response.velocity_only, response.vint, response.wander_per_ms)
+    last = _fly_lanes(lanes, np.ascontiguousarray(start, dtype=float), steering, airframe,
+                      response.noise(n_ticks), track)
+    return track, int(last)

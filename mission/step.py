@@ -111,12 +111,12 @@ class CoverageStep:
             return None
         out = view if seen.all() else self.stencil.view(p[seen])
         if np.any(w[seen] < 1.0):
-            out = dataclasses.replace(out, l=out.l * w[seen][:, None])
+            out = out._replace(l=out.l * w[seen][:, None])
         return out
 
     def _passive(self, view: LocalView) -> Command:
         n = view.idx.shape[0]
-        I = coverage_terms(view, self.state.psi, self.sigma, self.delta)[0]
+        I = coverage_terms(view, self.state.psi, self.sigma, self.delta).rate
         return Command(u=np.zeros((n, 2)), I=I, h=I - self._gamma(self.state), slack=np.full(n, np.nan),
                        u_nom=np.zeros((n, 2)), solved=True)
 

@@ -41,9 +41,9 @@ def reference_command(ctrl: CoverageController, p: np.ndarray, state: Importance
     from cvxopt import matrix, solvers
 
     solvers.options["show_progress"] = False
-    c, n, m = ctrl.c, ctrl.n, ctrl.c.polygon_sides
+    cfg, n, m = ctrl.config, ctrl.n, ctrl.config.polygon_sides
     I, g, drift, _ = terms if terms is not None else dense_terms(p, X, state.psi, ctrl.sigma, ctrl.delta)
-    b = -drift - c.a * (I - ctrl.gamma(state))
+    b = -drift - cfg.a * (I - ctrl.gamma(state))
     u_nom = np.zeros((n, 2)) if u_nom is None else u_nom
     out = np.zeros((n, 2))
     slack = np.zeros(n)
@@ -53,15 +53,15 @@ def reference_command(ctrl: CoverageController, p: np.ndarray, state: Importance
         G, h = [], []
         G.append([-g[i, 0], -g[i, 1], -1.0])
         h.append(-b[i])
-        lo_x = min(-c.box_gain * (p[i, 0] - box.x0), inner)
-        hi_x = max(c.box_gain * (box.x1 - p[i, 0]), -inner)
-        lo_y = min(-c.box_gain * (p[i, 1] - box.y0), inner)
-        hi_y = max(c.box_gain * (box.y1 - p[i, 1]), -inner)
+        lo_x = min(-cfg.box_gain * (p[i, 0] - box.x0), inner)
+        hi_x = max(cfg.box_gain * (box.x1 - p[i, 0]), -inner)
+        lo_y = min(-cfg.box_gain * (p[i, 1] - box.y0), inner)
+        hi_y = max(cfg.box_gain * (box.y1 - p[i, 1]), -inner)
         G += [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]]
         h += [hi_x, -lo_x, hi_y, -lo_y]
         s = np.hypot(*g[i])
         face = np.arctan2(g[i, 1], g[i, 0]) if s > 0 else np.arctan2(u_nom[i, 1], u_nom[i, 0])
-        for k in range(m if c.speed_limit == "polygon" else 0):     # "clip": no speed rows, scaled after
+        for k in range(m if cfg.speed_limit == "polygon" else 0):     # "clip": no speed rows, scaled after
             a = face + 2 * np.pi * k / m
             G.append([np.cos(a), np.sin(a), 0.0])
             h.append(ctrl._poly_b)
@@ -69,11 +69,11 @@ def reference_command(ctrl: CoverageController, p: np.ndarray, state: Importance
             if j == i:
                 continue
             dv = p[i] - p[j]
-            hij = dv @ dv - c.d_ca ** 2 * (1 + 1e-3)
+            hij = dv @ dv - cfg.d_ca ** 2 * (1 + 1e-3)
             G.append([-2 * dv[0], -2 * dv[1], 0.0])
-            h.append(c.collision_gain * hij)
+            h.append(cfg.collision_gain * hij)
         e = ctrl.weight          # eps, or nominal_weight with the centroid input (as the product's QP)
-        P = matrix(np.diag([2 * e, 2 * e, 2 * c.slack_weight]))
+        P = matrix(np.diag([2 * e, 2 * e, 2 * cfg.slack_weight]))
         q = matrix(np.array([-2 * e * u_nom[i, 0], -2 * e * u_nom[i, 1], 0.0]))
         sol = solvers.qp(P, q, matrix(np.array(G, float)), matrix(np.array(h, float)))
         x = np.array(sol["x"]).ravel()

@@ -30,7 +30,7 @@ KERNELS = [(mission.controller, "_coverage_terms"), (mission.controller, "_barri
            (mission.controller, "_neighbour_demands"), (mission.controller, "_pair_rows"),
            (mission.controller, "_limit_speed"), (mission.neighbourhood, "_stencil_cells"),
            (mission.importance, "_decay"), (mission.importance, "_j_near"), (mission.planar_qp, "_solve"),
-           (mission.planning, "fly_lanes")]
+           (mission.response, "_fly_lanes")]
 
 
 class Recorder:
@@ -70,6 +70,11 @@ def recorded():
     return rec.calls
 
 
+def _arrays(args: tuple) -> list:
+    """The arguments, a named group's fields in its place (the arrays a kernel may write are among them)."""
+    return [x for a in args for x in (a if isinstance(a, tuple) else (a,))]
+
+
 @pytest.mark.parametrize("name", [name for _, name in KERNELS])
 def test_a_kernel_computes_what_its_python_source_says(recorded, name):
     assert name in recorded, f"{name} was not called by the run: the recording misses a path"
@@ -81,7 +86,7 @@ def test_a_kernel_computes_what_its_python_source_says(recorded, name):
     else:
         np.testing.assert_allclose(py_out, out, rtol=1e-9, atol=1e-12)
     written = 0
-    for a_py, a_jit, a0 in zip(args, after, before):
+    for a_py, a_jit, a0 in zip(_arrays(args), _arrays(after), _arrays(before)):
         if isinstance(a_jit, np.ndarray):
             np.testing.assert_allclose(a_py, a_jit, rtol=1e-9, atol=1e-12)
             written += not np.array_equal(a_jit, a0, equal_nan=True)
