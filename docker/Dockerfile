@@ -19,7 +19,7 @@ USER 1000
 WORKDIR /home/bridge
 # the numba kernels (the tick's, the planner's vehicle response), compiled once here into ~/.cache/numba
 # (site-packages is not this user's to write)
-RUN python -c "import mission.controller, mission.response, sim.vehicle"
+RUN python -c "import mission.coverage.controller, mission.vehicle.response, sim.vehicle"
 
 ENTRYPOINT ["fleet-bridge"]
 CMD ["demo", "--out", "/home/bridge/runs/demo"]

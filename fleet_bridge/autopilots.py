@@ -15,8 +15,8 @@ from enum import Enum
 
 from pymavlink.dialects.v20 import common as mav
 
-from sim.px4 import MAIN_AUTO, MAIN_OFFBOARD, SUB_LOITER
-from sim.px4 import mode_name as px4_mode_name
+from mission.vehicle.px4 import MAIN_AUTO, MAIN_OFFBOARD, SUB_LOITER
+from mission.vehicle.px4 import mode_name as px4_mode_name
 
 
 class Role(Enum):

@@ -13,12 +13,12 @@ from collections.abc import Iterator
 import numpy as np
 
 from mission.config import Mission, load_mission
+from mission.coverage.importance import ImportanceState
+from mission.coverage.viewpoints import VirtualField
 from mission.errors import InputError
-from mission.importance import ImportanceState
 from mission.scenario import Scenario, angle_bins, build
-from mission.viewpoints import VirtualField
+from mission.sources import synthetic_map
 from sim.simulator import simulate
-from sim.sources import synthetic_map
 
 SCENARIOS = ("ifac2022", "large")
 

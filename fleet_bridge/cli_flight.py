@@ -142,7 +142,7 @@ def _signing_key(args: argparse.Namespace) -> bytes | None:
 
 
 def cmd_px4_sitl(args: argparse.Namespace) -> int:
-    from sim.emulator import spaced_homes
+    from mission.frames import spaced_homes
 
     from .px4_sitl import Px4Fleet
 
@@ -153,7 +153,7 @@ def cmd_px4_sitl(args: argparse.Namespace) -> int:
 
 
 def cmd_ardupilot_sitl(args: argparse.Namespace) -> int:
-    from sim.emulator import spaced_homes
+    from mission.frames import spaced_homes
 
     from .ardupilot_sitl import ArduCopterFleet
 

@@ -14,8 +14,8 @@ import numpy as np
 
 from mission.config import Mission
 from mission.errors import InputError
+from mission.sources import scenario_for
 from sim.simulator import simulate
-from sim.sources import scenario_for
 
 from .rundir import RunRecorder, read_timeseries
 

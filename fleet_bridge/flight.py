@@ -15,10 +15,10 @@ import numpy as np
 from mission.config import FlightConfig, Mission, load_mission
 from mission.errors import InputError
 from mission.frames import FieldFrame
-from mission.planning import Choice
-from mission.response import OffboardResponse
+from mission.plans.planner import Choice
 from mission.scenario import Scenario
-from sim.sources import scenario_for
+from mission.sources import scenario_for
+from mission.vehicle.response import OffboardResponse
 
 from . import planfile
 from .link import LinkError, VehicleLink

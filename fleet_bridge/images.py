@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
+from mission.camera.photos import Photos, canopy_points, coverage_quality
 from mission.config import Mission, load_mission
+from mission.coverage.grid import Grid
 from mission.errors import FleetBridgeError
-from mission.grid import Grid
-from mission.photos import Photos, canopy_points, coverage_quality
 
 QUALITY_KEYS = ("points", "views_median", "views_p10", "azimuth_sectors_median", "share_ge3_sectors",
                 "max_triangulation_deg_median")

@@ -17,7 +17,7 @@ import numpy as np
 from .lifecycle import Phase
 
 if TYPE_CHECKING:
-    from mission.grid import Grid
+    from mission.coverage.grid import Grid
 
 PHASES = frozenset(p.value for p in Phase)
 

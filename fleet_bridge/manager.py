@@ -3,7 +3,7 @@
 It gathers what the preflight judges (fleet_bridge.preflight), has the take-off (takeoff) and the landing
 (landing) done through the Crew (crew), and runs the coverage loop itself: paced by the reference
 vehicle's position reports (requested at 20 Hz of vehicle time), psi integrating over the vehicles' own
-timestamps, each drone's exposure following its true height (mission.sensing.exposure), so the same code
+timestamps, each drone's exposure following its true height (mission.camera.sensing.exposure), so the same code
 is right for a real flight and for an emulator running faster than real time. Every decision and fault
 goes to events.jsonl; where each vehicle is in its lifecycle decides the outcome.
 """
@@ -15,13 +15,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from mission.camera.sensing import exposure, lowest_for
 from mission.config import FlightConfig
-from mission.controller import CoverageController, safety_filter
+from mission.coverage.controller import CoverageController, safety_filter
+from mission.coverage.step import CoverageStep, TickRecord
 from mission.frames import FieldFrame
+from mission.plans.sorties import SortiePlan
 from mission.scenario import Scenario
-from mission.sensing import exposure, lowest_for
-from mission.sorties import SortiePlan
-from mission.step import CoverageStep, TickRecord
 
 from . import coverage_faults, landing, preflight, takeoff
 from .crew import Crew, Member

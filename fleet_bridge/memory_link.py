@@ -14,8 +14,8 @@ import asyncio
 import random
 from collections.abc import Callable
 
+from mission.vehicle.px4 import Mode
 from sim.fence import local_polygon
-from sim.px4 import Mode
 from sim.telemetry import Faults, Streams, message
 from sim.vehicle import FRAME_LOCAL_NED, Refused, Vehicle
 

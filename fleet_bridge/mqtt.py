@@ -27,11 +27,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from mission.coverage.step import TickRecord
 from mission.errors import InputError
-from mission.step import TickRecord
 
 if TYPE_CHECKING:
-    from mission.grid import Grid
+    from mission.coverage.grid import Grid
     from mission.scenario import Scenario
 
     from .rundir import RunRecorder

@@ -19,10 +19,10 @@ import numpy as np
 from mission.config import FlightConfig
 from mission.errors import InputError
 from mission.frames import FieldFrame
-from mission.planning import Choice
-from mission.response import ACC_HOR, TAU, VEL_FF, VEL_TI, XY_VEL_MAX
+from mission.plans.planner import Choice
+from mission.plans.survey import LanePlan
 from mission.scenario import Scenario
-from mission.survey import LanePlan
+from mission.vehicle.response import ACC_HOR, TAU, VEL_FF, VEL_TI, XY_VEL_MAX
 
 VERSION = 1
 MAX_BYTES = 20_000_000

@@ -12,10 +12,10 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
+from mission.coverage.geometry import closest_pair
+from mission.coverage.grid import Box
 from mission.errors import FleetBridgeError
-from mission.geometry import closest_pair
-from mission.grid import Box
-from mission.sorties import SortiePlan, overhead_s, plan
+from mission.plans.sorties import SortiePlan, overhead_s, plan
 
 from .autopilots import ARDUCOPTER, Family
 from .link import VehicleState

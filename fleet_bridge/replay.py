@@ -29,11 +29,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from mission.camera.sensing import ALTITUDE_BAND, exposure, lowest_for
 from mission.config import Mission, load_mission
 from mission.errors import FleetBridgeError
 from mission.frames import FieldFrame
-from mission.sensing import ALTITUDE_BAND, exposure, lowest_for
-from sim.sources import scenario_for
+from mission.sources import scenario_for
 
 from .link import euler_deg, mavlink_text
 from .rundir import RunRecorder, read_timeseries
@@ -375,7 +375,7 @@ def resample(tracks: list[Track], dt: float) -> tuple[np.ndarray, np.ndarray]:
 
 def replay(paths: list[str | Path], out: str | Path, mission: Mission | None = None,
            gated: bool = True, max_speed: float = MAX_SPEED) -> dict:
-    """Recompute coverage; ``gated``: each vehicle's exposure as its height gives it (mission.sensing.exposure),
+    """Recompute coverage; ``gated``: each vehicle's exposure as its height gives it (mission.camera.sensing.exposure),
     else all of it."""
     logs = [Path(p) for p in paths]
     if mission is None and logs[0].is_dir() and (logs[0] / "mission.toml").exists():

@@ -17,9 +17,9 @@ from matplotlib.animation import FuncAnimation, PillowWriter
 from matplotlib.patches import Circle
 
 from mission.config import Mission, parse_mission
-from mission.grid import Grid
+from mission.coverage.grid import Grid
+from mission.coverage.viewpoints import VirtualField
 from mission.scenario import angle_bins
-from mission.viewpoints import VirtualField
 
 from .rundir import RunDirError, read_timeseries
 

@@ -27,15 +27,15 @@ from typing import Any
 
 import numpy as np
 
+from mission.camera.photos import Photos, VirtualCamera
+from mission.camera.sensing import exposure, lowest_for
 from mission.config import dump_mission
+from mission.coverage.metrics import RunningSummary
+from mission.coverage.step import TickRecord
 from mission.errors import FleetBridgeError
 from mission.frames import FieldFrame
-from mission.metrics import RunningSummary
-from mission.photos import Photos, VirtualCamera
-from mission.planning import Choice
+from mission.plans.planner import Choice
 from mission.scenario import Scenario
-from mission.sensing import exposure, lowest_for
-from mission.step import TickRecord
 
 from .images import QUALITY_KEYS, quality, read_rows, virtual_name, write_images
 

@@ -8,7 +8,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
 from mission.config import CameraConfig
-from mission.grid import Box
+from mission.coverage.grid import Box
 
 from .autopilots import Role
 from .crew import Crew, Member

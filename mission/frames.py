@@ -73,3 +73,9 @@ class FieldFrame:
     def velocity_from_ned(self, v_ne: np.ndarray) -> np.ndarray:
         en = np.asarray(v_ne, float)[:, ::-1]
         return en @ self._R
+
+
+def spaced_homes(n: int, home: tuple[float, float, float], spacing: float) -> list[tuple[float, float, float]]:
+    """Vehicle i's home ``i * spacing`` metres east of ``home`` (the emulator's and px4-sitl's layout)."""
+    return [tuple(float(v) for v in enu_to_geodetic(i * spacing, 0.0, 0.0, home))  # type: ignore[misc]
+            for i in range(n)]

@@ -15,18 +15,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mission.coverage.controller import CoverageController, safety_filter
+from mission.coverage.geometry import closest_pair
+from mission.coverage.grid import Box, Grid
+from mission.coverage.importance import ImportanceState
+from mission.coverage.neighbourhood import Stencil
+from mission.coverage.nominal import CentroidNominal
+from mission.coverage.step import CoverageStep, Dynamics
+from mission.coverage.viewpoints import AngleBins, Compression, VirtualField
+from mission.maps.priority import PriorityMap
+from mission.plans.planner import Choice, choose, survey
+from mission.plans.survey import Footprint, Pattern
+
 from .config import FlightConfig, Mission, MissionError
-from .controller import CoverageController, safety_filter
-from .geometry import closest_pair
-from .grid import Box, Grid
-from .importance import ImportanceState
-from .neighbourhood import Stencil
-from .nominal import CentroidNominal
-from .planning import Choice, choose, survey
-from .priority import PriorityMap
-from .step import CoverageStep, Dynamics
-from .survey import Footprint, Pattern
-from .viewpoints import AngleBins, Compression, VirtualField
 
 
 @dataclass

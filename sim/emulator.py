@@ -21,13 +21,13 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mav
 
 from mission.errors import InputError
-from mission.frames import enu_to_geodetic, geodetic_to_enu
+from mission.frames import geodetic_to_enu, spaced_homes
+from mission.vehicle.px4 import Mode
 
 from .camera import COMPONENT_ID as CAMERA_ID
 from .camera import EmulatedCamera
 from .fence import FenceStore
 from .params import ParamServer
-from .px4 import Mode
 from .telemetry import DEFAULT_RATES, Faults, Streams, geodetic, message
 from .vehicle import Refused, Vehicle
 
@@ -326,12 +326,6 @@ _HANDLERS = {"COMMAND_LONG": EmulatedVehicle._command_long, "COMMAND_INT": Emula
 def _factory(ev: EmulatedVehicle) -> Callable[[], EmulatedVehicle]:
     """The protocol factory create_datagram_endpoint wants, for an endpoint made beforehand."""
     return lambda: ev
-
-
-def spaced_homes(n: int, home: tuple[float, float, float], spacing: float) -> list[tuple[float, float, float]]:
-    """Vehicle i's home ``i * spacing`` metres east of ``home`` (the emulator's and px4-sitl's layout)."""
-    return [tuple(float(v) for v in enu_to_geodetic(i * spacing, 0.0, 0.0, home))  # type: ignore[misc]
-            for i in range(n)]
 
 
 class EmulatedFleet:

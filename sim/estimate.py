@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mission.response import WANDER_PER_MS, WANDER_TAU_S, LowPassedOU
+from mission.vehicle.response import WANDER_PER_MS, WANDER_TAU_S, LowPassedOU
 
 
 class Estimate:
@@ -17,7 +17,7 @@ class Estimate:
     - its horizontal position wanders off the integral of the velocity it reports (the orchard's lanes at
       4 m/s: std of the change over 1, 2, 5, 10, 20 and 40 s 0.22, 0.43, 0.90, 1.25, 1.58 and 1.76 m per
       axis): time constant 5 s, std 0.29 m per m/s (1.18 m at 4 m/s) fits all six within 5 %
-      (mission.response.WANDER_*: flights are planned with it too). Measured on lanes only: hovering it is
+      (mission.vehicle.response.WANDER_*: flights are planned with it too). Measured on lanes only: hovering it is
       taken to be still, as the height's is.
     """
 

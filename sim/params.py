@@ -1,5 +1,5 @@
-"""The parameter protocol as PX4 answers it: every parameter of sim.px4.PARAMS listed, read and set, integers
-encoded bytewise in the float field, out-of-range values refused (echoed unchanged)."""
+"""The parameter protocol as PX4 answers it: every parameter of mission.vehicle.px4.PARAMS listed, read and set,
+integers encoded bytewise in the float field, out-of-range values refused (echoed unchanged)."""
 from __future__ import annotations
 
 import math
@@ -8,7 +8,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mav
 
-from .px4 import INT, PARAMS, RANGES
+from mission.vehicle.px4 import INT, PARAMS, RANGES
+
 from .vehicle import Vehicle
 
 

@@ -2,16 +2,16 @@
 
 Every tick: a dense Voronoi mask and sensing values over the whole grid, then
 one CVXOPT QP per drone in the original variables (u, w). It solves the same
-problem as ``mission.controller`` (same rows, the speed polygon turned the same
+problem as ``mission.coverage.controller`` (same rows, the speed polygon turned the same
 way), so the two can be compared value for value.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from mission.controller import CoverageController
-from mission.importance import ImportanceState
-from mission.nominal import CentroidNominal
+from mission.coverage.controller import CoverageController
+from mission.coverage.importance import ImportanceState
+from mission.coverage.nominal import CentroidNominal
 from mission.scenario import Scenario
 
 

@@ -13,8 +13,8 @@ from typing import Protocol
 import numpy as np
 from tqdm import tqdm
 
+from mission.coverage.step import TickRecord, kinematic_ticks
 from mission.scenario import Scenario
-from mission.step import TickRecord, kinematic_ticks
 
 
 class Observer(Protocol):

@@ -1,6 +1,6 @@
 """One PX4-like multirotor: flight modes, arming, offboard and kinematics, in simulated time, no I/O.
 
-Kinematics: the horizontal velocity response of mission.response (time constant
+Kinematics: the horizontal velocity response of mission.vehicle.response (time constant
 TAU) towards the mode's velocity target, with the acceleration limit MPC_ACC_HOR
 and the speed limits MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP/DN. The horizontal
 response, the take-off spool-up and the failsafe without RC follow what the
@@ -16,11 +16,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mission.geometry import inside_polygon
-from mission.response import TAU, horizontal_step
+from mission.coverage.geometry import inside_polygon
+from mission.vehicle.px4 import FENCE_ACTIONS, OFFBOARD_LOSS_ACTIONS, PARAMS, Mode
+from mission.vehicle.response import TAU, horizontal_step
 
 from .estimate import Estimate
-from .px4 import FENCE_ACTIONS, OFFBOARD_LOSS_ACTIONS, PARAMS, Mode
 
 SPOOLUP_S = 2.5       # s from the take-off command to leaving the ground
 TKO_RAMP_S = 4.0      # s over which the climb speed ramps up to MPC_TKO_SPEED

@@ -17,7 +17,7 @@ from pymavlink import mavutil
 
 from fleet_bridge.flight import FlyRequest, demo, fly
 from mission.config import FlightConfig, load_mission
-from mission.metrics import min_separation
+from mission.coverage.metrics import min_separation
 from sim.emulator import EmulatedFleet
 
 from .conftest import free_udp_base

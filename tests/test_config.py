@@ -7,8 +7,8 @@ import rasterio
 from rasterio.transform import from_origin
 
 from mission.config import MissionError, dump_mission, load_mission, preset_names
-from mission.priority import PriorityError, load_priority
-from sim.sources import scenario_for
+from mission.maps.priority import PriorityError, load_priority
+from mission.sources import scenario_for
 
 
 def test_preset_is_data_and_matches_the_seed():

@@ -5,13 +5,13 @@ import numpy as np
 import pytest
 
 from mission.config import MissionError, load_mission
-from mission.controller import coverage_terms
-from mission.grid import Grid
-from mission.importance import ImportanceState
-from mission.neighbourhood import Stencil
+from mission.coverage.controller import coverage_terms
+from mission.coverage.grid import Grid
+from mission.coverage.importance import ImportanceState
+from mission.coverage.neighbourhood import Stencil
 from mission.scenario import build
+from mission.sources import scenario_for
 from sim.reference import reference_command
-from sim.sources import scenario_for
 
 SIGMA, DELTA = 1.0, 5.0
 

@@ -19,8 +19,8 @@ from pymavlink.dialects.v20 import common as mav
 
 from fleet_bridge.link import LinkError
 from fleet_bridge.mavlink_link import MavlinkLink
+from mission.vehicle.px4 import Mode
 from sim.emulator import EmulatedFleet
-from sim.px4 import Mode
 
 from .conftest import free_udp_base
 

@@ -13,8 +13,8 @@ from fleet_bridge.flight import demo
 from fleet_bridge.manager import PreflightError
 from fleet_bridge.mavlink_link import MavlinkLink
 from mission.config import FlightConfig
+from mission.vehicle.px4 import Mode
 from sim.emulator import EmulatedFleet
-from sim.px4 import Mode
 from sim.vehicle import Vehicle
 
 from .conftest import free_udp_base
@@ -242,7 +242,7 @@ def test_inside_polygon_agrees_with_matplotlib_on_random_polygons():
     """The vehicles' fence test (an edge loop, at every physics step) against matplotlib's point-in-polygon."""
     from matplotlib.path import Path
 
-    from mission.geometry import inside_polygon
+    from mission.coverage.geometry import inside_polygon
 
     rng = np.random.default_rng(3)
     for k in (3, 4, 7, 25):

@@ -12,25 +12,25 @@ import copy
 import numpy as np
 import pytest
 
-import mission.controller
-import mission.importance
-import mission.neighbourhood
-import mission.planar_qp
-import mission.response
+import mission.coverage.controller
+import mission.coverage.importance
+import mission.coverage.neighbourhood
+import mission.coverage.planar_qp
+import mission.vehicle.response
 from mission.config import FlightConfig, load_mission
-from mission.controller import safety_filter
-from mission.planning import flown_track, lane_plans
-from mission.response import OffboardResponse
+from mission.coverage.controller import safety_filter
+from mission.plans.planner import flown_track, lane_plans
+from mission.sources import scenario_for
+from mission.vehicle.response import OffboardResponse
 from sim.simulator import simulate
-from sim.sources import scenario_for
 
 from .test_bridge import SMALL
 
-KERNELS = [(mission.controller, "_coverage_terms"), (mission.controller, "_barrier_rows"),
-           (mission.controller, "_neighbour_demands"), (mission.controller, "_pair_rows"),
-           (mission.controller, "_limit_speed"), (mission.neighbourhood, "_stencil_cells"),
-           (mission.importance, "_decay"), (mission.importance, "_j_near"), (mission.planar_qp, "_solve"),
-           (mission.response, "_fly_lanes")]
+KERNELS = [(mission.coverage.controller, "_coverage_terms"), (mission.coverage.controller, "_barrier_rows"),
+           (mission.coverage.controller, "_neighbour_demands"), (mission.coverage.controller, "_pair_rows"),
+           (mission.coverage.controller, "_limit_speed"), (mission.coverage.neighbourhood, "_stencil_cells"),
+           (mission.coverage.importance, "_decay"), (mission.coverage.importance, "_j_near"), (mission.coverage.planar_qp, "_solve"),
+           (mission.vehicle.response, "_fly_lanes")]
 
 
 class Recorder:

@@ -16,9 +16,9 @@ from fleet_bridge.link import LinkError
 from fleet_bridge.manager import PreflightError
 from fleet_bridge.memory_link import PHYSICS_HZ
 from mission.config import FlightConfig, load_mission
+from mission.coverage.metrics import min_separation
 from mission.frames import FieldFrame
-from mission.metrics import min_separation
-from sim.px4 import Mode
+from mission.vehicle.px4 import Mode
 
 from .test_bridge import SMALL, events, phases, read_ts
 

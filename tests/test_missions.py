@@ -4,9 +4,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from mission.config import load_mission
-from mission.metrics import min_separation
+from mission.coverage.metrics import min_separation
+from mission.sources import scenario_for
 from sim.simulator import Trace, simulate
-from sim.sources import scenario_for
 
 from .conftest import small_mission
 

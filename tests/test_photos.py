@@ -11,9 +11,9 @@ import sys
 import numpy as np
 import pytest
 
+from mission.camera.photos import Photos, VirtualCamera, canopy_points, compass, coverage_quality, forward
 from mission.config import CameraConfig, load_mission
-from mission.grid import Grid
-from mission.photos import Photos, VirtualCamera, canopy_points, compass, coverage_quality, forward
+from mission.coverage.grid import Grid
 
 CAM = CameraConfig(hfov_deg=73.7, vfov_deg=53.1, interval_s=1.0)
 

@@ -1,7 +1,7 @@
 """The coverage a 4-minute ifac2022 mission achieves, pinned against a recorded curve (tests/data/ifac2022_J.json).
 
 What is pinned is the median J(t) / J0 of a small seeded ensemble of start positions moved by about a
-micrometre. With the QPs solved exactly (mission/planar_qp.py) those runs agree to 1e-4 of J0 until
+micrometre. With the QPs solved exactly (mission/coverage/planar_qp.py) those runs agree to 1e-4 of J0 until
 about 220 s; then the loop branches between two paths 0.0044 of J0 apart, which a run takes depends on
 the last bits of its arithmetic. So the median of 5 runs must stay within 0.1 % of J0 of the recorded
 median up to 220 s, and within 0.6 % to the end. A changed controller (the polygon faced another way,
@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from mission.config import load_mission
+from mission.sources import scenario_for
 from sim.simulator import Trace, simulate
-from sim.sources import scenario_for
 
 DATA = Path(__file__).parent / "data" / "ifac2022_J.json"
 RUNS = 5

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from cvxopt import matrix, solvers
 
-from mission.planar_qp import solve
+from mission.coverage.planar_qp import solve
 
 
 def _random_problems(rng, n=300, rows=12):

@@ -11,7 +11,7 @@ from fleet_bridge.flight import FlyRequest, fly, plan_for_flight, start_homes
 from fleet_bridge.memory_link import MemoryFleet
 from mission.config import load_mission
 from mission.errors import InputError
-from sim.sources import scenario_for
+from mission.sources import scenario_for
 
 from .test_bridge import events
 from .test_planning import SMALL, mission

@@ -11,8 +11,8 @@ import numpy as np
 
 from fleet_bridge.compare import planner_scenario
 from mission.config import load_mission
-from mission.grid import Box, Grid
-from mission.survey import Footprint, lanes, survey_paths
+from mission.coverage.grid import Box, Grid
+from mission.plans.survey import Footprint, lanes, survey_paths
 from sim.simulator import Trace, simulate
 
 

@@ -1,4 +1,4 @@
-"""Planning before take-off (mission/planning.py): the plan chosen is the one that flies, it is never slower
+"""Planning before take-off (mission/plans/planner.py): the plan chosen is the one that flies, it is never slower
 than the surveys a user would fly, and it is flown through the safety filter."""
 import json
 
@@ -8,13 +8,13 @@ import pytest
 from fleet_bridge.compare import SURVEY_SPACINGS, planner_scenario
 from fleet_bridge.flight import demo
 from mission.config import FlightConfig, MissionError, load_mission
-from mission.grid import Box
-from mission.metrics import min_separation
-from mission.paths import PathFollower
-from mission.planning import lane_plans, spacings
-from mission.survey import survey_paths
+from mission.coverage.grid import Box
+from mission.coverage.metrics import min_separation
+from mission.coverage.paths import PathFollower
+from mission.plans.planner import lane_plans, spacings
+from mission.plans.survey import survey_paths
+from mission.sources import scenario_for
 from sim.simulator import Trace, simulate
-from sim.sources import scenario_for
 
 from .test_bridge import events, read_ts
 
@@ -121,7 +121,7 @@ def test_crossing_lanes_are_flown_through_the_safety_filter():
     tr = Trace()
     step = sc.step()
     step.planner.plan = follower
-    from mission.step import kinematic_ticks
+    from mission.coverage.step import kinematic_ticks
     for rec in kinematic_ticks(step, sc.start, m.run.dt, 400):
         tr.record(rec)
         if follower.done():
@@ -134,13 +134,13 @@ def test_crossing_lanes_are_flown_through_the_safety_filter():
 
 @pytest.mark.parametrize("offset", [0.4, 0.05])
 def test_head_on_lanes_on_the_vehicles_response_with_a_look_ahead_stay_apart(offset):
-    """As a flight flies them: PX4's velocity response (mission.response.OffboardResponse) and the bridge's look-ahead.
+    """As a flight flies them: PX4's velocity response (mission.vehicle.response.OffboardResponse) and the bridge's look-ahead.
     The look-ahead positions of two drones closing at 10 m/s pass through each other 3 m before the drones do;
     rows written on them let the drones through (the 3-vehicle demo met at 0.13 m, the 20-vehicle one at
     0.05 m); and the single integrator's barrier brakes later than 3 m/s2 can stop. Written on where the
     drones are, braking for where they are heading and no faster than they can stop, they keep d_ca."""
-    from mission.response import OffboardResponse
-    from mission.step import kinematic_ticks
+    from mission.coverage.step import kinematic_ticks
+    from mission.vehicle.response import OffboardResponse
 
     # the controller a flight makes (manager._controller): braking at flight.brake_decel
     m = mission(fleet={"start": [[2.0, 10.0], [22.0, 10.0 + offset]]}, run={"duration": 20.0},
@@ -215,11 +215,11 @@ async def test_a_survey_flown_on_the_vehicles_holds_at_its_end(tmp_path):
 
 @pytest.mark.parametrize("velocity_only", [True, False])
 def test_the_compiled_lane_flight_is_the_python_one(velocity_only):
-    """The planner's compiled flight of a lane plan (mission.response.fly_lanes) against PathFollower and
+    """The planner's compiled flight of a lane plan (mission.vehicle.response.fly_lanes) against PathFollower and
     OffboardResponse stepped in Python, tick by tick, for every lane plan of the small orchard."""
-    from mission.planning import flown_track
-    from mission.response import OffboardResponse
-    from sim.sources import scenario_for
+    from mission.plans.planner import flown_track
+    from mission.sources import scenario_for
+    from mission.vehicle.response import OffboardResponse
 
     sc = scenario_for(mission())
     m = sc.mission
@@ -248,9 +248,9 @@ def test_the_compiled_flight_reports_the_wander_the_python_one_does():
     """With PX4 SIH's position wander (a flight's prediction), the compiled lane flight and the Python stepping
     of the same response and wander draw the same errors: the same reported track; and the follower holds
     that reported track on its lanes, as in a flight (it is the true one that wanders)."""
-    from mission.planning import flown_track
-    from mission.response import OffboardResponse
-    from sim.sources import scenario_for
+    from mission.plans.planner import flown_track
+    from mission.sources import scenario_for
+    from mission.vehicle.response import OffboardResponse
 
     class Stepped:                 # stepped in Python: no OffboardResponse
         def __init__(self, r):

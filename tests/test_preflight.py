@@ -8,7 +8,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from fleet_bridge import preflight
 from fleet_bridge.link import VehicleState
-from mission.grid import Box
+from mission.coverage.grid import Box
 
 BOX = Box(0.0, 20.0, 0.0, 20.0)
 READY = dict(t=12.0, home=(44.59, 7.49, 0.0), battery=0.9, gps_fix=3, landed_state=mav.MAV_LANDED_STATE_ON_GROUND,

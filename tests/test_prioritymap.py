@@ -8,11 +8,11 @@ import rasterio
 from rasterio.transform import from_origin
 from scipy import ndimage
 
-from mission import prioritymap as pm
-from mission.ortho import Ortho, parse_bands, read_raster
-from mission.priority import PriorityError, load_priority
-from mission.vegetation import IndexSegmenter, segment_index
-from sim.orchard import rgb_orthophoto, synth_orthomosaic
+from mission.maps import prioritymap as pm
+from mission.maps.orchard import rgb_orthophoto, synth_orthomosaic
+from mission.maps.ortho import Ortho, parse_bands, read_raster
+from mission.maps.priority import PriorityError, load_priority
+from mission.maps.vegetation import IndexSegmenter, segment_index
 
 from .conftest import DATA
 

@@ -23,7 +23,7 @@ from pymavlink import mavutil
 from fleet_bridge.flight import FlyRequest, fly, start_homes
 from fleet_bridge.px4_sitl import Px4Fleet, api_url
 from mission.config import FlightConfig, load_mission
-from mission.metrics import min_separation
+from mission.coverage.metrics import min_separation
 from sim.emulator import EmulatedFleet
 
 from . import conformance

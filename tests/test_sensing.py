@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
+from mission.camera.sensing import ALTITUDE_BAND, exposure, lowest_for
 from mission.config import load_mission
-from mission.sensing import ALTITUDE_BAND, exposure, lowest_for
-from sim.sources import scenario_for
+from mission.sources import scenario_for
 
 
 def test_the_share_falls_with_the_height_error_and_stops_at_the_band():

@@ -9,7 +9,7 @@ from fleet_bridge.flight import FlyRequest, fly, start_homes
 from fleet_bridge.link import LinkError
 from fleet_bridge.memory_link import MemoryFleet
 from mission.config import FlightConfig
-from mission.sorties import overhead_s, plan
+from mission.plans.sorties import overhead_s, plan
 
 from .test_bridge import events, read_ts
 from .test_manager import small_mission

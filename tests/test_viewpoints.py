@@ -6,10 +6,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mission.grid import Grid
-from mission.importance import ImportanceState
-from mission.neighbourhood import Stencil
-from mission.viewpoints import AngleBins, VirtualField, zeta
+from mission.coverage.grid import Grid
+from mission.coverage.importance import ImportanceState
+from mission.coverage.neighbourhood import Stencil
+from mission.coverage.viewpoints import AngleBins, VirtualField, zeta
 
 
 def test_target_seen_from_its_east_maps_east():
@@ -90,7 +90,7 @@ def test_compression_conserves_mass(seed, pad, z_c):
 
 def test_default_padding_drops_nothing_on_the_preset():
     from mission.config import load_mission
-    from sim.sources import scenario_for
+    from mission.sources import scenario_for
 
     sc = scenario_for(load_mission(preset="ifac2022"))
     assert sc.vfield.size == 325 * 200 * 300            # m = 1.95e7 as in the seed

@@ -17,8 +17,8 @@ from fleet_bridge.operator import OperatorOptions
 from fleet_bridge.status import status_line
 from fleet_bridge.web import make_app, parse_listen, read_token
 from mission.config import FlightConfig, load_mission
+from mission.coverage.grid import Grid
 from mission.errors import InputError
-from mission.grid import Grid
 
 from .test_bridge import SMALL, events
 

@@ -27,12 +27,12 @@ sys.path.insert(0, str(ROOT))
 
 from fleet_bridge.compare import SURVEY_SPACINGS, with_planner  # noqa: E402
 from mission.config import Mission, Psi0Config, load_mission  # noqa: E402
-from mission.grid import Box, Grid  # noqa: E402
-from mission.priority import PriorityMap  # noqa: E402
+from mission.coverage.grid import Box, Grid  # noqa: E402
+from mission.maps.orchard import synthetic_priority  # noqa: E402
+from mission.maps.priority import PriorityMap  # noqa: E402
 from mission.scenario import Scenario  # noqa: E402
-from sim.orchard import synthetic_priority  # noqa: E402
+from mission.sources import scenario_for  # noqa: E402
 from sim.simulator import Trace, simulate  # noqa: E402
-from sim.sources import scenario_for  # noqa: E402
 
 DURATION = 300.0
 FIELD = Box(0.0, 60.0, 0.0, 97.5)

@@ -19,7 +19,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from mission.photos import Photos, VirtualCamera, canopy_points, coverage_quality  # noqa: E402
+from mission.camera.photos import Photos, VirtualCamera, canopy_points, coverage_quality  # noqa: E402
 from sim.simulator import Trace, simulate  # noqa: E402
 from tests.bench.efficiency import missions, scenario, surveys, variants, with_source  # noqa: E402
 

@@ -5,7 +5,7 @@
 
 For each field the plan is made for ``simulate`` (single integrators) and for ``fly`` (PX4's response to
 the mission's setpoints, trajectory and velocity, and the flight's look-ahead). ``method`` "compiled" is
-the product's (a lane plan's flight by the response compiled, mission.response.fly_lanes); "python" is the
+the product's (a lane plan's flight by the response compiled, mission.vehicle.response.fly_lanes); "python" is the
 method before it (PathFollower and the response stepped in Python), run on the same scenario in the same
 process: the choices must be the same. Prints one JSON object per run.
 """
@@ -19,16 +19,16 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from fleet_bridge.bench import stdout_to_stderr  # noqa: E402
-from mission.planning import choose  # noqa: E402
-from mission.response import OffboardResponse  # noqa: E402
-from sim.sources import scenario_for  # noqa: E402
+from mission.plans.planner import choose  # noqa: E402
+from mission.sources import scenario_for  # noqa: E402
+from mission.vehicle.response import OffboardResponse  # noqa: E402
 from tests.bench.efficiency import missions, with_source  # noqa: E402
 
 FIELDS = ("orchard", "uniform", "psi0-133x213")
 
 
 class Stepped:
-    """An OffboardResponse that is not one: mission.planning steps it in Python."""
+    """An OffboardResponse that is not one: mission.plans.planner steps it in Python."""
 
     def __init__(self, r: OffboardResponse):
         self.r = r

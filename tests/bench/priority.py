@@ -25,9 +25,9 @@ sys.path.insert(0, str(ROOT))
 
 def chain(path: str, bands: str, index: str, nodata: float | None) -> dict:
     """One priority-map chain, timed; run in its own process by ``measure``."""
-    from mission import prioritymap as pm
-    from mission.ortho import Ortho, parse_bands
-    from mission.vegetation import IndexSegmenter
+    from mission.maps import prioritymap as pm
+    from mission.maps.ortho import Ortho, parse_bands
+    from mission.maps.vegetation import IndexSegmenter
 
     t0 = time.perf_counter()
     with Ortho(path, parse_bands(bands), nodata) as src:
@@ -58,7 +58,7 @@ def measure(path: Path, bands: str, index: str, nodata: float | None = None) -> 
 
 
 def seed_field(tmp: Path) -> dict:
-    from sim.orchard import synth_orthomosaic
+    from mission.maps.orchard import synth_orthomosaic
 
     t0 = time.perf_counter()
     bands, _mask, profile, _ = synth_orthomosaic((57.0, 95.0), 0.0175, 0.0, seed=1, margin=1.0)

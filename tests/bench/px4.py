@@ -30,11 +30,11 @@ from fleet_bridge.bench import stdout_to_stderr  # noqa: E402
 from fleet_bridge.flight import FlyRequest, demo, demo_px4, fly, start_homes  # noqa: E402
 from fleet_bridge.px4_sitl import Px4Fleet, api_url  # noqa: E402
 from fleet_bridge.rundir import RunRecorder, read_timeseries  # noqa: E402
+from mission.camera.sensing import exposure  # noqa: E402
 from mission.config import FlightConfig, load_mission  # noqa: E402
-from mission.sensing import exposure  # noqa: E402
+from mission.sources import scenario_for  # noqa: E402
 from sim.emulator import EmulatedFleet  # noqa: E402
 from sim.simulator import simulate  # noqa: E402
-from sim.sources import scenario_for  # noqa: E402
 from tests import conformance  # noqa: E402
 from tests.conftest import free_udp_base  # noqa: E402
 

@@ -13,10 +13,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from fleet_bridge.bench import bench_mission, fresh, stdout_to_stderr, time_ticks
-from mission.controller import CoverageController
-from mission.importance import ImportanceState
-from mission.nominal import CentroidNominal
-from sim.sources import scenario_for
+from mission.coverage.controller import CoverageController
+from mission.coverage.importance import ImportanceState
+from mission.coverage.nominal import CentroidNominal
+from mission.sources import scenario_for
 
 TICKS = 300
 

@@ -13,13 +13,13 @@ import numba
 import numpy as np
 from numba import njit
 
-from .paths import steer
+from mission.coverage.paths import steer
 
 TAU = 0.35            # s, velocity response
 # Measured on the PX4 SITL (SIH) build with the same scripted session (tests/conformance.py):
 VEL_FF = 0.75         # a horizontal velocity target is first reached to this fraction (2.3 of 3 m/s in 2 s) ...
 VEL_TI = 15.0         # s ... and the rest is closed slowly (2.43 m/s after 5 s)
-ACC_HOR = 3.0         # m/s2: PX4's MPC_ACC_HOR default (sim.px4.PARAMS)
+ACC_HOR = 3.0         # m/s2: PX4's MPC_ACC_HOR default (mission.vehicle.px4.PARAMS)
 XY_VEL_MAX = 12.0     # m/s: PX4's MPC_XY_VEL_MAX default
 # PX4 SIH's horizontal position estimate wanders off the integral of its velocity: a low-passed OU error, std
 # WANDER_PER_MS per m/s of speed, time constant WANDER_TAU_S (fitted on the orchard's lanes: sim.estimate).
@@ -144,7 +144,7 @@ def _fly_lanes(lanes: Lanes, start: np.ndarray, steering: Steering, airframe: Ai
     """The flight of a lane plan by vehicles with this response, steered on p + v lookahead, written into
     ``track`` (n_ticks, N, 2) as they report it (their position wandering ``airframe.wander`` m per m/s,
     driven by the standard normals ``noise`` (n_ticks, N, 2), as OffboardResponse.reported); returns the tick
-    after which every drone is done (n_ticks if not). The flight's own follower (mission.paths.steer) and
+    after which every drone is done (n_ticks if not). The flight's own follower (mission.coverage.paths.steer) and
     OffboardResponse tick by tick, compiled (the planner screens dozens of plans this way before take-off)."""
     way, lengths = lanes.way, lanes.lengths
     u_max, dt, lookahead = steering.u_max, steering.dt, steering.lookahead

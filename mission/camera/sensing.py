@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from .config import Mission
+    from mission.config import Mission
 
 ALTITUDE_BAND = 2.0     # m off z_c: beyond, a drone adds nothing
 

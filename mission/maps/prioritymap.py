@@ -10,7 +10,7 @@ Nodata is carried through every step: morphology treats nodata as neutral
 (background for dilation, foreground for erosion) and the averaging filter is a
 normalised convolution over valid pixels only, so nothing bleeds in at the
 field edge. Pixel-radius steps run in a metric CRS; a geographic input is
-warped to its UTM zone (``mission.ortho``). The output raster's pixel grid *is* the
+warped to its UTM zone (``mission.maps.ortho``). The output raster's pixel grid *is* the
 field frame: columns along x (across the rows), rows along y (along the crop
 rows, top = far end), stored with a rotated affine transform and tags
 FIELD_ORIGIN (lat, lon of the field corner) and FIELD_HEADING_DEG (bearing of
@@ -27,8 +27,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from .ortho import Ortho, Raster
-from .priority import PriorityError
+from mission.maps.ortho import Ortho, Raster
+from mission.maps.priority import PriorityError
 
 NODATA_OUT = -9999.0
 SAMPLE_SIDE = 6144      # rasters up to this side are processed whole (the paper's 5,600 px); larger ones by windows

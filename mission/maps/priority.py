@@ -13,8 +13,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .errors import FleetBridgeError
-from .grid import Grid
+from mission.coverage.grid import Grid
+from mission.errors import FleetBridgeError
 
 
 class PriorityError(FleetBridgeError, ValueError):

@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import CameraConfig
-from .grid import Grid
+from mission.config import CameraConfig
+from mission.coverage.grid import Grid
 
 SECTORS = 8
 MIN_OFF_NADIR_DEG = 10.0

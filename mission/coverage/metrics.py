@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .geometry import closest_pair
+from mission.coverage.geometry import closest_pair
 
 
 def min_separation(p: np.ndarray) -> float:

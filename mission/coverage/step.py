@@ -17,9 +17,9 @@ from typing import Protocol
 
 import numpy as np
 
-from .controller import Command, coverage_terms
-from .importance import ImportanceState
-from .neighbourhood import LocalView, Stencil
+from mission.coverage.controller import Command, coverage_terms
+from mission.coverage.importance import ImportanceState
+from mission.coverage.neighbourhood import LocalView, Stencil
 
 
 class Planner(Protocol):
@@ -78,7 +78,7 @@ class CoverageStep:
         """One tick at mission time t, dt after the previous one.
 
         ``steer``: positions to command on (a flight's look-ahead), default p. ``observing``: each drone's
-        share of its modelled exposure from now until the next tick, in [0, 1] (mission.sensing.exposure;
+        share of its modelled exposure from now until the next tick, in [0, 1] (mission.camera.sensing.exposure;
         default 1 for all; 0 leaves it out of the partition). ``planner``: this tick's planner
         (a flight rebuilds it when a vehicle leaves). ``command=False``: no planner, only the
         coverage terms (a replay).

@@ -17,7 +17,7 @@ import numba
 import numpy as np
 from numba import njit
 
-from .grid import Grid
+from mission.coverage.grid import Grid
 
 
 class LocalView(NamedTuple):
@@ -29,17 +29,6 @@ class LocalView(NamedTuple):
     dx: np.ndarray     # (N, S) p_i - X_k, x
     dy: np.ndarray     # (N, S) p_i - X_k, y
     near: np.ndarray   # (N, S) cell within 2 sigma of p_i (any owner): J_near
-
-
-class GridShape(NamedTuple):
-    """The drone grid as the stencil kernel reads it: origin, cell size, cells per axis."""
-
-    x0: float
-    y0: float
-    cx: float
-    cy: float
-    nx: int
-    ny: int
 
 
 class Offsets(NamedTuple):
@@ -72,8 +61,8 @@ class Stencil:
         self.oy = oy[keep].astype(np.int64)
         self._offsets = Offsets(self.ox, self.oy, self.ox * float(grid.cx), self.oy * float(grid.cy),
                                 float(self.radius ** 2), float((2 * sigma) ** 2), -1.0 / (2 * float(sigma) ** 2))
-        self._grid = GridShape(float(grid.x0), float(grid.y0), float(grid.cx), float(grid.cy), int(grid.nx),
-                               int(grid.ny))
+        self._grid = Grid(float(grid.x0), float(grid.y0), float(grid.cx), float(grid.cy), int(grid.nx),
+                          int(grid.ny))       # the types the kernel was compiled for
         self._reach = 2 * self.radius + 2 * np.hypot(grid.cx, grid.cy)   # farther drones cannot own our cells
 
     @property
@@ -102,12 +91,12 @@ class Stencil:
 _F1, _F2, _I1 = np.zeros(1), np.zeros((1, 1)), np.zeros(1, np.int64)
 _I2, _B2 = np.zeros((1, 1), np.int64), np.zeros((1, 1), np.bool_)
 _STENCIL_CELLS = numba.types.void(*(numba.typeof(e) for e in (
-    np.zeros((1, 2)), GridShape(0.0, 0.0, 1.0, 1.0, 1, 1), Offsets(_I1, _I1, _F1, _F1, 0.0, 0.0, 0.0), 0.0,
+    np.zeros((1, 2)), Grid(0.0, 0.0, 1.0, 1.0, 1, 1), Offsets(_I1, _I1, _F1, _F1, 0.0, 0.0, 0.0), 0.0,
     LocalView(_I2, _B2, _F2, _F2, _F2, _B2))))
 
 
 @njit(_STENCIL_CELLS, cache=True)
-def _stencil_cells(p: np.ndarray, grid: GridShape, offsets: Offsets, reach: float, out: LocalView) -> None:
+def _stencil_cells(p: np.ndarray, grid: Grid, offsets: Offsets, reach: float, out: LocalView) -> None:
     """The stencil's cells around each position, into ``out``. A cell within R is the drone's own unless
     another drone is nearer to it (ties to the lower index); only drones within ``reach`` (2R plus a cell
     diagonal) can be, and reach < 0 splits nothing (a footprint)."""

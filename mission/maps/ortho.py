@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from .priority import PriorityError
+from mission.maps.priority import PriorityError
 
 BAND_NAMES = ("B", "G", "R", "RE", "NIR", "A")
 ALPHA = "A"

@@ -6,11 +6,10 @@ from pathlib import Path
 import numpy as np
 
 from mission.config import Mission, MissionError
-from mission.grid import Box, Grid
-from mission.priority import PriorityMap, load_priority
+from mission.coverage.grid import Box, Grid
+from mission.maps.orchard import synthetic_priority
+from mission.maps.priority import PriorityMap, load_priority
 from mission.scenario import Scenario, build
-
-from .orchard import synthetic_priority
 
 
 def load_psi0(m: Mission) -> tuple[Grid, np.ndarray]:

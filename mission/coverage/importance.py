@@ -13,8 +13,8 @@ import math
 import numpy as np
 from numba import njit
 
-from .grid import Grid
-from .neighbourhood import LocalView
+from mission.coverage.grid import Grid
+from mission.coverage.neighbourhood import LocalView
 
 SCHEMES = ("exact", "euler")
 

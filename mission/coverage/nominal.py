@@ -13,10 +13,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .grid import Grid
+from mission.coverage.grid import Grid
 
 if TYPE_CHECKING:
-    from .importance import ImportanceState
+    from mission.coverage.importance import ImportanceState
 
 
 class CentroidNominal:

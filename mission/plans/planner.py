@@ -26,15 +26,15 @@ from typing import Protocol
 
 import numpy as np
 
-from .config import FlightConfig, Mission
-from .controller import CoverageController, safety_filter
-from .grid import Box, Grid
-from .importance import ImportanceState
-from .neighbourhood import Stencil
-from .paths import PathFollower
-from .response import Lanes, OffboardResponse, Steering, fly_lanes
-from .step import CoverageStep, Dynamics, kinematic_ticks
-from .survey import Footprint, LanePlan, Pattern, survey_paths
+from mission.config import FlightConfig, Mission
+from mission.coverage.controller import CoverageController, safety_filter
+from mission.coverage.grid import Box, Grid
+from mission.coverage.importance import ImportanceState
+from mission.coverage.neighbourhood import Stencil
+from mission.coverage.paths import PathFollower
+from mission.coverage.step import CoverageStep, Dynamics, kinematic_ticks
+from mission.plans.survey import Footprint, LanePlan, Pattern, survey_paths
+from mission.vehicle.response import Lanes, OffboardResponse, Steering, fly_lanes
 
 
 class Planned(Protocol):
@@ -118,7 +118,7 @@ def flown_track(plan: LanePlan, start: np.ndarray, u_max: float, dt: float, n_ti
     """The positions (n_ticks, N, 2) of vehicles with ``dynamics`` flying the plan, as they report them (a
     ``reported`` method of the dynamics: OffboardResponse's wander), steered on that + v lookahead (a flight's
     track, not the paths'), and the tick after which the plan is done. PX4's response (OffboardResponse)
-    flies compiled, the same arithmetic (mission.response.fly_lanes)."""
+    flies compiled, the same arithmetic (mission.vehicle.response.fly_lanes)."""
     f = PathFollower(plan.paths, u_max, dt)
     if isinstance(dynamics, OffboardResponse):
         steering = Steering(float(u_max), float(dt), float(lookahead))

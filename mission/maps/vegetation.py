@@ -11,8 +11,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .ortho import Raster
-from .priority import PriorityError
+from mission.maps.ortho import Raster
+from mission.maps.priority import PriorityError
 
 INDEX_BANDS = {
     "ndvi": ("R", "NIR"),

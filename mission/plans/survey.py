@@ -5,7 +5,7 @@ x into N strips, one per drone; each drone flies lanes along y (along the
 rows) spaced ``spacing`` apart in its strip, each lane only as long as the
 field is under it, turning at the ends. ``crosshatch`` adds the second pass
 of the usual 3-D mapping pattern: the field split across y into N strips, lanes
-along x. A survey is flown as a lane plan (mission/planning.py): the coverage
+along x. A survey is flown as a lane plan (mission/plans/planner.py): the coverage
 controller follows it through its safety filter and the drones hold at its end.
 """
 from __future__ import annotations
@@ -15,8 +15,8 @@ from typing import Literal
 
 import numpy as np
 
-from .errors import InputError
-from .grid import Box, Grid
+from mission.coverage.grid import Box, Grid
+from mission.errors import InputError
 
 Pattern = Literal["lanes", "crosshatch"]
 

@@ -9,7 +9,7 @@ Per drone i, inside its Voronoi cell V_i:
          s.t. g.u + drift + a (I - gamma) >= -w       (coverage, soft)
               box, collision and speed-polygon rows    (hard)
 
-The N QPs are solved exactly, all at once (mission/planar_qp.py): each has
+The N QPs are solved exactly, all at once (mission/coverage/planar_qp.py): each has
 one velocity in the plane once t below is eliminated.
 
 Numerical trap: far from unobserved cells ||g|| is exponentially small while
@@ -30,24 +30,22 @@ gradient at u_max cos(pi/M) instead of snapping to a vertex direction.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple, Protocol
 
 import numba
 import numpy as np
 from numba import njit
 
-from . import planar_qp
-from .config import ControllerConfig, FlightConfig, Mission, SensingConfig
-from .geometry import pairwise
-from .grid import Box
-from .importance import ImportanceState
-from .neighbourhood import LocalView
-from .nominal import CentroidNominal
-from .paths import PathFollower
-
-if TYPE_CHECKING:
-    from .survey import LanePlan
+from mission.config import ControllerConfig, FlightConfig, Mission, SensingConfig
+from mission.coverage import planar_qp
+from mission.coverage.geometry import pairwise
+from mission.coverage.grid import Box
+from mission.coverage.importance import ImportanceState
+from mission.coverage.neighbourhood import LocalView
+from mission.coverage.nominal import CentroidNominal
+from mission.coverage.paths import PathFollower
 
 _ROWS_BOX = 4              # u_x >= .., -u_x >= .., u_y >= .., -u_y >= ..: the first rows of every drone
 _COLLISION_MARGIN = 1e-3
@@ -64,6 +62,17 @@ class Command:
     slack: np.ndarray   # (N,) w_i
     u_nom: np.ndarray   # (N, 2)
     solved: bool        # False: some drone's block failed and that drone holds (u = 0)
+
+
+class Followed(Protocol):
+    """A lane plan as the controller flies it (mission.plans.survey.LanePlan): each drone's waypoints, and
+    what comes after them ("hold", or AACC)."""
+
+    @property
+    def paths(self) -> Sequence[np.ndarray]: ...
+
+    @property
+    def then(self) -> str: ...
 
 
 class Terms(NamedTuple):
@@ -286,7 +295,7 @@ class CoverageController:
         self.box = flight_box
         self.n = n
         self.nominal = nominal if ctrl.nominal == "centroid" else None
-        # a lane plan (mission/planning.py): while it lasts it is the nominal input, the barrier level is 0
+        # a lane plan (mission/plans/planner.py): while it lasts it is the nominal input, the barrier level is 0
         # and the QP is the safety filter (box, collisions, speed); then AACC goes on, or a survey holds
         self.plan: PathFollower | None = None
         self.hold_after_plan = False
@@ -310,8 +319,9 @@ class CoverageController:
 
     # -- problem structure -------------------------------------------------
     def _build(self) -> None:
-        """Each drone's rows normal . u >= bound: box (x0, x1, y0, y1) | speed polygon (m, "polygon" only) | collisions (k).
-        "clip" (the authors' code): the QP has no speed bound and the result is scaled to u_max afterwards."""
+        """Each drone's rows normal . u >= bound: box (x0, x1, y0, y1) | speed polygon (m, "polygon" only) |
+        collisions (k). "clip" (the authors' code): the QP has no speed bound and the result is scaled to u_max
+        afterwards."""
         n, k = self.n, self.k
         m = self.config.polygon_sides if self.config.speed_limit == "polygon" else 0
         self._poly = slice(_ROWS_BOX, _ROWS_BOX + m)
@@ -370,8 +380,8 @@ class CoverageController:
         slack = limit_speed(u, ok, barrier, self.u_max, planned)
         return Command(u=u, I=terms.rate, h=h, slack=slack, u_nom=u_nom, solved=bool(ok.all()))
 
-    def follow(self, plan: LanePlan | None, dt: float) -> None:
-        """Fly ``plan`` (a survey.LanePlan: paths and what comes after them) from its first waypoint; None: AACC."""
+    def follow(self, plan: Followed | None, dt: float) -> None:
+        """Fly ``plan`` (paths and what comes after them) from its first waypoint; None: AACC."""
         self.plan = None if plan is None else PathFollower(plan.paths, self.u_max, dt)
         self.hold_after_plan = plan is not None and plan.then == "hold"
 

@@ -6,6 +6,7 @@ Arrays on a grid are indexed ``[ix, iy]`` (x first); flat indices are
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -32,9 +33,9 @@ class Box:
         return (self.x1 - self.x0) * (self.y1 - self.y0)
 
 
-@dataclass(frozen=True)
-class Grid:
-    """Cells of size ``(cx, cy)`` tiling a box from its lower-left corner ``(x0, y0)``."""
+class Grid(NamedTuple):
+    """Cells of size ``(cx, cy)`` tiling a box from its lower-left corner ``(x0, y0)``. A named tuple, so the
+    compiled stencil kernel reads it as one argument (mission.coverage.neighbourhood)."""
 
     x0: float
     y0: float

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from numba import njit
@@ -24,7 +25,7 @@ def steer(way: np.ndarray, lengths: np.ndarray, frm: np.ndarray, nxt: np.ndarray
     waypoints are reached (within half a tick's step) or passed along their leg (a vehicle that lags
     overshoots a turn: it goes on, it does not turn back, and holds the plan's next line). A drone with
     no waypoint left is given 0. Compiled: the flight's follower and the planner's rollouts
-    (mission.response.fly_lanes) share it."""
+    (mission.vehicle.response.fly_lanes) share it."""
     width = way.shape[1]
     reach = u_max * dt * 0.5
     for i in range(way.shape[0]):
@@ -67,7 +68,7 @@ class PathFollower:
     padded in one array).
     """
 
-    def __init__(self, paths: list[np.ndarray], u_max: float, dt: float):
+    def __init__(self, paths: Sequence[np.ndarray], u_max: float, dt: float):
         self.paths = [np.asarray(w, float).reshape(-1, 2) for w in paths]
         self.lengths = np.array([len(w) for w in self.paths], dtype=np.int64)
         self.way = np.zeros((len(self.paths), max(1, int(self.lengths.max(initial=0))), 2))   # padded

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .grid import Grid
+from mission.coverage.grid import Grid
 
 
 @dataclass(frozen=True)

@@ -14,10 +14,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .priority import PriorityError
+from mission.maps.priority import PriorityError
 
 if TYPE_CHECKING:
-    from .ortho import Raster
+    from mission.maps.ortho import Raster
 
 BANDS = ("B", "G", "R", "RE", "NIR")
 

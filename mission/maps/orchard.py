@@ -12,10 +12,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from mission.grid import Box, Grid
-from mission.ortho import utm_crs
-from mission.priority import PriorityMap
-from mission.prioritymap import disk
+from mission.coverage.grid import Box, Grid
+from mission.maps.ortho import utm_crs
+from mission.maps.priority import PriorityMap
+from mission.maps.prioritymap import disk
 
 ROW_SPACING = 3.5
 TREE_SPACING = 0.9

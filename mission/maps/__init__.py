@@ -1,0 +1,1 @@
+"""Priority maps: from orthomosaics, masks and vegetation indices, and the synthetic orchard."""

@@ -1,0 +1,1 @@
+"""Flights planned before take-off: survey lanes, sorties and the plan chosen by simulation."""
