@@ -10,15 +10,24 @@ import math
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import tomli_w
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from .errors import FleetBridgeError
 
 Pair = tuple[float, float]
+
+
+def _auto_or_nonnegative(v: Any) -> Any:
+    if v != "auto" and v < 0:
+        raise ValueError("must be >= 0 or 'auto'")
+    return v
+
+
+AutoOrNonNegative = Annotated[float | Literal["auto"], AfterValidator(_auto_or_nonnegative)]
 
 
 class MissionError(FleetBridgeError, ValueError):
@@ -35,7 +44,7 @@ class FieldConfig(_Model):
 
     x: Pair = (0.0, 60.0)
     y: Pair = (0.0, 97.5)
-    flight_margin: float | Literal["auto"] = "auto"
+    flight_margin: AutoOrNonNegative = "auto"
     flight_box: tuple[float, float, float, float] | None = None    # [x0, x1, y0, y1]: overrides the margin
     origin: tuple[float, float, float] = (44.590556, 7.491667, 0.0)
     heading_deg: float = Field(0.0, ge=-360, le=360)
@@ -54,12 +63,6 @@ class FieldConfig(_Model):
             raise ValueError(f"needs [x0, x1, y0, y1] with x1 > x0 and y1 > y0, got {list(v)}")
         return v
 
-    @field_validator("flight_margin")
-    @classmethod
-    def _margin(cls, v: Any) -> Any:
-        if v != "auto" and v < 0:
-            raise ValueError("must be >= 0 or 'auto'")
-        return v
 
 
 class FleetConfig(_Model):
@@ -79,14 +82,8 @@ class SensingConfig(_Model):
 
 
 class ControllerConfig(_Model):
-    @field_validator("gamma")
-    @classmethod
-    def _gamma(cls, v: Any) -> Any:
-        if v != "auto" and v < 0:
-            raise ValueError("must be >= 0 or 'auto'")
-        return v
 
-    gamma: float | Literal["auto"] = "auto"         # the product's rule; the ifac2022 preset keeps the paper's 5000
+    gamma: AutoOrNonNegative = "auto"         # the product's rule; the ifac2022 preset keeps the paper's 5000
     auto_gamma_factor: float = Field(2.0, gt=0)
     eps: float = Field(1e-4, gt=0)
     slack_weight: float = Field(1.0, gt=0)
@@ -230,7 +227,7 @@ class CameraConfig(_Model):
 
 
 class PlanConfig(_Model):
-    """How the flight is planned before take-off (mission/planning.py)."""
+    """How the flight is planned before take-off (mission/plans/planner.py)."""
 
     planner: Literal["auto", "aacc", "survey", "crosshatch"] = "auto"   # auto: the fastest of AACC and lane
     #                                              plans, by simulation; aacc: the controller alone; or a survey

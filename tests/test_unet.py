@@ -7,14 +7,16 @@ import numpy as np
 import pytest
 import rasterio
 
-from mission import prioritymap as pm
-from mission.ortho import read_raster
-from sim.orchard import synth_orthomosaic
+from mission.maps import prioritymap as pm
+from mission.maps.orchard import synth_orthomosaic
+from mission.maps.ortho import read_raster
 
 torch = pytest.importorskip("torch", reason="the [unet] extra (torch) is not installed")
 pytest.importorskip("onnxruntime", reason="the [unet] extra (onnxruntime) is not installed")
 
 BANDS = ["B", "G", "R", "RE", "NIR"]
+# one worker for the module, so the model is trained once (about 90 s), not once per worker its tests land on
+pytestmark = pytest.mark.xdist_group("unet")
 
 
 def make(tmp, name, heading, seed):
@@ -53,7 +55,7 @@ def test_unet_segments_an_unseen_orchard_without_torch(trained):
     ortho, mask = make(tmp, "b", 75.0, 7)
     # run inference in a process where torch cannot be imported
     code = ("import sys, numpy as np; sys.modules['torch'] = None\n"
-            "from mission.ortho import read_raster; from mission.unet import segment_unet\n"
+            "from mission.maps.ortho import read_raster; from mission.maps.unet import segment_unet\n"
             f"r = read_raster({str(ortho)!r}, {BANDS!r}); np.save({str(tmp / 'seg.npy')!r}, segment_unet(r, {str(tmp / 'unet.onnx')!r}))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
