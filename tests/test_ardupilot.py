@@ -33,8 +33,8 @@ PX4_PACKAGE = os.environ.get("FLEET_BRIDGE_PX4_SITL", "")
 pytestmark = pytest.mark.skipif(not PACKAGE or not Path(PACKAGE).exists(),
                                 reason="no ArduCopter SITL package: set FLEET_BRIDGE_ARDUPILOT_SITL to its tree or "
                                        ".tar.gz")
-# one SITL test at a time on one worker: beside the PX4 tests' real-time SIH, three ArduCopter instances took
-# enough of 2 cores for PX4 to miss its offboard-loss failsafe in test_faults_injected_into_px4
+# one SITL test at a time, on the PX4 tests' worker: instances send to PX4 SITL's ports (14540+i), and the mixed
+# fleet runs PX4 itself
 SITL = pytest.mark.xdist_group("px4-ports")
 M = mavutil.mavlink
 API, GCS = 15540, 15570     # off PX4's ports unless a test says otherwise

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 
 from mission.config import MissionError, load_mission
-from mission.coverage.controller import coverage_terms
 from mission.coverage.grid import Grid
 from mission.coverage.importance import ImportanceState
 from mission.coverage.neighbourhood import Stencil
+from mission.coverage.rows import coverage_terms
 from mission.scenario import build
 from mission.sources import scenario_for
 from sim.reference import reference_command

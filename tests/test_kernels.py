@@ -12,10 +12,10 @@ import copy
 import numpy as np
 import pytest
 
-import mission.coverage.controller
 import mission.coverage.importance
 import mission.coverage.neighbourhood
 import mission.coverage.planar_qp
+import mission.coverage.rows
 import mission.vehicle.response
 from mission.config import FlightConfig, load_mission
 from mission.coverage.controller import safety_filter
@@ -26,9 +26,9 @@ from sim.simulator import simulate
 
 from .test_bridge import SMALL
 
-KERNELS = [(mission.coverage.controller, "_coverage_terms"), (mission.coverage.controller, "_barrier_rows"),
-           (mission.coverage.controller, "_neighbour_demands"), (mission.coverage.controller, "_pair_rows"),
-           (mission.coverage.controller, "_limit_speed"), (mission.coverage.neighbourhood, "_stencil_cells"),
+KERNELS = [(mission.coverage.rows, "_coverage_terms"), (mission.coverage.rows, "_barrier_rows"),
+           (mission.coverage.rows, "_neighbour_demands"), (mission.coverage.rows, "_pair_rows"),
+           (mission.coverage.rows, "_limit_speed"), (mission.coverage.neighbourhood, "_stencil_cells"),
            (mission.coverage.importance, "_decay"), (mission.coverage.importance, "_j_near"), (mission.coverage.planar_qp, "_solve"),
            (mission.vehicle.response, "_fly_lanes")]
 

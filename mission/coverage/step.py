@@ -17,9 +17,10 @@ from typing import Protocol
 
 import numpy as np
 
-from mission.coverage.controller import Command, coverage_terms
+from mission.coverage.controller import Command
 from mission.coverage.importance import ImportanceState
 from mission.coverage.neighbourhood import LocalView, Stencil
+from mission.coverage.rows import coverage_terms
 
 
 class Planner(Protocol):
