@@ -27,6 +27,7 @@ from mission.vehicle.response import ACC_HOR, TAU, VEL_FF, VEL_TI, XY_VEL_MAX
 VERSION = 1
 MAX_BYTES = 20_000_000
 PATTERNS = ("lanes", "crosshatch")
+AREAS = ("field", "importance")
 
 
 def fingerprint(sc: Scenario, flight: FlightConfig) -> dict[str, str]:
@@ -50,6 +51,7 @@ def write(path: Path, choice: Choice, sc: Scenario, flight: FlightConfig) -> Non
     lp = choice.plan
     doc = {"version": VERSION, "mission": sc.mission.name, "made_for": fingerprint(sc, flight), **choice.summary(),
            "plan": None if lp is None else {"pattern": lp.pattern, "spacing": lp.spacing, "then": lp.then,
+                                            "edges": lp.edges, "area": lp.area,
                                             "paths": [np.asarray(w).round(4).tolist() for w in lp.paths]}}
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(doc, indent=1))
@@ -86,13 +88,15 @@ def _lane_plan(path: Path, p: Any, n: int) -> LanePlan | None:
     try:
         paths = [np.asarray(w, dtype=float).reshape(-1, 2) for w in p["paths"]]
         ok = p["pattern"] in PATTERNS and p["then"] in ("aacc", "hold") and len(paths) == n \
-            and all(np.all(np.isfinite(w)) for w in paths) and math.isfinite(float(p["spacing"]))
+            and all(np.all(np.isfinite(w)) for w in paths) and math.isfinite(float(p["spacing"])) \
+            and isinstance(p.get("edges", False), bool) and p.get("area", "field") in AREAS
     except (KeyError, TypeError, ValueError):
         ok = False
     if not ok:
-        raise InputError(f"--plan {path}: its lane plan is malformed (pattern, spacing, then, {n} paths of "
-                         "finite x, y waypoints)")
-    return LanePlan(p["pattern"], float(p["spacing"]), paths, p["then"])
+        raise InputError(f"--plan {path}: its lane plan is malformed (pattern, spacing, then, edges, area, "
+                         f"{n} paths of finite x, y waypoints)")
+    return LanePlan(p["pattern"], float(p["spacing"]), paths, p["then"], p.get("edges", False),
+                    p.get("area", "field"))
 
 
 def qgc_plans(out: Path, lp: LanePlan, sc: Scenario, speed: float) -> list[Path]:

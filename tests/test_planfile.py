@@ -41,6 +41,7 @@ def test_a_plan_reads_back_as_it_was_made(made):
     back = planfile.read(path, scenario_for(m), m.flight)
     assert back.label == choice.label and back.t_target == pytest.approx(choice.t_target)
     assert back.plan.pattern == choice.plan.pattern and back.plan.then == choice.plan.then
+    assert (back.plan.edges, back.plan.area) == (choice.plan.edges, choice.plan.area)
     assert all(abs(a - b).max() < 1e-4 for a, b in zip(back.plan.paths, choice.plan.paths))
 
 
@@ -72,6 +73,16 @@ def test_a_file_that_is_no_plan_is_refused(tmp_path, made):
     (tmp_path / "cut.json").write_text(json.dumps(doc))
     with pytest.raises(InputError, match="lane plan is malformed"):
         planfile.read(tmp_path / "cut.json", sc, m.flight)
+    doc = json.loads(made[0].read_text())
+    doc["plan"]["area"] = "the sky"                           # a placement the planner does not make
+    (tmp_path / "area.json").write_text(json.dumps(doc))
+    with pytest.raises(InputError, match="lane plan is malformed"):
+        planfile.read(tmp_path / "area.json", sc, m.flight)
+    for key in ("edges", "area"):                             # a plan written before lanes were placed otherwise
+        del doc["plan"][key]
+    (tmp_path / "older.json").write_text(json.dumps(doc))
+    older = planfile.read(tmp_path / "older.json", sc, m.flight).plan
+    assert older is not None and (older.edges, older.area) == (False, "field")
 
 
 @pytest.mark.looptime

@@ -11,8 +11,8 @@ from mission.config import FlightConfig, MissionError, load_mission
 from mission.coverage.grid import Box
 from mission.coverage.metrics import min_separation
 from mission.coverage.paths import PathFollower
-from mission.plans.planner import lane_plans, spacings
-from mission.plans.survey import survey_paths
+from mission.plans.planner import importance_area, lane_plans, placements, spacings
+from mission.plans.survey import lanes, survey_paths
 from mission.sources import scenario_for
 from sim.simulator import Trace, simulate
 
@@ -97,6 +97,44 @@ def test_lane_counts_cover_the_sweep():
             paths = survey_paths(sc.field, m.fleet.n, k * m.sensing.sigma, pattern, sc.footprint())
             assert (pattern, b"".join(p.tobytes() for p in paths)) in cands
     assert spacings(20.0, 1.0) == pytest.approx([20.0 / k for k in range(6, 21)])
+
+
+def test_lanes_from_edge_to_edge_put_the_field_edges_under_a_lane():
+    """Centred lanes keep half a spacing in from each strip's edges; edge to edge, the same spacing reaches
+    both edges of the area with one lane more, split between the drones as evenly as it goes."""
+    box = Box(0.0, 30.0, 0.0, 40.0)
+    centred = [np.unique(w[:, 0]) for w in lanes(box, 3, 2.5)]
+    edges = [np.unique(w[:, 0]) for w in lanes(box, 3, 2.5, edges=True)]
+    assert [len(c) for c in centred] == [4, 4, 4] and [len(c) for c in edges] == [5, 4, 4]
+    allc, alle = np.concatenate(centred), np.concatenate(edges)
+    assert allc[0] == pytest.approx(1.25) and allc[-1] == pytest.approx(28.75)
+    assert alle[0] == pytest.approx(0.0) and alle[-1] == pytest.approx(30.0)
+    assert np.diff(alle) == pytest.approx(np.full(12, 2.5))
+    assert all(w[0, 1] == 0.0 and w[1, 1] == 40.0 for w in lanes(box, 3, 2.5, edges=True))   # serpentines
+
+
+def test_the_best_plans_are_placed_otherwise_too():
+    """psi reaches past the field (its edges are seen at an angle from outside): lanes over that area and from
+    edge to edge are candidates of the best spacings, screened, and flown exactly when they are close."""
+    m = mission()
+    sc = scenario_for(m)
+    imp = importance_area(sc.grid, sc.state.psi, sc.flight_box).bounds()
+    f, fb = sc.field, sc.flight_box
+    assert imp is not None and imp.x0 < f.x0 and imp.x1 > f.x1 and imp.y0 < f.y0 and imp.y1 > f.y1
+    assert imp.x0 >= fb.x0 and imp.x1 <= fb.x1 and imp.y0 >= fb.y0 and imp.y1 <= fb.y1
+    base = lane_plans(sc.field, sc.footprint(), m.fleet.n, m.sensing.sigma)[0]
+    others = placements(base, sc.field, sc.footprint(), importance_area(sc.grid, sc.state.psi, sc.flight_box),
+                        m.fleet.n)
+    assert sorted((o.edges, o.area) for o in others) == [(False, "importance"), (True, "field"),
+                                                         (True, "importance")]
+    choice = sc.plan_flight()
+    assert choice is not None
+    labels = [r["plan"] for r in choice.candidates]
+    placed = [r for r in choice.candidates if "edge to edge" in r["plan"] or "over the importance" in r["plan"]]
+    assert 3 <= len(placed) <= 3 * m.plan.exact and len(labels) == len(set(labels))
+    assert all("screened_J" in r for r in placed)
+    exact = [r for r in choice.candidates if r.get("t_target_s") is not None]
+    assert min(r["t_target_s"] for r in exact) == pytest.approx(choice.t_target, abs=0.01)
 
 
 def test_the_followers_track_is_what_its_commands_fly():

@@ -33,7 +33,7 @@ from mission.coverage.importance import ImportanceState
 from mission.coverage.neighbourhood import Stencil
 from mission.coverage.paths import PathFollower
 from mission.coverage.step import CoverageStep, Dynamics, kinematic_ticks
-from mission.plans.survey import Footprint, LanePlan, Pattern, survey_paths
+from mission.plans.survey import Area, Footprint, LanePlan, Pattern, survey_paths
 from mission.vehicle.response import Lanes, OffboardResponse, Steering, fly_lanes
 
 
@@ -58,6 +58,7 @@ SPACING_RANGE = (1.0, 3.5)        # x sigma: the lane spacings tried
 _SCREEN_CUTOFF = 1e-5             # sensing below this is left out of the screening model
 _CLOSE = 0.02                     # screened this much behind the best: not flown exactly
 _CHUNK_S = 2.0                    # s of flight per batch of the screening model
+_IMPORTANT = 0.01                 # of psi's richest cell: where lanes over the importance go
 
 
 def survey(sc: Planned, pattern: Pattern, spacing: float) -> Choice:
@@ -97,8 +98,16 @@ def spacings(width: float, sigma: float) -> list[float]:
     return [width / k for k in ks]
 
 
+def importance_area(grid: Grid, psi: np.ndarray, flight_box: Box) -> Footprint:
+    """Where psi holds at least _IMPORTANT of its richest cell's importance, inside the flight box: it reaches
+    past the field, since the field's edges are seen at an angle from outside it."""
+    inside = flight_box.contains(grid.centres()).reshape(grid.shape)
+    return Footprint(grid, (psi.reshape(grid.shape) >= _IMPORTANT * float(psi.max())) & inside)
+
+
 def lane_plans(field_box: Box, footprint: Footprint, n: int, sigma: float) -> list[LanePlan]:
-    """Lanes and crosshatch at every distinct lane count (duplicates, same paths, kept once)."""
+    """Lanes and crosshatch at every distinct lane count, centred in the drones' strips over the field
+    (duplicates, same paths, kept once)."""
     wx, wy = (field_box.x1 - field_box.x0) / n, (field_box.y1 - field_box.y0) / n
     out: list[LanePlan] = []
     seen: set[bytes] = set()
@@ -110,6 +119,25 @@ def lane_plans(field_box: Box, footprint: Footprint, n: int, sigma: float) -> li
             if key not in seen:
                 seen.add(key)
                 out.append(LanePlan(pattern, s, paths))
+    return out
+
+
+def placements(lp: LanePlan, field_box: Box, footprint: Footprint, importance: Footprint, n: int) -> list[LanePlan]:
+    """The same pattern and spacing placed otherwise: from edge to edge instead of centred in the strips, and
+    over where psi reaches past the field (``importance``) instead of over the field; the ones whose paths
+    differ from ``lp``'s."""
+    areas: list[tuple[Area, Box, Footprint]] = [("field", field_box, footprint)]
+    wide = importance.bounds()
+    if wide is not None and wide != field_box:
+        areas.append(("importance", wide, importance))
+    out = []
+    for area, box, fp in areas:
+        for edges in (False, True):
+            if (area, edges) != (lp.area, lp.edges):
+                paths = survey_paths(box, n, lp.spacing, lp.pattern, fp, edges)
+                if len(paths) != len(lp.paths) or any(a.shape != b.shape or not np.allclose(a, b)
+                                                      for a, b in zip(paths, lp.paths)):
+                    out.append(LanePlan(lp.pattern, lp.spacing, paths, edges=edges, area=area))
     return out
 
 
@@ -204,19 +232,34 @@ def choose(sc: Planned, progress: Callable[[str], None] | None = None,
     stencil = Stencil(sc.grid, m.sensing.sigma, cutoff=_SCREEN_CUTOFF)
     rows: list[dict] = []              # one per plan, in order; AACC's last
     found: list[float] = []            # screened times so far: a plan slower than the exact-th best stops there
-    for lp in plans:
-        limit = sorted(found)[m.plan.exact - 1] if len(found) >= m.plan.exact else horizon
-        t, j = screen(lp, stencil, psi, sc.start, m.fleet.u_max, m.run.dt, m.sensing.delta, limit, target,
-                      dynamics, lookahead)
-        row: dict = {"plan": lp.label, "screened_t_s": None if t is None else round(t, 2)}
-        if t is not None:
-            found.append(t)
-        elif limit < horizon:
-            row["screened_to_s"] = round(limit, 2)
-        row["screened_J"] = round(j / J0, 4)
-        rows.append(row)
+
+    def screened(lps: list[LanePlan]) -> None:
+        for lp in lps:
+            limit = sorted(found)[m.plan.exact - 1] if len(found) >= m.plan.exact else horizon
+            t, j = screen(lp, stencil, psi, sc.start, m.fleet.u_max, m.run.dt, m.sensing.delta, limit, target,
+                          dynamics, lookahead)
+            row: dict = {"plan": lp.label, "screened_t_s": None if t is None else round(t, 2)}
+            if t is not None:
+                found.append(t)
+            elif limit < horizon:
+                row["screened_to_s"] = round(limit, 2)
+            row["screened_J"] = round(j / J0, 4)
+            rows.append(row)
+
+    def ranking() -> list[int]:
+        return sorted(range(len(plans)), key=lambda i: (rows[i]["screened_t_s"] or np.inf, rows[i]["screened_J"]))
+    screened(plans)
+    # the best few placed otherwise too (edge to edge, over the importance past the field): tried on the
+    # best spacings only, so planning takes a few more screenings, not four times as many
+    importance = importance_area(sc.grid, psi, sc.flight_box)
+    more = [v for i in ranking()[:m.plan.exact] if rows[i]["screened_t_s"] is not None
+            for v in placements(plans[i], sc.field, sc.footprint(), importance, m.fleet.n)]
+    if more:
+        say(f"planning: screening {len(more)} other placements of the best")
+        plans = plans + more
+        screened(more)
     rows.append({"plan": "aacc"})
-    ranked = sorted(range(len(plans)), key=lambda i: (rows[i]["screened_t_s"] or np.inf, rows[i]["screened_J"]))
+    ranked = ranking()
     first = rows[ranked[0]]["screened_t_s"] if ranked else None
     # a close second is flown too (the screening is approximate); one well behind is not
     finalists = [i for k, i in enumerate(ranked[:m.plan.exact])

@@ -19,6 +19,7 @@ from mission.coverage.grid import Box, Grid
 from mission.errors import InputError
 
 Pattern = Literal["lanes", "crosshatch"]
+Area = Literal["field", "importance"]
 
 
 @dataclass(frozen=True)
@@ -30,10 +31,13 @@ class LanePlan:
     spacing: float
     paths: list[np.ndarray]
     then: Literal["aacc", "hold"] = "aacc"
+    edges: bool = False              # lanes from edge to edge of the area (one more), not centred in the strips
+    area: Area = "field"             # over the field, or over where psi0 holds importance (past the field)
 
     @property
     def label(self) -> str:
-        return f"{self.pattern} {self.spacing:.3g} m"
+        return (f"{self.pattern} {self.spacing:.3g} m" + (" edge to edge" if self.edges else "")
+                + (" over the importance" if self.area == "importance" else ""))
 
 
 class Footprint:
@@ -61,35 +65,53 @@ class Footprint:
         idx = np.flatnonzero(hit)
         return float(pos[idx[0]] - cell / 2), float(pos[idx[-1]] + cell / 2)
 
+    def bounds(self) -> Box | None:
+        """The box of the valid cells (None: there are none)."""
+        cols, rows = np.flatnonzero(self.valid.any(axis=1)), np.flatnonzero(self.valid.any(axis=0))
+        if not len(cols):
+            return None
+        g = self.grid
+        return Box(g.x0 + cols[0] * g.cx, g.x0 + (cols[-1] + 1) * g.cx, g.y0 + rows[0] * g.cy,
+                   g.y0 + (rows[-1] + 1) * g.cy)
 
-def lanes(box: Box, n: int, spacing: float, along: str = "y", footprint: Footprint | None = None) -> list[np.ndarray]:
+
+def _lane_positions(a0: float, a1: float, n: int, spacing: float, edges: bool) -> tuple[list[np.ndarray], float]:
+    """Each drone's lane positions across [a0, a1], and their spacing: k lanes centred in each of n equal
+    strips (k the fewest at most ``spacing`` apart), or, ``edges``, the same spacing from edge to edge (n k + 1
+    lanes, split as evenly as they go: the field's edges under a lane, not half a spacing in)."""
+    k = max(1, int(np.ceil((a1 - a0) / n / spacing - 1e-9)))
+    step = (a1 - a0) / (n * k)
+    if edges:
+        return np.array_split(a0 + np.arange(n * k + 1) * step, n), step
+    return [a0 + (i * k + np.arange(k) + 0.5) * step for i in range(n)], step
+
+
+def lanes(box: Box, n: int, spacing: float, along: str = "y", footprint: Footprint | None = None,
+          edges: bool = False) -> list[np.ndarray]:
     """Waypoints (K, 2) of each drone's serpentine over its strip of ``box`` (lanes clipped to the footprint)."""
     if spacing <= 0:
         raise InputError(f"lane spacing {spacing}: must be > 0")
     a0, a1, b0, b1 = (box.x0, box.x1, box.y0, box.y1) if along == "y" else (box.y0, box.y1, box.x0, box.x1)
-    edges = np.linspace(a0, a1, n + 1)
     out = []
-    for i in range(n):
-        lo, hi = edges[i], edges[i + 1]
-        k = max(1, int(np.ceil((hi - lo) / spacing - 1e-9)))
-        cs = lo + (np.arange(k) + 0.5) * (hi - lo) / k            # lanes evenly spread in the strip
+    per_drone, step = _lane_positions(a0, a1, n, spacing, edges)
+    for cs in per_drone:
         pts: list[tuple[float, float]] = []
         for c in cs:
-            ends = (b0, b1) if footprint is None else footprint.extent(along, float(c), (hi - lo) / k / 2)
+            ends = (b0, b1) if footprint is None else footprint.extent(along, float(c), step / 2)
             if ends is None:
                 continue                                         # nothing of the field under this lane
             if len(pts) // 2 % 2 == 1:
                 ends = (ends[1], ends[0])
             pts += [(c, ends[0]), (c, ends[1])]
-        w = np.array(pts) if pts else np.array([[(lo + hi) / 2, b0]])
+        w = np.array(pts) if pts else np.array([[float(np.mean(cs)) if len(cs) else (a0 + a1) / 2, b0]])
         out.append(w if along == "y" else w[:, ::-1])
     return out
 
 
 def survey_paths(box: Box, n: int, spacing: float, pattern: Pattern = "lanes",
-                 footprint: Footprint | None = None) -> list[np.ndarray]:
-    paths = lanes(box, n, spacing, "y", footprint)
+                 footprint: Footprint | None = None, edges: bool = False) -> list[np.ndarray]:
+    paths = lanes(box, n, spacing, "y", footprint, edges)
     if pattern == "crosshatch":
-        cross = lanes(box, n, spacing, "x", footprint)
+        cross = lanes(box, n, spacing, "x", footprint, edges)
         paths = [np.vstack([a, b]) for a, b in zip(paths, cross)]
     return paths
