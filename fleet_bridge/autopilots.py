@@ -15,7 +15,7 @@ from enum import Enum
 
 from pymavlink.dialects.v20 import common as mav
 
-from mission.vehicle.px4 import MAIN_AUTO, MAIN_OFFBOARD, SUB_LOITER
+from mission.vehicle.px4 import MAIN_AUTO, MAIN_OFFBOARD, SUB_LOITER, SUB_MISSION
 from mission.vehicle.px4 import mode_name as px4_mode_name
 
 
@@ -25,6 +25,7 @@ class Role(Enum):
     OFFBOARD = "offboard"      # the bridge's setpoints fly the vehicle
     TAKEOFF = "takeoff"        # from arming to hovering at the take-off height
     HOLD = "hold"              # hovering where it is, on the autopilot's own
+    MISSION = "mission"        # the autopilot flies the mission uploaded to it
     RETURN = "return"
     LAND = "land"
     PILOT = "pilot"            # modes only an RC pilot flies
@@ -42,6 +43,7 @@ class Family:
     unused_param: float                             # what COMMAND_LONG's unused params carry (ArduPilot denies
                                                     # SET_MESSAGE_INTERVAL with NaN there; to PX4 NaN is "as is")
     names: dict[int, str] | None = None             # custom_mode -> name (None: PX4's main/sub encoding)
+    mission_home: bool = False                      # a mission's item 0 is the home position (ArduPilot)
 
     def mode_name(self, custom_mode: int) -> str:
         if self.names is None:
@@ -56,9 +58,10 @@ class Family:
 PX4 = Family(
     "PX4", mav.MAV_AUTOPILOT_PX4,
     modes={Role.OFFBOARD: ("OFFBOARD",), Role.TAKEOFF: ("TAKEOFF", "HOLD", "READY"), Role.HOLD: ("HOLD",),
-           Role.RETURN: ("RTL",), Role.LAND: ("LAND",),
+           Role.MISSION: ("MISSION",), Role.RETURN: ("RTL",), Role.LAND: ("LAND",),
            Role.PILOT: ("POSCTL", "ALTCTL", "MANUAL", "STABILIZED", "ACRO")},
-    asks={Role.OFFBOARD: (MAIN_OFFBOARD, 0), Role.HOLD: (MAIN_AUTO, SUB_LOITER)},
+    asks={Role.OFFBOARD: (MAIN_OFFBOARD, 0), Role.HOLD: (MAIN_AUTO, SUB_LOITER),
+          Role.MISSION: (MAIN_AUTO, SUB_MISSION)},
     bytewise_params=True, takeoff_needs_mode=False, takeoff_alt_relative=False, unused_param=math.nan)
 
 ARDUCOPTER_MODES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL",
@@ -66,17 +69,17 @@ ARDUCOPTER_MODES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUI
                     17: "BRAKE", 18: "THROW", 19: "AVOID_ADSB", 20: "GUIDED_NOGPS", 21: "SMART_RTL",
                     22: "FLOWHOLD", 23: "FOLLOW", 24: "ZIGZAG", 25: "SYSTEMID", 26: "AUTOROTATE", 27: "AUTO_RTL",
                     28: "TURTLE"}
-GUIDED, BRAKE = 4, 17
+AUTO, GUIDED, BRAKE = 3, 4, 17
 
 ARDUCOPTER = Family(
     "ArduCopter", mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
-    modes={Role.OFFBOARD: ("GUIDED",), Role.TAKEOFF: ("GUIDED",), Role.HOLD: ("BRAKE",),
+    modes={Role.OFFBOARD: ("GUIDED",), Role.TAKEOFF: ("GUIDED",), Role.HOLD: ("BRAKE",), Role.MISSION: ("AUTO",),
            Role.RETURN: ("RTL", "SMART_RTL", "AUTO_RTL"), Role.LAND: ("LAND",),
            Role.PILOT: ("STABILIZE", "ACRO", "ALT_HOLD", "LOITER", "POSHOLD", "SPORT", "DRIFT", "FLOWHOLD",
                         "ZIGZAG")},
-    asks={Role.OFFBOARD: (GUIDED, 0), Role.HOLD: (BRAKE, 0)},
+    asks={Role.OFFBOARD: (GUIDED, 0), Role.HOLD: (BRAKE, 0), Role.MISSION: (AUTO, 0)},
     bytewise_params=False, takeoff_needs_mode=True, takeoff_alt_relative=True, unused_param=0.0,
-    names=ARDUCOPTER_MODES)
+    names=ARDUCOPTER_MODES, mission_home=True)
 
 FAMILIES = {f.autopilot: f for f in (PX4, ARDUCOPTER)}
 

@@ -39,7 +39,8 @@ def trust(crew: Crew, mb: Member) -> None:
 async def check(crew: Crew, members: list[Member]) -> None:
     """Each member's reports judged, in this order: a lost vehicle back, then per member its trust, a GPS lost
     (out, landed), a low battery (out, sent home), and OFFBOARD seen, left (handed over), or never shown
-    (asked again up to OFFBOARD_TRIES times, then out and landed)."""
+    (asked again up to OFFBOARD_TRIES times, then out and landed); the same for a mission flown by the
+    autopilot (plan.execution = "mission")."""
     crew.returned()
     for mb in members:
         trust(crew, mb)
@@ -52,10 +53,10 @@ async def check(crew: Crew, members: list[Member]) -> None:
             crew.drop(mb, Out.LOW_BATTERY, f"low battery {100 * st.battery:.0f} %: returning home")
             await crew.attempt(mb.link.return_home())
         elif st.heartbeat_wall <= mb.offboard_wall:
-            continue                      # no heartbeat since offboard was requested: nothing to judge
-        elif st.in_role(Role.OFFBOARD):
+            continue                      # no heartbeat since offboard (or its mission) was requested
+        elif mb.covering():
             mb.life.to(Phase.IN_COVERAGE)
-        elif mb.life.phase is Phase.IN_COVERAGE:   # it was in OFFBOARD and left it without the bridge asking
+        elif mb.life.phase is Phase.IN_COVERAGE:   # it covered, and left that mode without the bridge asking
             crew.hand_over(mb)
         elif clock() - mb.offboard_wall > OFFBOARD_CONFIRM_S and st.in_role(Role.PILOT):
             crew.hand_over(mb)            # a pilot took it before it ever showed OFFBOARD
@@ -64,8 +65,8 @@ async def check(crew: Crew, members: list[Member]) -> None:
             crew.event("retry", vehicle=st.sysid, step="offboard", attempt=mb.offboard_tries,
                        error=f"still in {st.mode} {OFFBOARD_CONFIRM_S:g} s after the request")
             mb.offboard_wall = clock()
-            await crew.attempt(mb.link.start_offboard())
+            await crew.attempt(mb.link.start_offboard() if mb.flies is Role.OFFBOARD else mb.link.start_mission())
         elif clock() - mb.offboard_wall > OFFBOARD_CONFIRM_S:
-            crew.drop(mb, Out.NO_OFFBOARD, f"never confirmed OFFBOARD (mode {st.mode}, {mb.offboard_tries} "
+            crew.drop(mb, Out.NO_OFFBOARD, f"never confirmed {mb.flies.name} (mode {st.mode}, {mb.offboard_tries} "
                                            "requests)")
             await crew.attempt(mb.link.land())

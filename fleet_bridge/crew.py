@@ -36,6 +36,11 @@ class Member:
     life: Lifecycle = field(default_factory=Lifecycle)
     offboard_wall: float = 0.0          # clock() when offboard was last (re)started: older heartbeats say nothing
     offboard_tries: int = 0             # offboard requests so far
+    flies: Role = Role.OFFBOARD         # how it covers: the bridge's setpoints, or its autopilot's mission
+    held: bool = False                  # the bridge holds it (a mission flight closing in on another)
+    was: Role | None = None             # the part its mode played before the bridge's last switch ...
+    was_until: float = 0.0              # ... which still counts until then (PX4 shows the old mode a while)
+    mission_count: int = 0              # items of the mission uploaded to it
     mode_wall: float = 0.0              # clock() of the bridge's last mode request (take-off, land, return) ...
     mode_asked_from: str = ""           # ... and the mode the vehicle showed then
     seen_untrusted: int = 0             # dropped messages already reported ...
@@ -61,6 +66,31 @@ class Member:
     def asked(self) -> None:
         """The bridge has just had a mode request accepted: later heartbeats are judged against it."""
         self.mode_wall, self.mode_asked_from = clock(), self.link.state.mode
+
+    def switched(self, flies: Role, held: bool = False) -> None:
+        """The bridge moves it, in coverage, to ``flies`` (held: in HOLD meanwhile); the part it played counts
+        for ACK_GRACE more."""
+        holding = self.held or self.link.state.in_role(Role.HOLD)      # held, or its mission flown (Hold)
+        self.was, self.was_until = (Role.HOLD if holding else self.flies), clock() + ACK_GRACE
+        self.flies, self.held, self.offboard_wall = flies, held, clock()
+        self.asked()
+
+    def mission_done(self) -> bool:
+        """Its autopilot has flown its mission to the last item: reported reached, or the mission reported
+        complete there (PX4 SIH also reports it complete before it starts, at item 0: not believed)."""
+        st, last = self.link.state, self.mission_count - 1
+        return self.mission_count > 0 and (st.mission_reached >= last
+                                           or (st.mission_complete and st.mission_seq >= last))
+
+    def covering(self) -> bool:
+        """Its mode is the one the bridge has it cover in (or just had it in); a mission flown to its end holds
+        (PX4: "Mission finished, loitering", then Hold)."""
+        st = self.link.state
+        if st.in_role(Role.HOLD if self.held else self.flies):
+            return True
+        if self.flies is Role.MISSION and self.mission_done() and st.in_role(Role.HOLD):
+            return True
+        return self.was is not None and clock() < self.was_until and st.in_role(self.was)
 
     @property
     def active(self) -> bool:

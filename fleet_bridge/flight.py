@@ -191,6 +191,9 @@ async def fly(req: FlyRequest, links: list[VehicleLink] | None = None,
     # else planned once the vehicles passed the preflight (a resumed flight goes on with AACC from its psi)
     to_plan = latest is None and plan_file is None and not dry_run
     m = sc.mission                       # a priority raster may carry the field frame
+    if m.plan.execution == "mission" and backend == "mavsdk" and links is None:
+        raise InputError("plan.execution = \"mission\": the lanes are uploaded as missions with the pymavlink "
+                         "backend (--backend pymavlink)")
     frame = FieldFrame(m.field.origin, m.field.heading_deg)
     tlogs = out / "tlogs"
     tlogs.mkdir(parents=True, exist_ok=True)

@@ -72,6 +72,10 @@ async def _stop_and_hold(crew: Crew, steering: Steering, ending: Ending, flying:
         if mb.active:
             mb.life.to(Phase.ENDING)
         steering.stop(mb)
+    missions = [mb for mb in flying if mb.flies is Role.MISSION]     # its autopilot stops flying its lanes
+    await asyncio.gather(*(crew.attempt(mb.link.hold()) for mb in missions))
+    for mb in missions:
+        mb.asked()
 
     def taken() -> bool:
         for mb in crew.taken((Role.OFFBOARD, Role.HOLD), stopping):

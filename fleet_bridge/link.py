@@ -42,6 +42,19 @@ def clock() -> float:
         return time.monotonic()
 
 
+@dataclass(frozen=True)
+class MissionItem:
+    """One item of a mission the autopilot flies itself (MISSION_ITEM_INT): a MAV_CMD, its frame, params 1-4
+    and a position (degrees, metres in the frame's sense; 0 where the command has none)."""
+
+    command: int
+    frame: int
+    params: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    lat: float = 0.0
+    lon: float = 0.0
+    alt: float = 0.0
+
+
 @dataclass
 class VehicleState:
     sysid: int
@@ -73,6 +86,9 @@ class VehicleState:
     rejected_positions: int = 0       # positions whose vehicle time jumped (a spoofer, a reboot): not believed
     texts: deque = field(default_factory=lambda: deque(maxlen=20))   # (severity, STATUSTEXT, clock()) of the autopilot
     captures: deque = field(default_factory=lambda: deque(maxlen=10_000))  # CAMERA_IMAGE_CAPTURED, not yet taken
+    mission_seq: int = -1             # MISSION_CURRENT seq: the item the autopilot's mission flies to
+    mission_reached: int = -1         # the last item MISSION_ITEM_REACHED reported
+    mission_complete: bool = False    # MISSION_CURRENT mission_state COMPLETE, where the autopilot reports it
     listeners: set[Callable[[], None]] = field(default_factory=set)   # called after every message (wake-ups)
 
     @property
@@ -159,6 +175,15 @@ class VehicleState:
             self.home_local = (f["x"], f["y"], f["z"])
         elif name == "CAMERA_IMAGE_CAPTURED" and f.get("capture_result") == 1:
             self.captures.append(f)
+        elif name in ("MISSION_CURRENT", "MISSION_ITEM_REACHED"):
+            self._mission_progress(name, f)
+
+    def _mission_progress(self, name: str, f: dict) -> None:
+        if name == "MISSION_CURRENT":
+            self.mission_seq = int(f["seq"])
+            self.mission_complete = f.get("mission_state", 0) == mav.MISSION_STATE_COMPLETE
+        else:
+            self.mission_reached = int(f["seq"])
 
 
     def _global(self, f: dict, now: float) -> None:
@@ -324,6 +349,15 @@ class VehicleLink(ABC):
         """The inclusion polygon the autopilot holds (empty: none), read back from it."""
         raise LinkError(f"{self}: this link cannot download a geofence")
 
+    async def upload_mission(self, items: list[MissionItem]) -> None:
+        """A mission for the autopilot to fly itself, replacing the one on board; its first item current."""
+        raise LinkError(f"{self}: this link cannot upload a mission (plan.execution = \"mission\" is flown "
+                        "with the pymavlink backend)")
+
+    async def start_mission(self) -> None:
+        """Into the autopilot's mission mode: it flies the uploaded mission from its current item."""
+        raise LinkError(f"{self}: this link cannot fly a mission")
+
     # what each backend provides
     @abstractmethod
     async def connect(self, timeout: float = 15.0) -> None: ...
@@ -341,7 +375,6 @@ class VehicleLink(ABC):
     async def hold(self) -> None: ...
     @abstractmethod
     async def start_offboard(self) -> None: ...
-    @abstractmethod
     @abstractmethod
     async def get_param(self, name: str, integer: bool) -> float: ...
     @abstractmethod

@@ -23,10 +23,12 @@ from mission.frames import FieldFrame
 from mission.plans.sorties import SortiePlan
 from mission.scenario import Scenario
 
-from . import coverage_faults, landing, preflight, takeoff
+from . import coverage_faults, landing, lane_mission, preflight, takeoff
+from .autopilots import Role
 from .crew import Crew, Member
+from .lane_mission import lane_items
 from .lifecycle import Outcome, Phase, outcome
-from .link import LinkError, VehicleLink, clock, euler_deg, mavlink_text
+from .link import LinkError, MissionItem, VehicleLink, clock, euler_deg, mavlink_text
 from .preflight import PreflightError
 from .rundir import RunRecorder
 from .steering import Steering
@@ -69,6 +71,7 @@ class MissionManager:
         self.plan: SortiePlan | None = None           # the sorties the batteries allow (preflight)
         self._sortie_over = False                     # this sortie's coverage time ran out before the mission's
         self._no_vehicles = False                     # the coverage ended because no vehicle was left to fly it
+        self._missions: dict[int, list[MissionItem]] = {}     # each vehicle's lanes as its mission (execution)
 
     # -- events and time -------------------------------------------------------
     def event(self, kind: str, **f: object) -> None:
@@ -187,6 +190,9 @@ class MissionManager:
         rejoin = self.resuming and all(mb.st.armed and not mb.st.landed for mb in self.fleet)
         try:
             await takeoff.fences(self.crew, self.sc.flight_box, required=not rejoin)
+            self._missions = {} if rejoin else self._lane_missions()
+            if self._missions:
+                await takeoff.upload_missions(self.crew, self._missions)
             if rejoin:              # resumed with the vehicles still in the air (their failsafe holds them)
                 for mb in self.fleet:
                     mb.life.to(Phase.AT_ALTITUDE, "resuming in the air")
@@ -195,8 +201,9 @@ class MissionManager:
                 up = True
             else:
                 up = await takeoff.take_off(self.crew, self.m.fleet.z_c)
-            if up:      # the cameras start while offboard is entered (a vehicle without one costs 2 s)
-                await asyncio.gather(takeoff.offboard(self.crew, self.steering),
+            if up:      # the cameras start while offboard (or the missions) is entered (one without costs 2 s)
+                await asyncio.gather(takeoff.into_missions(self.crew) if self._missions
+                                     else takeoff.offboard(self.crew, self.steering),
                                      takeoff.cameras_on(self.crew, self.m.camera, self.rec))
                 await self._cover()
         finally:
@@ -209,6 +216,17 @@ class MissionManager:
                                     **({"out": mb.life.out.value} if mb.life.out else {})} for mb in self.fleet}
         return self.rec.close(completed=result is Outcome.COMPLETED, outcome=result.value, sortie=self.sortie,
                               vehicles=vehicles, **sorties)
+
+    def _lane_missions(self) -> dict[int, list[MissionItem]]:
+        """plan.execution = "mission": each vehicle's lanes as the mission its autopilot flies (none: offboard)."""
+        if self.m.plan.execution != "mission":
+            return {}
+        lp = self.sc.plan.plan if self.sc.plan is not None else None
+        if lp is None:
+            self.event("warning", text="plan.execution = \"mission\" but the plan is AACC alone: flown in offboard")
+            return {}
+        return {mb.index: lane_items(lp.paths[mb.index], self.frame, self.m.fleet.z_c, self.m.fleet.u_max,
+                                     mb.st.home if mb.st.family.mission_home else None) for mb in self.fleet}
 
     def _sorties_planned(self) -> int:
         """The run's sorties: those flown before this one and what this one's plan still needs."""
@@ -315,6 +333,9 @@ class MissionManager:
                 return
             self.ticks += 1
             await coverage_faults.check(self.crew, members)
+            if self._missions:
+                await lane_mission.watch(self.crew, self.steering, self.m.controller.d_ca + self.s.collision_margin,
+                                         self.sc.controller.plan)
             if self._finished(t_now):
                 return
 
@@ -365,7 +386,8 @@ class MissionManager:
             self._hold_all("tick overrun")
             self.event("tick_overrun", compute_s=compute)
             return None
-        self.steering.send(members, rec.cmd.u, dt)
+        streamed = [k for k, mb in enumerate(members) if mb.flies is Role.OFFBOARD]    # not missions flown
+        self.steering.send([members[k] for k in streamed], rec.cmd.u[streamed], dt)
         z = np.full(len(self.fleet), np.nan)
         index = [mb.index for mb in members]
         z[index] = [mb.z for mb in members]

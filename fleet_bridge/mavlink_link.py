@@ -13,7 +13,7 @@ from urllib.parse import urlparse
 from pymavlink.dialects.v20 import common as mav
 
 from .autopilots import ARDUCOPTER, Role
-from .link import LinkError, Target, VehicleLink, clock, mavlink_text
+from .link import LinkError, MissionItem, Target, VehicleLink, clock, mavlink_text
 from .signing import refused, secure
 
 CAMERA_ID = mav.MAV_COMP_ID_CAMERA     # the camera component of a vehicle (100)
@@ -32,7 +32,8 @@ RESULTS = {v: k for k, v in vars(mav).items() if k.startswith("MAV_RESULT_") and
 MISSION_RESULTS = {v: k for k, v in vars(mav).items() if k.startswith("MAV_MISSION_") and isinstance(v, int)
                    and not k.startswith("MAV_MISSION_TYPE")}
 MISSION_MESSAGES = ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK", "MISSION_COUNT", "MISSION_ITEM_INT")
-FENCE = mav.MAV_MISSION_TYPE_FENCE
+FENCE, MISSION = mav.MAV_MISSION_TYPE_FENCE, mav.MAV_MISSION_TYPE_MISSION
+TRANSFERS = {FENCE: "geofence", MISSION: "mission"}
 VERTEX = mav.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION
 TRANSFER_TIMEOUT_S = 1.0     # s for the autopilot's next mission-protocol message ...
 TRANSFER_RETRIES = 5         # ... this many times, re-sending our last one, before the transfer fails
@@ -72,6 +73,7 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
         self.streaming = False
         self.peer: tuple | None = None      # the autopilot's address, pinned at its first heartbeat
         self._mission: asyncio.Queue | None = None     # mission-protocol messages while a transfer runs
+        self._mission_type = FENCE                      # ... of this mission type
 
     # -- transport ---------------------------------------------------------
     def connection_made(self, transport: Any) -> None:
@@ -120,7 +122,7 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
             if fut and not fut.done():
                 fut.set_result(m.result)
         elif name in MISSION_MESSAGES:
-            if self._mission is not None and getattr(m, "mission_type", 0) == FENCE:
+            if self._mission is not None and getattr(m, "mission_type", 0) == self._mission_type:
                 self._mission.put_nowait(m)
         elif name == "PARAM_VALUE":
             fut = self._params.get(mavlink_text(m.param_id))
@@ -230,7 +232,7 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
     async def trigger_distance(self, distance_m: float) -> None:
         await self.command(mav.MAV_CMD_DO_SET_CAM_TRIGG_DIST, distance_m, 0, 1 if distance_m > 0 else 0)
 
-    # -- the mission protocol, for the fence (MAV_MISSION_TYPE_FENCE) ------------------------------------------
+    # -- the mission protocol: the fence (MAV_MISSION_TYPE_FENCE) and missions (MAV_MISSION_TYPE_MISSION) ------
     async def _exchange(self, send: Callable[[], None], want: tuple[str, ...], seq: int | None = None) -> Any:
         """Send (and re-send on silence) until the autopilot answers with one of ``want`` (item ``seq``)."""
         assert self._mission is not None
@@ -244,29 +246,43 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
                             return m
             except TimeoutError:
                 continue
-        raise LinkError(f"{self}: geofence transfer: no answer (waiting for {' or '.join(want)})")
+        raise LinkError(f"{self}: {TRANSFERS[self._mission_type]} transfer: no answer (waiting for "
+                        f"{' or '.join(want)})")
 
-    async def upload_fence(self, polygon: list[tuple[float, float]]) -> None:
-        sid, n = self.state.sysid, len(polygon)
+    async def _upload(self, items: list[MissionItem], mission_type: int) -> None:
+        """The items as the autopilot asks for them, until it acknowledges the whole (re-sent on silence)."""
+        sid, n, what = self.state.sysid, len(items), TRANSFERS[mission_type]
 
         def item(seq: int) -> None:
-            lat, lon = polygon[seq]
-            self.tx.mission_item_int_send(sid, 1, seq, mav.MAV_FRAME_GLOBAL, VERTEX, 0, 0, n, 0, 0, 0,
-                                          round(lat * 1e7), round(lon * 1e7), 0, FENCE)
-        self._mission = asyncio.Queue()
+            it = items[seq]
+            self.tx.mission_item_int_send(sid, 1, seq, it.frame, it.command, int(seq == 0), 1, *it.params,
+                                          round(it.lat * 1e7), round(it.lon * 1e7), it.alt, mission_type)
+        self._mission, self._mission_type = asyncio.Queue(), mission_type
         try:
-            last: Callable[[], None] = partial(self.tx.mission_count_send, sid, 1, n, FENCE)   # re-sent on silence
+            last: Callable[[], None] = partial(self.tx.mission_count_send, sid, 1, n, mission_type)
             while True:
                 m = await self._exchange(last, ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"))
                 if m.get_type() == "MISSION_ACK":
                     if m.type != mav.MAV_MISSION_ACCEPTED:
-                        raise LinkError(f"{self}: geofence refused: {MISSION_RESULTS.get(m.type, m.type)}")
+                        raise LinkError(f"{self}: {what} refused: {MISSION_RESULTS.get(m.type, m.type)}")
                     break
                 if not 0 <= m.seq < n:
-                    raise LinkError(f"{self}: geofence upload: the autopilot asked for item {m.seq} of {n}")
+                    raise LinkError(f"{self}: {what} upload: the autopilot asked for item {m.seq} of {n}")
                 last = partial(item, m.seq)
         finally:
             self._mission = None
+
+    async def upload_mission(self, items: list[MissionItem]) -> None:
+        await self._upload(items, MISSION)
+
+    async def start_mission(self) -> None:
+        self.streaming = False
+        await self._mode(Role.MISSION)
+
+    async def upload_fence(self, polygon: list[tuple[float, float]]) -> None:
+        n = len(polygon)
+        await self._upload([MissionItem(VERTEX, mav.MAV_FRAME_GLOBAL, (n, 0, 0, 0), lat, lon) for lat, lon in polygon],
+                           FENCE)
         if self.state.family is ARDUCOPTER:      # PX4 keeps an uploaded fence; ArduCopter's is off until enabled
             await self.set_param("FENCE_ENABLE", 1, True)
             if await self.get_param("FENCE_ENABLE", True) != 1:
@@ -274,7 +290,7 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
 
     async def download_fence(self) -> list[tuple[float, float]]:
         sid = self.state.sysid
-        self._mission = asyncio.Queue()
+        self._mission, self._mission_type = asyncio.Queue(), FENCE
         try:
             m = await self._exchange(partial(self.tx.mission_request_list_send, sid, 1, FENCE), ("MISSION_COUNT",))
             points = []

@@ -15,11 +15,11 @@ import random
 from collections.abc import Callable
 
 from mission.vehicle.px4 import Mode
-from sim.fence import local_polygon
+from sim.fence import FLOWN, local_polygon, mission_step
 from sim.telemetry import Faults, Streams, message
 from sim.vehicle import FRAME_LOCAL_NED, Refused, Vehicle
 
-from .link import LinkError, Target, VehicleLink, clock
+from .link import LinkError, MissionItem, Target, VehicleLink, clock
 from .mavlink_link import POSITION_RATES, type_mask
 
 PHYSICS_HZ = 50.0
@@ -77,6 +77,10 @@ class MemoryFleet:
                 v.step(dt)
                 for severity, text in v.said():
                     self._say(mv, severity, text)
+                while v.mission.reached:
+                    seq = v.mission.reached.popleft()
+                    if mv.link is not None and not mv.faults.silent(v.t):
+                        mv.link.receive("MISSION_ITEM_REACHED", {"seq": seq})
                 mv.faults.apply(v)
                 for msg_id in mv.streams.due(v.t):
                     self._deliver(mv, msg_id)
@@ -189,6 +193,19 @@ class MemoryLink(VehicleLink):
     async def download_fence(self) -> list[tuple[float, float]]:
         self._reachable()
         return list(self.mv.fence)
+
+    async def upload_mission(self, items: list[MissionItem]) -> None:
+        self._reachable()
+        bad = [it.command for it in items if it.command not in FLOWN]
+        if bad:
+            raise LinkError(f"{self}: mission refused: MAV_MISSION_UNSUPPORTED (item {bad[0]})")
+        mv = self.mv
+        mv.model.mission.load([mission_step(it.command, it.params, round(it.lat, 7), round(it.lon, 7), it.alt, mv.home)
+                               for it in items])
+
+    async def start_mission(self) -> None:
+        self.streaming = False
+        self._do("mission", self.mv.model.request_mode, Mode.MISSION)
 
     async def get_param(self, name: str, integer: bool) -> float:
         self._reachable()

@@ -24,6 +24,8 @@ from mission.plans.survey import LanePlan
 from mission.scenario import Scenario
 from mission.vehicle.response import ACC_HOR, TAU, VEL_FF, VEL_TI, XY_VEL_MAX
 
+from .lane_mission import lane_items
+
 VERSION = 1
 MAX_BYTES = 20_000_000
 PATTERNS = ("lanes", "crosshatch")
@@ -111,13 +113,12 @@ def qgc_plans(out: Path, lp: LanePlan, sc: Scenario, speed: float) -> list[Path]
     written = []
     for i, (way, start) in enumerate(zip(lp.paths, m.fleet.start)):
         home = frame.to_geodetic(float(start[0]), float(start[1]), 0.0)
-        steps: list[tuple[int, list[float | None]]] = [(22, [0, 0, 0, None, home[0], home[1], m.fleet.z_c]),
-                                                       (178, [1, speed, -1, 0, 0, 0, 0])]    # take off, speed
+        steps: list[tuple[int, list[float | None]]] = [(22, [0, 0, 0, None, home[0], home[1], m.fleet.z_c])]
         if trigger:
             steps.append((206, [trigger, 0, 1, 0, 0, 0, 0]))                                  # camera by distance
-        for x, y in way:
-            lat, lon, _ = frame.to_geodetic(float(x), float(y), 0.0)
-            steps.append((16, [0, 1.0, 0, None, lat, lon, m.fleet.z_c]))                     # waypoint
+        # the speed and the waypoints, as plan.execution = "mission" uploads them
+        steps += [(it.command, [None if math.isnan(v) else v for v in (*it.params, it.lat, it.lon, it.alt)])
+                  for it in lane_items(way, frame, m.fleet.z_c, speed)]
         if trigger:
             steps.append((206, [0, 0, 0, 0, 0, 0, 0]))
         items = [{"type": "SimpleItem", "command": cmd, "frame": 3, "autoContinue": True, "doJumpId": k + 1,

@@ -13,7 +13,7 @@ from mission.coverage.grid import Box
 from .autopilots import Role
 from .crew import Crew, Member
 from .lifecycle import Out, Phase
-from .link import LinkError, VehicleState, clock
+from .link import LinkError, MissionItem, VehicleState, clock
 from .preflight import PreflightError
 from .rundir import RunRecorder
 from .steering import Steering
@@ -117,6 +117,42 @@ async def offboard(crew: Crew, steering: Steering) -> None:
     for mb in crew.fleet:
         mb.offboard_tries = 1
     crew.event("offboard")
+
+
+async def upload_missions(crew: Crew, missions: dict[int, list[MissionItem]]) -> None:
+    """Each vehicle's lanes as its own mission (plan.execution = "mission"), before it arms: a vehicle that
+    will not take it is refused at the gate, not found out in the air."""
+    rep: list[dict] = []
+
+    async def one(mb: Member) -> None:
+        items = missions[mb.index]
+        for attempt in range(FENCE_ATTEMPTS):       # a transfer lost on a lossy link is tried again
+            try:
+                await mb.link.upload_mission(items)
+                break
+            except LinkError as e:
+                if attempt == FENCE_ATTEMPTS - 1:
+                    rep.append({"check": f"vehicle {mb.sysid} mission", "ok": False, "detail": str(e)})
+                    return
+        mb.mission_count = len(items)
+        mb.st.mission_reached, mb.st.mission_complete = -1, False     # a former mission's progress says nothing
+        rep.append({"check": f"vehicle {mb.sysid} mission", "ok": True,
+                    "detail": f"{len(items)} items: its lanes, flown by its autopilot"})
+    await asyncio.gather(*(one(mb) for mb in crew.fleet if mb.index in missions))
+    crew.event("mission_upload", report=rep)
+    if not all(r["ok"] for r in rep):
+        raise PreflightError(rep)
+
+
+async def into_missions(crew: Crew) -> None:
+    """Each vehicle into its autopilot's mission mode: it flies its lanes itself; the bridge watches."""
+    for mb in crew.fleet:
+        mb.flies, mb.offboard_wall = Role.MISSION, clock()
+    await crew.all(lambda mb: crew.retrying(mb, "mission", mb.link.start_mission,
+                                            lambda st: st.in_role(Role.MISSION)), what="mission start")
+    for mb in crew.fleet:
+        mb.offboard_tries = 1
+    crew.event("mission_start")
 
 
 async def cameras_on(crew: Crew, cam: CameraConfig | None, rec: RunRecorder) -> None:

@@ -234,6 +234,8 @@ class PlanConfig(_Model):
     spacing: float | None = Field(None, gt=0)      # a survey's lane spacing, m (default 2 sigma)
     target: float = Field(0.1, gt=0, lt=1)         # ... to J <= target * J0
     exact: int = Field(2, ge=1, le=50)             # lane plans flown exactly after the screening
+    execution: Literal["offboard", "mission"] = "offboard"   # a flight's lane plan: the bridge's setpoints, or
+    #                                              each vehicle's lanes uploaded as a mission its autopilot flies
 
 
 class Mission(_Model):

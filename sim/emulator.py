@@ -299,6 +299,8 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
         v.step(dt)
         for severity, text in v.said():
             self.tx.statustext_send(severity, text.encode()[:50])
+        while v.mission.reached:
+            self.tx.mission_item_reached_send(v.mission.reached.popleft())
         if self._pending_sp is not None:
             self.stats.motion_latency.append(time.monotonic() - self._pending_sp)
             self._pending_sp = None

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import common as mav
 
 from mission.frames import enu_to_geodetic
+from mission.vehicle.px4 import Mode
 
 from .vehicle import Vehicle
 
@@ -27,6 +28,7 @@ DEFAULT_RATES = {
     mav.MAVLINK_MSG_ID_ATTITUDE: 10.0,
     mav.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
     mav.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5,
+    mav.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
 }
 GPS_FAILSAFE_S = 5.5   # s from a GPS lost in the air to PX4's failsafe landing (SIH, SIM_GPS_USED 0: 5.6 s)
 SENSORS = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_3D_ACCEL | mav.MAV_SYS_STATUS_SENSOR_3D_MAG
@@ -163,4 +165,8 @@ def message(v: Vehicle, home: tuple[float, float, float], msg_id: int) -> tuple[
                                   "type": mav.MAV_BATTERY_TYPE_LIPO, "temperature": 2500, "voltages": cells,
                                   "current_battery": 1200 if v.armed else 50, "current_consumed": -1,
                                   "energy_consumed": -1, "battery_remaining": int(round(100 * v.battery))}
+    if msg_id == mav.MAVLINK_MSG_ID_MISSION_CURRENT:
+        fl = v.mission
+        return "MISSION_CURRENT", {"seq": min(fl.seq, max(len(fl.steps) - 1, 0)), "total": len(fl.steps) or 65535,
+                                   "mission_state": fl.state, "mission_mode": 1 if v.mode is Mode.MISSION else 2}
     return None

@@ -21,6 +21,7 @@ from mission.vehicle.px4 import FENCE_ACTIONS, OFFBOARD_LOSS_ACTIONS, PARAMS, Mo
 from mission.vehicle.response import TAU, horizontal_step
 
 from .estimate import Estimate
+from .mission_flight import ACC_SHARE, MissionFlight
 
 SPOOLUP_S = 2.5       # s from the take-off command to leaving the ground
 TKO_RAMP_S = 4.0      # s over which the climb speed ramps up to MPC_TKO_SPEED
@@ -107,6 +108,7 @@ class Vehicle:
         self.texts: deque = deque(maxlen=50)     # (severity, text) for STATUSTEXT, worded as PX4 words them
         self.home_amsl: float | None = None     # for the RTL message (the emulator sets it)
         self.fence: np.ndarray | None = None    # inclusion polygon (K, 2), north/east metres from home
+        self.mission = MissionFlight()           # the mission uploaded to it, flown in Mode.MISSION
         self._outside = False                   # breached and not back inside yet (one action per breach)
 
     # -- state -------------------------------------------------------------
@@ -239,6 +241,8 @@ class Vehicle:
             return
         if mode in (Mode.RTL, Mode.LAND) and self.landed and not self.armed:
             raise Refused(DENIED, f"{mode.name} denied: landed and disarmed")
+        if mode is Mode.MISSION and self.mission.last_waypoint() is None:
+            raise Refused(DENIED, "Mission rejected: no valid mission")
         self._set_mode(mode, "commanded")
 
     def setpoints_streaming(self) -> bool:
@@ -356,6 +360,13 @@ class Vehicle:
             return v
         if m is Mode.RTL:
             return self._rtl()
+        if m is Mode.MISSION:
+            to = self.mission.velocity(self.estimated[:2], self.altitude, P)
+            if to is not None:
+                return to
+            if self.mission.complete:                  # done: PX4 holds where it is (measured on SIH)
+                self.say(INFO, "Mission finished, loitering")
+                self._set_mode(Mode.HOLD, "mission finished")
         if m is Mode.OFFBOARD and self.setpoint is not None:
             sp = self.setpoint
             v = np.zeros(3) if sp.vel is None else sp.vel.copy()
@@ -406,8 +417,9 @@ class Vehicle:
         P = self.params
         sp = self.setpoint
         velocity_only = not self.landed and self.mode is Mode.OFFBOARD and sp is not None and sp.pos is None
+        acc = P["MPC_ACC_HOR"] * (ACC_SHARE if self.mode is Mode.MISSION else 1.0)
         horizontal_step(self.vel[:2].reshape(1, 2), self._vint, np.ascontiguousarray(target[:2]).reshape(1, 2), dt,
-                        P["MPC_ACC_HOR"], P["MPC_XY_VEL_MAX"], velocity_only)
+                        acc, P["MPC_XY_VEL_MAX"], velocity_only)
         vz = min(max(target[2], -P["MPC_Z_VEL_MAX_UP"]), P["MPC_Z_VEL_MAX_DN"])
         self.vel[2] += (vz - self.vel[2]) * min(1.0, dt / TAU)
 

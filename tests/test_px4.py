@@ -272,3 +272,39 @@ async def test_faults_injected_into_px4(px4, tmp_path):
     assert "no_vehicles" in [e["event"] for e in ev] and s["outcome"] == "incomplete"
     t = [e["t"] for e in ev if "t" in e]
     assert all(b >= a - 0.06 for a, b in itertools.pairwise(t)), t
+
+
+async def test_lanes_flown_as_px4_missions_beside_the_emulator(px4, tmp_path):
+    """plan.execution = "mission": each vehicle's survey lanes uploaded to PX4 and flown in AUTO.MISSION, the
+    bridge streaming nothing meanwhile and covering from the positions reported; then offboard. The same
+    mission against the emulator at the same homes, in the same run: both fly all their lanes, the emulator
+    in PX4's time (sim.mission_flight is fitted to these lanes: 9.2-10.2 s a lane on PX4, 9.0-9.7 emulated);
+    PX4's switch to Hold when its mission is finished is not taken for a failsafe."""
+    m = load_mission(preset="ifac2022", overrides={**SMALL, "plan": {"planner": "survey", "execution": "mission"}})
+    base = free_udp_base(3)
+    settings = FlightConfig(end_fraction=0.0, time_limit=60.0)
+
+    async def emulated():
+        async with EmulatedFleet(3, base_port=base, homes=px4.homes, speed_factor=1.0):
+            return await fly(FlyRequest(m, [f"udpin://0.0.0.0:{base + i}" for i in range(3)], tmp_path / "emu",
+                                        "pymavlink", settings=settings, accept_risk=True))
+    real, emu = await asyncio.gather(
+        fly(FlyRequest(m, [api_url(i) for i in range(3)], tmp_path / "px4", "pymavlink", settings=settings,
+                       accept_risk=True)), emulated())
+    flown = {}
+    for name, out in (("px4", tmp_path / "px4"), ("emu", tmp_path / "emu")):
+        ev = events(out)
+        kinds = [e["event"] for e in ev]
+        up = next(e for e in ev if e["event"] == "mission_upload")
+        assert len(up["report"]) == 3 and all(r["ok"] for r in up["report"]), (name, up)
+        assert kinds.index("mission_upload") < kinds.index("arming") < kinds.index("mission_start"), name
+        assert not [e for e in ev if e["event"] in ("pilot_takeover", "autopilot_failsafe", "vehicle_out")], name
+        flown[name] = next(e for e in ev if e["event"] == "lanes_flown")["t"]
+        _, a = read_ts(out)
+        P = np.stack([a[:, [3 + 4 * i, 4 + 4 * i]] for i in range(3)], 1)
+        assert min(min_separation(p) for p in P) >= m.controller.d_ca, name
+        landed = next(e for e in ev if e["event"] == "landed")["vehicles"]
+        assert all(not v["armed"] for v in landed.values()), (name, landed)
+    (tmp_path / "flown.json").write_text(json.dumps(flown))
+    assert real["J_final_fraction"] < 0.5 and emu["J_final_fraction"] < 0.5
+    assert abs(flown["px4"] - flown["emu"]) <= 0.15 * flown["px4"], flown       # 48.7 and 44.9 s measured

@@ -82,6 +82,10 @@ class PathFollower:
     def done(self) -> bool:
         return bool(np.all(self.next >= self.lengths))
 
+    def finish(self) -> None:
+        """Every path flown: its drones' autopilots flew them (plan.execution = "mission")."""
+        self.next[:] = self.lengths
+
     def command(self, positions: np.ndarray) -> np.ndarray:
         p = np.ascontiguousarray(positions, dtype=float)
         if self._from is None:

@@ -17,6 +17,7 @@ class Mode(Enum):
     READY = (MAIN_AUTO, SUB_READY)
     TAKEOFF = (MAIN_AUTO, SUB_TAKEOFF)
     HOLD = (MAIN_AUTO, SUB_LOITER)
+    MISSION = (MAIN_AUTO, SUB_MISSION)
     RTL = (MAIN_AUTO, SUB_RTL)
     LAND = (MAIN_AUTO, SUB_LAND)
 
@@ -34,7 +35,7 @@ class Mode(Enum):
         return None
 
 
-NAMES = {MAIN_MANUAL: "MANUAL", MAIN_ACRO: "ACRO", MAIN_STABILIZED: "STABILIZED", (MAIN_AUTO, SUB_MISSION): "MISSION"}
+NAMES = {MAIN_MANUAL: "MANUAL", MAIN_ACRO: "ACRO", MAIN_STABILIZED: "STABILIZED"}
 
 
 def mode_name(custom_mode: int) -> str:
@@ -43,7 +44,7 @@ def mode_name(custom_mode: int) -> str:
     m = Mode.from_custom(main, sub)
     if m is not None:
         return m.name
-    return NAMES.get((main, sub) if main == MAIN_AUTO else main, f"{main}.{sub}")
+    return NAMES.get(main, f"{main}.{sub}") if main != MAIN_AUTO else f"{main}.{sub}"
 
 
 # COM_OBL_RC_ACT: what PX4 does after COM_OF_LOSS_T without offboard setpoints
@@ -84,4 +85,6 @@ PARAMS: dict[str, tuple[float, str]] = {
     "NAV_DLL_ACT": (0, INT),
     "NAV_RCL_ACT": (2, INT),
     "GF_ACTION": (2, INT),
+    "NAV_ACC_RAD": (10.0, REAL),      # a mission waypoint's acceptance radius where its item gives none
+    "NAV_MC_ALT_RAD": (0.8, REAL),    # ... and a multicopter's in altitude
 }
