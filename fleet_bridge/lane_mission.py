@@ -12,12 +12,19 @@ from mission.coverage.paths import PathFollower
 from mission.frames import FieldFrame
 
 from .autopilots import Role
-from .crew import Crew
-from .link import MissionItem
+from .crew import Crew, Member
+from .link import MissionItem, clock
 from .steering import Steering
 
 ACCEPT_M = 1.0       # m: a waypoint's acceptance radius (param 2); a lane's end is a turn, reached close to it
-SEPARATE_M = 1.0     # m beyond the separation a held vehicle needs before its mission goes on
+LOOK_M = 8.0         # m: a held vehicle goes on once every other this near lies behind its way (or none is)
+STUCK_S = 5.0        # s held with no way clear before the bridge flies a vehicle on in offboard
+HOLD_DELAY_S = 0.6   # s: PX4 entering Hold at speed runs on this long before it brakes (measured, sim.vehicle)
+
+
+def item_positions(way: np.ndarray, home: bool) -> list[np.ndarray | None]:
+    """Where each of lane_items' items lies in the field frame (None: the speed change, the home)."""
+    return [None] * (2 if home else 1) + [np.asarray(w, dtype=float) for w in np.asarray(way).reshape(-1, 2)]
 
 
 def lane_items(way: np.ndarray, frame: FieldFrame, z_c: float, speed: float,
@@ -34,11 +41,29 @@ def lane_items(way: np.ndarray, frame: FieldFrame, z_c: float, speed: float,
     return items
 
 
-async def watch(crew: Crew, steering: Steering, need: float, follower: PathFollower | None) -> bool:
-    """One coverage tick's watch over the vehicles that fly their lanes as missions: one closing in within
-    ``need`` of another (the lower numbered keeps going) is held in HOLD until it is ``need`` + SEPARATE_M
-    clear, then sent on; once every one has flown its mission they go on in offboard (the controller's plan
-    marked flown: AACC, or a survey's hold). True when that switch was made."""
+def _stop(mb: Member, brake: float) -> np.ndarray:
+    """Where a vehicle told to hold now comes to rest: PX4 stops v (HOLD_DELAY_S + |v| / 2 brake) ahead."""
+    return mb.p + mb.v * (HOLD_DELAY_S + float(np.hypot(*mb.v)) / (2.0 * brake))
+
+
+def _least(r0: np.ndarray, r1: np.ndarray) -> float:
+    """The least distance of two vehicles whose offset goes from r0 to r1 in a straight line."""
+    e = r1 - r0
+    ee = float(e @ e)
+    k = min(max(-float(r0 @ e) / ee, 0.0), 1.0) if ee > 0.0 else 0.0
+    return float(np.hypot(*(r0 + k * e)))
+
+
+async def watch(crew: Crew, steering: Steering, need: float, brake: float, follower: PathFollower | None,
+                ways: dict[int, list[np.ndarray | None]]) -> bool:
+    """One coverage tick's watch over the vehicles that fly their lanes as missions (``ways``: each one's
+    items' field-frame positions, None where an item has none). Both of a pair closing in that would come
+    within ``need`` of each other braking (at ``brake`` m/s2, from now) are held in HOLD; a held one is sent
+    on once the way to its current waypoint leads away from every other within LOOK_M, or none is near (at a
+    crossing, the one past it goes first); one held STUCK_S with no way clear (head-on) goes on in offboard,
+    the safety filter flying it round the other, if the others held near it are lower numbered. Once every one
+    has flown its mission they go on in offboard (the controller's plan marked flown: AACC, or a survey's
+    hold). True when that switch was made."""
     flying = [mb for mb in crew.flying() if mb.flies is Role.MISSION]
     if not flying:
         return False
@@ -46,15 +71,29 @@ async def watch(crew: Crew, steering: Steering, need: float, follower: PathFollo
     for mb in flying:
         near = [(o, float(np.hypot(*(mb.p - o.p)))) for o in others if o is not mb]
         if not mb.held:
-            closing = [(o, d) for o, d in near if d < need and o.index < mb.index
-                       and float((mb.p - o.p) @ (mb.v - o.v)) < 0.0]
+            closing = [(o, d) for o, d in near if float((mb.p - o.p) @ (mb.v - o.v)) < 0.0
+                       and _least(mb.p - o.p, _stop(mb, brake) - _stop(o, brake)) < need]
             if closing and await crew.attempt(mb.link.hold()):
                 mb.switched(Role.MISSION, held=True)
                 crew.event("separation_hold", vehicle=mb.sysid, other=closing[0][0].sysid,
                            distance=round(closing[0][1], 2), need=need)
-        elif all(d > need + SEPARATE_M for _, d in near) and await crew.attempt(mb.link.start_mission()):
+            continue
+        close = [o for o, d in near if d <= LOOK_M]
+        way = ways.get(mb.index, [])
+        seq = max(mb.st.mission_seq, mb.st.mission_reached + 1)     # MISSION_CURRENT comes at 1 Hz only
+        to = way[seq] if 0 <= seq < len(way) else None
+        away = to is not None and all(float((to - mb.p) @ (mb.p - o.p)) > 0.0 for o in close)
+        if (not close or away) and await crew.attempt(mb.link.start_mission()):
             mb.switched(Role.MISSION)
-            crew.event("separation_resume", vehicle=mb.sysid)
+            crew.event("separation_resume", vehicle=mb.sysid, clear=not close)
+        elif clock() - mb.offboard_wall > STUCK_S and all(o.index < mb.index for o in close if o.held):
+            # head-on: neither can go on; the higher numbered one flies the rest of its lanes in offboard,
+            # through the safety filter, around the other
+            steering.stop(mb)
+            mb.switched(Role.OFFBOARD)
+            if await crew.attempt(mb.link.start_offboard()):
+                crew.event("separation_offboard", vehicle=mb.sysid, others=[o.sysid for o in close],
+                           detail=f"held {STUCK_S:g} s with no way clear: its lanes go on in offboard")
     if not all(mb.mission_done() for mb in flying):
         return False
     crew.event("lanes_flown", vehicles=[mb.sysid for mb in flying],

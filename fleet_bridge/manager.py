@@ -72,6 +72,7 @@ class MissionManager:
         self._sortie_over = False                     # this sortie's coverage time ran out before the mission's
         self._no_vehicles = False                     # the coverage ended because no vehicle was left to fly it
         self._missions: dict[int, list[MissionItem]] = {}     # each vehicle's lanes as its mission (execution)
+        self._ways: dict[int, list[np.ndarray | None]] = {}     # ... and where its items are, in the field frame
 
     # -- events and time -------------------------------------------------------
     def event(self, kind: str, **f: object) -> None:
@@ -225,8 +226,10 @@ class MissionManager:
         if lp is None:
             self.event("warning", text="plan.execution = \"mission\" but the plan is AACC alone: flown in offboard")
             return {}
-        return {mb.index: lane_items(lp.paths[mb.index], self.frame, self.m.fleet.z_c, self.m.fleet.u_max,
-                                     mb.st.home if mb.st.family.mission_home else None) for mb in self.fleet}
+        home = {mb.index: mb.st.home if mb.st.family.mission_home else None for mb in self.fleet}
+        self._ways = {i: lane_mission.item_positions(lp.paths[i], h is not None) for i, h in home.items()}
+        return {i: lane_items(lp.paths[i], self.frame, self.m.fleet.z_c, self.m.fleet.u_max, h)
+                for i, h in home.items()}
 
     def _sorties_planned(self) -> int:
         """The run's sorties: those flown before this one and what this one's plan still needs."""
@@ -335,7 +338,7 @@ class MissionManager:
             await coverage_faults.check(self.crew, members)
             if self._missions:
                 await lane_mission.watch(self.crew, self.steering, self.m.controller.d_ca + self.s.collision_margin,
-                                         self.sc.controller.plan)
+                                         self.s.brake_decel, self.sc.controller.plan, self._ways)
             if self._finished(t_now):
                 return
 

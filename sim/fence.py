@@ -44,11 +44,10 @@ def local_polygon(points: list[tuple[float, float]], home: tuple[float, float, f
 def mission_step(command: int, params: tuple[float, float, float, float], lat: float, lon: float, alt: float,
                  home: tuple[float, float, float]) -> Step:
     """A mission item as the vehicle flies it: north/east metres from home, ``alt`` above home."""
-    ne = np.zeros(2)
-    if command == mav.MAV_CMD_NAV_WAYPOINT:
-        e, n, _ = geodetic_to_enu(lat, lon, home[2], home)
-        ne = np.array([float(n), float(e)])
-    return Step(command, params, ne, alt)
+    if command != mav.MAV_CMD_NAV_WAYPOINT:
+        return Step(command, params, np.zeros(2), 0.0)
+    e, n, _ = geodetic_to_enu(lat, lon, home[2], home)
+    return Step(command, params, np.array([float(n), float(e)]), alt)
 
 
 @dataclass

@@ -120,17 +120,46 @@ async def test_fences_the_emulator_cannot_keep_are_refused_not_ignored(command, 
     assert fleet.vehicles[0].model.fence is None
 
 
-async def test_a_mission_upload_is_unsupported_and_the_fence_list_empty():
+async def test_a_rally_upload_is_unsupported_and_the_fence_list_empty():
     base = free_udp_base(1)
     async with EmulatedFleet(1, base_port=base):
         gcs = await _raw(base)
-        gcs.mav.mission_count_send(1, 1, 3, mav.MAV_MISSION_TYPE_MISSION)
+        gcs.mav.mission_count_send(1, 1, 3, mav.MAV_MISSION_TYPE_RALLY)
         ack = await _answer(gcs, ["MISSION_ACK"])
         gcs.mav.mission_request_list_send(1, 1, mav.MAV_MISSION_TYPE_FENCE)
         count = await _answer(gcs, ["MISSION_COUNT"])
         gcs.close()
-    assert ack.type == mav.MAV_MISSION_UNSUPPORTED and ack.mission_type == mav.MAV_MISSION_TYPE_MISSION
+    assert ack.type == mav.MAV_MISSION_UNSUPPORTED and ack.mission_type == mav.MAV_MISSION_TYPE_RALLY
     assert count.count == 0 and count.mission_type == mav.MAV_MISSION_TYPE_FENCE
+
+
+async def test_a_mission_uploads_beside_the_fence_and_one_the_vehicle_cannot_fly_is_refused():
+    """Waypoints and a speed change go up as the vehicle's mission (read back, the fence untouched); a mission
+    with an item it does not fly (a landing) is refused, not half flown, and the last one stays."""
+    from fleet_bridge.lane_mission import lane_items
+    from fleet_bridge.link import LinkError, MissionItem
+    from fleet_bridge.mavlink_link import MavlinkLink
+    from mission.frames import FieldFrame
+
+    base = free_udp_base(1)
+    async with EmulatedFleet(1, base_port=base, homes=[HOME]) as fleet:
+        ln = MavlinkLink(f"udpin://0.0.0.0:{base}")
+        await ln.connect()
+        try:
+            await ln.upload_fence(square(20.0))
+            items = lane_items(np.array([[0.0, 10.0], [5.0, 10.0]]), FieldFrame(HOME, 0.0), 10.0, 4.0)
+            await ln.upload_mission(items)
+            flight = fleet.vehicles[0].model.mission
+            steps = [(st.command, round(float(st.ne[0]), 2), round(float(st.ne[1]), 2), st.alt) for st in flight.steps]
+            with pytest.raises(LinkError, match="mission refused: MAV_MISSION_UNSUPPORTED"):
+                await ln.upload_mission(items + [MissionItem(mav.MAV_CMD_NAV_LAND, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT)])
+            kept = len(fleet.vehicles[0].model.mission.steps)
+            back = await ln.download_fence()
+        finally:
+            await ln.close()
+    assert steps == [(mav.MAV_CMD_DO_CHANGE_SPEED, 0.0, 0.0, 0.0), (mav.MAV_CMD_NAV_WAYPOINT, 10.0, 0.0, 10.0),
+                     (mav.MAV_CMD_NAV_WAYPOINT, 10.0, 5.0, 10.0)]
+    assert kept == 3 and len(back) == 4
 
 
 @pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])

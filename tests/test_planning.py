@@ -313,31 +313,3 @@ def test_the_compiled_flight_reports_the_wander_the_python_one_does():
     for i, path in enumerate(lp.paths):          # ... but what it reports stays on its lanes
         off = _off_path(fast[40:, i], path)
         assert np.median(off) < 0.5, (i, np.median(off))     # 0.32-0.39 m; 0.13-0.2 m without the wander
-
-
-@pytest.mark.looptime
-async def test_lanes_flown_as_the_autopilots_missions(tmp_path):
-    """plan.execution = "mission" on the in-memory autopilots: each vehicle's lanes are uploaded before it arms
-    and flown by its autopilot in mission mode, no setpoint streamed meanwhile; psi follows the positions they
-    report; once every mission is flown the fleet goes on in offboard (AACC) to the target."""
-    m = mission(plan={"planner": "auto", "execution": "mission"})
-    s = await demo(3, tmp_path, "memory", mission=m,
-                   settings=FlightConfig(end_fraction=0.1, time_limit=150, setpoint="velocity"))
-    ev = events(tmp_path)
-    kinds = [e["event"] for e in ev]
-    plan = next(e for e in ev if e["event"] == "plan")
-    assert plan["chosen"] != "aacc" and s["outcome"] == "completed", s
-    up = next(e for e in ev if e["event"] == "mission_upload")
-    assert len(up["report"]) == 3 and all(r["ok"] for r in up["report"])
-    assert kinds.index("mission_upload") < kinds.index("arming") < kinds.index("mission_start")
-    assert "offboard" not in kinds[:kinds.index("mission_start")]
-    lanes = next(e for e in ev if e["event"] == "lanes_flown")
-    assert sorted(lanes["vehicles"]) == [1, 2, 3] and "coverage_done" in kinds
-    assert not [e for e in ev if e["event"] in ("pilot_takeover", "autopilot_failsafe", "vehicle_out")]
-    # J fell while the autopilots flew: the lanes covered most of the field before the offboard part
-    _head, a = read_ts(tmp_path)
-    t_lanes = lanes["t"]
-    J = a[:, 1] / a[0, 1]
-    assert J[np.searchsorted(a[:, 0], t_lanes)] < 0.35
-    P = np.stack([a[:, [3 + 4 * i, 4 + 4 * i]] for i in range(3)], 1)
-    assert min(min_separation(p) for p in P) >= m.controller.d_ca

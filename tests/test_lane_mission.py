@@ -1,0 +1,96 @@
+"""Lane plans flown by the autopilots themselves (plan.execution = "mission"), on the in-memory fleet: the upload,
+the bridge's watch (separation, pilots, the end of the missions) and the switch to offboard after them."""
+
+import numpy as np
+import pytest
+
+from fleet_bridge import planfile
+from fleet_bridge.flight import FlyRequest, demo, fly, start_homes
+from fleet_bridge.memory_link import MemoryFleet
+from mission.config import FlightConfig
+from mission.coverage.metrics import min_separation
+from mission.plans.planner import Choice
+from mission.plans.survey import LanePlan
+from mission.sources import scenario_for
+
+from .test_bridge import events, phases, read_ts
+from .test_planning import mission
+
+
+@pytest.mark.looptime
+async def test_lanes_flown_as_the_autopilots_missions(tmp_path):
+    """plan.execution = "mission" on the in-memory autopilots: each vehicle's lanes are uploaded before it arms
+    and flown by its autopilot in mission mode, no setpoint streamed meanwhile; psi follows the positions they
+    report; once every mission is flown the fleet goes on in offboard (AACC) to the target."""
+    m = mission(plan={"planner": "auto", "execution": "mission"})
+    s = await demo(3, tmp_path, "memory", mission=m,
+                   settings=FlightConfig(end_fraction=0.1, time_limit=150, setpoint="velocity"))
+    ev = events(tmp_path)
+    kinds = [e["event"] for e in ev]
+    plan = next(e for e in ev if e["event"] == "plan")
+    assert plan["chosen"] != "aacc" and s["outcome"] == "completed", s
+    up = next(e for e in ev if e["event"] == "mission_upload")
+    assert len(up["report"]) == 3 and all(r["ok"] for r in up["report"])
+    assert kinds.index("mission_upload") < kinds.index("arming") < kinds.index("mission_start")
+    assert "offboard" not in kinds[:kinds.index("mission_start")]
+    lanes = next(e for e in ev if e["event"] == "lanes_flown")
+    assert sorted(lanes["vehicles"]) == [1, 2, 3] and "coverage_done" in kinds
+    assert not [e for e in ev if e["event"] in ("pilot_takeover", "autopilot_failsafe", "vehicle_out")]
+    # J fell while the autopilots flew: the lanes covered most of the field before the offboard part
+    _head, a = read_ts(tmp_path)
+    t_lanes = lanes["t"]
+    J = a[:, 1] / a[0, 1]
+    assert J[np.searchsorted(a[:, 0], t_lanes)] < 0.35
+    P = np.stack([a[:, [3 + 4 * i, 4 + 4 * i]] for i in range(3)], 1)
+    assert min(min_separation(p) for p in P) >= m.controller.d_ca
+
+
+
+async def _fly_paths(tmp_path, paths: list[np.ndarray], seconds: float, faults: dict | None = None) -> dict:
+    """The small orchard flown with these lanes as a plan file, each vehicle's as its mission."""
+    m = mission(plan={"planner": "auto", "execution": "mission"})
+    settings = FlightConfig(end_fraction=0.0, time_limit=seconds, setpoint="velocity")
+    planfile.write(tmp_path / "plan.json", Choice("crafted", LanePlan("lanes", 2.5, paths, "hold"), None, [], 0.0),
+                   scenario_for(m), settings)
+    async with MemoryFleet(homes=start_homes(m)) as mem:
+        for k, fs in (faults or {}).items():
+            for name, value in fs.items():
+                setattr(mem.vehicles[k].faults, name, value)
+        return await fly(FlyRequest(m, [], tmp_path / "run", "memory", settings=settings,
+                                    plan_file=tmp_path / "plan.json", accept_risk=True), links=list(mem.links()))
+
+
+@pytest.mark.looptime
+async def test_two_missions_head_on_are_held_then_flown_round_each_other(tmp_path):
+    """Vehicles 1 and 2 fly the same line towards each other (vehicle 2 turns round at its far end into it):
+    both are held as soon as braking from then would bring them within d_ca + margin; neither way is clear,
+    so after a few seconds they go on in offboard, where the safety filter flies them round each other.
+    Nobody comes within d_ca, nobody is lost or handed over; vehicle 3 flies its own lanes to their end."""
+    paths = [np.array([[4.0, 12.0], [26.0, 12.0]]), np.array([[26.0, 12.0], [4.0, 12.0]]),
+             np.array([[26.0, 2.0], [26.0, 8.0]])]
+    s = await _fly_paths(tmp_path, paths, 40.0)
+    ev = events(tmp_path / "run")
+    held = [e for e in ev if e["event"] == "separation_hold"]
+    assert {e["vehicle"] for e in held} == {1, 2} and all(e["distance"] > 1.0 for e in held)
+    assert {e["vehicle"] for e in ev if e["event"] == "separation_offboard"} >= {2}
+    assert not [e for e in ev if e["event"] in ("autopilot_failsafe", "pilot_takeover", "vehicle_out")]
+    _, a = read_ts(tmp_path / "run")
+    P = np.stack([a[:, [3 + 4 * i, 4 + 4 * i]] for i in range(3)], 1)
+    assert min(min_separation(p) for p in P) >= 0.5
+    assert s["outcome"] == "completed"
+
+
+@pytest.mark.looptime
+async def test_a_pilot_takes_a_vehicle_flying_its_mission(tmp_path):
+    """A pilot switches vehicle 2 to Position while it flies its mission: it is theirs at once (never commanded
+    again); the others fly their missions to their end and go on in offboard."""
+    paths = [np.array([[2.0, 4.0], [2.0, 26.0]]), np.array([[12.0, 4.0], [12.0, 26.0]]),
+             np.array([[22.0, 4.0], [22.0, 26.0]])]
+    s = await _fly_paths(tmp_path, paths, 40.0, {1: {"rc_takeover_at": 25.0}})
+    ev = events(tmp_path / "run")
+    take = [e for e in ev if e["event"] == "pilot_takeover"]
+    assert [e["vehicle"] for e in take] == [2] and take[0]["mode"] == "POSCTL"
+    assert phases(tmp_path / "run", 2)[-2:] == ["in_coverage", "pilot"]
+    lanes = next(e for e in ev if e["event"] == "lanes_flown")
+    assert sorted(lanes["vehicles"]) == [1, 3] and lanes["t"] > take[0]["t"]
+    assert s["outcome"] == "completed"
