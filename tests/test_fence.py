@@ -152,7 +152,7 @@ async def test_a_mission_uploads_beside_the_fence_and_one_the_vehicle_cannot_fly
             flight = fleet.vehicles[0].model.mission
             steps = [(st.command, round(float(st.ne[0]), 2), round(float(st.ne[1]), 2), st.alt) for st in flight.steps]
             with pytest.raises(LinkError, match="mission refused: MAV_MISSION_UNSUPPORTED"):
-                await ln.upload_mission(items + [MissionItem(mav.MAV_CMD_NAV_LAND, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT)])
+                await ln.upload_mission([*items, MissionItem(mav.MAV_CMD_NAV_LAND, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT)])
             kept = len(fleet.vehicles[0].model.mission.steps)
             back = await ln.download_fence()
         finally:
