@@ -3,7 +3,7 @@ conformance session (tests/conformance.py) against PX4 and the emulator.
 
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py            # the three-way mission (about 2 min)
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py setpoints  # the probe mission per setpoint mode
-    FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py orchard [velocity]   # the orchard per mode (25 min)
+    FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py orchard [velocity|trajectory|mission]  # (25 min)
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py conformance
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py soak --runs 20   # 20 small missions per backend
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py fence --runs 8   # PX4's spread at a geofence
@@ -77,8 +77,10 @@ def orchard_row(kind: str, run: Path) -> dict:
                 if t[-1] >= k - 0.1})
     hit = np.flatnonzero(J <= 0.1)
     flown = float(t[hit[0]]) if hit.size else None
+    lanes = next((e for e in ev if e["event"] == "lanes_flown"), None)       # plan.execution = "mission"
     row.update({"plan": plan.get("chosen"), "t10_predicted_s": plan.get("t_target_s"),
-                "t10_flown_s": None if flown is None else round(flown, 1), "outcome": s.get("outcome")})
+                "t10_flown_s": None if flown is None else round(flown, 1), "outcome": s.get("outcome"),
+                **({"missions_flown_s": lanes["t"]} if lanes else {})})
     return row
 
 
@@ -102,12 +104,16 @@ async def per_mode(package: str, m, flight: FlightConfig, speed: float, row,
     with tempfile.TemporaryDirectory() as scratch:
         tmp = keep or scratch
         for mode in modes:
-            fs = flight.model_copy(update={"setpoint": mode})
+            # "mission": the lane plan uploaded and flown by the autopilots (pymavlink), velocity setpoints after
+            mm = m.model_copy(update={"plan": m.plan.model_copy(update={"execution": "mission"})}) \
+                if mode == "mission" else m
+            backend = "pymavlink" if mode == "mission" else "mavsdk"
+            fs = flight.model_copy(update={"setpoint": "velocity" if mode == "mission" else mode})
             out = Path(tmp) / mode
-            await demo(3, out / "emu", "mavsdk", free_udp_base(3), speed_factor=speed, mission=m, settings=fs)
-            rows.append({"setpoint": mode, **row(f"emulator (MAVSDK, {speed:g}x)", out / "emu")})
-            await demo_px4(3, out / "px4", package, "mavsdk", mission=m, settings=fs)
-            rows.append({"setpoint": mode, **row("PX4 SITL SIH (MAVSDK)", out / "px4")})
+            await demo(3, out / "emu", backend, free_udp_base(3), speed_factor=speed, mission=mm, settings=fs)
+            rows.append({"setpoint": mode, **row(f"emulator ({backend}, {speed:g}x)", out / "emu")})
+            await demo_px4(3, out / "px4", package, backend, mission=mm, settings=fs)
+            rows.append({"setpoint": mode, **row(f"PX4 SITL SIH ({backend})", out / "px4")})
     return rows
 
 
