@@ -106,6 +106,16 @@ class VehicleState:
         """Its autopilot's family (PX4 until a heartbeat says otherwise)."""
         return family(self.autopilot)
 
+    async def next_position(self, timeout: float) -> bool:
+        """Wait for the next position report (at most ``timeout`` s); False when none came."""
+        self.updated.clear()
+        try:
+            async with asyncio.timeout(timeout):
+                await self.updated.wait()
+        except TimeoutError:
+            return False
+        return True
+
     def in_role(self, *roles: Role) -> bool:
         """Its mode plays one of ``roles`` for its autopilot."""
         return self.family.is_(self.mode, *roles)

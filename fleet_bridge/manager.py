@@ -350,12 +350,7 @@ class MissionManager:
         ref = self._reference()
         if ref is None:
             return None
-        ref.st.updated.clear()
-        try:
-            async with asyncio.timeout(1.0):
-                await ref.st.updated.wait()
-        except TimeoutError:
-            pass
+        await ref.st.next_position(1.0)
         now = clock()
         silent = [mb for mb in self.crew.flying() if now - mb.st.position_wall > self.s.silent_after]
         for mb in silent:

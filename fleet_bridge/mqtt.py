@@ -126,10 +126,12 @@ def _clean(x: Any) -> Any:
 
 @dataclass
 class PublisherStats:
-    sent: int = 0
-    dropped: int = 0
+    """What the publisher did, for the run's summary: a broker that is down costs messages, never the flight."""
+
+    sent: int = 0                 # messages handed to the broker
+    dropped: int = 0              # ... and dropped (the queue full while the broker was away)
     connects: int = 0
-    failures: int = 0
+    failures: int = 0             # connection attempts that failed
     last_error: str = ""
     by_topic: dict = field(default_factory=dict)
 

@@ -47,6 +47,8 @@ CAPABILITIES = (mav.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mav.MAV_PROTOCOL_CAP
 
 @dataclass
 class LinkStats:
+    """One emulated vehicle's link as it saw it (emulate --stats-json, the fleet benchmarks)."""
+
     rx_packets: int = 0
     rx_messages: int = 0
     rx_bad: int = 0

@@ -60,9 +60,9 @@ class Setpoint:
 class SetpointStats:
     """Setpoint stream as the vehicle saw it (simulated time)."""
 
-    count: int = 0
-    max_gap: float = 0.0
-    max_gap_offboard: float = 0.0
+    count: int = 0                  # setpoints received
+    max_gap: float = 0.0            # s: the longest silence between two of them ...
+    max_gap_offboard: float = 0.0   # ... and the longest while in offboard (what PX4's offboard loss watches)
     last_t: float | None = None
     gaps: list = field(default_factory=list)
     recent: deque = field(default_factory=lambda: deque(maxlen=400))   # (t, vn, ve, vd) of the last ones

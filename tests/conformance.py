@@ -27,12 +27,7 @@ async def _sample(link: MavlinkLink, seconds: float, out: list, modes: list) -> 
     """Record (t, vn, ve, alt, mode) at every position report for a while; modes as they change."""
     end = clock() + seconds
     while clock() < end:
-        link.state.updated.clear()
-        try:
-            async with asyncio.timeout(0.5):
-                await link.state.updated.wait()
-        except TimeoutError:
-            pass
+        await link.state.next_position(0.5)
         st = link.state
         out.append((clock(), st.vel_ned[0], st.vel_ned[1], st.height, st.mode))
         if not modes or modes[-1] != st.mode:
