@@ -38,8 +38,9 @@ class Member:
     offboard_tries: int = 0             # offboard requests so far
     flies: Role = Role.OFFBOARD         # how it covers: the bridge's setpoints, or its autopilot's mission
     held: bool = False                  # the bridge holds it (a mission flight closing in on another)
-    was: Role | None = None             # the part its mode played before the bridge's last switch ...
-    was_until: float = 0.0              # ... which still counts until then (PX4 shows the old mode a while)
+    was: tuple[Role, ...] = ()          # the parts its mode played before the bridge's last switch ...
+    was_until: float = 0.0              # ... which still count until then (PX4 shows the old mode a while)
+    done_since: float | None = None     # clock() when its mission was first seen flown
     mission_count: int = 0              # items of the mission uploaded to it
     mode_wall: float = 0.0              # clock() of the bridge's last mode request (take-off, land, return) ...
     mode_asked_from: str = ""           # ... and the mode the vehicle showed then
@@ -70,8 +71,9 @@ class Member:
     def switched(self, flies: Role, held: bool = False) -> None:
         """The bridge moves it, in coverage, to ``flies`` (held: in HOLD meanwhile); the part it played counts
         for ACK_GRACE more."""
-        holding = self.held or self.link.state.in_role(Role.HOLD)      # held, or its mission flown (Hold)
-        self.was, self.was_until = (Role.HOLD if holding else self.flies), clock() + ACK_GRACE
+        # held, or its mission flown: PX4 switches to Hold by itself then
+        self.was = (Role.HOLD, self.flies) if self.held or self.flies is Role.MISSION else (self.flies,)
+        self.was_until = clock() + ACK_GRACE
         self.flies, self.held, self.offboard_wall = flies, held, clock()
         self.asked()
 
@@ -90,7 +92,7 @@ class Member:
             return True
         if self.flies is Role.MISSION and self.mission_done() and st.in_role(Role.HOLD):
             return True
-        return self.was is not None and clock() < self.was_until and st.in_role(self.was)
+        return clock() < self.was_until and st.in_role(*self.was)
 
     @property
     def active(self) -> bool:

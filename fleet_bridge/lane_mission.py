@@ -20,6 +20,8 @@ ACCEPT_M = 1.0       # m: a waypoint's acceptance radius (param 2); a lane's end
 LOOK_M = 8.0         # m: a held vehicle goes on once every other this near lies behind its way (or none is)
 STUCK_S = 5.0        # s held with no way clear before the bridge flies a vehicle on in offboard
 HOLD_DELAY_S = 0.6   # s: PX4 entering Hold at speed runs on this long before it brakes (measured, sim.vehicle)
+HOLD_S = 2.0         # s a hold lasts at least, and a vehicle sent on is not held again on a prediction sooner
+SETTLE_S = 1.5       # s after its last waypoint before a vehicle is taken into offboard (PX4 holds first)
 
 
 def item_positions(way: np.ndarray, home: bool) -> list[np.ndarray | None]:
@@ -71,13 +73,17 @@ async def watch(crew: Crew, steering: Steering, need: float, brake: float, follo
     for mb in flying:
         near = [(o, float(np.hypot(*(mb.p - o.p)))) for o in others if o is not mb]
         if not mb.held:
+            # just sent on: held again only if really too close (a hold at a mode switch a tick, no more)
+            again = clock() - mb.offboard_wall > HOLD_S
             closing = [(o, d) for o, d in near if float((mb.p - o.p) @ (mb.v - o.v)) < 0.0
-                       and _least(mb.p - o.p, _stop(mb, brake) - _stop(o, brake)) < need]
+                       and (d < need or (again and _least(mb.p - o.p, _stop(mb, brake) - _stop(o, brake)) < need))]
             if closing and await crew.attempt(mb.link.hold()):
                 mb.switched(Role.MISSION, held=True)
                 crew.event("separation_hold", vehicle=mb.sysid, other=closing[0][0].sysid,
                            distance=round(closing[0][1], 2), need=need)
             continue
+        if clock() - mb.offboard_wall < HOLD_S:
+            continue                      # held a moment at least: it brakes, and the others' way shows
         close = [o for o, d in near if d <= LOOK_M]
         way = ways.get(mb.index, [])
         seq = max(mb.st.mission_seq, mb.st.mission_reached + 1)     # MISSION_CURRENT comes at 1 Hz only
@@ -94,8 +100,11 @@ async def watch(crew: Crew, steering: Steering, need: float, brake: float, follo
             if await crew.attempt(mb.link.start_offboard()):
                 crew.event("separation_offboard", vehicle=mb.sysid, others=[o.sysid for o in close],
                            detail=f"held {STUCK_S:g} s with no way clear: its lanes go on in offboard")
-    if not all(mb.mission_done() for mb in flying):
-        return False
+    for mb in flying:
+        if mb.done_since is None and mb.mission_done():
+            mb.done_since = clock()
+    if not all(mb.done_since is not None and clock() - mb.done_since >= SETTLE_S for mb in flying):
+        return False           # PX4 switches to Hold a moment after its last waypoint: offboard comes after
     crew.event("lanes_flown", vehicles=[mb.sysid for mb in flying],
                detail="every mission flown by its autopilot: the fleet goes on in offboard")
     if follower is not None:

@@ -71,7 +71,7 @@ async def test_two_missions_head_on_are_held_then_flown_round_each_other(tmp_pat
     s = await _fly_paths(tmp_path, paths, 40.0)
     ev = events(tmp_path / "run")
     held = [e for e in ev if e["event"] == "separation_hold"]
-    assert {e["vehicle"] for e in held} == {1, 2} and all(e["distance"] > 1.0 for e in held)
+    assert {e["vehicle"] for e in held} == {1, 2} and all(e["distance"] > 1.0 for e in held) and len(held) <= 4
     assert {e["vehicle"] for e in ev if e["event"] == "separation_offboard"} >= {2}
     assert not [e for e in ev if e["event"] in ("autopilot_failsafe", "pilot_takeover", "vehicle_out")]
     _, a = read_ts(tmp_path / "run")
