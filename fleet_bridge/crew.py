@@ -37,7 +37,6 @@ class Member:
     offboard_wall: float = 0.0          # clock() when offboard was last (re)started: older heartbeats say nothing
     offboard_tries: int = 0             # offboard requests so far
     flies: Role = Role.OFFBOARD         # how it covers: the bridge's setpoints, or its autopilot's mission
-    held: bool = False                  # the bridge holds it (a mission flight closing in on another)
     was: tuple[Role, ...] = ()          # the parts its mode played before the bridge's last switch ...
     was_until: float = 0.0              # ... which still count until then (PX4 shows the old mode a while)
     done_since: float | None = None     # clock() when its mission was first seen flown
@@ -68,13 +67,12 @@ class Member:
         """The bridge has just had a mode request accepted: later heartbeats are judged against it."""
         self.mode_wall, self.mode_asked_from = clock(), self.link.state.mode
 
-    def switched(self, flies: Role, held: bool = False) -> None:
-        """The bridge moves it, in coverage, to ``flies`` (held: in HOLD meanwhile); the part it played counts
-        for ACK_GRACE more."""
-        # held, or its mission flown: PX4 switches to Hold by itself then
-        self.was = (Role.HOLD, self.flies) if self.held or self.flies is Role.MISSION else (self.flies,)
+    def switched(self, flies: Role) -> None:
+        """The bridge moves it, in coverage, to ``flies``; the part it played counts for ACK_GRACE more (from a
+        mission Hold too: PX4 switches to it by itself at a mission's end)."""
+        self.was = (Role.HOLD, self.flies) if self.flies is Role.MISSION else (self.flies,)
         self.was_until = clock() + ACK_GRACE
-        self.flies, self.held, self.offboard_wall = flies, held, clock()
+        self.flies, self.offboard_wall = flies, clock()
         self.asked()
 
     def mission_done(self) -> bool:
@@ -88,7 +86,7 @@ class Member:
         """Its mode is the one the bridge has it cover in (or just had it in); a mission flown to its end holds
         (PX4: "Mission finished, loitering", then Hold)."""
         st = self.link.state
-        if st.in_role(Role.HOLD if self.held else self.flies):
+        if st.in_role(self.flies):
             return True
         if self.flies is Role.MISSION and self.mission_done() and st.in_role(Role.HOLD):
             return True

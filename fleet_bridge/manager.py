@@ -72,7 +72,6 @@ class MissionManager:
         self._sortie_over = False                     # this sortie's coverage time ran out before the mission's
         self._no_vehicles = False                     # the coverage ended because no vehicle was left to fly it
         self._missions: dict[int, list[MissionItem]] = {}     # each vehicle's lanes as its mission (execution)
-        self._ways: dict[int, list[np.ndarray | None]] = {}     # ... and where its items are, in the field frame
 
     # -- events and time -------------------------------------------------------
     def event(self, kind: str, **f: object) -> None:
@@ -227,7 +226,6 @@ class MissionManager:
             self.event("warning", text="plan.execution = \"mission\" but the plan is AACC alone: flown in offboard")
             return {}
         home = {mb.index: mb.st.home if mb.st.family.mission_home else None for mb in self.fleet}
-        self._ways = {i: lane_mission.item_positions(lp.paths[i], h is not None) for i, h in home.items()}
         return {i: lane_items(lp.paths[i], self.frame, self.m.fleet.z_c, self.m.fleet.u_max, h)
                 for i, h in home.items()}
 
@@ -338,7 +336,7 @@ class MissionManager:
             await coverage_faults.check(self.crew, members)
             if self._missions:
                 await lane_mission.watch(self.crew, self.steering, self.m.controller.d_ca + self.s.collision_margin,
-                                         self.s.brake_decel, self.sc.controller.plan, self._ways)
+                                         self.s.brake_decel, self.sc.controller.plan)
             if self._finished(t_now):
                 return
 

@@ -61,22 +61,21 @@ async def _fly_paths(tmp_path, paths: list[np.ndarray], seconds: float, faults: 
 
 
 @pytest.mark.looptime
-async def test_two_missions_head_on_are_held_then_flown_round_each_other(tmp_path):
-    """Vehicles 1 and 2 fly the same line towards each other (vehicle 2 turns round at its far end into it):
-    both are held as soon as braking from then would bring them within d_ca + margin; neither way is clear,
-    so after a few seconds they go on in offboard, where the safety filter flies them round each other.
-    Nobody comes within d_ca, nobody is lost or handed over; vehicle 3 flies its own lanes to their end."""
+async def test_two_missions_head_on_go_on_in_offboard_round_each_other(tmp_path):
+    """Vehicles 1 and 2 fly the same line towards each other (vehicle 2 turns round at its far end into it): as
+    soon as braking from then would bring them within d_ca + margin + 1 m, both go on in offboard, where the
+    safety filter flies them round each other. Nobody comes within d_ca, nobody is lost or handed over; vehicle 3 flies its own mission to its end."""
     paths = [np.array([[4.0, 12.0], [26.0, 12.0]]), np.array([[26.0, 12.0], [4.0, 12.0]]),
              np.array([[26.0, 2.0], [26.0, 8.0]])]
     s = await _fly_paths(tmp_path, paths, 40.0)
     ev = events(tmp_path / "run")
-    held = [e for e in ev if e["event"] == "separation_hold"]
-    assert {e["vehicle"] for e in held} == {1, 2} and all(e["distance"] > 1.0 for e in held) and len(held) <= 4
-    assert {e["vehicle"] for e in ev if e["event"] == "separation_offboard"} >= {2}
+    took = [e for e in ev if e["event"] == "separation_offboard"]
+    assert [sorted(e["vehicles"]) for e in took] == [[1, 2]] and took[0]["distance"] > 2.0, took
     assert not [e for e in ev if e["event"] in ("autopilot_failsafe", "pilot_takeover", "vehicle_out")]
+    assert sorted(next(e for e in ev if e["event"] == "lanes_flown")["vehicles"]) == [3]
     _, a = read_ts(tmp_path / "run")
     P = np.stack([a[:, [3 + 4 * i, 4 + 4 * i]] for i in range(3)], 1)
-    assert min(min_separation(p) for p in P) >= 0.5
+    assert min(min_separation(p) for p in P) >= 0.5          # d_ca (0.73 m measured: head-on at 5 m/s each)
     assert s["outcome"] == "completed"
 
 
