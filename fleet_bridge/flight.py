@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import logging
 import signal
@@ -23,7 +24,7 @@ from mission.vehicle.response import OffboardResponse
 from . import planfile
 from .link import LinkError, VehicleLink
 from .live import LiveState
-from .manager import MissionManager, PreflightError
+from .manager import MissionManager, Outlets, PreflightError
 from .operator import OperatorConsole, OperatorOptions
 from .rundir import RunRecorder
 
@@ -239,12 +240,12 @@ async def _connect_and_fly(sc: Scenario, links: list[VehicleLink], frame: FieldF
                            op: OperatorConsole, risk: tuple[bool, bool], next_sortie: bool, to_plan: bool) -> dict:
     await asyncio.gather(*(ln.connect() for ln in links))
     _log_tlogs(links, tlogs, rec)
-    mgr = MissionManager(sc, links, frame, rec, settings)
-    mgr.telemetry = telemetry
-    mgr.accept_risk, mgr.set_params = risk
-    op.attach(mgr)
+    outlets = Outlets(telemetry=telemetry, live=op.live, accept_risk=risk[0], set_params=risk[1])
     if latest is not None:     # a new sortie starts on the ground; a resumed flight may find its vehicles aloft
-        mgr.resuming, mgr.t_offset, mgr.sortie = not next_sortie, float(latest["t"]), rec.sortie
+        outlets = dataclasses.replace(outlets, resuming=not next_sortie, t_offset=float(latest["t"]),
+                                      sortie=rec.sortie)
+    mgr = MissionManager(sc, links, frame, rec, settings, outlets)
+    op.attach(mgr)
     if on_manager:
         on_manager(mgr)
     if dry_run:

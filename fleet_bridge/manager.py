@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -37,13 +38,26 @@ if TYPE_CHECKING:
     from .live import LiveState
     from .mqtt import Telemetry
 
-__all__ = ["MissionManager", "PreflightError"]
+__all__ = ["MissionManager", "Outlets", "PreflightError"]
 
+
+
+@dataclass(frozen=True)
+class Outlets:
+    """How a flight is run beyond its mission and settings, fixed when the manager is made."""
+
+    telemetry: Telemetry | None = None      # live MQTT telemetry when a broker is set
+    live: LiveState | None = None           # the operator's web view and status line
+    accept_risk: bool = False               # risky autopilot settings refuse (True: they warn)
+    set_params: bool = False                # risky settings are written with the recommended values
+    t_offset: float = 0.0                   # mission time already flown (a resumed mission or a next sortie)
+    resuming: bool = False                  # an interrupted flight resumed (its vehicles may be aloft)
+    sortie: int = 1                         # which battery load of the mission this is (fly --continue)
 
 
 class MissionManager:
     def __init__(self, sc: Scenario, links: list[VehicleLink], frame: FieldFrame, recorder: RunRecorder,
-                 settings: FlightConfig | None = None):
+                 settings: FlightConfig | None = None, outlets: Outlets | None = None):
         self.sc = sc
         self.m = sc.mission
         self.frame = frame
@@ -61,13 +75,10 @@ class MissionManager:
         self.t0: float | None = None            # the first reference's vehicle time at the coverage start
         self._t0s: dict[int, float] = {}        # every vehicle's own time then: PX4 instances' clocks differ
         self.ticks = 0
-        self.telemetry: Telemetry | None = None       # live MQTT telemetry when a broker is set
-        self.live: LiveState | None = None            # the operator's web view and status line
-        self.accept_risk = False                      # risky autopilot settings refuse (True: they warn)
-        self.set_params = False                       # risky settings are written with the recommended values
-        self.t_offset = 0.0                           # mission time already flown (a resumed mission)
-        self.resuming = False
-        self.sortie = 1                               # which battery load of the mission this is (fly --continue)
+        o = outlets or Outlets()
+        self.telemetry, self.live = o.telemetry, o.live
+        self.accept_risk, self.set_params = o.accept_risk, o.set_params
+        self.t_offset, self.resuming, self.sortie = o.t_offset, o.resuming, o.sortie
         self.plan: SortiePlan | None = None           # the sorties the batteries allow (preflight)
         self._sortie_over = False                     # this sortie's coverage time ran out before the mission's
         self._no_vehicles = False                     # the coverage ended because no vehicle was left to fly it

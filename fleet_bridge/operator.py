@@ -66,9 +66,9 @@ class OperatorConsole:
         return self
 
     def attach(self, manager: MissionManager) -> None:
-        """The manager exists once the vehicles answered: commands and vehicle reports go through it."""
+        """The manager exists once the vehicles answered (made with this console's ``live``): commands and
+        vehicle reports go through it."""
         self.manager = manager
-        manager.live = self.live
         self._tasks.append(asyncio.create_task(self._feed()))
 
     async def _feed(self) -> None:
