@@ -9,6 +9,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
 from mission.coverage.paths import PathFollower
+from mission.coverage.rows import least_distance
 from mission.frames import FieldFrame
 
 from .autopilots import Role
@@ -41,14 +42,6 @@ def _stop(mb: Member, brake: float) -> np.ndarray:
     return mb.p + mb.v * (HOLD_DELAY_S + float(np.hypot(*mb.v)) / (2.0 * brake))
 
 
-def _least(r0: np.ndarray, r1: np.ndarray) -> float:
-    """The least distance of two vehicles whose offset goes from r0 to r1 in a straight line."""
-    e = r1 - r0
-    ee = float(e @ e)
-    k = min(max(-float(r0 @ e) / ee, 0.0), 1.0) if ee > 0.0 else 0.0
-    return float(np.hypot(*(r0 + k * e)))
-
-
 async def watch(crew: Crew, steering: Steering, need: float, brake: float, follower: PathFollower | None) -> bool:
     """One coverage tick's watch over the vehicles that fly their lanes as missions. Both of a pair closing in
     that would come within ``need`` + SEPARATE_M of each other braking (at ``brake`` m/s2, from now) go on in
@@ -65,7 +58,7 @@ async def watch(crew: Crew, steering: Steering, need: float, brake: float, follo
         for o in crew.flying():
             d = float(np.hypot(*(mb.p - o.p)))
             if o is mb or float((mb.p - o.p) @ (mb.v - o.v)) >= 0.0 or \
-                    _least(mb.p - o.p, _stop(mb, brake) - _stop(o, brake)) >= need + SEPARATE_M:
+                    least_distance(*(mb.p - o.p), *(_stop(mb, brake) - _stop(o, brake))) >= need + SEPARATE_M:
                 continue
             pair = [v for v in (mb, o) if v.flies is Role.MISSION]
             for v in pair:

@@ -142,8 +142,8 @@ def barrier_rows(p: np.ndarray, u_nom: np.ndarray, terms: Terms, setting: Settin
     return out
 
 
-@njit(cache=True)
-def _least_distance(rx: float, ry: float, ax: float, ay: float) -> float:
+@njit("f8(f8, f8, f8, f8)", cache=True)      # typed: the lane-mission watch calls it from Python too
+def least_distance(rx: float, ry: float, ax: float, ay: float) -> float:
     """The least |r| on the segment from r to a (at least 1e-9)."""
     ex, ey = ax - rx, ay - ry
     ee = ex * ex + ey * ey
@@ -173,7 +173,7 @@ def _neighbour_demands(rel: np.ndarray, ahead: np.ndarray, D: np.ndarray, Ddot: 
     n, k = D.shape
     for i in range(n):
         for q in range(k):
-            d = _least_distance(rel[i, q, 0], rel[i, q, 1], ahead[i, q, 0], ahead[i, q, 1])
+            d = least_distance(rel[i, q, 0], rel[i, q, 1], ahead[i, q, 0], ahead[i, q, 1])
             out[i, q] = _demand(d, D[i, q], Ddot[i, q], gain[i, q], alone[i, q], brake, inner)
 
 
@@ -190,7 +190,7 @@ def _pair_rows(p: np.ndarray, now: np.ndarray, d_ca: float, gain: float, brake: 
         for j in range(n):
             if j != i:
                 rx, ry = now[i, 0] - now[j, 0], now[i, 1] - now[j, 1]
-                d = _least_distance(rx, ry, p[i, 0] - p[j, 0], p[i, 1] - p[j, 1])
+                d = least_distance(rx, ry, p[i, 0] - p[j, 0], p[i, 1] - p[j, 1])
                 r = max(math.hypot(rx, ry), 1e-9)
                 normal[i, q, 0], normal[i, q, 1] = rx / r, ry / r
                 bound[i, q] = _demand(d, d_ca, 0.0, gain, 1.0, brake, inner)
