@@ -22,10 +22,11 @@ from fleet_bridge.link import LinkError
 from fleet_bridge.mavlink_link import MavlinkLink
 from fleet_bridge.mavsdk_link import MavsdkLink
 from fleet_bridge.px4_sitl import Px4Fleet
-from mission.config import load_mission
+from mission.config import FlightConfig, load_mission
+from mission.coverage.metrics import min_separation
 
 from .relay import LinkRelay
-from .test_bridge import SMALL, events, phases
+from .test_bridge import SMALL, events, phases, read_ts
 from .test_px4 import _read
 
 PACKAGE = os.environ.get("FLEET_BRIDGE_ARDUPILOT_SITL", "")
@@ -38,7 +39,7 @@ pytestmark = pytest.mark.skipif(not PACKAGE or not Path(PACKAGE).exists(),
 SITL = pytest.mark.xdist_group("px4-ports")
 M = mavutil.mavlink
 API, GCS = 15540, 15570     # off PX4's ports unless a test says otherwise
-LOITER = 5
+AUTO, GUIDED, LOITER = 3, 4, 5
 
 
 def small_mission(seconds: float):
@@ -197,6 +198,52 @@ async def test_fly_ardupilot_vehicles_in_guided_a_pilot_taking_one_a_link_lost_o
     assert ending["vehicles"] == [1], ending           # the bridge lands its own only
     assert s["J_final_fraction"] < 0.5
     assert s["min_separation"] > m.controller.d_ca
+
+
+def _flown(tlog: Path) -> tuple[list[int], list[int]]:
+    """The autopilot's modes in turn (HEARTBEAT custom_mode) and the mission items it reported reached."""
+    conn = mavutil.mavlink_connection(str(tlog))
+    modes: list[int] = []
+    reached: list[int] = []
+    while (m := conn.recv_match(type=["HEARTBEAT", "MISSION_ITEM_REACHED"])) is not None:
+        if m.get_type() == "MISSION_ITEM_REACHED":
+            reached.append(m.seq)
+        elif m.type != M.MAV_TYPE_GCS and (not modes or modes[-1] != m.custom_mode):
+            modes.append(m.custom_mode)
+    conn.close()
+    return modes, reached
+
+
+@SITL
+async def test_lanes_flown_as_ardupilot_auto_missions(tmp_path):
+    """plan.execution = "mission" on three ArduCopter vehicles at 2x: each one's survey lanes uploaded (its home
+    as item 0) before it arms, flown in AUTO to the last waypoint, then GUIDED for the rest, and landed; the
+    bridge covering from the positions reported meanwhile. ArduCopter loitering in AUTO at its mission's end
+    is not taken for a takeover or a failsafe."""
+    m = load_mission(preset="ifac2022", overrides={**SMALL, "plan": {"planner": "survey", "execution": "mission"}})
+    out = tmp_path / "run"
+    with ArduCopterFleet(PACKAGE, start_homes(m), tmp_path / "ap", speedup=2.0, api_port=API, gcs_port=GCS):
+        s = await fly(FlyRequest(m, urls(3), out, "pymavlink", settings=FlightConfig(end_fraction=0.0,
+                                                                                     time_limit=50.0),
+                                 accept_risk=True))
+    ev = events(out)
+    kinds = [e["event"] for e in ev]
+    up = next(e for e in ev if e["event"] == "mission_upload")
+    assert len(up["report"]) == 3 and all(r["ok"] for r in up["report"]), up
+    assert kinds.index("mission_upload") < kinds.index("arming") < kinds.index("mission_start") \
+        < kinds.index("lanes_flown"), kinds
+    assert not [e for e in ev if e["event"] in ("pilot_takeover", "autopilot_failsafe", "vehicle_out",
+                                                 "separation_offboard")]
+    n_items = int(up["report"][0]["detail"].split()[0])
+    for k in (1, 2, 3):
+        modes, reached = _flown(out / "tlogs" / f"vehicle_{k}.tlog")
+        assert modes[modes.index(AUTO) + 1] == GUIDED, modes        # the lanes in AUTO, then the bridge's
+        assert max(reached) == n_items - 1, (k, reached)             # every waypoint, to the last one
+        assert phases(out, k)[-1] == "landed"
+    _, a = read_ts(out)
+    P = np.stack([a[:, [3 + 4 * i, 4 + 4 * i]] for i in range(3)], 1)
+    assert min(min_separation(p) for p in P) >= m.controller.d_ca
+    assert s["J_final_fraction"] < 0.5          # 0.08 measured at 60 s
 
 
 @SITL
