@@ -10,6 +10,7 @@ float values (PX4 sends their bytes).
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from enum import Enum
 
@@ -44,11 +45,20 @@ class Family:
                                                     # SET_MESSAGE_INTERVAL with NaN there; to PX4 NaN is "as is")
     names: dict[int, str] | None = None             # custom_mode -> name (None: PX4's main/sub encoding)
     mission_home: bool = False                      # a mission's item 0 is the home position (ArduPilot)
+    failsafes: tuple[tuple[str, str], ...] = ()     # (STATUSTEXT pattern, the failsafe it names)
 
     def mode_name(self, custom_mode: int) -> str:
         if self.names is None:
             return px4_mode_name(custom_mode)
         return self.names.get(custom_mode, f"MODE_{custom_mode}")
+
+    def failsafe(self, said: list[str]) -> str | None:
+        """The failsafe the autopilot's recent warnings name (the latest that names one), or None."""
+        for text in reversed(said):
+            for pattern, cause in self.failsafes:
+                if re.search(pattern, text):
+                    return cause
+        return None
 
     def is_(self, mode: str, *roles: Role) -> bool:
         """``mode`` plays one of ``roles``."""
@@ -62,7 +72,8 @@ PX4 = Family(
            Role.PILOT: ("POSCTL", "ALTCTL", "MANUAL", "STABILIZED", "ACRO")},
     asks={Role.OFFBOARD: (MAIN_OFFBOARD, 0), Role.HOLD: (MAIN_AUTO, SUB_LOITER),
           Role.MISSION: (MAIN_AUTO, SUB_MISSION)},
-    bytewise_params=True, takeoff_needs_mode=False, takeoff_alt_relative=False, unused_param=math.nan)
+    bytewise_params=True, takeoff_needs_mode=False, takeoff_alt_relative=False, unused_param=math.nan,
+    failsafes=((r"^Geofence", "fence"),))     # PX4 SIH, measured; its other failsafes say "Failsafe activated"
 
 ARDUCOPTER_MODES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL",
                     7: "CIRCLE", 9: "LAND", 11: "DRIFT", 13: "SPORT", 14: "FLIP", 15: "AUTOTUNE", 16: "POSHOLD",
@@ -70,6 +81,13 @@ ARDUCOPTER_MODES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUI
                     22: "FLOWHOLD", 23: "FOLLOW", 24: "ZIGZAG", 25: "SYSTEMID", 26: "AUTOROTATE", 27: "AUTO_RTL",
                     28: "TURTLE"}
 AUTO, GUIDED, BRAKE = 3, 4, 17
+# What ArduCopter says as a failsafe acts (the strings of the SITL build beside the project, 4.x: "%s Failsafe"
+# for the GCS, radio and dead-reckoning ones, then the action; the "... Cleared" that ends one names nothing)
+ARDUCOPTER_FAILSAFES = (
+    (r"^GCS Failsafe(?! Cleared)", "gcs"), (r"^Radio Failsafe(?! Cleared)", "radio"),
+    (r"^Dead Reckoning Failsafe", "dead_reckoning"), (r"^EKF Failsafe(?! Cleared)|^EKF variance", "ekf"),
+    (r"^Battery failsafe|^Battery \d+ is (low|critical)", "battery"), (r"^Geofence Breach|^Vehicle breaching", "fence"),
+    (r"^Failsafe: Terrain", "terrain"), (r"^Crash: Disarming", "crash"))
 
 ARDUCOPTER = Family(
     "ArduCopter", mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
@@ -79,7 +97,7 @@ ARDUCOPTER = Family(
                         "ZIGZAG")},
     asks={Role.OFFBOARD: (GUIDED, 0), Role.HOLD: (BRAKE, 0), Role.MISSION: (AUTO, 0)},
     bytewise_params=False, takeoff_needs_mode=True, takeoff_alt_relative=True, unused_param=0.0,
-    names=ARDUCOPTER_MODES, mission_home=True)
+    names=ARDUCOPTER_MODES, mission_home=True, failsafes=ARDUCOPTER_FAILSAFES)
 
 FAMILIES = {f.autopilot: f for f in (PX4, ARDUCOPTER)}
 

@@ -239,7 +239,8 @@ class Crew:
         detail = (f"after a bridge stall of {self.last_tick_gap:.2f} s without setpoints: the autopilot's "
                   "offboard-loss failsafe, caused by the bridge") if stall else \
             "the vehicle left OFFBOARD without the bridge asking: it is no longer commanded"
-        self.event(kind, vehicle=st.sysid, mode=st.mode, bridge_stall=stall, detail=detail, autopilot_says=said)
+        self.event(kind, vehicle=st.sysid, mode=st.mode, bridge_stall=stall, detail=detail, autopilot_says=said,
+                   **({} if kind == "pilot_takeover" else {"cause": st.family.failsafe(said)}))
         mb.life.to(Phase.PILOT if kind == "pilot_takeover" else Phase.FAILSAFE, f"handed over: {kind} ({st.mode})")
 
     def returned(self) -> None:
@@ -254,6 +255,8 @@ class Crew:
                     or st.heartbeat_wall <= mb.life.history[-1][1]:
                 continue
             whose = Phase.LANDED if not st.armed else Phase.PILOT if st.in_role(Role.PILOT) else Phase.FAILSAFE
+            said = st.warnings(since=mb.life.history[-1][1])
             self.event("vehicle_back", vehicle=st.sysid, mode=st.mode, armed=st.armed, height=round(st.height, 2),
-                       detail="it reports again: no longer commanded")
+                       detail="it reports again: no longer commanded", autopilot_says=said,
+                       **({"cause": st.family.failsafe(said)} if whose is Phase.FAILSAFE else {}))
             mb.life.to(whose, f"back in {st.mode}" + ("" if st.armed else ", disarmed"))

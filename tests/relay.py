@@ -10,7 +10,8 @@ import time
 class LinkRelay:
     """The autopilot sends to ``vehicle_port`` (PX4 SITL instance i: 14540 + i); the bridge listens on
     ``bridge_port`` and its replies go back to wherever the autopilot sent from. ``drop(seconds)`` loses
-    every datagram both ways for that long."""
+    every datagram both ways for that long; ``drop(seconds, up=False)`` only the bridge's to the autopilot (a
+    ground station's transmitter failing, its receiver not)."""
 
     def __init__(self, vehicle_port: int, bridge_port: int):
         self.bridge = ("127.0.0.1", bridge_port)
@@ -22,13 +23,14 @@ class LinkRelay:
             s.settimeout(0.05)
         self.vehicle: tuple[str, int] | None = None
         self.dropping_until = 0.0
+        self.dropping_up = True          # the autopilot's datagrams to the bridge dropped too
         self.dropped = 0
         self._stop = threading.Event()
         self._threads = [threading.Thread(target=self._pump, args=(a, b), daemon=True)
                          for a, b in ((self.up, self.down), (self.down, self.up))]
 
-    def drop(self, seconds: float) -> None:
-        self.dropping_until = time.monotonic() + seconds
+    def drop(self, seconds: float, up: bool = True) -> None:
+        self.dropping_until, self.dropping_up = time.monotonic() + seconds, up
 
     def _pump(self, src: socket.socket, dst: socket.socket) -> None:
         while not self._stop.is_set():
@@ -38,7 +40,7 @@ class LinkRelay:
                 continue
             if src is self.up:
                 self.vehicle = addr
-            if time.monotonic() < self.dropping_until:
+            if time.monotonic() < self.dropping_until and (src is self.down or self.dropping_up):
                 self.dropped += 1
                 continue
             target = self.bridge if src is self.up else self.vehicle

@@ -200,6 +200,35 @@ async def test_fly_ardupilot_vehicles_in_guided_a_pilot_taking_one_a_link_lost_o
     assert s["min_separation"] > m.controller.d_ca
 
 
+@SITL
+async def test_ardupilot_gcs_failsafe_when_the_bridge_is_no_longer_heard(tmp_path):
+    """One ArduCopter vehicle at 2x, flown with --set-params (FS_GCS_ENABLE 5, Land). During coverage the
+    bridge's transmissions stop reaching it (its telemetry still arrives): FS_GCS_TIMEOUT later ArduCopter says
+    "GCS Failsafe" and lands on its own. The bridge, still hearing it, reports an autopilot failsafe named
+    "gcs" and never commands it again."""
+    m = load_mission(preset="ifac2022", overrides={**SMALL, "fleet": {"start": [[8.0, 2.0]]},
+                                                    "run": {"duration": 40.0}})
+    bridge = API + 10
+    out = tmp_path / "run"
+    with ArduCopterFleet(PACKAGE, start_homes(m), tmp_path / "ap", speedup=2.0, api_port=API, gcs_port=GCS), \
+            LinkRelay(API, bridge) as relay:
+        task = asyncio.create_task(fly(FlyRequest(m, [f"udpin://127.0.0.1:{bridge}"], out, "pymavlink",
+                                                  set_params=True)))
+        while not task.done():
+            await asyncio.sleep(0.2)
+            if relay.dropped == 0 and any(e["event"] == "coverage_start" for e in events(out)):
+                await asyncio.sleep(2.0)
+                relay.drop(30.0, up=False)          # 60 s of its time: it will not hear the bridge again
+        s = await task
+    ev = events(out)
+    fs = [e for e in ev if e["event"] == "autopilot_failsafe"]
+    assert len(fs) == 1 and fs[0]["vehicle"] == 1 and fs[0]["mode"] == "LAND", fs
+    assert fs[0]["cause"] == "gcs" and any("GCS Failsafe" in t for t in fs[0]["autopilot_says"]), fs
+    ph = phases(out, 1)
+    assert ph[ph.index("in_coverage"):] == ["in_coverage", "failsafe"], ph     # never lost, left to its autopilot
+    assert s["vehicles"]["1"]["phase"] == "failsafe"
+
+
 def _flown(tlog: Path) -> tuple[list[int], list[int]]:
     """The autopilot's modes in turn (HEARTBEAT custom_mode) and the mission items it reported reached."""
     conn = mavutil.mavlink_connection(str(tlog))

@@ -233,6 +233,7 @@ async def test_a_breach_hands_the_vehicle_to_its_autopilot_named(tmp_path):
     fs = [e for e in events(tmp_path) if e["event"] == "autopilot_failsafe"]
     assert len(fs) == 1 and fs[0]["vehicle"] == 1 and fs[0]["mode"] == "HOLD"
     assert fs[0]["autopilot_says"] == ["Geofence: approaching or outside geofence", "Failsafe activated"]
+    assert fs[0]["cause"] == "fence"
     v = fleets[0].vehicles[0].model
     assert v.mode is Mode.HOLD and v.armed and not v.landed
     assert s["outcome"] == "completed"
