@@ -46,6 +46,8 @@ class Family:
     names: dict[int, str] | None = None             # custom_mode -> name (None: PX4's main/sub encoding)
     mission_home: bool = False                      # a mission's item 0 is the home position (ArduPilot)
     failsafes: tuple[tuple[str, str], ...] = ()     # (STATUSTEXT pattern, the failsafe it names)
+    camera_component: int = mav.MAV_COMP_ID_CAMERA  # who takes MAV_CMD_IMAGE_START_CAPTURE: a MAVLink camera
+                                                    # (PX4), or the autopilot's own camera driver (ArduPilot)
 
     def mode_name(self, custom_mode: int) -> str:
         if self.names is None:
@@ -97,7 +99,8 @@ ARDUCOPTER = Family(
                         "ZIGZAG")},
     asks={Role.OFFBOARD: (GUIDED, 0), Role.HOLD: (BRAKE, 0), Role.MISSION: (AUTO, 0)},
     bytewise_params=False, takeoff_needs_mode=True, takeoff_alt_relative=True, unused_param=0.0,
-    names=ARDUCOPTER_MODES, mission_home=True, failsafes=ARDUCOPTER_FAILSAFES)
+    names=ARDUCOPTER_MODES, mission_home=True, failsafes=ARDUCOPTER_FAILSAFES,
+    camera_component=mav.MAV_COMP_ID_AUTOPILOT1)      # AP_Camera (CAM1_TYPE): it answers and reports photos
 
 FAMILIES = {f.autopilot: f for f in (PX4, ARDUCOPTER)}
 

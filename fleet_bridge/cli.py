@@ -246,6 +246,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--speedup", type=float, default=1.0, help="simulation speed over real time (ArduPilot's own)")
     p.add_argument("--first-instance", type=int, default=0, metavar="K",
                    help="number the instances from K (system id K+1, UDP 14540+K): beside PX4 SITL instances 0..K-1")
+    p.add_argument("--camera", action="store_true", help="a camera on each (CAM1_TYPE 1): photos reported as "
+                                                         "CAMERA_FEEDBACK")
     p.add_argument("--workdir", help="instances' working directories (default: a temporary folder, removed)")
     p.set_defaults(func=cmd_ardupilot_sitl)
 

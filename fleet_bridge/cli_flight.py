@@ -161,7 +161,8 @@ def cmd_ardupilot_sitl(args: argparse.Namespace) -> int:
         raise InputError(f"--vehicles {args.vehicles} from --first-instance {args.first_instance}: instances 0..9 "
                          "(the ports of PX4 SITL's 10)")
     return _run_sitl(ArduCopterFleet(args.package, spaced_homes(args.vehicles, home_arg(args.home), args.spacing),
-                                     args.workdir, speedup=args.speedup, first=args.first_instance), "ArduCopter",
+                                     args.workdir, speedup=args.speedup, first=args.first_instance,
+                                     camera=args.camera), "ArduCopter",
                      args.first_instance)
 
 

@@ -30,6 +30,11 @@ def virtual_name(vehicle: int, index: int) -> str:
     return f"vehicle{vehicle}_{index:05d}.jpg"
 
 
+def camera_name(vehicle: int, index: int) -> str:
+    """A photo of a camera that reports no file name (ArduPilot's CAMERA_FEEDBACK): by vehicle and number."""
+    return f"vehicle{vehicle}_camera_{index:05d}.jpg"
+
+
 def write_images(run: Path, ph: Photos, files: list[str], geo: list[tuple[float, float, float]]) -> None:
     """images.csv and geo.txt: one row per photo, with its file name and (lat, lon, alt)."""
     with open(run / "images.csv", "w", newline="") as f, open(run / "geo.txt", "w") as g:

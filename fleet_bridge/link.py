@@ -55,6 +55,26 @@ class MissionItem:
     alt: float = 0.0
 
 
+FEEDBACK_NOT_PHOTO = (1, 2)   # CAMERA_FEEDBACK flags: video, bad exposure (ardupilotmega's CAMERA_FEEDBACK_FLAGS)
+
+
+@dataclass(frozen=True)
+class Capture:
+    """A photo the vehicle's camera reported: PX4's MAVLink camera component (CAMERA_IMAGE_CAPTURED) or
+    ArduPilot's own camera driver (CAMERA_FEEDBACK, no file name: the camera's card names its files)."""
+
+    t_boot: float                     # s, vehicle time
+    lat: float
+    lon: float
+    alt_amsl: float
+    index: int                        # 0 for the camera's first photo
+    yaw_deg: float
+    pitch_deg: float
+    roll_deg: float
+    file: str
+    camera_attitude: bool = True      # the angles are the camera's (else the vehicle's: ArduPilot's feedback)
+
+
 @dataclass
 class VehicleState:
     sysid: int
@@ -85,7 +105,7 @@ class VehicleState:
     updated: asyncio.Event = field(default_factory=asyncio.Event)
     rejected_positions: int = 0       # positions whose vehicle time jumped (a spoofer, a reboot): not believed
     texts: deque = field(default_factory=lambda: deque(maxlen=20))   # (severity, STATUSTEXT, clock()) of the autopilot
-    captures: deque = field(default_factory=lambda: deque(maxlen=10_000))  # CAMERA_IMAGE_CAPTURED, not yet taken
+    captures: deque[Capture] = field(default_factory=lambda: deque(maxlen=10_000))  # not yet taken
     mission_seq: int = -1             # MISSION_CURRENT seq: the item the autopilot's mission flies to
     mission_reached: int = -1         # the last item MISSION_ITEM_REACHED reported
     mission_complete: bool = False    # MISSION_CURRENT mission_state COMPLETE, where the autopilot reports it
@@ -183,10 +203,23 @@ class VehicleState:
         elif name == "HOME_POSITION":
             self.home = (f["latitude"] * 1e-7, f["longitude"] * 1e-7, f["altitude"] / 1000.0)
             self.home_local = (f["x"], f["y"], f["z"])
-        elif name == "CAMERA_IMAGE_CAPTURED" and f.get("capture_result") == 1:
-            self.captures.append(f)
+        elif name in ("CAMERA_IMAGE_CAPTURED", "CAMERA_FEEDBACK"):
+            self._photo(name, f)
         elif name in ("MISSION_CURRENT", "MISSION_ITEM_REACHED"):
             self._mission_progress(name, f)
+
+    def _photo(self, name: str, f: dict) -> None:
+        if name == "CAMERA_IMAGE_CAPTURED":
+            if f.get("capture_result") == 1:
+                self.captures.append(Capture(f["time_boot_ms"] / 1000.0, f["lat"] * 1e-7, f["lon"] * 1e-7,
+                                             f["alt"] / 1000.0, int(f["image_index"]), *euler_deg(f["q"]),
+                                             mavlink_text(f["file_url"])))
+        elif f.get("flags") not in FEEDBACK_NOT_PHOTO and self.t is not None:
+            # ArduPilot's CAMERA_FEEDBACK: no boot time in it, so the last position's (it is sent as the camera
+            # fires); its img_idx counts from 1
+            self.captures.append(Capture(self.t, f["lat"] * 1e-7, f["lng"] * 1e-7, float(f["alt_msl"]),
+                                         int(f["img_idx"]) - 1, float(f["yaw"]) % 360.0, float(f["pitch"]),
+                                         float(f["roll"]), "", camera_attitude=False))
 
     def _mission_progress(self, name: str, f: dict) -> None:
         if name == "MISSION_CURRENT":

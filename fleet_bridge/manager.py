@@ -27,9 +27,10 @@ from mission.scenario import Scenario
 from . import coverage_faults, landing, lane_mission, preflight, takeoff
 from .autopilots import Role
 from .crew import Crew, Member
+from .images import camera_name
 from .lane_mission import lane_items
 from .lifecycle import Outcome, Phase, outcome
-from .link import LinkError, MissionItem, VehicleLink, clock, euler_deg, mavlink_text
+from .link import LinkError, MissionItem, VehicleLink, clock
 from .preflight import PreflightError
 from .rundir import RunRecorder
 from .steering import Steering
@@ -263,13 +264,16 @@ class MissionManager:
         for mb in self.fleet:
             caps = mb.st.captures
             while caps:
-                f = caps.popleft()
+                c = caps.popleft()
                 if not self._t0s:
                     continue                    # before the coverage started: not the mission's photos
-                yaw, pitch, roll = euler_deg(f["q"])
-                self.rec.capture(mb.index + 1, int(f["image_index"]) + 1,
-                                 self.t_offset + self._elapsed(mb, f["time_boot_ms"] / 1000.0), f["lat"] * 1e-7,
-                                 f["lon"] * 1e-7, f["alt"] / 1000.0, yaw, pitch, roll, mavlink_text(f["file_url"]))
+                # the vehicle's attitude only (ArduPilot): a camera fixed to it at the mission's pitch (as the
+                # replay of its DataFlash CAM takes it)
+                pitch = c.pitch_deg if c.camera_attitude or self.m.camera is None else \
+                    c.pitch_deg + self.m.camera.pitch_deg - 90.0
+                self.rec.capture(mb.index + 1, c.index + 1, self.t_offset + self._elapsed(mb, c.t_boot), c.lat,
+                                 c.lon, c.alt_amsl, c.yaw_deg, pitch, c.roll_deg,
+                                 c.file or camera_name(mb.index + 1, c.index + 1))
 
     # -- the coverage loop -----------------------------------------------------------
     def _controller(self, alive: tuple[int, ...]) -> CoverageController:

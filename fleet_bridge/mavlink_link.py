@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
 
+from pymavlink.dialects.v20 import ardupilotmega
 from pymavlink.dialects.v20 import common as mav
 
 from .autopilots import ARDUCOPTER, Role
@@ -61,7 +62,7 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
         self.scheme, self.host, self.port = parse_udp(url)
         self.remote = (self.host, self.port) if self.scheme == "udpout" else None
         self.tx = mav.MAVLink(self, srcSystem=255, srcComponent=190)
-        self.rx = mav.MAVLink(None)
+        self.rx = ardupilotmega.MAVLink(None)     # common's superset: ArduPilot's CAMERA_FEEDBACK parses too
         self.rx.robust_parsing = True
         if signing_key is not None:
             secure(self.tx, signing_key)
@@ -224,10 +225,11 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
         await self._mode(Role.OFFBOARD)
 
     async def start_capture(self, interval_s: float) -> None:
-        await self.command(mav.MAV_CMD_IMAGE_START_CAPTURE, 0, interval_s, 0, component=CAMERA_ID)
+        await self.command(mav.MAV_CMD_IMAGE_START_CAPTURE, 0, interval_s, 0,
+                           component=self.state.family.camera_component)
 
     async def stop_capture(self) -> None:
-        await self.command(mav.MAV_CMD_IMAGE_STOP_CAPTURE, 0, component=CAMERA_ID)
+        await self.command(mav.MAV_CMD_IMAGE_STOP_CAPTURE, 0, component=self.state.family.camera_component)
 
     async def trigger_distance(self, distance_m: float) -> None:
         await self.command(mav.MAV_CMD_DO_SET_CAM_TRIGG_DIST, distance_m, 0, 1 if distance_m > 0 else 0)

@@ -35,7 +35,7 @@ from mission.errors import FleetBridgeError
 from mission.frames import FieldFrame
 from mission.sources import scenario_for
 
-from .link import euler_deg, mavlink_text
+from .link import FEEDBACK_NOT_PHOTO, euler_deg, mavlink_text
 from .rundir import RunRecorder, read_timeseries
 
 MAX_GAP = 1.0
@@ -168,6 +168,8 @@ class _TlogReader:
             self.fix[sid] = m.fix_type
         elif kind == "CAMERA_IMAGE_CAPTURED":
             self._photo(sid, m)
+        elif kind == "CAMERA_FEEDBACK":
+            self._feedback(sid, m)
         else:
             self._position(sid, m, float(getattr(m, "_timestamp", 0.0) or 0.0))
 
@@ -177,6 +179,15 @@ class _TlogReader:
         self.photos.setdefault(sid, []).append({
             "t": m.time_boot_ms / 1000.0 + self.offset.get(sid, 0.0), "lat": m.lat * 1e-7, "lon": m.lon * 1e-7,
             "alt": m.alt / 1000.0, "q": list(m.q), "index": m.image_index + 1, "file": mavlink_text(m.file_url)})
+
+    def _feedback(self, sid: int, m: Any) -> None:
+        """ArduPilot's photo: at the last position's time (it has no boot time), the vehicle's attitude."""
+        if m.flags in FEEDBACK_NOT_PHOTO or sid not in self.boot or not valid_fix([m.lat * 1e-7], [m.lng * 1e-7])[0]:
+            return
+        self.photos.setdefault(sid, []).append({
+            "t": self.boot[sid] + self.offset.get(sid, 0.0), "lat": m.lat * 1e-7, "lon": m.lng * 1e-7,
+            "alt": float(m.alt_msl), "q": [np.nan] * 4, "euler": (float(m.yaw) % 360, float(m.pitch) - 90.0,
+                                                                 float(m.roll)), "index": int(m.img_idx), "file": ""})
 
     def _position(self, sid: int, m: Any, t_log: float) -> None:
         tb = m.time_boot_ms / 1000.0
@@ -244,7 +255,7 @@ def read_tlog(path: Path) -> list[Track]:
     while True:
         try:
             m = log.recv_match(type=["GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "HOME_POSITION", "GPS_RAW_INT",
-                                     "CAMERA_IMAGE_CAPTURED"])
+                                     "CAMERA_IMAGE_CAPTURED", "CAMERA_FEEDBACK"])
         except Exception:
             break
         if m is None:
@@ -416,7 +427,8 @@ def replay(paths: list[str | Path], out: str | Path, mission: Mission | None = N
         for kind, fields in tr.notes:
             rec.event(kind, **fields)
         for ph in tr.photos:
-            if "euler" in ph:        # DataFlash CAM: the vehicle's attitude; a nadir camera's pitch is -90 from it
+            if "euler" in ph:        # ArduPilot's CAM, CAMERA_FEEDBACK: the vehicle's attitude; a nadir camera's pitch
+                                     # is -90 from it
                 yaw, pitch, roll = ph["euler"]
             else:
                 yaw, pitch, roll = euler_deg(ph["q"]) if np.all(np.isfinite(ph["q"])) else (0.0, -90.0, 0.0)

@@ -4,6 +4,7 @@ Skipped unless FLEET_BRIDGE_ARDUPILOT_SITL names an ArduCopter SITL tree or its 
 the shared package). The instances boot at 10x until their EKF uses GPS, then fly at the speed a test asks.
 """
 import asyncio
+import csv
 import os
 import signal
 import subprocess
@@ -21,6 +22,7 @@ from fleet_bridge.flight import FlyRequest, fly, start_homes
 from fleet_bridge.link import LinkError
 from fleet_bridge.mavlink_link import MavlinkLink
 from fleet_bridge.mavsdk_link import MavsdkLink
+from fleet_bridge.replay import replay
 from fleet_bridge.px4_sitl import Px4Fleet
 from mission.config import FlightConfig, load_mission
 from mission.coverage.metrics import min_separation
@@ -248,10 +250,12 @@ async def test_lanes_flown_as_ardupilot_auto_missions(tmp_path):
     """plan.execution = "mission" on three ArduCopter vehicles at 2x: each one's survey lanes uploaded (its home
     as item 0) before it arms, flown in AUTO to the last waypoint, then GUIDED for the rest, and landed; the
     bridge covering from the positions reported meanwhile. ArduCopter loitering in AUTO at its mission's end
-    is not taken for a takeover or a failsafe."""
+    is not taken for a takeover or a failsafe. Each has a camera (CAM1_TYPE 1): started with
+    MAV_CMD_IMAGE_START_CAPTURE, its CAMERA_FEEDBACK photos recorded on the flown track, no virtual ones."""
     m = load_mission(preset="ifac2022", overrides={**SMALL, "plan": {"planner": "survey", "execution": "mission"}})
     out = tmp_path / "run"
-    with ArduCopterFleet(PACKAGE, start_homes(m), tmp_path / "ap", speedup=2.0, api_port=API, gcs_port=GCS):
+    with ArduCopterFleet(PACKAGE, start_homes(m), tmp_path / "ap", speedup=2.0, api_port=API, gcs_port=GCS,
+                         camera=True):
         s = await fly(FlyRequest(m, urls(3), out, "pymavlink", settings=FlightConfig(end_fraction=0.0,
                                                                                      time_limit=50.0),
                                  accept_risk=True))
@@ -273,6 +277,20 @@ async def test_lanes_flown_as_ardupilot_auto_missions(tmp_path):
     P = np.stack([a[:, [3 + 4 * i, 4 + 4 * i]] for i in range(3)], 1)
     assert min(min_separation(p) for p in P) >= m.controller.d_ca
     assert s["J_final_fraction"] < 0.5          # 0.08 measured at 60 s
+    assert kinds.count("camera_start") == 3 and s["photos_virtual"] == 0, kinds
+    rows = list(csv.DictReader((out / "images.csv").read_text().splitlines()))
+    assert s["photos_captured"] == len(rows) >= 3 * 40          # one a second (of its time) over 50 s
+    for k in (1, 2, 3):
+        mine = [r for r in rows if int(r["vehicle"]) == k]
+        assert [int(r["index"]) for r in mine] == list(range(1, len(mine) + 1))
+        assert mine[0]["file"] == f"vehicle{k}_camera_00001.jpg"
+        assert all(abs(float(r["pitch_deg"]) + 90.0) < 20.0 for r in mine)     # nadir, as the vehicle leans
+        for r in mine[::7]:      # on the track: within what it flies between the photo and the nearest tick
+            i = np.argmin(np.abs(a[:, 0] - float(r["t"])))
+            assert np.hypot(*(P[i, k - 1] - [float(r["x"]), float(r["y"])])) < 0.6, (k, r)
+    # the tlogs hold them too: the replay finds every photo of the coverage (and those before it)
+    again = replay(sorted((out / "tlogs").glob("*.tlog")), tmp_path / "replay", m)
+    assert again["photos_captured"] >= len(rows), again
 
 
 @SITL
