@@ -48,6 +48,7 @@ class Family:
     failsafes: tuple[tuple[str, str], ...] = ()     # (STATUSTEXT pattern, the failsafe it names)
     camera_component: int = mav.MAV_COMP_ID_CAMERA  # who takes MAV_CMD_IMAGE_START_CAPTURE: a MAVLink camera
                                                     # (PX4), or the autopilot's own camera driver (ArduPilot)
+    trajectory_setpoints: bool = True               # flown with flight.setpoint = "trajectory" (else velocity)
 
     def mode_name(self, custom_mode: int) -> str:
         if self.names is None:
@@ -100,7 +101,10 @@ ARDUCOPTER = Family(
     asks={Role.OFFBOARD: (GUIDED, 0), Role.HOLD: (BRAKE, 0), Role.MISSION: (AUTO, 0)},
     bytewise_params=False, takeoff_needs_mode=True, takeoff_alt_relative=True, unused_param=0.0,
     names=ARDUCOPTER_MODES, mission_home=True, failsafes=ARDUCOPTER_FAILSAFES,
-    camera_component=mav.MAV_COMP_ID_AUTOPILOT1)      # AP_Camera (CAM1_TYPE): it answers and reports photos
+    camera_component=mav.MAV_COMP_ID_AUTOPILOT1,      # AP_Camera (CAM1_TYPE): it answers and reports photos
+    # trajectory setpoints on its SITL: the probe mission's closest approach 0.47 m (d_ca 0.5), 4.0 m with
+    # velocity ones, and a J(40) of 0.20 against 0.09 (2026-12-18): velocity setpoints only
+    trajectory_setpoints=False)
 
 FAMILIES = {f.autopilot: f for f in (PX4, ARDUCOPTER)}
 

@@ -255,7 +255,8 @@ async def _connect_and_fly(sc: Scenario, links: list[VehicleLink], frame: FieldF
         return {"preflight": rep}
     if to_plan:     # the gate first, so that a refusal costs seconds; then the plan, the links kept alive
         await _judged(mgr, rec)
-        choice = await asyncio.to_thread(plan_for_flight, sc, settings or sc.mission.flight)
+        # the flight's own settings: its braking as the preflight found the vehicles' autopilots
+        choice = await asyncio.to_thread(plan_for_flight, sc, mgr.s)
         if choice is not None:
             log.info("%s", choice.describe(sc.mission.plan.target))
             rec.planned(choice)

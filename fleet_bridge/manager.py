@@ -63,7 +63,7 @@ class MissionManager:
         self.m = sc.mission
         self.frame = frame
         self.rec = recorder
-        self.s = settings or self.m.flight
+        self.s = (settings or self.m.flight).model_copy()    # its own: the preflight may lower brake_decel
         self.crew = Crew(links, frame, self.s, recorder, self._event_time)
         self.fleet = self.crew.fleet
         self.steering = Steering(frame, self.s, self.m.fleet.z_c, self.m.fleet.u_max)
@@ -190,9 +190,32 @@ class MissionManager:
         rep = await self.preflight()
         if not all(r["ok"] for r in rep):
             raise PreflightError(rep)
+        self._brake_as_the_vehicles_can()
         for mb in self.fleet:         # what the gate judged is heard and passed: ready
             mb.life.to(Phase.READY)
         return rep
+
+    def _brake_as_the_vehicles_can(self) -> None:
+        """The safety filter keeps pairs apart by braking at flight.brake_decel after flight.brake_delay: no
+        harder, and no sooner, than the slowest vehicle's autopilot can from u_max (ArduCopter's GUIDED:
+        WPNAV_ACCEL reached at PSC_JERK_XY, 2.0 m/s2 after 0.5 s by its defaults; PX4's MPC_ACC_HOR 3, at
+        once). Measured on ArduCopter's SITL, the probe mission's closest approach was 0.72-4.0 m without the
+        run-on and 1.7-2.6 m with it (5 flights each; d_ca + margin 1.0 m)."""
+        can = {mb.sysid: preflight.braking(mb.params, self.m.fleet.u_max) for mb in self.fleet}
+        known = [b for b in can.values() if b is not None]
+        if not known:
+            return
+        decel, delay = min(self.s.brake_decel, *(b[0] for b in known)), max(self.s.brake_delay, *(b[1] for b in known))
+        if (decel, delay) != (self.s.brake_decel, self.s.brake_delay):
+            was = (self.s.brake_decel, self.s.brake_delay)
+            self.s.brake_decel, self.s.brake_delay = decel, delay
+            self._controllers.clear()
+            self.event("braking", was={"decel": was[0], "delay_s": was[1]},
+                       value={"decel": round(decel, 3), "delay_s": round(delay, 3)},
+                       vehicles={k: None if b is None else {"decel": round(b[0], 3), "delay_s": round(b[1], 3)}
+                                 for k, b in can.items()},
+                       detail="the safety filter brakes no harder and no sooner than the slowest vehicle's "
+                              "autopilot")
 
     # -- the mission --------------------------------------------------------------
     async def run(self, judged: bool = False) -> dict:
@@ -329,6 +352,12 @@ class MissionManager:
         self.t0 = ref.st.t
         self._t0s = {mb.index: mb.st.t for mb in self.fleet if mb.st.t is not None}
         self.event("coverage_start", vehicle_time=self.t0, reference=ref.sysid)
+        if self.s.setpoint == "trajectory":
+            for mb in self.fleet:
+                if not mb.st.family.trajectory_setpoints:
+                    self.event("setpoint_velocity", vehicle=mb.sysid, autopilot=mb.st.family.name,
+                               detail="flown with velocity setpoints: its autopilot's trajectory tracking came "
+                                      "closer than d_ca (README)")
         self._step = self.sc.step()
         t_prev = 0.0
         while not self.crew.aborted.is_set():

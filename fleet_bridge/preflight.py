@@ -69,6 +69,7 @@ PX4_SETTINGS: tuple[Setting, ...] = (
             lambda _v, _u: 3.0, "Return at the critical level, land at the emergency level"),
     Setting("BAT_LOW_THR", False),
     Setting("BAT_CRIT_THR", False),
+    Setting("MPC_ACC_HOR", False, key="brake_accel"),        # the safety filter brakes no harder (braking)
     Setting("MPC_TKO_SPEED", False, key="climb_speed"),      # the sortie estimate's climb ...
     Setting("MPC_LAND_SPEED", False, key="land_speed"),      # ... and landing speeds
 )
@@ -89,6 +90,8 @@ ARDUCOPTER_SETTINGS: tuple[Setting, ...] = (
             lambda _v, u: 100 * u, "the mission's u_max (cm/s)"),
     Setting("BATT_FS_LOW_ACT", True, lambda v, _u: "a low battery only warns" if int(v) == 0 else None,
             lambda _v, _u: 2.0, "Return (RTL) at the low level"),
+    Setting("WPNAV_ACCEL", False, key="brake_accel", scale=0.01),   # GUIDED's acceleration limit ...
+    Setting("PSC_JERK_XY", False, key="brake_jerk"),                 # ... reached at this jerk (braking)
     Setting("WPNAV_SPEED_UP", False, key="climb_speed", scale=0.01),
     Setting("LAND_SPEED", False, key="land_speed", scale=0.01),
 )
@@ -97,6 +100,20 @@ ARDUCOPTER_SETTINGS: tuple[Setting, ...] = (
 def settings(family: Family) -> tuple[Setting, ...]:
     """The settings the preflight reads on a vehicle of this autopilot family."""
     return ARDUCOPTER_SETTINGS if family is ARDUCOPTER else PX4_SETTINGS
+
+
+def braking(params: dict[str, float], speed: float) -> tuple[float, float] | None:
+    """(m/s2, s): how hard a vehicle brakes from ``speed`` and how long it runs on before that, from its
+    autopilot's acceleration limit and the jerk that ramps it up (ArduCopter); None if not read. Stopping from
+    v at acceleration a reached at jerk j takes v^2/2a + v a/2j: the deceleration that stops in that distance,
+    and a run-on of a/j on top, as measured on ArduCopter's SITL (its velocity vector turns within one
+    acceleration budget, so the braking part gets less of it than the model's)."""
+    a, j = params.get("brake_accel"), params.get("brake_jerk")
+    if not a or a <= 0:
+        return None
+    if not j or j <= 0 or speed <= 0:
+        return float(a), 0.0
+    return 1.0 / (1.0 / a + a / (j * speed)), float(a / j)
 
 
 def row(check: str, ok: bool, detail: str) -> dict:

@@ -63,9 +63,11 @@ class Steering:
 
     def _local(self, mb: Member) -> Callable[[np.ndarray], tuple[float, float, float]] | None:
         """Field xy -> the vehicle's own local NED position at z_c, for trajectory setpoints (None: velocity
-        setpoints, by choice or while the vehicle has not said where home is in its local frame)."""
+        setpoints, by choice, for an autopilot flown with velocity ones only, or while the vehicle has not said
+        where home is in its local frame)."""
         st = mb.st
-        if self.s.setpoint != "trajectory" or st.home is None or st.home_local is None:
+        if self.s.setpoint != "trajectory" or not st.family.trajectory_setpoints or st.home is None \
+                or st.home_local is None:
             return None
         if mb.to_local is None or mb.to_local[0] != (st.home, st.home_local):
             # the field and the vehicle's local frame are tangent planes metres apart: one affine map (mm over

@@ -94,6 +94,7 @@ class ControllerConfig(_Model):
     # m/s2 the vehicles can brake at: no pair closes faster than it can stop before d_ca (None: at once,
     # single integrators as the paper's); a flight sets flight.brake_decel
     brake_decel: float | None = Field(None, gt=0)
+    brake_delay: float = Field(0.0, ge=0)     # s a vehicle runs on before it brakes (with brake_decel)
     nominal: Literal["zero", "centroid"] = "zero"
     nominal_max: float = Field(5.0, gt=0)
     nominal_weight: float = Field(1.0, gt=0)
@@ -187,6 +188,8 @@ class FlightConfig(_Model):
     tick_budget: float = Field(0.25, gt=0)               # s of compute per tick before it counts as an overrun
     collision_margin: float = Field(0.5, ge=0)           # m added to d_ca: real vehicles lag their setpoints ...
     brake_decel: float = Field(3.0, gt=0)                # m/s2 ... and brake at most this hard (PX4's MPC_ACC_HOR)
+    brake_delay: float = Field(0.0, ge=0)                # s ... after running on this long (the preflight may
+                                                         # raise both from the autopilots' own limits)
     obstacle_drift: float = Field(0.5, ge=0)             # m/s a silent vehicle's clearance grows by (its drift) ...
     obstacle_radius_max: float = Field(10.0, gt=0)       # ... up to this many metres
     lookahead: float = Field(0.3, ge=0)                  # s: ... so the controller steers on p + v * lookahead

@@ -22,8 +22,8 @@ from fleet_bridge.flight import FlyRequest, fly, start_homes
 from fleet_bridge.link import LinkError
 from fleet_bridge.mavlink_link import MavlinkLink
 from fleet_bridge.mavsdk_link import MavsdkLink
-from fleet_bridge.replay import replay
 from fleet_bridge.px4_sitl import Px4Fleet
+from fleet_bridge.replay import replay
 from mission.config import FlightConfig, load_mission
 from mission.coverage.metrics import min_separation
 
@@ -185,6 +185,9 @@ async def test_fly_ardupilot_vehicles_in_guided_a_pilot_taking_one_a_link_lost_o
             assert await link.get_param("FS_GCS_ENABLE", True) == 5
         finally:
             await link.close()
+    # GUIDED's limits read off the real autopilot (WPNAV_ACCEL 250 cm/s2 at PSC_JERK_XY 5): the filter brakes so
+    braking = next(e for e in ev if e["event"] == "braking")
+    assert braking["value"] == {"decel": 2.0, "delay_s": 0.5}, braking
     written = {(e["vehicle"], e["name"]): (e["was"], e["value"]) for e in ev if e["event"] == "param_set"}
     assert written[(1, "FS_GCS_ENABLE")] == (0, 5) and written[(3, "BATT_FS_LOW_ACT")] == (0, 2), written
     ph = {k: phases(out, k) for k in (1, 2, 3)}
@@ -296,13 +299,13 @@ async def test_lanes_flown_as_ardupilot_auto_missions(tmp_path):
 @SITL
 @pytest.mark.skipif(not PX4_PACKAGE or not Path(PX4_PACKAGE).exists(), reason="no PX4 SITL package")
 async def test_a_mixed_fleet_px4_and_ardupilot(tmp_path):
-    """Vehicle 1 is PX4 SIH, vehicles 2 and 3 ArduCopter, in one mission at real time: each taken off, flown
+    """Vehicles 1 and 2 are PX4 SIH, vehicle 3 ArduCopter, in one mission at real time: each taken off, flown
     and landed by its own rules."""
     m = small_mission(25.0)
     homes = start_homes(m)
-    with Px4Fleet(PX4_PACKAGE, homes[:1], tmp_path / "px4"), \
-            ArduCopterFleet(PACKAGE, homes[1:], tmp_path / "ap", speedup=1.0, first=1) as ap:
-        assert ap.n == 2
+    with Px4Fleet(PX4_PACKAGE, homes[:2], tmp_path / "px4"), \
+            ArduCopterFleet(PACKAGE, homes[2:], tmp_path / "ap", speedup=1.0, first=2) as ap:
+        assert ap.n == 1
         out = tmp_path / "run"
         s = await fly(FlyRequest(m, ["udpin://0.0.0.0:14540", "udpin://0.0.0.0:14541", "udpin://0.0.0.0:14542"],
                                  out, "pymavlink", accept_risk=True))
@@ -311,5 +314,7 @@ async def test_a_mixed_fleet_px4_and_ardupilot(tmp_path):
     assert all(ph[k][-1] == "landed" for k in (1, 2, 3)), ph
     assert s["outcome"] == "completed" and s["J_final_fraction"] < 0.6      # 25 s of coverage
     checks = {r["check"] for e in ev if e["event"] == "preflight" for r in e["report"]}
-    assert "vehicle 1 COM_OBL_RC_ACT" in checks and "vehicle 2 FS_GCS_ENABLE" in checks, sorted(checks)
+    assert {"vehicle 1 COM_OBL_RC_ACT", "vehicle 2 COM_OBL_RC_ACT", "vehicle 3 FS_GCS_ENABLE"} <= checks, \
+        sorted(checks)
+    assert "vehicle 3 COM_OBL_RC_ACT" not in checks
     assert np.isfinite(s["min_separation"]) and s["min_separation"] > m.controller.d_ca

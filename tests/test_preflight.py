@@ -98,3 +98,13 @@ def test_sorties_from_the_batteries():
     assert home.overhead_s > p.overhead_s + preflight.RETURN_EXTRA_S           # a Return at the end costs more
     assert preflight.sortie_plan(states[2:], {}, None, 0.25, BOX, 5.0, 10.0, False, 600.0) is None
     assert preflight.sortie_row(None, 0.25)["ok"]
+
+
+def test_braking_from_the_autopilots_limits():
+    """ArduCopter's GUIDED: WPNAV_ACCEL 2.5 m/s2 reached at PSC_JERK_XY 5 m/s3 stops from 5 m/s in 5.0 + 1.25 m:
+    2.0 m/s2, after the 0.5 s ramp; PX4's MPC_ACC_HOR alone is its braking, at once; nothing read, nothing said."""
+    from fleet_bridge.preflight import braking
+
+    assert braking({"brake_accel": 2.5, "brake_jerk": 5.0}, 5.0) == pytest.approx((2.0, 0.5))
+    assert braking({"brake_accel": 3.0}, 5.0) == (3.0, 0.0)
+    assert braking({}, 5.0) is None and braking({"brake_accel": 0.0}, 5.0) is None

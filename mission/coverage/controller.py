@@ -130,6 +130,7 @@ class CoverageController:
         self._rows.bound[:, self._poly] = -self._poly_b
         self._zero = np.zeros((n, 2))
         self._brake = math.inf if self.config.brake_decel is None else float(self.config.brake_decel)
+        self._delay = float(self.config.brake_delay)
         self._inner = self._poly_b / np.sqrt(2)
         self._walls = Walls(np.array([self.box.x0, self.box.x1, self.box.y0, self.box.y1], dtype=float),
                             float(self.config.box_gain), float(self._inner), self._poly.start if m else -1,
@@ -256,15 +257,15 @@ class CoverageController:
         n_ij . u_i >= -a_c (d_ij^2 - D_j^2) / (2 d_ij), D_j = d_ca for a drone, an obstacle's own, d_ij the
         least distance from ``now`` to ``p`` (rows.pair_rows)."""
         if not self.n_obstacles and self.k == self.n - 1:    # every other drone, one clearance
-            pair_rows(p, now, self.config.d_ca, self.config.collision_gain, self._brake, self._inner, self._rows,
-                      self._coll.start)
+            pair_rows(p, now, self.config.d_ca, self.config.collision_gain, self._brake, self._delay, self._inner,
+                      self._rows, self._coll.start)
             return
         unit, rel, ahead, D, Ddot, a_c, alone = self._nearest_rows(p, now)
         self._rows.normal[:, self._coll] = unit
         rel, ahead, D, Ddot, a_c, alone = (np.ascontiguousarray(x, dtype=float)
                                            for x in (rel, ahead, D, Ddot, a_c, alone))
         self._rows.bound[:, self._coll] = neighbour_demands(rel, ahead, D, Ddot, a_c, alone, self._brake,
-                                                            self._inner)
+                                                            self._delay, self._inner)
 
 
 def safety_filter(m: Mission, flight_box: Box, n: int, nominal: CentroidNominal | None = None,
@@ -276,5 +277,6 @@ def safety_filter(m: Mission, flight_box: Box, n: int, nominal: CentroidNominal 
     mc = m.controller
     if flight is not None:
         mc = mc.model_copy(update={"d_ca": mc.d_ca + flight.collision_margin,
-                                   "brake_decel": mc.brake_decel or flight.brake_decel})
+                                   "brake_decel": mc.brake_decel or flight.brake_decel,
+                                   "brake_delay": max(mc.brake_delay, flight.brake_delay)})
     return CoverageController(mc, m.sensing, m.fleet.u_max, flight_box, n, nominal, obstacles=obstacles)

@@ -152,33 +152,36 @@ def least_distance(rx: float, ry: float, ax: float, ay: float) -> float:
 
 
 @njit(cache=True)
-def _demand(d: float, D: float, Ddot: float, gain: float, alone: float, brake: float, inner: float) -> float:
+def _demand(d: float, D: float, Ddot: float, gain: float, alone: float, brake: float, delay: float,
+            inner: float) -> float:
     """What a collision row asks of n . u_i at least distance d: -a_c (d^2 - D^2 (1 + margin)) / (2 d), inside
     the clearance D a speed to back out; a clearance growing at Ddot is kept pace with (d h / dt of D^2);
     with a finite ``brake`` (m/s2) no faster approach than stops in the drone's share of the gap (``alone``
-    2: the other does not brake, 1: it does); kept inside the polygon (``inner``), so the block stays
+    2: the other does not brake, 1: it does), after running on for ``delay`` s before braking starts:
+    v delay + v^2 / 2 brake <= alone (d - D) / 2; kept inside the polygon (``inner``), so the block stays
     feasible."""
     need = -gain * (d * d - D * D * (1 + _COLLISION_MARGIN)) / (2 * d) + D * Ddot * (1 + _COLLISION_MARGIN) / d
     if brake < math.inf:
-        need = max(need, -math.sqrt(alone * brake * max(d - D, 0.0)))
+        run_on = brake * delay
+        need = max(need, run_on - math.sqrt(run_on * run_on + alone * brake * max(d - D, 0.0)))
     return min(need, inner)
 
 
-@njit("void(f8[:, :, ::1], f8[:, :, ::1], f8[:, ::1], f8[:, ::1], f8[:, ::1], f8[:, ::1], f8, f8, f8[:, ::1])",
-      cache=True)
+@njit("void(f8[:, :, ::1], f8[:, :, ::1], f8[:, ::1], f8[:, ::1], f8[:, ::1], f8[:, ::1], f8, f8, f8, "
+      "f8[:, ::1])", cache=True)
 def _neighbour_demands(rel: np.ndarray, ahead: np.ndarray, D: np.ndarray, Ddot: np.ndarray, gain: np.ndarray,
-                       alone: np.ndarray, brake: float, inner: float, out: np.ndarray) -> None:
+                       alone: np.ndarray, brake: float, delay: float, inner: float, out: np.ndarray) -> None:
     """_demand for each drone's chosen neighbours (N, k): rel = p_i - p_j where they are, ahead the same at
     the look-ahead."""
     n, k = D.shape
     for i in range(n):
         for q in range(k):
             d = least_distance(rel[i, q, 0], rel[i, q, 1], ahead[i, q, 0], ahead[i, q, 1])
-            out[i, q] = _demand(d, D[i, q], Ddot[i, q], gain[i, q], alone[i, q], brake, inner)
+            out[i, q] = _demand(d, D[i, q], Ddot[i, q], gain[i, q], alone[i, q], brake, delay, inner)
 
 
-@njit("void(f8[:, ::1], f8[:, ::1], f8, f8, f8, f8, f8[:, :, ::1], f8[:, ::1], i8)", cache=True)
-def _pair_rows(p: np.ndarray, now: np.ndarray, d_ca: float, gain: float, brake: float, inner: float,
+@njit("void(f8[:, ::1], f8[:, ::1], f8, f8, f8, f8, f8, f8[:, :, ::1], f8[:, ::1], i8)", cache=True)
+def _pair_rows(p: np.ndarray, now: np.ndarray, d_ca: float, gain: float, brake: float, delay: float, inner: float,
                normal: np.ndarray, bound: np.ndarray, start: int) -> None:
     """The collision rows against every other drone j, from column ``start``: n_ij . u_i >= _demand(d_ij). n_ij
     is the direction from j to i where they are (``now``); d_ij the least distance on the way to where the
@@ -193,7 +196,7 @@ def _pair_rows(p: np.ndarray, now: np.ndarray, d_ca: float, gain: float, brake: 
                 d = least_distance(rx, ry, p[i, 0] - p[j, 0], p[i, 1] - p[j, 1])
                 r = max(math.hypot(rx, ry), 1e-9)
                 normal[i, q, 0], normal[i, q, 1] = rx / r, ry / r
-                bound[i, q] = _demand(d, d_ca, 0.0, gain, 1.0, brake, inner)
+                bound[i, q] = _demand(d, d_ca, 0.0, gain, 1.0, brake, delay, inner)
                 q += 1
 
 
@@ -217,17 +220,18 @@ def _limit_speed(u: np.ndarray, ok: np.ndarray, barrier: Barrier, u_max: float, 
             slack[i] = max(barrier.b[i] - barrier.s[i] * t, 0.0)
 
 
-def pair_rows(p: np.ndarray, now: np.ndarray, d_ca: float, gain: float, brake: float, inner: float, rows: Rows,
-              start: int) -> None:
+def pair_rows(p: np.ndarray, now: np.ndarray, d_ca: float, gain: float, brake: float, delay: float, inner: float,
+              rows: Rows, start: int) -> None:
     """The collision rows against every other drone, written into ``rows`` from column ``start``."""
-    _pair_rows(p, now, float(d_ca), float(gain), float(brake), float(inner), rows.normal, rows.bound, int(start))
+    _pair_rows(p, now, float(d_ca), float(gain), float(brake), float(delay), float(inner), rows.normal, rows.bound,
+               int(start))
 
 
 def neighbour_demands(rel: np.ndarray, ahead: np.ndarray, D: np.ndarray, Ddot: np.ndarray, gain: np.ndarray,
-                      alone: np.ndarray, brake: float, inner: float) -> np.ndarray:
+                      alone: np.ndarray, brake: float, delay: float, inner: float) -> np.ndarray:
     """What the collision rows against each drone's chosen neighbours ask (N, k)."""
     out = np.empty(D.shape)
-    _neighbour_demands(rel, ahead, D, Ddot, gain, alone, float(brake), float(inner), out)
+    _neighbour_demands(rel, ahead, D, Ddot, gain, alone, float(brake), float(delay), float(inner), out)
     return out
 
 
