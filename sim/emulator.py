@@ -3,8 +3,9 @@
 Vehicle i has system id i+1, binds UDP ``listen_base + i`` (0: any free port)
 and sends to ``target_host:base_port + i``, like PX4 SITL instance i; a client
 such as MAVSDK with ``udpin://0.0.0.0:14540`` answers to the port it hears from.
-Simulated time runs ``speed_factor`` times faster than wall time, and every
-timestamp, rate, timeout and fault time below is simulated time.
+Simulated time runs ``speed_factor`` times faster than wall time (and waits when
+the emulator itself is held up), and every timestamp, rate, timeout and fault
+time below is simulated time.
 """
 from __future__ import annotations
 
@@ -32,6 +33,7 @@ from .telemetry import DEFAULT_RATES, Faults, Streams, geodetic, message
 from .vehicle import Refused, Vehicle
 
 PHYSICS_HZ = 50.0
+MAX_CATCH_UP_S = 0.1    # s of simulated time the physics catches up at once after the emulator was held up
 # MAVLink FTP opcodes and errors (the answers of _ftp)
 FTP_TERMINATE, FTP_RESET, FTP_LIST, FTP_OPEN_RO, FTP_READ, FTP_OPEN_WO = 1, 2, 3, 4, 5, 11
 FTP_ACK, FTP_NAK = 128, 129
@@ -398,6 +400,12 @@ class EmulatedFleet:
         wall0 = loop.time()
         while True:
             target = (loop.time() - wall0) * self.speed_factor
+            if target - self.t > MAX_CATCH_UP_S:
+                # the emulator itself was held up (a loaded machine): its clock waits too, as an autopilot's does
+                # not stop. Caught up in one go it would pass the setpoints queued meanwhile and judge their
+                # stream lost (three vehicles in Return at once at 4x, after a 0.26 s stall of this process)
+                wall0 += (target - self.t - MAX_CATCH_UP_S) / self.speed_factor
+                target = self.t + MAX_CATCH_UP_S
             steps = 0
             while self.t + dt <= target + 1e-9 and steps < 50:
                 self.t += dt

@@ -120,6 +120,30 @@ async def test_pymavlink_client_flies_by_hand():
         await link.close()
 
 
+async def test_a_held_up_emulator_waits_instead_of_judging_the_stream_lost():
+    """The emulator's process held up for 0.4 s at 4x (a loaded machine: 1.6 s of its time) with setpoints
+    still coming: its clock waits, so the vehicle stays in OFFBOARD. Caught up in one go, it had judged the
+    stream lost (COM_OF_LOSS_T 1 s) and flown every vehicle home (seen in a CI run)."""
+    base = free_udp_base(1)
+    async with EmulatedFleet(1, base_port=base, speed_factor=4.0) as fleet:
+        ev = fleet.vehicles[0]
+        link = MavlinkLink(f"udpin://0.0.0.0:{base}")
+        await link.connect()
+        await link.arm()
+        await link.takeoff(4.0)
+        await _until(lambda: ev.model.altitude > 3.9 and ev.model.mode is Mode.HOLD, fleet, 20, "takeoff")
+        link.set_velocity(0.0, 1.0, 0.0)
+        await link.start_offboard()
+        await fleet.sleep(1.0)
+        assert ev.model.mode is Mode.OFFBOARD
+        t0 = fleet.t
+        time.sleep(0.4)                       # the whole process held up: the loop runs nothing meanwhile
+        await fleet.sleep(1.0)
+        assert ev.model.mode is Mode.OFFBOARD, ev.model.events[-3:]
+        assert fleet.t - t0 < 1.6             # it did not run the held-up time through at once
+        await link.close()
+
+
 async def test_refusals_as_px4_gives_them():
     base = free_udp_base(2)
     async with EmulatedFleet(2, base_port=base, speed_factor=2.0) as fleet:
