@@ -137,7 +137,7 @@ async def test_a_held_up_emulator_waits_instead_of_judging_the_stream_lost():
         await fleet.sleep(1.0)
         assert ev.model.mode is Mode.OFFBOARD
         t0 = fleet.t
-        time.sleep(0.4)                       # the whole process held up: the loop runs nothing meanwhile
+        time.sleep(0.4)  # noqa: ASYNC251 - the whole process held up: the loop runs nothing meanwhile
         await fleet.sleep(1.0)
         assert ev.model.mode is Mode.OFFBOARD, ev.model.events[-3:]
         assert fleet.t - t0 < 1.6             # it did not run the held-up time through at once
