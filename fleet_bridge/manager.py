@@ -236,9 +236,14 @@ class MissionManager:
                 up = True
             else:
                 up = await takeoff.take_off(self.crew, self.m.fleet.z_c)
-            if up:      # the cameras start while offboard (or the missions) is entered (one without costs 2 s)
-                await asyncio.gather(takeoff.into_missions(self.crew) if self._missions
-                                     else takeoff.offboard(self.crew, self.steering),
+            if up and self._missions:
+                # the cameras first (one without costs 2 s): a mission flies off at once, and coverage is counted
+                # from then on (on PX4 SITL 2 s of lanes went uncounted when the cameras started alongside)
+                await takeoff.cameras_on(self.crew, self.m.camera, self.rec)
+                await takeoff.into_missions(self.crew)
+                await self._cover()
+            elif up:    # the cameras start while offboard is entered: the vehicles hover until the coverage
+                await asyncio.gather(takeoff.offboard(self.crew, self.steering),
                                      takeoff.cameras_on(self.crew, self.m.camera, self.rec))
                 await self._cover()
         finally:

@@ -298,6 +298,9 @@ async def test_lanes_flown_as_px4_missions_beside_the_emulator(px4, tmp_path):
         up = next(e for e in ev if e["event"] == "mission_upload")
         assert len(up["report"]) == 3 and all(r["ok"] for r in up["report"]), (name, up)
         assert kinds.index("mission_upload") < kinds.index("arming") < kinds.index("mission_start"), name
+        start = {e["event"]: e["wall"] for e in ev if e["event"] in ("mission_start", "coverage_start")}
+        # counted from the moment the missions fly off (PX4's camera start, unanswered, once took 2 s of lanes)
+        assert start["coverage_start"] - start["mission_start"] < 0.5, (name, start)
         assert not [e for e in ev if e["event"] in ("pilot_takeover", "autopilot_failsafe", "vehicle_out")], name
         flown[name] = next(e for e in ev if e["event"] == "lanes_flown")["t"]
         _, a = read_ts(out)
