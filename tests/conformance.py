@@ -176,7 +176,10 @@ TOLERANCES = {
     "modes": ("same", None),
     "heartbeat_hz": ("abs", 0.5),
     "position_hz": ("rel", 0.3),
-    "hover_alt": ("abs", 1.5),        # PX4 SIH's relative altitude wanders by more than a metre (3.8-5.6 m seen)
+    # the height 2 s after a 5 m take-off: PX4 SIH 6.27, 6.28 and 6.75 m (local z against home's, 3 runs,
+    # 2026-12-18; 3.8-5.6 m when it was read from relative_alt); its take-off target is AMSL, from a global
+    # estimate that sits off the local frame by that much
+    "hover_alt": ("abs", 2.0),
     "failsafe_s": ("abs", 1.1),       # both seen through 1 Hz heartbeats
     "top_speed": ("rel", 0.1),
     "stop_m": ("abs", 1.3),          # PX4 runs on longer (a slow tail, 0.4 m/s after 1.5 s): 2.9 m vs 1.9 m
