@@ -251,11 +251,12 @@ class Crew:
         now = clock()
         for mb in self.fleet:
             st = mb.st
+            lost_at = mb.life.history[-1][1]
             if mb.life.phase is not Phase.LOST or now - st.position_wall > self.s.silent_after \
-                    or st.heartbeat_wall <= mb.life.history[-1][1]:
+                    or st.heartbeat_wall <= lost_at:
                 continue
             whose = Phase.LANDED if not st.armed else Phase.PILOT if st.in_role(Role.PILOT) else Phase.FAILSAFE
-            said = st.warnings(since=mb.life.history[-1][1])
+            said = st.warnings(since=lost_at)
             self.event("vehicle_back", vehicle=st.sysid, mode=st.mode, armed=st.armed, height=round(st.height, 2),
                        detail="it reports again: no longer commanded", autopilot_says=said,
                        **({"cause": st.family.failsafe(said)} if whose is Phase.FAILSAFE else {}))

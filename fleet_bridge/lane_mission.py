@@ -42,16 +42,15 @@ def _stop(mb: Member, brake: float) -> np.ndarray:
     return mb.p + mb.v * (HOLD_DELAY_S + float(np.hypot(*mb.v)) / (2.0 * brake))
 
 
-async def watch(crew: Crew, steering: Steering, need: float, brake: float, follower: PathFollower | None) -> bool:
+async def watch(crew: Crew, steering: Steering, need: float, brake: float, follower: PathFollower | None) -> None:
     """One coverage tick's watch over the vehicles that fly their lanes as missions. Both of a pair closing in
     that would come within ``need`` + SEPARATE_M of each other braking (at ``brake`` m/s2, from now) go on in
     offboard: the rest of their lanes flown by the bridge, through the safety filter that keeps them apart
     (PX4's Hold only stops a vehicle, and two held ones drifted to 0.2 m). Once every one still on its mission
-    has flown it, they go on in offboard too (the controller's plan marked flown: AACC, or a survey's hold).
-    True when that switch was made."""
+    has flown it, they go on in offboard too (the controller's plan marked flown: AACC, or a survey's hold)."""
     flying = [mb for mb in crew.flying() if mb.flies is Role.MISSION]
     if not flying:
-        return False
+        return
     for mb in flying:
         if mb.flies is not Role.MISSION:
             continue                      # taken into offboard this tick, with the other of its pair
@@ -70,12 +69,12 @@ async def watch(crew: Crew, steering: Steering, need: float, brake: float, follo
             break
     flying = [mb for mb in flying if mb.flies is Role.MISSION]
     if not flying:
-        return False
+        return
     for mb in flying:
         if mb.done_since is None and mb.mission_done():
             mb.done_since = clock()
     if not all(mb.done_since is not None and clock() - mb.done_since >= SETTLE_S for mb in flying):
-        return False           # PX4 switches to Hold a moment after its last waypoint: offboard comes after
+        return                 # PX4 switches to Hold a moment after its last waypoint: offboard comes after
     crew.event("lanes_flown", vehicles=[mb.sysid for mb in flying],
                detail="every mission flown by its autopilot: the fleet goes on in offboard")
     if follower is not None:
@@ -84,4 +83,3 @@ async def watch(crew: Crew, steering: Steering, need: float, brake: float, follo
         steering.stop(mb)
         mb.switched(Role.OFFBOARD)
     await asyncio.gather(*(crew.attempt(mb.link.start_offboard()) for mb in flying))
-    return True

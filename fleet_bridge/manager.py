@@ -236,15 +236,15 @@ class MissionManager:
                 up = True
             else:
                 up = await takeoff.take_off(self.crew, self.m.fleet.z_c)
-            if up and self._missions:
-                # the cameras first (one without costs 2 s): a mission flies off at once, and coverage is counted
-                # from then on (on PX4 SITL 2 s of lanes went uncounted when the cameras started alongside)
-                await takeoff.cameras_on(self.crew, self.m.camera, self.rec)
-                await takeoff.into_missions(self.crew)
-                await self._cover()
-            elif up:    # the cameras start while offboard is entered: the vehicles hover until the coverage
-                await asyncio.gather(takeoff.offboard(self.crew, self.steering),
-                                     takeoff.cameras_on(self.crew, self.m.camera, self.rec))
+            if up:
+                if self._missions:
+                    # the cameras first (one without costs 2 s): a mission flies off at once, and coverage is
+                    # counted from then on (on PX4 SITL 2 s of lanes went uncounted when the cameras started alongside)
+                    await takeoff.cameras_on(self.crew, self.m.camera, self.rec)
+                    await takeoff.into_missions(self.crew)
+                else:   # the cameras start while offboard is entered: the vehicles hover until the coverage
+                    await asyncio.gather(takeoff.offboard(self.crew, self.steering),
+                                         takeoff.cameras_on(self.crew, self.m.camera, self.rec))
                 await self._cover()
         finally:
             await self._cameras_off()
