@@ -210,6 +210,21 @@ class MqttConfig(_Model):
     ca_file: str | None = None
 
 
+class ShareConfig(_Model):
+    """One field flown by several bridges (fly --share): the broker they exchange positions and coverage on."""
+
+    broker: str
+    mission_id: str                     # bridges flying the same id share the field
+    bridge: str | None = None           # this bridge's name (a topic level); default: host and process id
+    username: str | None = None
+    password_file: str | None = None    # as [mqtt]: the password never sits in a mission
+    tls: bool = False
+    ca_file: str | None = None
+    exposure_hz: float = Field(5.0, gt=0, le=50)     # exposure deltas per second (positions go every tick)
+    snapshot_s: float = Field(2.0, gt=0)             # s between retained snapshots of the whole exposure
+    peer_silent_s: float = Field(1.5, gt=0)          # s without a peer's report: its vehicles are lost to us
+
+
 class CameraConfig(_Model):
     """The camera the drones carry: what a photo sees (coverage quality) and how often one is taken."""
 
@@ -254,6 +269,7 @@ class Mission(_Model):
     run: RunConfig = RunConfig()
     flight: FlightConfig = FlightConfig()
     mqtt: MqttConfig | None = None
+    share: ShareConfig | None = None
     camera: CameraConfig | None = None      # photos and their coverage quality when set
 
     @model_validator(mode="after")

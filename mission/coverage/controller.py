@@ -111,6 +111,8 @@ class CoverageController:
         self.obstacles = np.zeros((0, 2))
         self.obstacle_radius = np.zeros(0)
         self.obstacle_growth = np.zeros(0)
+        self.obstacle_ahead = np.zeros((0, 2))
+        self.obstacle_peer = np.zeros(0, bool)
         m = ctrl.polygon_sides
         self._cos, self._sin = np.cos(2 * np.pi * np.arange(m) / m), np.sin(2 * np.pi * np.arange(m) / m)
         self._poly_b = u_max * np.cos(np.pi / m)   # inscribed: vertices on the disc
@@ -207,14 +209,19 @@ class CoverageController:
         hard = np.r_[0:_ROWS_BOX, self._coll]
         return bool(np.all(np.einsum("nrd,nd->nr", self._rows.normal[:, hard], u) >= self._rows.bound[:, hard]))
 
-    def set_obstacles(self, positions: np.ndarray, radii: np.ndarray, growth: np.ndarray | None = None) -> None:
+    def set_obstacles(self, positions: np.ndarray, radii: np.ndarray, growth: np.ndarray | None = None,
+                      ahead: np.ndarray | None = None, peer: np.ndarray | None = None) -> None:
         """Vehicles out of the partition (silent, handed over) to keep ``radii`` away from, the radii growing at
-        ``growth`` m/s (a silent vehicle's possible drift); at most n_obstacles."""
+        ``growth`` m/s (a silent vehicle's possible drift); at most n_obstacles. ``peer``: drones another
+        bridge flies through its own filter, which brake for ours as ours do for them (a pair's rows), seen
+        at ``ahead`` at the look-ahead."""
         positions = np.asarray(positions, float).reshape(-1, 2)[:self.n_obstacles]
+        k = len(positions)
         self.obstacles = positions
-        self.obstacle_radius = np.asarray(radii, float).reshape(-1)[:len(positions)]
-        g = np.zeros(len(positions)) if growth is None else np.asarray(growth, float).reshape(-1)[:len(positions)]
-        self.obstacle_growth = g
+        self.obstacle_radius = np.asarray(radii, float).reshape(-1)[:k]
+        self.obstacle_growth = np.zeros(k) if growth is None else np.asarray(growth, float).reshape(-1)[:k]
+        self.obstacle_ahead = positions if ahead is None else np.asarray(ahead, float).reshape(-1, 2)[:k]
+        self.obstacle_peer = np.zeros(k, bool) if peer is None else np.asarray(peer, bool).reshape(-1)[:k]
 
     def _nearest_rows(self, p: np.ndarray, now: np.ndarray) -> tuple[np.ndarray, ...]:
         """The k nearest of the other drones and the obstacles where they are (``now``): unit normals, p_i - p_j
@@ -230,19 +237,23 @@ class CoverageController:
         if self.n_obstacles:
             far = np.full((self.n_obstacles, 2), 1e6)            # unused obstacle slots: out of reach
             obs = np.vstack([self.obstacles, far[len(self.obstacles):]])
+            obs_ahead = np.vstack([self.obstacle_ahead, far[len(self.obstacles):]])
             pad = np.zeros(self.n_obstacles - len(self.obstacles))
+            peer = np.concatenate([self.obstacle_peer, np.zeros(len(pad), bool)])
             r = np.concatenate([self.obstacle_radius, pad])
             od = now[:, None, :] - obs[None, :, :]
             diff = np.concatenate([diff, od], axis=1)
-            ahead = np.concatenate([ahead, p[:, None, :] - obs[None, :, :]], axis=1)
+            ahead = np.concatenate([ahead, p[:, None, :] - obs_ahead[None, :, :]], axis=1)
             dist = np.concatenate([dist, np.hypot(od[..., 0], od[..., 1])], axis=1)
             clear = np.concatenate([clear, np.broadcast_to(r, (n, self.n_obstacles))], axis=1)
             grow = np.concatenate([grow, np.broadcast_to(np.concatenate([self.obstacle_growth, pad]),
                                                          (n, self.n_obstacles))], axis=1)
-            # an obstacle does not brake for us (a drone pair shares the braking): approach it gently
+            # an obstacle does not brake for us (a drone pair shares the braking): approach it gently; another
+            # bridge's drone does, as ours
             gentle = min(self.config.collision_gain, _OBSTACLE_GAIN)
-            gain = np.concatenate([gain, np.full((n, self.n_obstacles), gentle)], axis=1)
-            alone = np.concatenate([alone, np.full((n, self.n_obstacles), 2.0)], axis=1)
+            gain = np.concatenate([gain, np.broadcast_to(np.where(peer, self.config.collision_gain, gentle),
+                                                         (n, self.n_obstacles))], axis=1)
+            alone = np.concatenate([alone, np.broadcast_to(np.where(peer, 1.0, 2.0), (n, self.n_obstacles))], axis=1)
         nb = np.argsort(dist, axis=1)[:, :self.k]
         rows = np.arange(n)[:, None]
         r = np.maximum(np.take_along_axis(dist, nb, axis=1), 1e-9)

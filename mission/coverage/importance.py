@@ -35,11 +35,36 @@ class ImportanceState:
         self.psi = psi0.copy()
         self.J0 = float(psi0.sum())
         self.J = self.J0
+        self.exposed: np.ndarray | None = None     # with track_exposure: the exponent each cell has decayed by
+
+    def track_exposure(self, exposed: np.ndarray | None = None) -> np.ndarray:
+        """Keep the exposure this state's own decay adds per cell (delta l dt, summed), from ``exposed`` or
+        zero: with the exact scheme psi = psi0 exp(-exposure), so exposures from several bridges add in any
+        order (mission.coverage.shared)."""
+        if self.scheme != "exact":
+            raise ValueError("shared coverage needs importance.update = \"exact\" (exposures add only then)")
+        self.exposed = np.zeros(self.grid.size) if exposed is None else np.asarray(exposed, float).ravel().copy()
+        if self.exposed.size != self.grid.size:
+            raise ValueError(f"exposure has {self.exposed.size} cells, the grid {self.grid.size}")
+        return self.exposed
 
     def decay(self, view: LocalView, dt: float) -> None:
         """Apply dt seconds of observation by drones at the positions ``view`` was made for."""
         if dt > 0:
             self.J -= _decay(self.psi, view.idx, view.own, view.l, self.delta * dt, self.scheme == "exact")
+            if self.exposed is not None:
+                np.add.at(self.exposed, view.idx[view.own], self.delta * dt * view.l[view.own])
+
+    def expose(self, cells: np.ndarray, exposure: np.ndarray) -> None:
+        """Exposure seen elsewhere (another bridge's drones): psi_k <- psi_k exp(-exposure_k); not this state's
+        own, so not added to ``exposed``."""
+        cells = np.asarray(cells, dtype=np.int64)
+        if cells.size == 0:
+            return
+        old = self.psi[cells]
+        new = old * np.exp(-np.asarray(exposure, float))
+        self.psi[cells] = new
+        self.J -= float((old - new).sum())
 
     def j_near(self, view: LocalView) -> np.ndarray:
         """Importance within 2 sigma of each drone (the paper's J_near is drone 1's)."""

@@ -75,33 +75,45 @@ class CoverageStep:
 
     def __call__(self, t: float, dt: float, p: np.ndarray, v: np.ndarray, *,
                  steer: np.ndarray | None = None, observing: np.ndarray | None = None,
-                 planner: Planner | None = None, command: bool = True) -> TickRecord:
+                 planner: Planner | None = None, command: bool = True, others: np.ndarray | None = None,
+                 others_steer: np.ndarray | None = None) -> TickRecord:
         """One tick at mission time t, dt after the previous one.
 
         ``steer``: positions to command on (a flight's look-ahead), default p. ``observing``: each drone's
         share of its modelled exposure from now until the next tick, in [0, 1] (mission.camera.sensing.exposure;
         default 1 for all; 0 leaves it out of the partition). ``planner``: this tick's planner
         (a flight rebuilds it when a vehicle leaves). ``command=False``: no planner, only the
-        coverage terms (a replay).
+        coverage terms (a replay). ``others``: drones flown by other bridges on the same field, where they are
+        (and ``others_steer``, where they will be when ours are at ``steer``): they take their Voronoi share of
+        the cells, so psi decays here only by our own drones' share (theirs comes from their bridges).
         """
         st = self.state
         if self._observed is not None:
             st.decay(self._observed, dt)
         p = np.asarray(p, dtype=float)
-        view = self.stencil.view(p)
+        view = self._view(p, others)
         if command:
             plan = planner or self.planner
+            ahead = others if others_steer is None else others_steer
             cmd = (plan.command(p, st, view) if steer is None else
-                   plan.command(steer, st, self.stencil.view(steer), now=p))
+                   plan.command(steer, st, self._view(steer, ahead), now=p))
         else:
             cmd = self._passive(view)
-        self._observed = self._observing(p, view, observing)
+        self._observed = self._observing(p, view, observing, others)
         rec = TickRecord(self.k, t, st.J, p, np.asarray(v, dtype=float), cmd, st.j_near(view),
                          self.k % self.snapshot_every == 0)
         self.k += 1
         return rec
 
-    def _observing(self, p: np.ndarray, view: LocalView, weight: np.ndarray | None) -> LocalView | None:
+    def _view(self, p: np.ndarray, others: np.ndarray | None) -> LocalView:
+        """Our drones' view, the other bridges' drones taking part in the Voronoi split only."""
+        if others is None or not len(others):
+            return self.stencil.view(p)
+        n = len(p)
+        return LocalView(*(a[:n] for a in self.stencil.view(np.vstack([p, others]))))
+
+    def _observing(self, p: np.ndarray, view: LocalView, weight: np.ndarray | None,
+                   others: np.ndarray | None = None) -> LocalView | None:
         """The view psi decays through until the next tick: the drones that observe at all, each one's
         sensing scaled by its share."""
         if weight is None:
@@ -110,7 +122,7 @@ class CoverageStep:
         seen = w > 0.0
         if not seen.any():
             return None
-        out = view if seen.all() else self.stencil.view(p[seen])
+        out = view if seen.all() else self._view(p[seen], others)
         if np.any(w[seen] < 1.0):
             out = out._replace(l=out.l * w[seen][:, None])
         return out
