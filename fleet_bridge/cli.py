@@ -285,6 +285,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--no-fence", action="store_true",
                    help="do not upload the flight box as the autopilots' geofence (warned: if the bridge dies, "
                         "nothing on board keeps them over the field)")
+    p.add_argument("--share", metavar="BROKER", help="share the field with the other bridges flying --mission-id "
+                   "over this MQTT broker HOST[:PORT] (positions, coverage; the mission's [share] by default; "
+                   "TLS and credentials as --mqtt-*)")
+    p.add_argument("--mission-id", help="the shared field's id: bridges with the same id fly one field")
+    p.add_argument("--bridge", help="this bridge's name among them (default: host and process id; a resumed run "
+                   "keeps its own)")
     _live_outputs(p, cmd_fly)
 
     p = sub.add_parser("emulate", help="N PX4-like vehicles on UDP, like PX4 SITL instances")

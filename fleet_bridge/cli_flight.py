@@ -15,7 +15,7 @@ from mission.errors import InputError
 from .cli_types import fault_spec_arg, home_arg, metres_text
 
 if TYPE_CHECKING:
-    from mission.config import Mission
+    from mission.config import Mission, ShareConfig
 
     from .mqtt import BrokerSettings
     from .operator import OperatorOptions
@@ -85,7 +85,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
             priority=args.priority, broker=broker_from_args(args, m), resume=bool(run),
             console=_console(args), accept_risk=args.accept_risk, set_params=args.set_params,
             next_sortie=bool(args.continue_run), signing_key=_signing_key(args),
-            plan_file=Path(args.plan) if args.plan else None)))
+            plan_file=Path(args.plan) if args.plan else None, share=share_from_args(args, m))))
     except PreflightError as e:
         for r in e.report:
             print(f"{'ok  ' if r['ok'] else 'FAIL'} {r['check']}: {r['detail']}")
@@ -288,6 +288,23 @@ def broker_from_args(args: argparse.Namespace, m: Mission | None = None) -> Brok
         return BrokerSettings.parse(q.broker, username=q.username, password=read_password(q.password_file),
                                     tls=q.tls, ca_file=q.ca_file)
     return None
+
+
+def share_from_args(args: argparse.Namespace, m: Mission) -> ShareConfig | None:
+    """fly --share BROKER --mission-id ID [--bridge NAME], over the mission's [share]; off without either."""
+    from mission.config import ShareConfig
+
+    if not (args.share or args.mission_id or args.bridge):
+        return m.share
+    base = m.share.model_dump() if m.share is not None else {}
+    cli = {"broker": args.share, "mission_id": args.mission_id, "bridge": args.bridge}
+    if args.share and args.mqtt_user:
+        cli |= {"username": args.mqtt_user, "password_file": args.mqtt_password_file, "tls": args.mqtt_tls,
+                "ca_file": args.mqtt_ca}
+    merged = base | {k: v for k, v in cli.items() if v}
+    if not merged.get("broker") or not merged.get("mission_id"):
+        raise InputError("--share BROKER and --mission-id ID go together (or [share] broker and mission_id)")
+    return ShareConfig.model_validate(merged)
 
 
 def console_options(p: argparse.ArgumentParser) -> None:

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from mission.config import FlightConfig, Mission, load_mission
+from mission.config import FlightConfig, Mission, ShareConfig, load_mission
 from mission.errors import InputError
 from mission.frames import FieldFrame
 from mission.plans.planner import Choice
@@ -30,6 +30,7 @@ from .rundir import RunRecorder
 
 if TYPE_CHECKING:
     from .mqtt import BrokerSettings, Telemetry
+    from .share import FieldShare
 
 log = logging.getLogger(__name__)
 
@@ -166,6 +167,28 @@ class FlyRequest:
     signing_key: bytes | None = None
     broker: BrokerSettings | None = None
     console: OperatorOptions | None = None
+    share: ShareConfig | None = None
+
+
+def _shared(sc: Scenario, cfg: ShareConfig, out: Path, resume: bool) -> FieldShare:
+    """This bridge's side of a shared field; a resumed run goes on as the same bridge from what it saved."""
+    from .share import FieldShare, broker_for
+
+    m = sc.mission
+    if m.plan.planner in ("survey", "crosshatch"):
+        raise InputError(f"[share]: plan.planner = {m.plan.planner!r}: a lane plan is made for one bridge's "
+                         "vehicles and would cover the others' lanes again; shared fields fly AACC "
+                         "(plan.planner = \"aacc\" or \"auto\")")
+    if m.importance.update != "exact":
+        raise InputError("[share]: importance.update must be \"exact\": exposures from several bridges add only then")
+    saved = out / "share.npz"
+    if resume and saved.exists():
+        with np.load(saved) as d:
+            bridge, base = str(d["bridge"]), d["exposed"].copy()
+        share = FieldShare(cfg, broker_for(cfg), sc.state, sc.grid, bridge=bridge, base=base)
+        share.restore(saved)
+        return share
+    return FieldShare(cfg, broker_for(cfg), sc.state, sc.grid)
 
 
 async def fly(req: FlyRequest, links: list[VehicleLink] | None = None,
@@ -190,8 +213,10 @@ async def fly(req: FlyRequest, links: list[VehicleLink] | None = None,
         sc.plan = planfile.read(plan_file, sc, settings or sc.mission.flight)
         log.info("plan: %s (from %s, made for this mission)", sc.plan.label, plan_file)
     # else planned once the vehicles passed the preflight (a resumed flight goes on with AACC from its psi)
-    to_plan = latest is None and plan_file is None and not dry_run
     m = sc.mission                       # a priority raster may carry the field frame
+    share_cfg = req.share or m.share
+    # a shared field flies AACC: a lane plan is one bridge's alone
+    to_plan = latest is None and plan_file is None and not dry_run and share_cfg is None
     if m.plan.execution == "mission" and backend == "mavsdk" and links is None:
         raise InputError("plan.execution = \"mission\": the lanes are uploaded as missions with the pymavlink "
                          "backend (--backend pymavlink)")
@@ -200,6 +225,13 @@ async def fly(req: FlyRequest, links: list[VehicleLink] | None = None,
     tlogs.mkdir(parents=True, exist_ok=True)
     links = _url_links(vehicles, backend, tlogs, req.signing_key) if links is None else links
     rec = RunRecorder(out, sc, altitude=True, resume=resume)
+    share = None
+    if share_cfg is not None and not dry_run:
+        share = _shared(sc, share_cfg, out, resume)
+        rec.before_latest = lambda: share.save(out / "share.npz")   # first: what psi holds is never merged twice
+        rec.event("share", mission_id=share.id, bridge=share.bridge, epoch=share.epoch, broker=share_cfg.broker,
+                  peers=sorted(share.peers), planner="aacc")
+        share.start()
     for w in sc.warnings:
         log.warning("warning: %s", w)
         rec.event("warning", text=w)
@@ -210,7 +242,7 @@ async def fly(req: FlyRequest, links: list[VehicleLink] | None = None,
     pub = telemetry = None
     if broker is not None:
         from .mqtt import Publisher, Telemetry
-        pub = Publisher(broker, m.name)
+        pub = Publisher(broker, m.name if share is None else f"{m.name}.{share.bridge}")   # a bridge's own topics
         pub.start()
         telemetry = Telemetry(pub)
     f = sc.field
@@ -225,22 +257,25 @@ async def fly(req: FlyRequest, links: list[VehicleLink] | None = None,
         async with OperatorConsole(req.console or OperatorOptions(status=False, verbose=True), live) as op:
             return await _connect_and_fly(sc, links, frame, rec, settings, telemetry, latest, on_manager,
                                           dry_run, tlogs, op, (req.accept_risk, req.set_params), next_sortie,
-                                          to_plan)
+                                          to_plan, share)
     finally:
         await asyncio.gather(*(ln.close() for ln in links), return_exceptions=True)
         if not rec.closed:
             rec.close(completed=False, outcome="incomplete")
         if pub is not None:
             await pub.close()
+        if share is not None:
+            await share.close()
 
 
 async def _connect_and_fly(sc: Scenario, links: list[VehicleLink], frame: FieldFrame, rec: RunRecorder,
                            settings: FlightConfig | None, telemetry: Telemetry | None, latest: dict | None,
                            on_manager: Callable[[MissionManager], None] | None, dry_run: bool, tlogs: Path,
-                           op: OperatorConsole, risk: tuple[bool, bool], next_sortie: bool, to_plan: bool) -> dict:
+                           op: OperatorConsole, risk: tuple[bool, bool], next_sortie: bool, to_plan: bool,
+                           share: FieldShare | None = None) -> dict:
     await asyncio.gather(*(ln.connect() for ln in links))
     _log_tlogs(links, tlogs, rec)
-    outlets = Outlets(telemetry=telemetry, live=op.live, accept_risk=risk[0], set_params=risk[1])
+    outlets = Outlets(telemetry=telemetry, live=op.live, accept_risk=risk[0], set_params=risk[1], share=share)
     if latest is not None:     # a new sortie starts on the ground; a resumed flight may find its vehicles aloft
         outlets = dataclasses.replace(outlets, resuming=not next_sortie, t_offset=float(latest["t"]),
                                       sortie=rec.sortie)
@@ -270,7 +305,7 @@ async def demo(n: int, out: Path, backend: str = "mavsdk", base_port: int = 1454
                settings: FlightConfig | None = None, fleet_options: dict | None = None,
                on_fleet: Callable[[Any], None] | None = None,
                on_manager: Callable[[MissionManager], None] | None = None, broker: BrokerSettings | None = None,
-               console: OperatorOptions | None = None) -> dict:
+               console: OperatorOptions | None = None, share: ShareConfig | None = None) -> dict:
     """N emulated vehicles at the mission's start positions, flown through real MAVLink.
 
     The vehicles run in a process of their own, as autopilots do, unless ``on_fleet`` wants the fleet object
@@ -296,7 +331,7 @@ async def demo(n: int, out: Path, backend: str = "mavsdk", base_port: int = 1454
             on_fleet(fleet)
         urls = [f"udpin://0.0.0.0:{base_port + i}" for i in range(fleet.n)]
         return await fly(FlyRequest(m, urls, out, backend, settings=settings, broker=broker, console=console,
-                                    accept_risk=True), on_manager=on_manager)
+                                    accept_risk=True, share=share), on_manager=on_manager)
 
 
 async def demo_px4(n: int, out: Path, package: str | Path, backend: str = "mavsdk", mission: Mission | None = None,

@@ -38,6 +38,7 @@ from .steering import Steering
 if TYPE_CHECKING:
     from .live import LiveState
     from .mqtt import Telemetry
+    from .share import FieldShare
 
 __all__ = ["MissionManager", "Outlets", "PreflightError"]
 
@@ -54,6 +55,7 @@ class Outlets:
     t_offset: float = 0.0                   # mission time already flown (a resumed mission or a next sortie)
     resuming: bool = False                  # an interrupted flight resumed (its vehicles may be aloft)
     sortie: int = 1                         # which battery load of the mission this is (fly --continue)
+    share: FieldShare | None = None         # the field shared with other bridges (fly --share)
 
 
 class MissionManager:
@@ -80,6 +82,8 @@ class MissionManager:
         self.telemetry, self.live = o.telemetry, o.live
         self.accept_risk, self.set_params = o.accept_risk, o.set_params
         self.t_offset, self.resuming, self.sortie = o.t_offset, o.resuming, o.sortie
+        self.share = o.share
+        self._peer_slots = 0                          # obstacle rows kept for other bridges' vehicles
         self.plan: SortiePlan | None = None           # the sorties the batteries allow (preflight)
         self._sortie_over = False                     # this sortie's coverage time ran out before the mission's
         self._no_vehicles = False                     # the coverage ended because no vehicle was left to fly it
@@ -247,10 +251,14 @@ class MissionManager:
                                          takeoff.cameras_on(self.crew, self.m.camera, self.rec))
                 await self._cover()
         finally:
+            if self.share is not None:
+                self.share.ending()
             await self._cameras_off()
             await landing.come_home(self.crew, self.steering, self.ending)
         result = self.outcome()
-        sorties = {} if self.plan is None else {"sorties_planned": self._sorties_planned()}
+        sorties: dict[str, object] = {} if self.plan is None else {"sorties_planned": self._sorties_planned()}
+        if self.share is not None:
+            sorties["share"] = self.share.summary()
         # where each vehicle ended, and why: whose hands it is in (a pilot's, its failsafe's) or why it left
         vehicles = {str(mb.sysid): {"phase": mb.life.phase.value, "why": mb.life.why,
                                     **({"out": mb.life.out.value} if mb.life.out else {})} for mb in self.fleet}
@@ -307,10 +315,15 @@ class MissionManager:
     def _controller(self, alive: tuple[int, ...]) -> CoverageController:
         """The controller for the vehicles still in the partition (rebuilt when one leaves); the others are
         its obstacles while they may be in the air."""
+        if self.share is not None:
+            live, silent = self.share.neighbours()
+            if len(live) + len(silent) > self._peer_slots:     # more vehicles on the field: room for them
+                self._peer_slots = max(2 * self._peer_slots, len(live) + len(silent), 4)
+                self._controllers.clear()
         if alive not in self._controllers:
             self._controllers[alive] = safety_filter(self.m, self.sc.flight_box, len(alive),
                                                      self.sc.controller.nominal, self.s,
-                                                     obstacles=len(self.fleet) - len(alive))
+                                                     obstacles=len(self.fleet) - len(alive) + self._peer_slots)
         c = self._controllers[alive]
         # the lane plan (this step's) is the whole fleet's: with a vehicle gone the others go on with AACC
         whole = len(alive) == len(self.fleet)
@@ -320,12 +333,22 @@ class MissionManager:
             c.set_obstacles(*self._obstacles())
         return c
 
-    def _obstacles(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _obstacles(self) -> tuple[np.ndarray, ...]:
         """Vehicles out of the partition that may be airborne: where they are (or were last seen) and how far
-        to keep from them. A silent one's clearance grows with the drift it may have had since."""
+        to keep from them. A silent one's clearance grows with the drift it may have had since. Other bridges'
+        vehicles (fly --share) are kept clear of as this bridge's own drones are, braking shared; theirs
+        that fell silent (their bridge lost) as this bridge's lost ones."""
         base = self.m.controller.d_ca + self.s.collision_margin
         cap = max(base, self.s.obstacle_radius_max)
-        pos, rad, rate = [], [], []
+        pos, rad, rate, ahead, peer = [], [], [], [], []
+
+        def silent(p: np.ndarray, age: float) -> None:
+            grow = self.s.obstacle_drift * age
+            pos.append(p)
+            ahead.append(p)
+            rad.append(min(base + grow, cap))
+            rate.append(self.s.obstacle_drift if grow and base + grow < cap else 0.0)
+            peer.append(False)
         now = clock()
         for mb in self.fleet:
             st = mb.st
@@ -334,13 +357,23 @@ class MissionManager:
             age = now - st.position_wall
             if age < self.s.silent_after:
                 mb.read(self.frame)             # still reporting (a pilot flies it, it returns home): live
-                grow = 0.0
-            else:
-                grow = self.s.obstacle_drift * age
-            pos.append(mb.p.copy())
-            rad.append(min(base + grow, cap))
-            rate.append(self.s.obstacle_drift if grow and base + grow < cap else 0.0)
-        return np.array(pos).reshape(-1, 2), np.array(rad), np.array(rate)
+                age = 0.0
+            silent(mb.p.copy(), age)
+        if self.share is not None:
+            live, lost = self.share.neighbours()
+            for v in live:
+                if v.silent_s > 0:              # lost by its own bridge
+                    silent(v.p, v.silent_s)
+                    continue
+                pos.append(v.p)
+                ahead.append(v.p + self.s.lookahead * v.v)
+                rad.append(base)
+                rate.append(0.0)
+                peer.append(True)
+            for v, age in lost:
+                silent(v.p, age + v.silent_s)
+        return (np.array(pos).reshape(-1, 2), np.array(rad), np.array(rate), np.array(ahead).reshape(-1, 2),
+                np.array(peer, bool))
 
     def _hold_all(self, why: str) -> None:
         for mb in self.crew.flying():
@@ -418,9 +451,16 @@ class MissionManager:
         # the command takes effect after the link latency and the vehicle's velocity lag
         ahead = np.clip(P + self.s.lookahead * V, [box.x0, box.y0], [box.x1, box.y1])
         obs = exposure(np.array([mb.z for mb in members]), self.m.fleet.z_c, self.m.sensing.sigma, self._lowest)
+        others = others_ahead = None
+        if self.share is not None:
+            for kind, f in self.share.merge():
+                self.event(kind, **f)
+            theirs = [v for v in self.share.neighbours()[0] if v.observing and not v.silent_s]
+            others = np.array([v.p for v in theirs]).reshape(-1, 2)
+            others_ahead = others + self.s.lookahead * np.array([v.v for v in theirs]).reshape(-1, 2)
         c0 = time.perf_counter()
         try:
-            rec = self._step(t, dt, P, V, steer=ahead, observing=obs,
+            rec = self._step(t, dt, P, V, steer=ahead, observing=obs, others=others, others_steer=others_ahead,
                              planner=self._controller(tuple(mb.index for mb in members)))
         except Exception as e:
             self._hold_all(f"controller fault: {e!r}")
@@ -440,6 +480,8 @@ class MissionManager:
         full = rec.expanded(index, len(self.fleet))
         self.rec.record(full, z=z)
         self._take_captures()
+        if self.share is not None:
+            self.share.tick(self._shared_vehicles(members, obs), t)
         if self.telemetry is not None:
             self._publish(full)
         if self.live is not None:
@@ -447,6 +489,23 @@ class MissionManager:
             self.live.coverage(full.t, imp.J, imp.J0)
             self.live.psi(full.t, self.sc.grid, imp.psi, float(imp.psi0.max()))
         return rec
+
+    def _shared_vehicles(self, members: list[Member], obs: np.ndarray) -> list[dict]:
+        """Every vehicle of ours that may be airborne, as the other bridges need it: where, how fast, whether it
+        observes (it takes its Voronoi share there), and how long it has been silent (they keep clear of it)."""
+        seeing = {mb.index: bool(o > 0) for mb, o in zip(members, obs)}
+        now, out = clock(), []
+        for mb in self.fleet:
+            st = mb.st
+            if st.t is None or (st.landed and not st.armed):
+                continue
+            if not mb.active:
+                mb.read(self.frame)
+            age = now - st.position_wall
+            out.append({"sysid": st.sysid, "x": float(mb.p[0]), "y": float(mb.p[1]), "vx": float(mb.v[0]),
+                        "vy": float(mb.v[1]), "z": float(mb.z), "observing": seeing.get(mb.index, False),
+                        "airborne": True, "silent_s": round(age, 2) if age > self.s.silent_after else 0.0})
+        return out
 
     def _finished(self, t_now: float) -> bool:
         st = self.sc.state

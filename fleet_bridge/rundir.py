@@ -101,6 +101,7 @@ class RunRecorder:
         self._started = time.perf_counter()
         self._last_flush = self._started
         self._last_latest = -math.inf
+        self.before_latest: Callable[[], None] | None = None    # state saved with psi (fly --share's ledgers)
         self.on_event: Callable[[dict], None] | None = None   # e.g. live telemetry: called with every event
         self._last_t: float | None = None
         self._snapped = False
@@ -208,6 +209,8 @@ class RunRecorder:
 
     def save_latest(self, t: float) -> None:
         """The resume state (psi and the mission time), replaced atomically at least every LATEST_S."""
+        if self.before_latest is not None:
+            self.before_latest()
         tmp = self.dir / "psi" / "latest.tmp.npy"
         np.save(tmp, self.sc.state.psi.reshape(self.sc.grid.shape))
         tmp.replace(self.dir / "psi" / "latest.npy")
