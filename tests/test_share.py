@@ -1,0 +1,148 @@
+"""One field, several bridges: the exposure ledgers under lost, duplicated and reordered reports, the wire
+format, and what a receiving bridge refuses."""
+import json
+
+import numpy as np
+import pytest
+
+from fleet_bridge.share import FieldShare, grid_key, pack, unpack
+from mission.config import ShareConfig
+from mission.coverage.grid import Grid
+from mission.coverage.importance import ImportanceState
+from mission.coverage.shared import OwnExposure, PeerLedger
+
+SIZE = 400
+
+
+def sender(rng, ticks=60):
+    """A peer's exposure growing tick by tick, and the deltas and snapshots it sends (numbered)."""
+    own = OwnExposure(np.zeros(SIZE), np.zeros(SIZE))
+    msgs = []
+    for k in range(ticks):
+        cells = rng.choice(SIZE, 30, replace=False)
+        np.add.at(own.exposed, cells, rng.exponential(1e-2, 30))
+        own.exposed[rng.integers(SIZE)] += 1e-8           # too small to send at once: left for the snapshot
+        seq, c, v = own.delta()
+        msgs.append(("delta", seq, c, v.astype(float)))
+        if k % 10 == 9:
+            seq, base, cum = own.snapshot()
+            msgs.append(("snapshot", seq, base.copy(), cum.copy()))
+    return own, msgs
+
+
+def feed(led, msgs, epoch=1):
+    got = np.zeros(SIZE)
+    for m in msgs:
+        r = led.delta(epoch, m[1], m[2], m[3]) if m[0] == "delta" else led.snapshot(epoch, m[1], m[2], m[3])
+        np.add.at(got, r.cells, r.exposure)
+    return got
+
+
+def test_lost_duplicated_and_reordered_reports_merge_to_exactly_what_was_seen(rng):
+    own, msgs = sender(rng)
+    ugly = [m for m in msgs if m[0] == "snapshot" or rng.random() > 0.3]      # 30 % of the deltas lost
+    ugly += [ugly[i] for i in rng.integers(0, len(ugly), 40)]                  # duplicates
+    order = rng.permutation(len(ugly))
+    # reordered, but the last snapshot is the last message (what a retained snapshot gives a late reader)
+    last = max(i for i, m in enumerate(ugly) if m[0] == "snapshot")
+    order = np.r_[order[order != last], last]
+    led = PeerLedger(SIZE)
+    got = feed(led, [ugly[i] for i in order])
+    assert np.allclose(got, own.exposed, rtol=1e-6, atol=1e-12)    # nothing lost, nothing counted twice
+    assert np.allclose(led.applied, got)
+    assert led.duplicates > 0
+
+
+def test_deltas_alone_carry_everything_above_the_threshold(rng):
+    own, msgs = sender(rng)
+    got = feed(PeerLedger(SIZE), [m for m in msgs if m[0] == "delta"])
+    assert np.all(got <= own.exposed + 1e-9)
+    assert np.abs(got - own.exposed).max() < 1e-6 * 10     # only the sub-threshold crumbs wait for a snapshot
+
+
+def test_a_resumed_peer_is_merged_from_the_most_that_was_known(rng):
+    own, msgs = sender(rng)
+    led = PeerLedger(SIZE)
+    feed(led, msgs)                                   # epoch 1 up to its crash
+    before = led.applied.copy()
+    saved = own.exposed.copy() * 0.9                  # the run directory's older state
+    resumed = OwnExposure(saved.copy(), saved.copy())
+    cells = np.arange(10)
+    resumed.exposed[cells] += 0.5
+    seq, c, v = resumed.delta()
+    r1 = led.delta(2, seq, c, v)
+    seq, base, cum = resumed.snapshot()
+    r2 = led.snapshot(2, seq, base, cum)
+    total = np.zeros(SIZE)
+    for r in (r1, r2):
+        np.add.at(total, r.cells, r.exposure)
+    # what epoch 2 added is merged; what it restarted from (less than known) is not merged again
+    assert np.allclose(total[cells], 0.5, rtol=1e-6)
+    assert np.allclose(led.applied, before + np.where(np.isin(np.arange(SIZE), cells), 0.5, 0.0), rtol=1e-6)
+    # epoch 1 speaking again (a late message) is stale
+    assert led.delta(1, 999, np.array([3]), np.array([1.0])).empty and led.stale == 1
+
+
+def test_wire_format_round_trips_and_refuses_what_does_not_fit_the_grid():
+    cells, values = np.array([5, 2, 399]), np.array([0.25, 1.5, 1e-3])
+    c, v = unpack(pack(cells, values, np.float64), SIZE)
+    assert list(c) == [2, 5, 399] and np.allclose(v, [1.5, 0.25, 1e-3])
+    with pytest.raises(ValueError, match="outside"):
+        unpack(pack(np.array([400]), np.array([1.0])), SIZE)
+    with pytest.raises(ValueError, match="negative"):
+        unpack(pack(np.array([1]), np.array([-1.0])), SIZE)
+    bad = pack(cells, values)
+    bad["n"] = 2
+    with pytest.raises(ValueError, match="bytes"):
+        unpack(bad, SIZE)
+
+
+def _share(bridge="a"):
+    grid = Grid(0.0, 0.0, 1.0, 1.0, 20, 20)
+    state = ImportanceState(grid, np.ones(grid.size), 5.0)
+    cfg = ShareConfig(broker="127.0.0.1", mission_id="f1", bridge=bridge)
+    from fleet_bridge.mqtt import BrokerSettings
+    return FieldShare(cfg, BrokerSettings("127.0.0.1"), state, grid), state, grid
+
+
+def test_a_receiver_refuses_a_sender_that_lies_and_merges_the_rest():
+    share, state, grid = _share()
+    head = {"v": 1, "bridge": "b", "epoch": 7, "grid": grid_key(grid)}
+    tick = {**head, "tick": 0, "t": 1.0, "vehicles": [{"sysid": 1, "x": 3.0, "y": 4.0, "vx": 1.0, "vy": 0.0, "z": 10.0,
+                                                        "observing": True, "airborne": True}],
+            "exposure": {"seq": 0, **pack(np.array([0, 1]), np.array([0.5, 1.0]))}}
+    topic = "fleet-bridge/v1/share/f1/b/tick"
+    share.receive("fleet-bridge/v1/share/f1/c/tick", json.dumps(tick).encode())        # not who it says it is
+    share.receive(topic, json.dumps({**tick, "grid": "0" * 16}).encode())               # another field's grid
+    share.receive(topic, json.dumps({**tick, "vehicles": [{"sysid": 1}]}).encode())     # schema
+    share.receive(topic, b"\xff not json")
+    share.receive(topic, json.dumps({**tick, "exposure": {"seq": 1, **pack(np.array([999]), np.array([1.0]))}}).encode())
+    share.receive("fleet-bridge/v1/share/f1/a/tick", json.dumps({**tick, "bridge": "a"}).encode())   # our echo
+    assert share.stats.invalid == 4 and len(share.inbox) == 1
+    share.receive(topic, json.dumps(tick).encode())
+    share.receive(topic, json.dumps(tick).encode())                                   # duplicated
+    events = share.merge()
+    kinds = [k for k, _ in events]
+    assert kinds.count("share_peer_joined") == 1 and "share_invalid" in kinds        # the cells off the grid
+    assert np.isclose(state.psi[0], np.exp(-0.5)) and np.isclose(state.psi[1], np.exp(-1.0))
+    assert np.isclose(state.J, state.psi.sum())
+    live, silent = share.neighbours()
+    assert [v.name for v in live] == ["b:1"] and not silent
+    assert share.peers["b"].ledger.duplicates == 1
+
+
+def test_a_peer_that_falls_silent_is_reported_lost_and_kept_clear_of():
+    share, _, grid = _share()
+    tick = {"v": 1, "bridge": "b", "epoch": 7, "grid": grid_key(grid), "tick": 0, "t": 1.0,
+            "vehicles": [{"sysid": 2, "x": 3.0, "y": 4.0, "vx": 0.0, "vy": 0.0, "z": 10.0, "observing": True,
+                          "airborne": True}]}
+    share.receive("fleet-bridge/v1/share/f1/b/tick", json.dumps(tick).encode())
+    share.merge()
+    share.receive("fleet-bridge/v1/share/f1/b/status", json.dumps(
+        {"v": 1, "bridge": "b", "epoch": 7, "grid": grid_key(grid), "state": "offline"}).encode())   # its last will
+    events = dict(share.merge())
+    assert events["share_peer_lost"]["vehicles"] == ["b:2"]
+    live, silent = share.neighbours()
+    assert not live and [v.name for v, _ in silent] == ["b:2"]
+    share.receive("fleet-bridge/v1/share/f1/b/tick", json.dumps({**tick, "tick": 1}).encode())
+    assert "share_peer_back" in dict(share.merge())

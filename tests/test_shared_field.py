@@ -1,0 +1,168 @@
+"""Several bridges on one field over a real Mosquitto: the shared J, the separation across bridges, a bridge
+killed and resumed."""
+import asyncio
+import functools
+import json
+import operator
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from fleet_bridge.flight import demo
+from fleet_bridge.rundir import read_timeseries
+from mission.config import FlightConfig, ShareConfig, dump_mission, load_mission
+from mission.frames import FieldFrame
+
+from .conftest import free_udp_base
+from .test_mqtt import MOSQUITTO, Broker
+
+pytestmark = [pytest.mark.skipif(MOSQUITTO is None, reason="mosquitto is not installed (.ci/run installs it)"),
+              pytest.mark.xdist_group("shared-field")]
+
+STARTS = [[3.0 + 4.0 * i, 2.0] for i in range(6)]
+# real time: at 1.5x two bridges in one process with their emulators on 2 cores fell behind their vehicles
+# (closest approach 0.29 m across bridges, 0.79 m within one; 1.30 and 2.08 m in real time)
+SPEED = 1.0
+NEED = 0.5 + 0.5   # d_ca + the flight's collision margin
+
+
+def field(starts, duration=30.0):
+    """A 40 x 40 m field that six vehicles do not finish in a minute."""
+    return load_mission(preset="ifac2022", overrides={"name": "field", "field": {"x": [0.0, 40.0], "y": [0.0, 40.0]},
+                                                       "fleet": {"start": starts}, "run": {"duration": duration}})
+
+
+def share(broker, bridge):
+    return ShareConfig(broker=f"127.0.0.1:{broker.port}", mission_id="orchard-7", bridge=bridge)
+
+
+def track(run, split=None):
+    """Mission time, positions (T, N, 2), J / J0, the wall clock of each row and the events. ``split``: rows
+    from then on were written by the resumed run (its own coverage start)."""
+    ts = read_timeseries(run)
+    n = sum(1 for k in ts if k.startswith("x"))
+    P = np.stack([np.stack([ts[f"x{i + 1}"], ts[f"y{i + 1}"]], -1) for i in range(n)], 1)
+    ev = [json.loads(line) for line in (run / "events.jsonl").read_text().splitlines()]
+    starts = [e["wall"] - e["t"] for e in ev if e["event"] == "coverage_start"]
+    wall = ts["t"] + starts[0]
+    if split is not None:
+        wall[split:] = ts["t"][split:] + starts[1]
+    return ts["t"], P, ts["J"] / ts["J"][0], wall, ev
+
+
+def across(a, b, split_b=None):
+    """The least distance between a vehicle of run a and one of run b at the same wall time (b's positions
+    carried across a gap in its record: its vehicles held there)."""
+    _, Pa, _, wa, _ = track(a)
+    _, Pb, _, wb, _ = track(b, split_b)
+    best = np.inf
+    for j in range(Pb.shape[1]):
+        ok = np.isfinite(Pb[:, j, 0])
+        xb = np.interp(wa, wb[ok], Pb[ok, j, 0], left=np.nan, right=np.nan)
+        yb = np.interp(wa, wb[ok], Pb[ok, j, 1], left=np.nan, right=np.nan)
+        d = np.hypot(Pa[:, :, 0] - xb[:, None], Pa[:, :, 1] - yb[:, None])
+        best = min(best, np.nanmin(d))
+    return best
+
+
+async def test_two_bridges_of_three_fly_one_field_as_one_bridge_of_six(tmp_path):
+    broker = Broker(tmp_path).start()
+    fs = FlightConfig(end_fraction=0.0, time_limit=30.0)
+    try:
+        await demo(6, tmp_path / "one", "pymavlink", free_udp_base(6), speed_factor=SPEED,
+                         mission=field(STARTS), settings=fs)
+        a, b = await asyncio.gather(
+            demo(3, tmp_path / "a", "pymavlink", free_udp_base(3), speed_factor=SPEED, mission=field(STARTS[:3]),
+                 settings=fs, share=share(broker, "a")),
+            demo(3, tmp_path / "b", "pymavlink", free_udp_base(3) + 7, speed_factor=SPEED, mission=field(STARTS[3:]),
+                 settings=fs, share=share(broker, "b")))
+    finally:
+        broker.stop()
+    t1, _, J1, _, _ = track(tmp_path / "one")
+    for run, s in (("a", a), ("b", b)):
+        t, _, J, _, ev = track(tmp_path / run)
+        other = "b" if run == "a" else "a"
+        assert s["share"]["peers"][other]["duplicates"] == 0 and s["share"]["invalid"] == 0
+        assert any(e["event"] == "share_peer_joined" and e["bridge"] == other for e in ev)
+        assert not any(e["event"] == "share_peer_lost" for e in ev)
+        # every bridge's J is the field's: the other's exposure merged (about as much as its own)
+        merged, own = s["share"]["peers"][other]["exposure_merged"], s["share"]["exposure_own"]
+        assert 0.6 < merged / own < 1.6
+        for x in (10.0, 20.0, 30.0):
+            assert abs(np.interp(x, t, J) - np.interp(x, t1, J1)) <= 0.03, (run, x)
+    assert across(tmp_path / "a", tmp_path / "b") >= NEED
+
+
+def _emulator(base, starts, m, speed):
+    frame = FieldFrame(m.field.origin, m.field.heading_deg)
+    lat, lon, alt = (float(v) for v in frame.to_geodetic(*starts[0], 0.0))
+    emu = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "emulate", "--vehicles", str(len(starts)),
+                            "--base-port", str(base), "--listen-base", "0", "--home", f"{lat},{lon},{alt}",
+                            "--spacing", str(starts[1][0] - starts[0][0]), "--speed-factor", str(speed)],
+                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    for _ in range(4):
+        emu.stdout.readline()
+    return emu
+
+
+async def test_a_killed_bridge_is_kept_clear_of_reported_lost_and_resumes_where_the_field_is(tmp_path):
+    broker = Broker(tmp_path).start()
+    mb = field(STARTS[3:], duration=40.0)
+    (tmp_path / "b.toml").write_text(dump_mission(mb))
+    base = free_udp_base(3)
+    emu = _emulator(base, STARTS[3:], mb, SPEED)
+    vehicles = functools.reduce(operator.iadd, (["--vehicle", f"udpin://0.0.0.0:{base + i}"] for i in range(3)), [])
+    run_b = tmp_path / "b"
+    fly_b = [sys.executable, "-m", "fleet_bridge.cli", "fly", *vehicles, "--backend", "pymavlink", "--accept-risk",
+             "--no-status", "--share", f"127.0.0.1:{broker.port}", "--mission-id", "orchard-7"]
+
+    split = []
+
+    async def bridge_b():
+        first = subprocess.Popen([*fly_b, str(tmp_path / "b.toml"), "--out", str(run_b), "--bridge", "b"],
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        latest = run_b / "psi" / "latest.json"
+        end = time.monotonic() + 120
+        while not (latest.exists() and json.loads(latest.read_text())["t"] > 10) and time.monotonic() < end:
+            await asyncio.sleep(0.2)
+        first.send_signal(signal.SIGKILL)           # a crash: its vehicles hold in their failsafe
+        first.wait()
+        split.append(len(read_timeseries(run_b)["t"]))
+        await asyncio.sleep(4.0)
+        second = await asyncio.create_subprocess_exec(*fly_b, "--resume", str(run_b), stdout=subprocess.DEVNULL,
+                                                      stderr=subprocess.PIPE)
+        _, err = await asyncio.wait_for(second.communicate(), 200)
+        return second.returncode, err.decode()[-3000:]
+
+    try:
+        a, (rc_b, err_b) = await asyncio.gather(
+            demo(3, tmp_path / "a", "pymavlink", free_udp_base(3) + 7, speed_factor=SPEED, mission=field(STARTS[:3], 40.0),
+                 settings=FlightConfig(end_fraction=0.0, time_limit=40.0), share=share(broker, "a")),
+            bridge_b())
+    finally:
+        emu.send_signal(signal.SIGINT)
+        emu.wait(timeout=30)
+        broker.stop()
+    assert rc_b == 0, err_b
+    _, _, Ja, _, ev_a = track(tmp_path / "a")
+    kinds = [(e["event"], e.get("bridge")) for e in ev_a]
+    # the other went on, said it lost b and got it back
+    assert ("share_peer_lost", "b") in kinds and ("share_peer_back", "b") in kinds
+    assert kinds.index(("share_peer_lost", "b")) < kinds.index(("share_peer_back", "b"))
+    assert a["outcome"] == "completed" and a["share"]["peers"]["b"]["epoch"] > 0
+    lost = next(e for e in ev_a if e["event"] == "share_peer_lost")
+    assert sorted(lost["vehicles"]) == ["b:1", "b:2", "b:3"]     # system ids 1-3 on both crews: named by bridge
+    # kept clear of b's vehicles while they were its bridge's, and while it was lost (they held where they were)
+    assert across(tmp_path / "a", run_b, split[0]) >= NEED
+    tb, _, Jb, wb, ev_b = track(run_b, split[0])
+    assert [e["event"] for e in ev_b].count("rejoin") == 1
+    # resumed, b's J is the field's again at once: what a covered meanwhile is merged from its snapshot
+    _, _, _, wa, _ = track(tmp_path / "a")
+    after = np.arange(len(tb)) >= split[0] + 40          # 2 s after b's coverage went on
+    assert abs(Jb[after][0] - np.interp(wb[after][0], wa, Ja)) < 0.02
+    # and nothing is counted twice: when a's coverage ends (b, resumed later, flies on alone) both have one J
+    assert abs(np.interp(wa[-1], wb, Jb) - Ja[-1]) < 0.01
