@@ -61,6 +61,7 @@ class LiveState:
         self.finished: str | None = None              # the outcome, once the mission has ended
         self._last_trail: dict[int, float] = {}
         self._last_psi = -math.inf
+        self._missions: list[str] = []        # fed from MQTT: each mission (or shared field's bridge) seen
 
     # -- fed by the flight ----------------------------------------------------------------------
     def coverage(self, t: float, J: float, J0: float) -> None:
@@ -75,10 +76,10 @@ class LiveState:
             self._vehicle(int(v.get("sysid") or i + 1), v, now)
         self.version += 1
 
-    def _vehicle(self, vid: int, v: dict, now: float) -> None:
+    def _vehicle(self, vid: int, v: dict, now: float, name: str | None = None) -> None:
         x, y = _num(v.get("x")), _num(v.get("y"))
         self.vehicles[vid] = {
-            "id": vid, "x": x, "y": y, "lat": _num(v.get("lat")), "lon": _num(v.get("lon")),
+            "id": vid, "name": name or str(vid), "x": x, "y": y, "lat": _num(v.get("lat")), "lon": _num(v.get("lon")),
             "alt": _num(v.get("alt_rel", v.get("alt"))), "mode": str(v.get("mode") or "?"),
             "armed": bool(v.get("armed")), "battery": _num(v.get("battery")),
             "active": bool(v.get("active", True)), "phase": _phase(v.get("phase")), "seen": now}
@@ -108,7 +109,9 @@ class LiveState:
         parts = topic.split("/")
         if len(parts) < 4:
             return
-        self.mission = parts[2]
+        if parts[2] not in self._missions:
+            self._missions.append(parts[2])
+        self.mission = " + ".join(self._missions)
         kind = parts[3]
         if kind == "coverage":
             t, J, frac = _num(payload.get("t")), _num(payload.get("J")), _num(payload.get("J_fraction"))
@@ -120,7 +123,10 @@ class LiveState:
                 vid = int(parts[4])
             except ValueError:
                 return
-            self._vehicle(vid, payload, time.monotonic())
+            # several bridges on one field (each its own <mission>.<bridge>) may all use ids 1-3: the first
+            # mission's keep theirs, the k-th other's are shown as 100 k + id, named by mission
+            k = self._missions.index(parts[2])
+            self._vehicle(100 * k + vid, payload, time.monotonic(), f"{parts[2]}:{vid}" if k else None)
         elif kind == "psi":
             nx, ny = payload.get("nx"), payload.get("ny")
             data = payload.get("data")

@@ -48,6 +48,8 @@ def check_mission_name(name: str, wildcard: bool = False) -> str:
     """A topic level: no MQTT wildcards, separators or control characters (``+`` alone when watching)."""
     if wildcard and name == "+":
         return name
+    if name == "share":
+        raise InputError("mission name 'share': reserved for bridges sharing a field (fleet-bridge/v1/share/...)")
     if not name or TOPIC_BAD.search(name) or len(name.encode()) > 200:
         raise InputError(f"mission name {name!r}: a topic level needs 1..200 bytes without + # / or control "
                          "characters")

@@ -97,6 +97,8 @@ async def _listen(client: Any, mission: str, seconds: float | None, out: TextIO,
                     continue
                 msg, pending = pending.result(), None
                 parts = str(msg.topic).split("/")
+                if parts[2] == "share":
+                    continue                    # bridges sharing a field (fleet_bridge.share), not telemetry
                 try:
                     payload = json.loads(msg.payload)
                 except (ValueError, TypeError):

@@ -146,3 +146,19 @@ def test_a_peer_that_falls_silent_is_reported_lost_and_kept_clear_of():
     assert not live and [v.name for v, _ in silent] == ["b:2"]
     share.receive("fleet-bridge/v1/share/f1/b/tick", json.dumps({**tick, "tick": 1}).encode())
     assert "share_peer_back" in dict(share.merge())
+
+
+def test_watch_web_shows_every_bridge_of_a_shared_field_apart():
+    """Two bridges whose vehicles both have system ids 1-3, watched together: six vehicles, each named."""
+    from fleet_bridge.live import LiveState
+
+    live = LiveState()
+    for bridge in ("field.a", "field.b"):
+        for sysid in (1, 2, 3):
+            live.mqtt(f"fleet-bridge/v1/{bridge}/vehicles/{sysid}/state",
+                      {"t": 1.0, "sysid": sysid, "x": float(sysid), "y": 2.0, "phase": "in_coverage"})
+        live.mqtt(f"fleet-bridge/v1/{bridge}/coverage", {"t": 1.0, "J": 50.0, "J_fraction": 0.5})
+    snap = live.snapshot()
+    assert sorted(v["id"] for v in snap["vehicles"]) == [1, 2, 3, 101, 102, 103]
+    assert {v["name"] for v in snap["vehicles"] if v["id"] > 100} == {"field.b:1", "field.b:2", "field.b:3"}
+    assert snap["mission"] == "field.a + field.b" and snap["J_fraction"] == 0.5

@@ -19,7 +19,7 @@ function drawField() {
   }));
   traces.push({
     type: "scatter", mode: "markers+text", x: vs.map(v => v.x), y: vs.map(v => v.y),
-    text: vs.map(v => String(v.id)), textposition: "top center", name: "vehicles", showlegend: false,
+    text: vs.map(v => v.name || String(v.id)), textposition: "top center", name: "vehicles", showlegend: false,
     marker: { size: 13, color: vs.map(v => colour(v.id)), line: { color: "#000", width: 1.5 },
               symbol: vs.map(v => (v.active ? "circle" : "x")) },
     hovertemplate: "vehicle %{text}<br>x %{x:.1f} m, y %{y:.1f} m<extra></extra>",
@@ -67,7 +67,7 @@ function drawTable() {
   body.replaceChildren(...state.vehicles.map(v => {
     const tr = document.createElement("tr");
     tr.dataset.vehicle = String(v.id);
-    const cells = [v.id, v.phase, v.mode, v.armed ? "yes" : "no", fmt(v.alt, 1),
+    const cells = [v.name || v.id, v.phase, v.mode, v.armed ? "yes" : "no", fmt(v.alt, 1),
                    v.battery === null ? "-" : `${Math.round(100 * v.battery)} %`, `${fmt(v.link_age_s, 1)} s`];
     for (const c of cells) {
       const td = document.createElement("td");
