@@ -320,20 +320,35 @@ class FieldShare:
 
     # -- resume ----------------------------------------------------------------------
     def save(self, path: Path) -> None:
-        """What a resumed bridge needs to go on without counting twice (written before psi/latest.npy)."""
+        """What a resumed bridge needs to go on without counting twice (written before psi/latest.npy): its
+        own exposure, and each peer's ledger whole (its epoch's snapshot and the deltas since)."""
         tmp = path.with_suffix(".tmp.npz")
-        peers = sorted(self.peers)
-        np.savez(tmp, bridge=np.array(self.bridge), exposed=self.own.exposed, peers=np.array(peers, dtype=str),
-                 applied=np.array([self.peers[b].ledger.applied for b in peers]).reshape(len(peers), self.size),
-                 epochs=np.array([self.peers[b].ledger.epoch for b in peers], dtype=np.int64))
+        arrays: dict[str, Any] = {"bridge": np.array(self.bridge), "exposed": self.own.exposed,
+                                         "peers": np.array(sorted(self.peers), dtype=str)}
+        for i, b in enumerate(sorted(self.peers)):
+            led = self.peers[b].ledger
+            seqs = sorted(led.pending)
+            arrays |= {f"p{i}_{k}": v for k, v in {
+                "applied": led.applied, "floor": led.floor, "snap": led.snap,
+                "head": np.array([led.epoch, led.snap_seq], np.int64), "pending_seq": np.array(seqs, np.int64),
+                "pending_len": np.array([len(led.pending[q][0]) for q in seqs], np.int64),
+                "pending_cells": np.concatenate([led.pending[q][0] for q in seqs] or [np.zeros(0, np.int64)]),
+                "pending_exposure": np.concatenate([led.pending[q][1] for q in seqs] or [np.zeros(0)])}.items()}
+        np.savez(tmp, **arrays)
         tmp.replace(path)
 
     def restore(self, path: Path) -> None:
-        """A resumed run: the peers' exposure already in psi, as their earlier epochs."""
+        """A resumed run: each peer's ledger as it was when psi was saved, so that the peer's next snapshot
+        brings only what came after."""
         with np.load(path) as d:
-            for b, applied, epoch in zip(d["peers"], d["applied"], d["epochs"]):
+            for i, b in enumerate(d["peers"]):
                 led = self._peer(str(b)).ledger
-                led.applied, led.floor, led.epoch = applied.copy(), applied.copy(), int(epoch)
+                led.applied, led.floor, led.snap = (d[f"p{i}_{k}"].copy() for k in ("applied", "floor", "snap"))
+                led.epoch, led.snap_seq = (int(v) for v in d[f"p{i}_head"])
+                ends = np.cumsum(d[f"p{i}_pending_len"])
+                cells = np.split(d[f"p{i}_pending_cells"], ends[:-1]) if len(ends) else []
+                values = np.split(d[f"p{i}_pending_exposure"], ends[:-1]) if len(ends) else []
+                led.pending = {int(q): (c, v) for q, c, v in zip(d[f"p{i}_pending_seq"], cells, values)}
 
     # -- the connection ----------------------------------------------------------------
     def start(self) -> None:

@@ -162,3 +162,47 @@ def test_watch_web_shows_every_bridge_of_a_shared_field_apart():
     assert sorted(v["id"] for v in snap["vehicles"]) == [1, 2, 3, 101, 102, 103]
     assert {v["name"] for v in snap["vehicles"] if v["id"] > 100} == {"field.b:1", "field.b:2", "field.b:3"}
     assert snap["mission"] == "field.a + field.b" and snap["J_fraction"] == 0.5
+
+
+def test_a_bridge_resumed_from_its_run_directory_merges_nothing_twice(tmp_path, rng):
+    """b saves its ledgers with psi, crashes, resumes from them; a's deltas and snapshots of the same run go on
+    arriving, some of them lost: b's psi ends as psi0 exp(-(all of a's exposure)), not more."""
+    from fleet_bridge.mqtt import BrokerSettings
+
+    a, _, grid = _share("a")
+    b, state_b, _ = _share("b")
+    a.connected = True
+
+    def send(to, lose=0.0):
+        while not a.outbox.empty():
+            topic, body, _, _ = a.outbox.get_nowait()
+            if rng.random() >= lose or topic.endswith("snapshot"):
+                to.receive(topic, body.encode())
+        to.merge()
+
+    def expose(k):
+        cells = rng.choice(grid.size, 40, replace=False)
+        np.add.at(a.own.exposed, cells, rng.exponential(0.05, 40))
+        a.tick([], float(k), now=float(k) * 0.2)       # a delta every tick, a snapshot every 10
+    for k in range(25):
+        expose(k)
+        send(b, lose=0.3)
+    b.save(tmp_path / "share.npz")
+    psi_saved = state_b.psi.copy()
+    for k in range(25, 28):                             # merged by b, then lost in its crash
+        expose(k)
+        send(b)
+    state_r = ImportanceState(grid, np.ones(grid.size), 5.0)
+    state_r.restore(psi_saved)
+    with np.load(tmp_path / "share.npz") as d:
+        base = d["exposed"].copy()
+    cfg = ShareConfig(broker="127.0.0.1", mission_id="f1", bridge="b")
+    resumed = FieldShare(cfg, BrokerSettings("127.0.0.1"), state_r, grid, bridge="b", base=base)
+    resumed.restore(tmp_path / "share.npz")
+    for k in range(28, 60):
+        expose(k)
+        send(resumed, lose=0.3)
+    a.snapshot()
+    send(resumed)
+    assert np.allclose(state_r.psi, np.exp(-a.own.exposed), rtol=1e-5)
+    assert np.isclose(state_r.J, state_r.psi.sum())
