@@ -206,3 +206,34 @@ def test_a_bridge_resumed_from_its_run_directory_merges_nothing_twice(tmp_path, 
     send(resumed)
     assert np.allclose(state_r.psi, np.exp(-a.own.exposed), rtol=1e-5)
     assert np.isclose(state_r.J, state_r.psi.sum())
+
+
+def test_a_bridge_that_joins_late_catches_up_from_the_retained_snapshot(rng):
+    """b starts when a has flown a while: the broker hands it a's last retained snapshot (older deltas are
+    gone), then a's deltas from then on, some lost, some twice."""
+    a, _, grid = _share("a")
+    b, state_b, _ = _share("b")
+    a.connected = True
+    retained, live = None, []
+    for k in range(40):
+        cells = rng.choice(grid.size, 40, replace=False)
+        np.add.at(a.own.exposed, cells, rng.exponential(0.05, 40))
+        a.tick([], float(k), now=float(k) * 0.2)
+        while not a.outbox.empty():
+            topic, body, _, _ = a.outbox.get_nowait()
+            if topic.endswith("snapshot"):
+                retained = (topic, body)
+            elif k >= 25:                      # b is up from tick 25 on
+                live.append((topic, body))
+    b.receive(retained[0], retained[1].encode())
+    for topic, body in live + live[::3]:
+        if rng.random() > 0.1:
+            b.receive(topic, body.encode())
+    b.merge()
+    # all that a's deltas since the snapshot held (above the send threshold), nothing twice
+    assert np.all(state_b.psi >= np.exp(-a.own.exposed) * (1 - 1e-6))
+    a.snapshot()
+    topic, body, _, _ = a.outbox.get_nowait()
+    b.receive(topic, body.encode())
+    b.merge()
+    assert np.allclose(state_b.psi, np.exp(-a.own.exposed), rtol=1e-6)

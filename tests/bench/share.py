@@ -1,7 +1,8 @@
 """Several bridges on one field (fly --share), over a real Mosquitto. Each prints one JSON object.
 
     python tests/bench/share.py merge    # bytes on the wire and merge time per message
-    python tests/bench/share.py flight   # 1 bridge x 6 emulated vehicles against 2 x 3, real time (~3 min)
+    python tests/bench/share.py flight   # 1 bridge x 6 emulated vehicles against 2 x 3, real time (~3 min);
+                                         # --orchard: the ifac2022 field for 240 s (~10 min)
     python tests/bench/share.py sim      # 100 drones over 5 bridges in virtual time, 10 % of the messages lost
                                          # and a broker restart, against 1 bridge x 100 (~3 min)
 """
@@ -120,24 +121,33 @@ def _j_at(run: Path, times) -> dict:
     return {f"J({t:g})": round(float(np.interp(t, ts["t"], ts["J"]) / ts["J"][0]), 4) for t in times}
 
 
-async def _flight(tmp: Path) -> dict:
+async def _flight(tmp: Path, orchard: bool) -> dict:
+    """``orchard``: the ifac2022 field (60 x 97.5 m) for 240 s, the vehicles along its edge 2.5 m apart;
+    else the test's 40 x 40 m for 60 s."""
     from fleet_bridge.flight import demo
     from tests.conftest import free_udp_base
     from tests.test_shared_field import across
 
-    starts = [[3.0 + 4.0 * i, 2.0] for i in range(6)]
+    if orchard:
+        starts, size, duration = [[5.0 + 2.5 * i, 0.5] for i in range(6)], (60.0, 97.5), 240.0
+    else:
+        starts, size, duration = [[3.0 + 4.0 * i, 2.0] for i in range(6)], (40.0, 40.0), 60.0
+    times = [duration * q / 6 for q in range(1, 7)]
+
+    def mission(s):
+        return field(s, *size, duration=duration)
     broker = Broker(tmp).start()
-    fs = FlightConfig(end_fraction=0.0, time_limit=60.0)
-    times = (10, 20, 30, 40, 50, 60)
-    out: dict = {"bench": "share.flight", "field": "40 x 40 m", "speed_factor": 1.0, "duration_s": 60}
+    fs = FlightConfig(end_fraction=0.0, time_limit=duration)
+    out: dict = {"bench": "share.flight", "field": f"{size[0]:g} x {size[1]:g} m", "speed_factor": 1.0,
+                 "duration_s": duration}
     try:
-        one = await demo(6, tmp / "one", "pymavlink", free_udp_base(6), speed_factor=1.0, mission=field(starts),
+        one = await demo(6, tmp / "one", "pymavlink", free_udp_base(6), speed_factor=1.0, mission=mission(starts),
                          settings=fs)
         t0 = time.monotonic()
         a, b = await asyncio.gather(
-            demo(3, tmp / "a", "pymavlink", free_udp_base(3), speed_factor=1.0, mission=field(starts[:3]),
+            demo(3, tmp / "a", "pymavlink", free_udp_base(3), speed_factor=1.0, mission=mission(starts[:3]),
                  settings=fs, share=cfg(broker.port, "a")),
-            demo(3, tmp / "b", "pymavlink", free_udp_base(3) + 7, speed_factor=1.0, mission=field(starts[3:]),
+            demo(3, tmp / "b", "pymavlink", free_udp_base(3) + 7, speed_factor=1.0, mission=mission(starts[3:]),
                  settings=fs, share=cfg(broker.port, "b")))
         wall = time.monotonic() - t0
     finally:
@@ -156,7 +166,7 @@ async def _flight(tmp: Path) -> dict:
 
 def bench_flight() -> dict:
     with tempfile.TemporaryDirectory() as d:
-        return asyncio.run(_flight(Path(d)))
+        return asyncio.run(_flight(Path(d), "--orchard" in sys.argv))
 
 
 # -- sim: 5 x 20 drones in virtual time -------------------------------------------------------------------------
