@@ -42,6 +42,8 @@ if TYPE_CHECKING:
 
 __all__ = ["MissionManager", "Outlets", "PreflightError"]
 
+PARAM_TRIES = 3     # reads of one autopilot setting before the preflight reports it unreadable
+
 
 
 @dataclass(frozen=True)
@@ -175,7 +177,7 @@ class MissionManager:
         sysid, u_max, rows = mb.sysid, self.m.fleet.u_max, []
         for st in preflight.settings(mb.st.family):
             try:
-                val = await mb.link.get_param(st.name, st.integer)
+                val = await self._read_param(mb, st.name, st.integer)
                 was = None
                 if self.set_params and st.risk and st.fix and st.risk(val, u_max):
                     was, want = val, st.fix(val, u_max)
@@ -188,6 +190,18 @@ class MissionManager:
             mb.params[st.key or st.name] = val * st.scale
             rows.append(preflight.setting_row(sysid, st, val, u_max, self.accept_risk, was))
         return rows
+
+    async def _read_param(self, mb: Member, name: str, integer: bool) -> float:
+        """One setting, asked again when the answer is lost: over a lossy radio (10 % each way) MAVSDK's own
+        retries ran out on one of a fleet's thirty reads, and the preflight refused a flyable fleet."""
+        for attempt in range(1, PARAM_TRIES + 1):
+            try:
+                return await mb.link.get_param(name, integer)
+            except LinkError as e:
+                if attempt == PARAM_TRIES:
+                    raise
+                self.event("retry", vehicle=mb.sysid, step=f"read {name}", attempt=attempt, error=str(e))
+        raise AssertionError("unreachable")
 
     async def judge(self) -> list[dict]:
         """The preflight gate: its report, or PreflightError when a check fails."""

@@ -432,3 +432,24 @@ async def test_a_setpoint_send_that_fails_is_reported_and_the_stream_goes_on(tmp
     faults = [e for e in ev if e["event"] == "stream_fault"]
     assert faults and faults[0]["vehicle"] == 2 and "send failed" in faults[0]["error"]
     assert "vehicle_out" not in [e["event"] for e in ev] and s["outcome"] == "completed"
+
+
+async def test_a_setting_whose_answer_is_lost_is_asked_again(tmp_path):
+    """A lossy radio loses one answer of a vehicle's settings: the preflight asks again instead of refusing."""
+    lost = []
+
+    def on_manager(mgr):
+        link = mgr.fleet[0].link
+        read = link.get_param
+
+        async def once_lost(name, integer):
+            if name not in lost:
+                lost.append(name)
+                raise LinkError(f"read {name} failed: TIMEOUT")
+            return await read(name, integer)
+        link.get_param = once_lost
+    s = await demo(3, tmp_path, "memory", mission=small_mission(), on_manager=on_manager,
+                   settings=FlightConfig(end_fraction=0.5, time_limit=30))
+    assert s["completed"] and lost
+    retries = [e for e in events(tmp_path) if e["event"] == "retry" and e["step"].startswith("read ")]
+    assert {e["step"] for e in retries} == {f"read {n}" for n in lost}
