@@ -30,10 +30,12 @@ SPEED = 1.0
 NEED = 0.5 + 0.5   # d_ca + the flight's collision margin
 
 
-def field(starts, duration=30.0):
-    """A 40 x 40 m field that six vehicles do not finish in a minute."""
+def field(starts, duration=20.0):
+    """A 40 x 40 m field that six vehicles do not finish in a minute, flown at 5 m (a quicker take-off and
+    landing than the preset's 10 m)."""
     return load_mission(preset="ifac2022", overrides={"name": "field", "field": {"x": [0.0, 40.0], "y": [0.0, 40.0]},
-                                                       "fleet": {"start": starts}, "run": {"duration": duration}})
+                                                       "fleet": {"start": starts, "z_c": 5.0},
+                                                       "run": {"duration": duration}})
 
 
 def share(broker, bridge):
@@ -71,10 +73,10 @@ def across(a, b, split_b=None):
 
 async def test_two_bridges_of_three_fly_one_field_as_one_bridge_of_six(tmp_path):
     broker = Broker(tmp_path).start()
-    fs = FlightConfig(end_fraction=0.0, time_limit=30.0)
-    try:
-        await demo(6, tmp_path / "one", "pymavlink", free_udp_base(6), speed_factor=SPEED,
-                         mission=field(STARTS), settings=fs)
+    fs = FlightConfig(end_fraction=0.0, time_limit=20.0)
+    try:     # one bridge keeps up at 2x (J is compared in mission time)
+        await demo(6, tmp_path / "one", "pymavlink", free_udp_base(6), speed_factor=2.0, mission=field(STARTS),
+                   settings=fs)
         a, b = await asyncio.gather(
             demo(3, tmp_path / "a", "pymavlink", free_udp_base(3), speed_factor=SPEED, mission=field(STARTS[:3]),
                  settings=fs, share=share(broker, "a")),
@@ -92,7 +94,7 @@ async def test_two_bridges_of_three_fly_one_field_as_one_bridge_of_six(tmp_path)
         # every bridge's J is the field's: the other's exposure merged (about as much as its own)
         merged, own = s["share"]["peers"][other]["exposure_merged"], s["share"]["exposure_own"]
         assert 0.6 < merged / own < 1.6
-        for x in (10.0, 20.0, 30.0):
+        for x in (5.0, 10.0, 15.0, 20.0):
             assert abs(np.interp(x, t, J) - np.interp(x, t1, J1)) <= 0.03, (run, x)
     assert across(tmp_path / "a", tmp_path / "b") >= NEED
 
@@ -111,7 +113,7 @@ def _emulator(base, starts, m, speed):
 
 async def test_a_killed_bridge_is_kept_clear_of_reported_lost_and_resumes_where_the_field_is(tmp_path):
     broker = Broker(tmp_path).start()
-    mb = field(STARTS[3:], duration=40.0)
+    mb = field(STARTS[3:], duration=25.0)
     (tmp_path / "b.toml").write_text(dump_mission(mb))
     base = free_udp_base(3)
     emu = _emulator(base, STARTS[3:], mb, SPEED)
@@ -127,12 +129,12 @@ async def test_a_killed_bridge_is_kept_clear_of_reported_lost_and_resumes_where_
                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         latest = run_b / "psi" / "latest.json"
         end = time.monotonic() + 120
-        while not (latest.exists() and json.loads(latest.read_text())["t"] > 10) and time.monotonic() < end:
+        while not (latest.exists() and json.loads(latest.read_text())["t"] > 7) and time.monotonic() < end:
             await asyncio.sleep(0.2)
         first.send_signal(signal.SIGKILL)           # a crash: its vehicles hold in their failsafe
         first.wait()
         split.append(len(read_timeseries(run_b)["t"]))
-        await asyncio.sleep(4.0)
+        await asyncio.sleep(3.0)
         second = await asyncio.create_subprocess_exec(*fly_b, "--resume", str(run_b), stdout=subprocess.DEVNULL,
                                                       stderr=subprocess.PIPE)
         _, err = await asyncio.wait_for(second.communicate(), 200)
@@ -140,8 +142,8 @@ async def test_a_killed_bridge_is_kept_clear_of_reported_lost_and_resumes_where_
 
     try:
         a, (rc_b, err_b) = await asyncio.gather(
-            demo(3, tmp_path / "a", "pymavlink", free_udp_base(3) + 7, speed_factor=SPEED, mission=field(STARTS[:3], 40.0),
-                 settings=FlightConfig(end_fraction=0.0, time_limit=40.0), share=share(broker, "a")),
+            demo(3, tmp_path / "a", "pymavlink", free_udp_base(3) + 7, speed_factor=SPEED, mission=field(STARTS[:3], 25.0),
+                 settings=FlightConfig(end_fraction=0.0, time_limit=25.0), share=share(broker, "a")),
             bridge_b())
     finally:
         emu.send_signal(signal.SIGINT)
