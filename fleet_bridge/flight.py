@@ -170,10 +170,17 @@ class FlyRequest:
     share: ShareConfig | None = None
 
 
-def _shared(sc: Scenario, cfg: ShareConfig, out: Path, resume: bool) -> FieldShare:
-    """This bridge's side of a shared field; a resumed run goes on as the same bridge from what it saved."""
+def _shared(sc: Scenario, cfg: ShareConfig | None, out: Path, resume: bool) -> FieldShare | None:
+    """This bridge's side of a shared field (None: not shared); a resumed run goes on as the same bridge from
+    what it saved, and only shared."""
     from .share import FieldShare, broker_for
 
+    saved = out / "share.npz"
+    if cfg is None:
+        if resume and saved.exists():
+            raise InputError(f"{out} shared its field with other bridges: resume it with --share BROKER "
+                             "--mission-id ID again, or it would cover their part of the field as if alone")
+        return None
     m = sc.mission
     if m.plan.planner in ("survey", "crosshatch"):
         raise InputError(f"[share]: plan.planner = {m.plan.planner!r}: a lane plan is made for one bridge's "
@@ -181,7 +188,6 @@ def _shared(sc: Scenario, cfg: ShareConfig, out: Path, resume: bool) -> FieldSha
                          "(plan.planner = \"aacc\" or \"auto\")")
     if m.importance.update != "exact":
         raise InputError("[share]: importance.update must be \"exact\": exposures from several bridges add only then")
-    saved = out / "share.npz"
     if resume and saved.exists():
         with np.load(saved) as d:
             bridge, base = str(d["bridge"]), d["exposed"].copy()
@@ -224,12 +230,11 @@ async def fly(req: FlyRequest, links: list[VehicleLink] | None = None,
     tlogs = out / "tlogs"
     tlogs.mkdir(parents=True, exist_ok=True)
     links = _url_links(vehicles, backend, tlogs, req.signing_key) if links is None else links
+    share = None if dry_run else _shared(sc, share_cfg, out, resume)
     rec = RunRecorder(out, sc, altitude=True, resume=resume)
-    share = None
-    if share_cfg is not None and not dry_run:
-        share = _shared(sc, share_cfg, out, resume)
+    if share is not None:
         rec.before_latest = lambda: share.save(out / "share.npz")   # first: what psi holds is never merged twice
-        rec.event("share", mission_id=share.id, bridge=share.bridge, epoch=share.epoch, broker=share_cfg.broker,
+        rec.event("share", mission_id=share.id, bridge=share.bridge, epoch=share.epoch, broker=share.cfg.broker,
                   peers=sorted(share.peers), planner="aacc")
         share.start()
     for w in sc.warnings:

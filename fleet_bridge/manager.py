@@ -356,7 +356,7 @@ class MissionManager:
         cap = max(base, self.s.obstacle_radius_max)
         pos, rad, rate, ahead, peer = [], [], [], [], []
 
-        def silent(p: np.ndarray, age: float) -> None:
+        def obstacle(p: np.ndarray, age: float) -> None:     # kept clear of, its clearance grown by its silence
             grow = self.s.obstacle_drift * age
             pos.append(p)
             ahead.append(p)
@@ -372,12 +372,12 @@ class MissionManager:
             if age < self.s.silent_after:
                 mb.read(self.frame)             # still reporting (a pilot flies it, it returns home): live
                 age = 0.0
-            silent(mb.p.copy(), age)
+            obstacle(mb.p.copy(), age)
         if self.share is not None:
             live, lost = self.share.neighbours()
             for v in live:
                 if v.silent_s > 0:              # lost by its own bridge
-                    silent(v.p, v.silent_s)
+                    obstacle(v.p, v.silent_s)
                     continue
                 pos.append(v.p)
                 ahead.append(v.p + self.s.lookahead * v.v)
@@ -385,7 +385,7 @@ class MissionManager:
                 rate.append(0.0)
                 peer.append(True)
             for v, age in lost:
-                silent(v.p, age + v.silent_s)
+                obstacle(v.p, age + v.silent_s)
         return (np.array(pos).reshape(-1, 2), np.array(rad), np.array(rate), np.array(ahead).reshape(-1, 2),
                 np.array(peer, bool))
 

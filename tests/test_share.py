@@ -237,3 +237,23 @@ def test_a_bridge_that_joins_late_catches_up_from_the_retained_snapshot(rng):
     b.receive(topic, body.encode())
     b.merge()
     assert np.allclose(state_b.psi, np.exp(-a.own.exposed), rtol=1e-6)
+
+
+async def test_a_shared_run_resumed_without_share_is_refused(tmp_path):
+    """Resumed alone, a bridge would cover the other crews' part of the field as its own."""
+    from fleet_bridge.flight import FlyRequest, fly
+    from mission.errors import InputError
+    from tests.conftest import small_mission
+
+    out = tmp_path / "run"
+    (out / "psi").mkdir(parents=True)
+    m = small_mission()
+    from mission.sources import scenario_for
+    np.save(out / "psi" / "latest.npy", scenario_for(m, None).state.psi0.copy())
+    (out / "psi" / "latest.json").write_text(json.dumps({"t": 5.0, "J": 1.0}))
+    (out / "share.npz").write_bytes(b"")
+    with pytest.raises(InputError, match="--share"):
+        await fly(FlyRequest(m, [], out, resume=True), links=[])
+    with pytest.raises(InputError, match="lane plan"):
+        await fly(FlyRequest(small_mission(plan={"planner": "survey"}), [], tmp_path / "new",
+                             share=ShareConfig(broker="127.0.0.1", mission_id="f1")), links=[])
