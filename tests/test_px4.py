@@ -133,8 +133,22 @@ async def test_preflight_reads_the_real_parameters(px4, tmp_path):
     assert {r["check"]: r for r in res["preflight"]}["vehicle 2 COM_OBL_RC_ACT"]["detail"] == "4"
 
 
-async def _operator_switches_to_hold(sysid: int, after_s: float) -> None:
-    """A second MAVLink sender (a ground station on PX4's GCS port) puts one vehicle in HOLD mid-mission."""
+async def _operator_switches_to_hold(sysid: int, run: Path, after_s: float) -> None:
+    """A second MAVLink sender (a ground station on PX4's GCS port) puts one vehicle in HOLD mid-mission:
+    ``after_s`` into its coverage. (At a fixed 35 s from the start it once came while a slow take-off had the
+    vehicle still entering offboard, and the bridge's offboard retry took it back: see the session note.)"""
+    log = run / "events.jsonl"
+
+    def covering() -> bool:
+        for line in log.read_text().splitlines() if log.exists() else []:
+            with contextlib.suppress(ValueError):           # a line being written
+                e = json.loads(line)
+                if e.get("event") == "phase" and e.get("vehicle") == sysid and e.get("phase") == "in_coverage":
+                    return True
+        return False
+    end = time.monotonic() + 120
+    while not covering() and time.monotonic() < end:
+        await asyncio.sleep(0.2)
     await asyncio.sleep(after_s)
     gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{18570 + sysid - 1}", source_system=200)
     for _ in range(3):
@@ -148,7 +162,7 @@ async def _operator_switches_to_hold(sysid: int, after_s: float) -> None:
 async def test_px4_flies_the_mission(px4, tmp_path, backend):
     """Both backends fly PX4; with pymavlink a ground station also takes vehicle 3 mid-mission."""
     m = small_mission()
-    takeover = asyncio.get_running_loop().create_task(_operator_switches_to_hold(3, 35.0)) \
+    takeover = asyncio.get_running_loop().create_task(_operator_switches_to_hold(3, tmp_path, 5.0)) \
         if backend == "pymavlink" else None
     s = await fly(FlyRequest(m, [api_url(i) for i in range(3)], tmp_path, backend,
                              settings=FlightConfig(end_fraction=0.0, time_limit=25.0), accept_risk=True))
