@@ -38,7 +38,7 @@ from .steering import Steering
 if TYPE_CHECKING:
     from .live import LiveState
     from .mqtt import Telemetry
-    from .share import FieldShare
+    from .share import FieldShare, PeerVehicle
 
 __all__ = ["MissionManager", "Outlets", "PreflightError"]
 
@@ -86,6 +86,8 @@ class MissionManager:
         self.t_offset, self.resuming, self.sortie = o.t_offset, o.resuming, o.sortie
         self.share = o.share
         self._peer_slots = 0                          # obstacle rows kept for other bridges' vehicles
+        # other bridges' vehicles this tick: those heard, and the silent ones with how long
+        self._peers: tuple[list[PeerVehicle], list[tuple[PeerVehicle, float]]] = ([], [])
         self.plan: SortiePlan | None = None           # the sorties the batteries allow (preflight)
         self._sortie_over = False                     # this sortie's coverage time ran out before the mission's
         self._no_vehicles = False                     # the coverage ended because no vehicle was left to fly it
@@ -330,7 +332,7 @@ class MissionManager:
         """The controller for the vehicles still in the partition (rebuilt when one leaves); the others are
         its obstacles while they may be in the air."""
         if self.share is not None:
-            live, silent = self.share.neighbours()
+            live, silent = self._peers
             if len(live) + len(silent) > self._peer_slots:     # more vehicles on the field: room for them
                 self._peer_slots = max(2 * self._peer_slots, len(live) + len(silent), 4)
                 self._controllers.clear()
@@ -374,7 +376,7 @@ class MissionManager:
                 age = 0.0
             obstacle(mb.p.copy(), age)
         if self.share is not None:
-            live, lost = self.share.neighbours()
+            live, lost = self._peers
             for v in live:
                 if v.silent_s > 0:              # lost by its own bridge
                     obstacle(v.p, v.silent_s)
@@ -469,7 +471,8 @@ class MissionManager:
         if self.share is not None:
             for kind, f in self.share.merge():
                 self.event(kind, **f)
-            theirs = [v for v in self.share.neighbours()[0] if v.observing and not v.silent_s]
+            self._peers = self.share.neighbours()     # once a tick: the partition's and the obstacles'
+            theirs = [v for v in self._peers[0] if v.observing and not v.silent_s]
             others = np.array([v.p for v in theirs]).reshape(-1, 2)
             others_ahead = others + self.s.lookahead * np.array([v.v for v in theirs]).reshape(-1, 2)
         c0 = time.perf_counter()
