@@ -284,9 +284,7 @@ def broker_from_args(args: argparse.Namespace, m: Mission | None = None) -> Brok
         return BrokerSettings.parse(args.broker, username=args.mqtt_user, password=read_password(
             args.mqtt_password_file), tls=args.mqtt_tls, ca_file=args.mqtt_ca)
     if m is not None and m.mqtt is not None:
-        q = m.mqtt
-        return BrokerSettings.parse(q.broker, username=q.username, password=read_password(q.password_file),
-                                    tls=q.tls, ca_file=q.ca_file)
+        return BrokerSettings.configured(m.mqtt)
     return None
 
 

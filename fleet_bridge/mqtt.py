@@ -31,6 +31,7 @@ from mission.coverage.step import TickRecord
 from mission.errors import InputError
 
 if TYPE_CHECKING:
+    from mission.config import MqttConfig, ShareConfig
     from mission.coverage.grid import Grid
     from mission.scenario import Scenario
 
@@ -80,6 +81,13 @@ class BrokerSettings:
         tls = ssl.create_default_context(cafile=self.ca_file) if self.tls else None
         return {"hostname": self.host, "port": self.port, "username": self.username, "password": self.password,
                 "tls_context": tls}
+
+    @classmethod
+    def configured(cls, cfg: MqttConfig | ShareConfig) -> BrokerSettings:
+        """A mission file's broker ([mqtt] or [share]) with its credentials: the password from its file, else
+        the environment."""
+        return cls.parse(cfg.broker, username=cfg.username, password=read_password(cfg.password_file), tls=cfg.tls,
+                         ca_file=cfg.ca_file)
 
     @classmethod
     def parse(cls, spec: str, **kw: Any) -> BrokerSettings:

@@ -39,7 +39,7 @@ from mission.coverage.importance import ImportanceState
 from mission.coverage.shared import OwnExposure, PeerLedger
 from mission.errors import InputError
 
-from .mqtt import PREFIX, BrokerSettings, check_mission_name, read_password
+from .mqtt import PREFIX, BrokerSettings, check_mission_name
 
 SCHEMA = Path(__file__).parent / "schema" / "share-v1.json"
 MAX_PAYLOAD = 4 << 20          # bytes: a snapshot of a large field compresses far below this
@@ -433,9 +433,8 @@ class FieldShare:
 
 
 def broker_for(cfg: ShareConfig) -> BrokerSettings:
-    """[share]'s broker with its credentials (the password from its file, else the environment)."""
-    b = BrokerSettings.parse(cfg.broker, username=cfg.username, password=read_password(cfg.password_file),
-                             tls=cfg.tls, ca_file=cfg.ca_file)
+    """[share]'s broker with its credentials, refused when they would cross the network in the clear."""
+    b = BrokerSettings.configured(cfg)
     if b.password and not b.tls and b.host not in ("127.0.0.1", "localhost", "::1"):
         raise InputError(f"[share] broker {cfg.broker}: a password over plain TCP to another host; set tls = true")
     return b
