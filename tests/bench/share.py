@@ -9,9 +9,6 @@
 import asyncio
 import dataclasses
 import json
-import shutil
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -27,34 +24,7 @@ from fleet_bridge.share import FieldShare, pack  # noqa: E402
 from mission.config import FlightConfig, ShareConfig, load_mission  # noqa: E402
 from mission.coverage.controller import safety_filter  # noqa: E402
 from mission.sources import scenario_for  # noqa: E402
-
-MOSQUITTO = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
-
-
-class Broker:
-    def __init__(self, tmp: Path):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            self.port = s.getsockname()[1]
-        self.conf = tmp / "mosquitto.conf"
-        self.conf.write_text(f"listener {self.port} 127.0.0.1\nallow_anonymous true\npersistence false\n")
-        self.proc = None
-
-    def start(self):
-        self.proc = subprocess.Popen([MOSQUITTO, "-c", str(self.conf)], stdout=subprocess.DEVNULL,
-                                     stderr=subprocess.DEVNULL)
-        for _ in range(100):
-            try:
-                socket.create_connection(("127.0.0.1", self.port), 0.2).close()
-                return self
-            except OSError:
-                time.sleep(0.05)
-        raise RuntimeError("mosquitto did not start")
-
-    def stop(self):
-        if self.proc and self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
+from tests.test_mqtt import Broker  # noqa: E402  (the tests' Mosquitto on a free loopback port)
 
 
 def field(starts, x=40.0, y=40.0, duration=60.0, dt=0.05):
