@@ -13,7 +13,7 @@ $(VENV)/.demo-installed: pyproject.toml | $(BIN)/python
 	touch $@
 
 $(VENV)/.test-installed: pyproject.toml | $(BIN)/python
-	$(BIN)/pip install -q -e '.[test,unet]'
+	$(BIN)/pip install -q -e '.[test,unet,reconstruct]'
 	touch $@ $(VENV)/.demo-installed
 
 .PHONY: demo test check bench simulate

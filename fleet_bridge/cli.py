@@ -23,6 +23,7 @@ from .cli_flight import (
     console_options,
 )
 from .cli_maps import map_commands
+from .cli_photos import photo_commands
 from .cli_types import positive_arg
 
 if TYPE_CHECKING:
@@ -316,6 +317,7 @@ def parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_emulate)
 
     map_commands(sub)
+    photo_commands(sub)
 
     p = sub.add_parser("watch", help="live terminal view of a mission's MQTT telemetry")
     broker_options(p)

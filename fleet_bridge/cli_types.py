@@ -15,6 +15,16 @@ def positive_arg(text: str) -> float:
     return v
 
 
+def positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text}: a whole number > 0") from None
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"{text}: a whole number > 0")
+    return v
+
+
 def positive_or_zero_arg(text: str) -> float:
     v = float(text)
     if not math.isfinite(v) or v < 0:

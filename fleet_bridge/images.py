@@ -82,19 +82,24 @@ def _canopy(run: Path, m: Mission) -> np.ndarray:
     return canopy_points(_grid(f["grid"]), np.load(run / "psi" / "psi0.npy"), z)
 
 
+def quality_of(run: Path, m: Mission, ph: Photos) -> dict:
+    """coverage_quality() of the run's photos ``ph`` over its canopy points, with ``per_point``."""
+    assert m.camera is not None
+    return coverage_quality(_canopy(run, m), ph, m.camera, m.field.heading_deg)
+
+
 def quality(run: str | Path, figure: bool = True) -> dict:
     """`fleet-bridge coverage-quality RUN`: coverage_quality.json (and its figure) from images.csv."""
     run = Path(run)
     m = load_mission(path=run / "mission.toml")
     if m.camera is None:
         raise FleetBridgeError(f"{run}: the mission has no [camera]: no photos to judge")
-    pts = _canopy(run, m)
     ph = read_images(run)
-    q = coverage_quality(pts, ph, m.camera, m.field.heading_deg)
+    q = quality_of(run, m, ph)
     per = q.pop("per_point")
     q["camera"] = m.camera.model_dump()
     (run / "coverage_quality.json").write_text(json.dumps(q, indent=2))
-    if figure and len(pts):
+    if figure and len(per["x"]):
         _figure(run, per, ph)
     return q
 

@@ -16,6 +16,7 @@ import tomli_w
 import yaml
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from .coverage.grid import Box
 from .errors import FleetBridgeError
 
 Pair = tuple[float, float]
@@ -48,6 +49,11 @@ class FieldConfig(_Model):
     flight_box: tuple[float, float, float, float] | None = None    # [x0, x1, y0, y1]: overrides the margin
     origin: tuple[float, float, float] = (44.590556, 7.491667, 0.0)
     heading_deg: float = Field(0.0, ge=-360, le=360)
+
+    @property
+    def box(self) -> Box:
+        """The field's rectangle in the field frame."""
+        return Box(self.x[0], self.x[1], self.y[0], self.y[1])
 
     @field_validator("x", "y")
     @classmethod

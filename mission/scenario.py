@@ -125,7 +125,7 @@ def build(m: Mission, priority: PriorityMap | None = None,
         if values.shape != grid.shape:
             raise MissionError(f"importance.psi0: array shape {values.shape} does not match the "
                                f"grid from x, y, cell {grid.shape}")
-        field_box = Box(m.field.x[0], m.field.x[1], m.field.y[0], m.field.y[1])
+        field_box = m.field.box
         explicit = _flight_box(m)
         flight_box = explicit or (grid.box if m.field.flight_margin == "auto" else field_box.expanded(m.flight_margin))
         comp = Compression(psi0=np.asarray(values, dtype=float).ravel().copy(),

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 
 from mission.config import Mission, MissionError
-from mission.coverage.grid import Box, Grid
+from mission.coverage.grid import Grid
 from mission.maps.orchard import synthetic_priority
 from mission.maps.priority import PriorityMap, load_priority
 from mission.scenario import Scenario, build
@@ -47,5 +47,4 @@ def scenario_for(m: Mission, priority: str | Path | None = None) -> Scenario:
 
 def synthetic_map(m: Mission) -> PriorityMap:
     """The synthetic orchard's priority map over the mission's field (importance.source = "synthetic")."""
-    field = Box(m.field.x[0], m.field.x[1], m.field.y[0], m.field.y[1])
-    return synthetic_priority(field, m.virtual_field.ground_cell, m.importance.seed)
+    return synthetic_priority(m.field.box, m.virtual_field.ground_cell, m.importance.seed)

@@ -8,6 +8,8 @@ import pytest
 BOMB = "\n".join(["a: &a [x, x, x, x, x, x, x, x, x]"] +
                  [f"{c}: &{c} [{', '.join(['*' + p] * 9)}]" for p, c in zip("abcdef", "bcdefg")]) + "\n"
 
+IMAGES_CSV = ("vehicle,index,t,lat,lon,alt,x,y,z,yaw_deg,pitch_deg,roll_deg,file\n"
+              "1,1,0.0,44.59,7.49,10.0,5.0,5.0,10.0,0.0,-90.0,0.0,../../x.jpg\n")
 # (name, files to write, argv after `fleet-bridge`, text the error line must hold)
 CASES = [
     ("gamma nan", {"m.toml": 'preset = "ifac2022"\n[controller]\ngamma = nan\n'},
@@ -45,6 +47,16 @@ CASES = [
     ("synth-orchard pixel nan", {}, ["synth-orchard", "--pixel", "nan", "--out", "o.tif"], "--pixel: nan"),
     ("synth-orchard origin off the earth", {}, ["synth-orchard", "--origin", "95,7", "--out", "o.tif"],
      "latitude within"),
+    ("render on nothing", {}, ["render", "missing_run"], "missing_run"),
+    ("render of no width", {}, ["render", "r", "--width", "0"], "--width: 0: a whole number > 0"),
+    ("render a file name that climbs out", {"mission.toml": 'preset = "ifac2022"\n', "images.csv": IMAGES_CSV},
+     ["render", "."], "file names must be unique plain names"),
+    ("render without a camera", {"mission.toml": "[fleet]\nstart = [[5.0, 0.5]]\n", "images.csv": IMAGES_CSV},
+     ["render", "."], "the mission has no [camera]"),
+    ("reconstruct with guessed poses", {}, ["reconstruct", "r", "--out", "o", "--poses", "guessed"], "--poses"),
+    ("reconstruct radius", {}, ["reconstruct", "r", "--out", "o", "--radius", "-1"], "--radius: -1"),
+    ("reconstruct before render", {"mission.toml": 'preset = "ifac2022"\n', "images.csv": IMAGES_CSV.replace(
+        "../../x.jpg", "a.jpg")}, ["reconstruct", ".", "--out", "o"], "run fleet-bridge render first"),
     ("a plan that is no plan", {"m.toml": 'preset = "ifac2022"\n', "p.json": "[]"},
      ["fly", "m.toml", "--plan", "p.json", "--vehicle", "udpin://127.0.0.1:9", "--out", "f"],
      "--plan p.json: not a plan file"),

@@ -137,6 +137,18 @@ def _camera_axes(ph: Photos, heading_deg: float) -> tuple[np.ndarray, np.ndarray
     return axis, right, img_up
 
 
+def cam_from_world(ph: Photos, heading_deg: float) -> np.ndarray:
+    """(M, 3, 3) rotations from the field frame into each photo's camera (COLMAP's: x right, y down, z ahead)."""
+    axis, right, up = _camera_axes(ph, heading_deg)
+    return np.stack([right, -up, axis], axis=1)
+
+
+def focal_px(cam: CameraConfig, size: tuple[int, int]) -> tuple[float, float]:
+    """Focal lengths (fx, fy) in pixels of the camera's fields of view on a ``size`` = (w, h) image."""
+    return (size[0] / 2 / math.tan(math.radians(cam.hfov_deg / 2)),
+            size[1] / 2 / math.tan(math.radians(cam.vfov_deg / 2)))
+
+
 def _chunks(n: int) -> Iterator[slice]:
     for a in range(0, n, CHUNK):
         yield slice(a, min(n, a + CHUNK))
