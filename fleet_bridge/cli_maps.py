@@ -7,7 +7,7 @@ from pathlib import Path
 
 from mission.maps.priority import PriorityError
 
-from .cli_types import finite_arg, latlon_arg, positive_arg, positive_or_zero_arg, size_arg
+from .cli_types import finite_arg, latlon_arg, positive_arg, positive_int, positive_or_zero_arg, size_arg
 
 
 def cmd_priority_map(args: argparse.Namespace) -> int:
@@ -65,7 +65,8 @@ def cmd_train_segmenter(args: argparse.Namespace) -> int:
         labels, source = pmap.mask_canopy(read_raster(args.labels)), f"{args.ortho} with labels {args.labels}"
     else:
         labels, source = segment_index(r), f"{args.ortho} with ndvi-otsu pseudo-labels"
-    info = train(r, labels, args.out, steps=args.steps, tile=args.tile, seed=args.seed, source=source)
+    info = train(r, labels, args.out, steps=args.steps, tile=args.tile, seed=args.seed, source=source,
+                 threads=args.threads)
     print(f"U-Net: {info['parameters']} parameters, loss {info['loss_first']:.3f} -> {info['loss_last']:.3f} "
           f"over {args.steps} steps; model: {args.out}")
     return 0
@@ -117,6 +118,8 @@ def map_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--tile", type=int, default=64)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=positive_int, default=None,
+                   help="CPU threads for training (default: every core)")
     p.add_argument("--out", required=True, help="the ONNX model to write")
     p.set_defaults(func=cmd_train_segmenter)
 

@@ -42,6 +42,8 @@ CASES = [
     ("replay max speed", {}, ["replay", "x.tlog", "--max-speed", "0", "--out", "r"], "--max-speed"),
     ("priority-map radius", {}, ["priority-map", "o.tif", "--opening-m", "-1", "--out", "p.tif"], "--opening-m"),
     ("coverage-quality on nothing", {}, ["coverage-quality", "missing_run"], "missing_run"),
+    ("train-segmenter on no threads", {}, ["train-segmenter", "o.tif", "--threads", "0", "--out", "m.onnx"],
+     "--threads: 0: a whole number > 0"),
     ("synth-orchard of no size", {}, ["synth-orchard", "--size", "0,0", "--out", "o.tif"], "--size: 0,0: W and H"),
     ("synth-orchard size garbage", {}, ["synth-orchard", "--size", "big", "--out", "o.tif"], "give W,H"),
     ("synth-orchard pixel nan", {}, ["synth-orchard", "--pixel", "nan", "--out", "o.tif"], "--pixel: nan"),

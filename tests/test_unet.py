@@ -15,7 +15,8 @@ torch = pytest.importorskip("torch", reason="the [unet] extra (torch) is not ins
 pytest.importorskip("onnxruntime", reason="the [unet] extra (onnxruntime) is not installed")
 
 BANDS = ["B", "G", "R", "RE", "NIR"]
-# one worker for the module, so the model is trained once (about 90 s), not once per worker its tests land on
+# one worker for the module, so the model is trained once (about 40 s), not once per worker its tests land on;
+# on one thread, so that it does not starve the real-time flights on the other worker
 pytestmark = pytest.mark.xdist_group("unet")
 
 
@@ -37,7 +38,7 @@ def trained(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("unet")
     ortho, mask = make(tmp, "a", 20.0, 0)
     r = subprocess.run([sys.executable, "-m", "fleet_bridge.cli", "train-segmenter", str(ortho), "--labels", str(mask),
-                        "--steps", "150", "--out", str(tmp / "unet.onnx")], capture_output=True, text=True)
+                        "--steps", "150", "--threads", "1", "--out", str(tmp / "unet.onnx")], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     return tmp, r.stdout
 

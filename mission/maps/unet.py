@@ -9,6 +9,7 @@ runs with onnxruntime (or OpenCV's DNN module when onnxruntime is absent).
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -58,14 +59,15 @@ def _stack(r: Raster) -> np.ndarray:
 
 
 def train(r: Raster, labels: np.ndarray, out: str | Path, steps: int = 300, tile: int = 64, batch: int = 16,
-          seed: int = 0, source: str = "") -> dict:
-    """Train on random tiles of a raster with per-pixel labels (valid pixels only); export ONNX."""
+          seed: int = 0, source: str = "", threads: int | None = None) -> dict:
+    """Train on random tiles of a raster with per-pixel labels (valid pixels only); export ONNX. ``threads``:
+    torch's CPU threads (default every core)."""
     try:
         import torch
     except ImportError:
         raise PriorityError("train-segmenter needs torch: pip install 'fleet-bridge[unet]'") from None
     torch.manual_seed(seed)
-    torch.set_num_threads(2)
+    torch.set_num_threads(threads or os.cpu_count() or 1)
     rng = np.random.default_rng(seed)
     x = _stack(r)
     valid = r.valid
