@@ -11,6 +11,7 @@ from pymavlink.dialects.v20 import common as mav
 from mission.coverage.paths import PathFollower
 from mission.coverage.rows import least_distance
 from mission.frames import FieldFrame
+from mission.vehicle.px4 import BRAKE_DELAY_S
 
 from .autopilots import Role
 from .crew import Crew, Member
@@ -18,7 +19,6 @@ from .link import MissionItem, clock
 from .steering import Steering
 
 ACCEPT_M = 1.0       # m: a waypoint's acceptance radius (param 2); a lane's end is a turn, reached close to it
-HOLD_DELAY_S = 0.6   # s: PX4 switching mode at speed runs on this long before it brakes (measured, sim.vehicle)
 SEPARATE_M = 1.0     # m beyond d_ca + margin at which a pair on missions is taken into offboard
 SETTLE_S = 1.5       # s after its last waypoint before a vehicle is taken into offboard (PX4 holds first)
 
@@ -38,8 +38,8 @@ def lane_items(way: np.ndarray, frame: FieldFrame, z_c: float, speed: float,
 
 
 def _stop(mb: Member, brake: float) -> np.ndarray:
-    """Where a vehicle told to stop now comes to rest: PX4 stops v (HOLD_DELAY_S + |v| / 2 brake) ahead."""
-    return mb.p + mb.v * (HOLD_DELAY_S + float(np.hypot(*mb.v)) / (2.0 * brake))
+    """Where a vehicle told to stop now comes to rest: PX4 stops v (BRAKE_DELAY_S + |v| / 2 brake) ahead."""
+    return mb.p + mb.v * (BRAKE_DELAY_S + float(np.hypot(*mb.v)) / (2.0 * brake))
 
 
 async def watch(crew: Crew, steering: Steering, need: float, brake: float, follower: PathFollower | None) -> None:

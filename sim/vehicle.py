@@ -17,18 +17,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mission.coverage.geometry import inside_polygon
-from mission.vehicle.px4 import FENCE_ACTIONS, OFFBOARD_LOSS_ACTIONS, PARAMS, Mode
+from mission.vehicle.px4 import BRAKE_DELAY_S, FENCE_ACTIONS, OFFBOARD_LOSS_ACTIONS, PARAMS, Mode
 from mission.vehicle.response import TAU, horizontal_step
 
 from .estimate import Estimate
-from .mission_flight import ACC_SHARE, MissionFlight
+from .mission_flight import MissionFlight
 
 SPOOLUP_S = 2.5       # s from the take-off command to leaving the ground
 TKO_RAMP_S = 4.0      # s over which the climb speed ramps up to MPC_TKO_SPEED
 POS_GAIN = 1.0        # 1/s, position hold and position setpoints
-BRAKE_DELAY_S = 0.6   # s: entering Hold, Land or Return at speed, PX4 stops where it comes to rest, v (this +
-                      # v / 2 MPC_ACC_HOR) ahead (measured: Hold 3.3 m past a geofence crossed at 3 m/s; Land from
-                      # 4.4 m/s lands 6.2 m on)
 HOVER_DRAIN = 1 / 1500.0   # battery fraction per second hovering (25 min)
 SPEED_DRAIN = 1 / 60000.0  # extra per (m/s)^2 per second
 
@@ -159,6 +156,8 @@ class Vehicle:
             if mode in (Mode.HOLD, Mode.LAND, Mode.RTL) and not self.landed:
                 vh = self.vel[:2]
                 self.hold_point[:2] += vh * (BRAKE_DELAY_S + float(np.hypot(*vh)) / (2 * self.params["MPC_ACC_HOR"]))
+            if mode is Mode.MISSION:
+                self.mission.enter(self.estimated[:2], self.vel[:2])
             self._rtl_phase = 0
             self._rtl_alt = 0.0
             self.note(f"mode {mode.name}" + (f" ({why})" if why else ""))
@@ -296,7 +295,7 @@ class Vehicle:
             self.disarm(why="auto preflight disarming")
             self.note("auto-disarm before takeoff")
         if self.armed:
-            target = self._velocity_target()
+            target = self._velocity_target(dt)
         else:                                    # motors off (flight termination): it comes down
             target = np.array([0.0, 0.0, 0.0 if self.landed else P["MPC_Z_VEL_MAX_DN"]])
         self._respond(target, dt)
@@ -338,7 +337,7 @@ class Vehicle:
     def _hold(self, point: np.ndarray) -> np.ndarray:
         return POS_GAIN * (point - self.estimated)
 
-    def _velocity_target(self) -> np.ndarray:
+    def _velocity_target(self, dt: float) -> np.ndarray:
         P = self.params
         m = self.mode
         if m is Mode.TAKEOFF:
@@ -361,7 +360,7 @@ class Vehicle:
         if m is Mode.RTL:
             return self._rtl()
         if m is Mode.MISSION:
-            to = self.mission.velocity(self.estimated[:2], self.altitude, P)
+            to = self.mission.velocity(self.estimated[:2], self.altitude, P, dt)
             if to is not None:
                 return to
             if self.mission.complete:                  # done: PX4 holds where it is (measured on SIH)
@@ -416,10 +415,12 @@ class Vehicle:
     def _respond(self, target: np.ndarray, dt: float) -> None:
         P = self.params
         sp = self.setpoint
-        velocity_only = not self.landed and self.mode is Mode.OFFBOARD and sp is not None and sp.pos is None
-        acc = P["MPC_ACC_HOR"] * (ACC_SHARE if self.mode is Mode.MISSION else 1.0)
+        # PX4 SIH's velocity loop lags (mission.vehicle.response) where nothing closes the position: velocity-only
+        # setpoints, and a mission's trajectory, which its position loop follows and slows to the lag
+        velocity_only = not self.landed and (self.mode is Mode.MISSION or (
+            self.mode is Mode.OFFBOARD and sp is not None and sp.pos is None))
         horizontal_step(self.vel[:2].reshape(1, 2), self._vint, np.ascontiguousarray(target[:2]).reshape(1, 2), dt,
-                        acc, P["MPC_XY_VEL_MAX"], velocity_only)
+                        P["MPC_ACC_HOR"], P["MPC_XY_VEL_MAX"], velocity_only)
         vz = min(max(target[2], -P["MPC_Z_VEL_MAX_UP"]), P["MPC_Z_VEL_MAX_DN"])
         self.vel[2] += (vz - self.vel[2]) * min(1.0, dt / TAU)
 

@@ -23,6 +23,7 @@ from mission.vehicle.px4 import Mode
 from sim.emulator import EmulatedFleet
 
 from .conftest import free_udp_base
+from .test_planning import _off_path
 
 
 async def _mavsdk_system(port: int):
@@ -351,6 +352,40 @@ def test_takeoff_targets_and_rtl_as_px4_reads_them():
     w.takeoff(5.0, (20.0, -10.0))                      # to 5 m, then to 20 m north, 10 m west
     run(w, 25)
     assert abs(w.altitude - 5.0) < 0.3 and abs(w.estimated[0] - 20.0) < 0.5 and abs(w.estimated[1] + 10.0) < 0.5
+
+
+def test_lanes_flown_in_mission_mode_as_px4_sih_flew_them():
+    """24 m lanes 2.5 m apart at 5 m/s with a 1 m acceptance radius, the plan test_px4 flies on PX4 SIH: each
+    lane in PX4's time (8.5-10.8 s a lane after a turn, 1.4-5.5 s a hop, measured 2026-12-23), never above
+    the speed asked, slowed at every corner, close to the legs; Hold after the last waypoint."""
+    from sim.mission_flight import Step
+    from sim.vehicle import Vehicle
+
+    v = Vehicle(1)
+    v.arm()
+    v.takeoff(10.0)
+    for _ in range(2000):
+        v.step(0.02)
+    corners = [(0.0, 0.0), (24.0, 0.0), (24.0, 2.5), (0.0, 2.5), (0.0, 5.0), (24.0, 5.0)]
+    wps = [Step(mav.MAV_CMD_NAV_WAYPOINT, (0.0, 1.0, 0.0, float("nan")), np.array(c), 10.0) for c in corners]
+    v.mission.load([Step(mav.MAV_CMD_DO_CHANGE_SPEED, (1.0, 5.0, -1.0, 0.0), np.zeros(2), 0.0), *wps])
+    v.request_mode(Mode.MISSION)
+    t, reached, track = 0.0, {}, []
+    while v.mode is Mode.MISSION and t < 120.0:
+        v.step(0.02)
+        t += 0.02
+        track.append((*v.estimated[:2], float(np.hypot(*v.vel[:2]))))
+        while v.mission.reached:
+            reached[v.mission.reached.popleft()] = (t, len(track) - 1)
+    assert v.mode is Mode.HOLD and sorted(reached) == list(range(7)), (v.mode, reached)
+    leg = {k: reached[k + 1][0] - reached[k][0] for k in range(1, 6)}      # seq k + 1: the leg to corner k
+    assert all(8.5 <= leg[k] <= 10.8 for k in (3, 5)), leg                  # the lanes after a turn
+    assert all(1.4 <= leg[k] <= 5.5 for k in (2, 4)), leg                   # the hops
+    p = np.array(track)
+    assert p[:, 2].max() <= 5.0
+    assert all(p[reached[k][1], 2] < 2.0 for k in (2, 3, 4, 5)), [p[reached[k][1], 2] for k in range(2, 6)]
+    off = _off_path(p[:, :2], np.array(corners))
+    assert off.max() < 1.0, off.max()
 
 
 async def test_the_fleet_in_a_process_of_its_own_flies_and_stops_with_the_bridge():

@@ -292,7 +292,7 @@ async def test_lanes_flown_as_px4_missions_beside_the_emulator(px4, tmp_path):
     """plan.execution = "mission": each vehicle's survey lanes uploaded to PX4 and flown in AUTO.MISSION, the
     bridge streaming nothing meanwhile and covering from the positions reported; then offboard. The same
     mission against the emulator at the same homes, in the same run: both fly all their lanes, the emulator
-    in PX4's time (sim.mission_flight is fitted to these lanes: 9.2-10.2 s a lane on PX4, 9.0-9.7 emulated);
+    in PX4's time (sim.mission_flight flies PX4's own trajectory: 8.5-10.8 s a lane on PX4, 8.2-9.7 emulated);
     PX4's switch to Hold when its mission is finished is not taken for a failsafe."""
     m = load_mission(preset="ifac2022", overrides={**SMALL, "plan": {"planner": "survey", "execution": "mission"}})
     base = free_udp_base(3)
@@ -315,7 +315,8 @@ async def test_lanes_flown_as_px4_missions_beside_the_emulator(px4, tmp_path):
         start = {e["event"]: e["wall"] for e in ev if e["event"] in ("mission_start", "coverage_start")}
         # counted from the moment the missions fly off (PX4's camera start, unanswered, once took 2 s of lanes)
         assert start["coverage_start"] - start["mission_start"] < 0.5, (name, start)
-        assert not [e for e in ev if e["event"] in ("pilot_takeover", "autopilot_failsafe", "vehicle_out")], name
+        taken = [e for e in ev if e["event"] in ("pilot_takeover", "autopilot_failsafe", "vehicle_out")]
+        assert not taken, (name, [{k: e.get(k) for k in ("t", "event", "vehicle", "phase", "reason")} for e in taken])
         flown[name] = next(e for e in ev if e["event"] == "lanes_flown")["t"]
         _, a = read_ts(out)
         P = np.stack([a[:, [3 + 4 * i, 4 + 4 * i]] for i in range(3)], 1)
@@ -324,4 +325,6 @@ async def test_lanes_flown_as_px4_missions_beside_the_emulator(px4, tmp_path):
         assert all(not v["armed"] for v in landed.values()), (name, landed)
     (tmp_path / "flown.json").write_text(json.dumps(flown))
     assert real["J_final_fraction"] < 0.5 and emu["J_final_fraction"] < 0.5
-    assert abs(flown["px4"] - flown["emu"]) <= 0.15 * flown["px4"], flown       # 48.7 and 44.9 s measured
+    # PX4's own flights of this plan took 48.7-55.2 s (its turns through the 1 m acceptance radius differ from
+    # flight to flight: a hop 1.4-5.5 s); the emulator 47.2 s
+    assert abs(flown["px4"] - flown["emu"]) <= 0.2 * flown["px4"], flown

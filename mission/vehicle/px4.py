@@ -3,6 +3,11 @@ from __future__ import annotations
 
 from enum import Enum
 
+# s: entering Hold, Land or Return at speed, PX4 runs on this long before it brakes, so it comes to rest
+# v (this + |v| / 2 MPC_ACC_HOR) ahead (measured on PX4 SIH: Hold 3.3 m past a geofence crossed at 3 m/s;
+# Land from 4.4 m/s lands 6.2 m on). The emulator brakes so, and the lane-mission watch predicts it.
+BRAKE_DELAY_S = 0.6
+
 # custom_mode = (main << 16) | (sub << 24)
 MAIN_MANUAL, MAIN_ALTCTL, MAIN_POSCTL, MAIN_AUTO, MAIN_ACRO, MAIN_OFFBOARD, MAIN_STABILIZED = 1, 2, 3, 4, 5, 6, 7
 SUB_READY, SUB_TAKEOFF, SUB_LOITER, SUB_MISSION, SUB_RTL, SUB_LAND = 1, 2, 3, 4, 5, 6
@@ -72,6 +77,10 @@ PARAMS: dict[str, tuple[float, str]] = {
     "MPC_XY_CRUISE": (5.0, REAL),
     "MPC_ACC_HOR_MAX": (5.0, REAL),
     "MPC_ACC_HOR": (3.0, REAL),
+    "MPC_JERK_AUTO": (4.0, REAL),     # a mission's trajectory (sim.mission_flight) ...
+    "MPC_XY_TRAJ_P": (0.5, REAL),     # ... the share of MPC_ACC_HOR it turns with ...
+    "MPC_XY_ERR_MAX": (2.0, REAL),    # ... the lag at which its clock stops ...
+    "MPC_XY_P": (0.95, REAL),         # ... and the position loop that follows it
     "MPC_Z_VEL_MAX_UP": (3.0, REAL),
     "MPC_Z_VEL_MAX_DN": (1.5, REAL),
     "MPC_TKO_SPEED": (1.5, REAL),
