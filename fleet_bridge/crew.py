@@ -25,6 +25,9 @@ STEP_DEADLINE_S = 15.0     # s per vehicle for arming, take-off or offboard to b
 RETRY_BACKOFF_S = (0.5, 1.0, 2.0, 4.0)   # PX4 answers TEMPORARILY_REJECTED until its checks pass
 ACK_GRACE = 3.0    # s: how long a command without acknowledgement may take to show in telemetry
 FAILSAFE_TEXT_S = 5.0    # s: the autopilot's warnings this recent name the failsafe that took a vehicle
+# s: how long an autopilot failsafe's report waits for the warning that names it. ArduCopter's heartbeat in the
+# new mode comes before its "GCS Failsafe" (its tlogs, 2026-12-22), and a loaded bridge judged in between
+FAILSAFE_NAMED_S = 1.0
 
 
 @dataclass
@@ -126,6 +129,7 @@ class Crew:
         self.aborted = asyncio.Event()
         self.changed = asyncio.Event()         # any vehicle reported anything
         self.last_tick_gap = 0.0               # clock() between the last two ticks: the bridge's own stalls
+        self.unnamed: dict[int, Callable[[], None]] = {}   # failsafes not yet reported: waiting for their name
         for mb in self.fleet:
             mb.link.state.listeners.add(self.changed.set)
             mb.life.on_change = self._phase_event(mb)
@@ -234,14 +238,46 @@ class Crew:
         st = mb.st
         kind = "pilot_takeover" if st.in_role(Role.PILOT) else "autopilot_failsafe"
         stall = self.last_tick_gap > self.s.own_stall_s
-        said = st.warnings(since=clock() - FAILSAFE_TEXT_S)    # e.g. "Geofence: approaching or outside geofence"
         mb.link.streaming = False
         detail = (f"after a bridge stall of {self.last_tick_gap:.2f} s without setpoints: the autopilot's "
                   "offboard-loss failsafe, caused by the bridge") if stall else \
             "the vehicle left OFFBOARD without the bridge asking: it is no longer commanded"
-        self.event(kind, vehicle=st.sysid, mode=st.mode, bridge_stall=stall, detail=detail, autopilot_says=said,
-                   **({} if kind == "pilot_takeover" else {"cause": st.family.failsafe(said)}))
+        report = {"vehicle": st.sysid, "mode": st.mode, "bridge_stall": stall, "detail": detail}
+        if kind == "pilot_takeover":
+            self.event(kind, **report, autopilot_says=st.warnings(since=clock() - FAILSAFE_TEXT_S))
+        else:
+            self._report_failsafe(mb, report)
         mb.life.to(Phase.PILOT if kind == "pilot_takeover" else Phase.FAILSAFE, f"handed over: {kind} ({st.mode})")
+
+    def _report_failsafe(self, mb: Member, report: dict) -> None:
+        """The autopilot_failsafe event, with the failsafe its warnings name (e.g. "Geofence: approaching or
+        outside geofence"): at once if they name one, else at the first message that does or FAILSAFE_NAMED_S on."""
+        st, since = mb.st, clock() - FAILSAFE_TEXT_S
+
+        def reported(final: bool = False) -> bool:
+            said = st.warnings(since=since)
+            cause = st.family.failsafe(said)
+            if cause is None and not final:
+                return False
+            self.event("autopilot_failsafe", **report, autopilot_says=said, cause=cause)
+            return True
+
+        def settle(final: bool = False) -> None:
+            if reported(final):
+                st.listeners.discard(settle)
+                self.unnamed.pop(st.sysid, None)
+                timer.cancel()
+
+        if not reported():
+            timer = asyncio.get_running_loop().call_later(FAILSAFE_NAMED_S, settle, True)
+            st.listeners.add(settle)
+            self.unnamed[st.sysid] = lambda: settle(final=True)
+
+    async def failsafes_named(self) -> None:
+        """The failsafe reports still waiting for their warning are written (before the run ends)."""
+        await self.until(lambda: not self.unnamed, FAILSAFE_NAMED_S)
+        for final in list(self.unnamed.values()):
+            final()
 
     def returned(self) -> None:
         """A lost vehicle reporting again (a link that faded out and came back) is in the hands of whoever flew

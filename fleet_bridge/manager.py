@@ -271,6 +271,7 @@ class MissionManager:
                 self.share.ending()
             await self._cameras_off()
             await landing.come_home(self.crew, self.steering, self.ending)
+            await self.crew.failsafes_named()
         result = self.outcome()
         sorties: dict[str, object] = {} if self.plan is None else {"sorties_planned": self._sorties_planned()}
         if self.share is not None:

@@ -240,6 +240,38 @@ async def test_a_breach_hands_the_vehicle_to_its_autopilot_named(tmp_path):
 
 
 @pytest.mark.looptime
+@pytest.mark.parametrize("text_after", [0.2, None])
+async def test_a_failsafe_named_after_its_mode_is_still_named(tmp_path, text_after):
+    """ArduCopter shows the failsafe's mode (HEARTBEAT) before the warning that names it ("GCS Failsafe", its
+    tlogs): vehicle 1 goes to Hold on its own and says why only once the bridge has handed it over, or never.
+    The one autopilot_failsafe event names the cause when it comes, else None, and is written before the end."""
+    fleets = []
+
+    def failsafe(mgr):
+        async def play():
+            v = fleets[0].vehicles[0].model
+            while v.mode is not Mode.OFFBOARD:
+                await asyncio.sleep(0.1)
+            await asyncio.sleep(3.0)
+            v.request_mode(Mode.HOLD)
+            while not mgr.crew.fleet[0].handed_over:
+                await asyncio.sleep(0.02)
+            if text_after is not None:
+                await asyncio.sleep(text_after)
+                v.say(mav.MAV_SEVERITY_WARNING, "Geofence: approaching or outside geofence")
+        asyncio.get_running_loop().create_task(play())
+    s = await demo(3, tmp_path, "memory", mission=small_mission(), settings=FlightConfig(end_fraction=0.3,
+                   time_limit=60), on_fleet=fleets.append, on_manager=failsafe)
+    ev = events(tmp_path)
+    kinds = [e["event"] for e in ev]
+    fs = [e for e in ev if e["event"] == "autopilot_failsafe"]
+    assert len(fs) == 1 and fs[0]["vehicle"] == 1 and fs[0]["mode"] == "HOLD", fs
+    assert fs[0]["cause"] == ("fence" if text_after is not None else None), fs
+    assert kinds.index("autopilot_failsafe") < kinds.index("end")
+    assert s["vehicles"]["1"]["phase"] == "failsafe"
+
+
+@pytest.mark.looptime
 async def test_no_fence_is_a_warning_and_uploads_nothing(tmp_path):
     fleets = []
     await demo(3, tmp_path, "memory", mission=small_mission(),
