@@ -279,8 +279,10 @@ class MissionManager:
         # where each vehicle ended, and why: whose hands it is in (a pilot's, its failsafe's) or why it left
         vehicles = {str(mb.sysid): {"phase": mb.life.phase.value, "why": mb.life.why,
                                     **({"out": mb.life.out.value} if mb.life.out else {})} for mb in self.fleet}
-        return self.rec.close(completed=result is Outcome.COMPLETED, outcome=result.value, sortie=self.sortie,
-                              vehicles=vehicles, **sorties)
+        # in a thread: the figures take 1-2 s, and a second bridge in this process (the tests fly PX4 and the
+        # emulator side by side) lost its vehicles to the stalled loop
+        return await asyncio.to_thread(self.rec.close, completed=result is Outcome.COMPLETED, outcome=result.value,
+                                       sortie=self.sortie, vehicles=vehicles, **sorties)
 
     def _lane_missions(self) -> dict[int, list[MissionItem]]:
         """plan.execution = "mission": each vehicle's lanes as the mission its autopilot flies (none: offboard)."""

@@ -20,6 +20,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -41,6 +42,7 @@ from .images import QUALITY_KEYS, quality, read_rows, virtual_name, write_images
 
 FLUSH_S = 1.0
 LATEST_S = 1.0      # s of mission time between resume states: a crash loses at most this much coverage
+_CLOSING = threading.Lock()   # one run directory finished at a time: its figures use pyplot's global state
 
 
 class RunDirError(FleetBridgeError, ValueError):
@@ -270,6 +272,14 @@ class RunRecorder:
                 "coverage_quality": {k: q[k] for k in QUALITY_KEYS}}
 
     def close(self, **extra: object) -> dict:
+        """The run's last files: the final psi, images.csv and the coverage quality, summary.json, the end event.
+
+        Safe in a worker thread (`Manager.run` finishes there, so that the 1-2 s of figures do not stall
+        the event loop that other links, the web view or another bridge in the process still use)."""
+        with _CLOSING:
+            return self._close(**extra)
+
+    def _close(self, **extra: object) -> dict:
         if self._last_t is not None:
             self.save_latest(self._last_t)     # the next sortie (fly --continue) starts from the last tick
             if not self._snapped:              # the final psi is always on disk
