@@ -1,7 +1,7 @@
 """What the operator sees while a mission flies: the latest state, short histories, the event log.
 
-One object fed either by the flight itself (``coverage``, ``update_vehicles``, ``psi``,
-``event``) or by MQTT messages (``watch --web``), and
+One object fed either by the flight itself (``coverage``, ``update_vehicles``, ``update_peers``,
+``psi``, ``event``) or by MQTT messages (``watch --web``), and
 read by the web view and the terminal status line. Histories are bounded so a
 long mission does not grow it.
 """
@@ -42,6 +42,14 @@ def _phase(p: object) -> str:
     return p if isinstance(p, str) and p in PHASES else "?"
 
 
+def _slot(seen: list[str], name: str) -> int:
+    """Where a source (a mission on MQTT, another bridge of a shared field) stands among those heard: its
+    vehicles are numbered 100 x that + id. A new one goes last."""
+    if name not in seen:
+        seen.append(name)
+    return seen.index(name)
+
+
 class LiveState:
     def __init__(self, mission: str = "", field: tuple[float, float, float, float] | None = None,
                  sigma: float | None = None):
@@ -62,6 +70,7 @@ class LiveState:
         self._last_trail: dict[int, float] = {}
         self._last_psi = -math.inf
         self._missions: list[str] = []        # fed from MQTT: each mission (or shared field's bridge) seen
+        self._bridges: list[str] = []         # fed by a shared field's flight: each other bridge heard
 
     # -- fed by the flight ----------------------------------------------------------------------
     def coverage(self, t: float, J: float, J0: float) -> None:
@@ -74,6 +83,15 @@ class LiveState:
         now = time.monotonic()
         for i, v in enumerate(vehicles):
             self._vehicle(int(v.get("sysid") or i + 1), v, now)
+        self.version += 1
+
+    def update_peers(self, reports: list[dict]) -> None:
+        """Other bridges' vehicles on a shared field (MissionManager.peer_reports): the k-th bridge heard has its
+        vehicles numbered 100 k + id and named <bridge>:<id>, as watch --web numbers a shared field's."""
+        now = time.monotonic()
+        for r in reports:
+            k = _slot(self._bridges, r["bridge"]) + 1
+            self._vehicle(100 * k + int(r["sysid"]), r, now, f"{r['bridge']}:{r['sysid']}")
         self.version += 1
 
     def _vehicle(self, vid: int, v: dict, now: float, name: str | None = None) -> None:
@@ -109,8 +127,7 @@ class LiveState:
         parts = topic.split("/")
         if len(parts) < 4:
             return
-        if parts[2] not in self._missions:
-            self._missions.append(parts[2])
+        k = _slot(self._missions, parts[2])
         self.mission = " + ".join(self._missions)
         kind = parts[3]
         if kind == "coverage":
@@ -125,7 +142,6 @@ class LiveState:
                 return
             # several bridges on one field (each its own <mission>.<bridge>) may all use ids 1-3: the first
             # mission's keep theirs, the k-th other's are shown as 100 k + id, named by mission
-            k = self._missions.index(parts[2])
             self._vehicle(100 * k + vid, payload, time.monotonic(), f"{parts[2]}:{vid}" if k else None)
         elif kind == "psi":
             nx, ny = payload.get("nx"), payload.get("ny")

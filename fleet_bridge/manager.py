@@ -147,6 +147,20 @@ class MissionManager:
                         "active": mb.active, "phase": mb.life.phase.value})
         return out
 
+    def peer_reports(self) -> list[dict]:
+        """The other bridges' vehicles on a shared field as last heard (none without one): the operator's page
+        shows them beside ours. A lost bridge's are marked so, where they were last heard."""
+        if self.share is None:
+            return []
+        live, silent = self.share.neighbours()
+        out = []
+        for v, lost in [(v, False) for v in live] + [(v, True) for v, _ in silent]:
+            bridge, _, sysid = v.name.rpartition(":")
+            out.append({"bridge": bridge, "sysid": int(sysid), "x": float(v.p[0]), "y": float(v.p[1]),
+                        "vx": float(v.v[0]), "vy": float(v.v[1]), "alt_rel": v.z,
+                        "mode": "lost" if lost else f"bridge {bridge}", "armed": True, "active": not lost})
+        return out
+
     # -- preflight -------------------------------------------------------------
     async def preflight(self) -> list[dict]:
         """The gate's report (fleet_bridge.preflight judges; this gathers what it judges)."""

@@ -75,6 +75,7 @@ class OperatorConsole:
         while True:
             if self.manager is not None:
                 self.live.update_vehicles(self.manager.vehicle_reports())
+                self.live.update_peers(self.manager.peer_reports())
             await asyncio.sleep(FEED_S)
 
     async def _command(self, action: str) -> str:

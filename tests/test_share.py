@@ -257,3 +257,25 @@ async def test_a_shared_run_resumed_without_share_is_refused(tmp_path):
     with pytest.raises(InputError, match="lane plan"):
         await fly(FlyRequest(small_mission(plan={"planner": "survey"}), [], tmp_path / "new",
                              share=ShareConfig(broker="127.0.0.1", mission_id="f1")), links=[])
+
+
+def test_two_bridges_steer_their_drones_as_one_bridge_of_all_of_them():
+    """Each bridge's share of the field, for the centroid input as for the coverage terms, is its drones'
+    Voronoi cells among every bridge's drones: bridge a's three drones get the commands the one bridge of six
+    gives them (the drones 12 m apart, so no collision row binds; the centroid input, which reaches over the
+    whole field)."""
+    from mission.config import load_mission
+    from mission.sources import scenario_for
+
+    starts = [[6.0 + 12.0 * i, 8.0 + 10.0 * (i % 2)] for i in range(6)]
+    m = load_mission(preset="ifac2022", overrides={"field": {"x": [0.0, 72.0], "y": [0.0, 60.0]},
+                                                   "fleet": {"start": starts},
+                                                   "controller": {"nominal": "centroid", "nominal_max": 2.0}})
+    p = np.array(starts)
+    one = scenario_for(m).step()(0.0, 0.05, p, np.zeros_like(p))
+    for mine, theirs in ((slice(0, 3), slice(3, 6)), (slice(3, 6), slice(0, 3))):
+        mm = m.model_copy(update={"fleet": m.fleet.model_copy(update={"start": starts[mine]})})
+        rec = scenario_for(mm).step()(0.0, 0.05, p[mine], np.zeros((3, 2)), others=p[theirs])
+        np.testing.assert_allclose(rec.cmd.u_nom, one.cmd.u_nom[mine], atol=1e-9)
+        np.testing.assert_allclose(rec.cmd.u, one.cmd.u[mine], atol=1e-6)
+        assert np.abs(rec.cmd.u_nom).max() > 0.1                          # the centroid input does steer

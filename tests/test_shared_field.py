@@ -56,6 +56,14 @@ def track(run, split=None):
     return ts["t"], P, ts["J"] / ts["J"][0], wall, ev
 
 
+def ledger(run, peer=None):
+    """The exposure a run's share.npz holds: its own (peer None) or what it merged from a peer."""
+    with np.load(run / "share.npz") as d:
+        if peer is None:
+            return d["exposed"].copy()
+        return d[f"p{list(d['peers']).index(peer)}_applied"].copy()
+
+
 def across(a, b, split_b=None):
     """The least distance between a vehicle of run a and one of run b at the same wall time (b's positions
     carried across a gap in its record: its vehicles held there)."""
@@ -71,19 +79,51 @@ def across(a, b, split_b=None):
     return best
 
 
-async def test_two_bridges_of_three_fly_one_field_as_one_bridge_of_six(tmp_path):
+async def _page_shows(consoles, names, seen):
+    """Bridge a's operator page (fly --web): poll its state until it lists ``names`` (the other bridge's
+    vehicles) beside its own, and keep what it showed."""
+    import aiohttp
+
+    while not any(c.url for c in consoles):       # bridge b's console (no page) is made too
+        await asyncio.sleep(0.1)
+    async with aiohttp.ClientSession(next(c.url for c in consoles if c.url)) as c:
+        while True:
+            s = await (await c.get("/api/state")).json()
+            shown = {v["name"]: v for v in s["vehicles"]}
+            if names <= shown.keys() and all(shown[n]["x"] is not None for n in names):
+                seen.update(shown)
+                return
+            await asyncio.sleep(0.5)
+
+
+async def test_two_bridges_of_three_fly_one_field_as_one_bridge_of_six(tmp_path, monkeypatch):
+    from fleet_bridge.operator import OperatorConsole, OperatorOptions
+
     broker = Broker(tmp_path).start()
     fs = FlightConfig(end_fraction=0.0, time_limit=20.0)
+    consoles: list = []
+    real_enter = OperatorConsole.__aenter__
+
+    async def spy(self):
+        consoles.append(self)
+        return await real_enter(self)
+    seen: dict = {}
     try:     # one bridge keeps up at 2x (J is compared in mission time)
         await demo(6, tmp_path / "one", "pymavlink", free_udp_base(6), speed_factor=2.0, mission=field(STARTS),
                    settings=fs)
+        monkeypatch.setattr(OperatorConsole, "__aenter__", spy)
+        page = asyncio.create_task(_page_shows(consoles, {"1", "2", "3", "b:1", "b:2", "b:3"}, seen))
         a, b = await asyncio.gather(
             demo(3, tmp_path / "a", "pymavlink", free_udp_base(3), speed_factor=SPEED, mission=field(STARTS[:3]),
-                 settings=fs, share=share(broker, "a")),
+                 settings=fs, share=share(broker, "a"),
+                 console=OperatorOptions(web=("127.0.0.1", 0), token="t" * 16, status=False)),
             demo(3, tmp_path / "b", "pymavlink", free_udp_base(3) + 7, speed_factor=SPEED, mission=field(STARTS[3:]),
                  settings=fs, share=share(broker, "b")))
+        await asyncio.wait_for(page, 5)
     finally:
         broker.stop()
+    # bridge a's own page showed b's vehicles, numbered apart from its own and named by bridge
+    assert {seen[f"b:{i}"]["id"] for i in (1, 2, 3)} == {101, 102, 103} and seen["b:1"]["mode"] == "bridge b"
     t1, _, J1, _, _ = track(tmp_path / "one")
     for run, s in (("a", a), ("b", b)):
         t, _, J, _, ev = track(tmp_path / run)
@@ -150,7 +190,7 @@ async def test_a_killed_bridge_is_kept_clear_of_reported_lost_and_resumes_where_
         emu.wait(timeout=30)
         broker.stop()
     assert rc_b == 0, err_b
-    _, _, Ja, _, ev_a = track(tmp_path / "a")
+    _, _, Ja, wa, ev_a = track(tmp_path / "a")
     kinds = [(e["event"], e.get("bridge")) for e in ev_a]
     # the other went on, said it lost b and got it back
     assert ("share_peer_lost", "b") in kinds and ("share_peer_back", "b") in kinds
@@ -163,8 +203,9 @@ async def test_a_killed_bridge_is_kept_clear_of_reported_lost_and_resumes_where_
     tb, _, Jb, wb, ev_b = track(run_b, split[0])
     assert [e["event"] for e in ev_b].count("rejoin") == 1
     # resumed, b's J is the field's again at once: what a covered meanwhile is merged from its snapshot
-    _, _, _, wa, _ = track(tmp_path / "a")
     after = np.arange(len(tb)) >= split[0] + 40          # 2 s after b's coverage went on
     assert abs(Jb[after][0] - np.interp(wb[after][0], wa, Ja)) < 0.02
-    # and nothing is counted twice: when a's coverage ends (b, resumed later, flies on alone) both have one J
-    assert abs(np.interp(wa[-1], wb, Jb) - Ja[-1]) < 0.01
+    # and nothing is counted twice or lost: b, resumed and flying on after a's end, holds a's whole exposure,
+    # cell by cell, as a counted it (a's last snapshot; float64 on the wire)
+    got = ledger(run_b, "a")
+    assert got == pytest.approx(ledger(tmp_path / "a"), rel=1e-9, abs=1e-12) and got.sum() > 0

@@ -140,9 +140,11 @@ class CoverageController:
 
     # -- one tick ----------------------------------------------------------
     def command(self, positions: np.ndarray, state: ImportanceState, view: LocalView,
-                now: np.ndarray | None = None) -> Command:
+                now: np.ndarray | None = None, others: np.ndarray | None = None) -> Command:
         """Velocities for drones steered on ``positions`` (a flight's look-ahead) and, when it differs,
-        reported at ``now``: the collision rows keep the drones apart from where they are to there."""
+        reported at ``now``: the collision rows keep the drones apart from where they are to there.
+        ``others``: other bridges' drones on the field (where they will be), which take their share of the
+        centroid input's cells as they do of ``view``'s."""
         p = np.ascontiguousarray(positions, dtype=float)
         n, cfg = self.n, self.config
         terms = coverage_terms(view, state.psi, self.sigma, self.delta)
@@ -155,7 +157,7 @@ class CoverageController:
             assert self.plan is not None
             u_nom = self.plan.command(p)
         else:
-            u_nom = self.nominal.command(p, state) if self.nominal is not None else self._zero
+            u_nom = self.nominal.command(p, state, others) if self.nominal is not None else self._zero
         u_nom = np.ascontiguousarray(u_nom, dtype=float)
         setting = Setting(float(level), bool(planned), float(cfg.a), float(self.u_max),
                           _CLIP_CAP * self.u_max if cfg.speed_limit == "clip" else math.inf)

@@ -35,8 +35,11 @@ class CentroidNominal:
         self._wx[:grid.nx, :grid.ny] = gx
         self._wy[:grid.nx, :grid.ny] = gy
 
-    def centroids(self, positions: np.ndarray, psi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Centroids (N, 2) and masses (N,) of the drones' Voronoi cells."""
+    def centroids(self, positions: np.ndarray, psi: np.ndarray,
+                  others: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Centroids (N, 2) and masses (N,) of the drones' Voronoi cells; ``others`` (other bridges' drones on
+        the field) take their cells too: left out, each bridge's drones would be drawn to centroids of cells
+        that reach over the other bridges' drones."""
         g, b = self.grid, self.block
         pad = self._pad
         pad[:g.nx, :g.ny] = psi.reshape(g.shape)
@@ -50,18 +53,20 @@ class CentroidNominal:
             return np.asarray(positions, dtype=float).copy(), np.zeros(n)
         cxm = mx[live] / mass[live]
         cym = my[live] / mass[live]
-        owner = cKDTree(positions).query(np.stack([cxm, cym], axis=1))[1]
-        m = np.bincount(owner, weights=mass[live], minlength=n)
-        sx = np.bincount(owner, weights=mx[live], minlength=n)
-        sy = np.bincount(owner, weights=my[live], minlength=n)
+        sites = np.asarray(positions, dtype=float) if others is None or not len(others) else \
+            np.vstack([positions, np.asarray(others, dtype=float).reshape(-1, 2)])
+        owner = cKDTree(sites).query(np.stack([cxm, cym], axis=1))[1]
+        m = np.bincount(owner, weights=mass[live], minlength=len(sites))[:n]
+        sx = np.bincount(owner, weights=mx[live], minlength=len(sites))[:n]
+        sy = np.bincount(owner, weights=my[live], minlength=len(sites))[:n]
         c = np.asarray(positions, dtype=float).copy()
         has = m > 0
         c[has, 0] = sx[has] / m[has]
         c[has, 1] = sy[has] / m[has]
         return c, m
 
-    def command(self, positions: np.ndarray, state: ImportanceState) -> np.ndarray:
-        c, _ = self.centroids(positions, state.psi)
+    def command(self, positions: np.ndarray, state: ImportanceState, others: np.ndarray | None = None) -> np.ndarray:
+        c, _ = self.centroids(positions, state.psi, others)
         d = c - np.asarray(positions, dtype=float)
         norm = np.hypot(d[:, 0], d[:, 1])
         scale = np.where(norm > self.cap, self.cap / np.maximum(norm, 1e-12), 1.0)

@@ -27,7 +27,7 @@ class Planner(Protocol):
     """What gives velocities for a tick: the coverage controller or a survey."""
 
     def command(self, positions: np.ndarray, state: ImportanceState, view: LocalView,
-                now: np.ndarray | None = None) -> Command: ...
+                now: np.ndarray | None = None, others: np.ndarray | None = None) -> Command: ...
 
 
 @dataclass(frozen=True)
@@ -95,8 +95,8 @@ class CoverageStep:
         if command:
             plan = planner or self.planner
             ahead = others if others_steer is None else others_steer
-            cmd = (plan.command(p, st, view) if steer is None else
-                   plan.command(steer, st, self._view(steer, ahead), now=p))
+            cmd = (plan.command(p, st, view, others=others) if steer is None else
+                   plan.command(steer, st, self._view(steer, ahead), now=p, others=ahead))
         else:
             cmd = self._passive(view)
         self._observed = self._observing(p, view, observing, others)

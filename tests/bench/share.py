@@ -3,12 +3,15 @@
     python tests/bench/share.py merge    # bytes on the wire and merge time per message
     python tests/bench/share.py flight   # 1 bridge x 6 emulated vehicles against 2 x 3, real time (~3 min);
                                          # --orchard: the ifac2022 field for 240 s (~10 min)
+                                         # FLEET_BRIDGE_BENCH_KEEP=DIR keeps the run directories in DIR
     python tests/bench/share.py sim      # 100 drones over 5 bridges in virtual time, 10 % of the messages lost
                                          # and a broker restart, against 1 bridge x 100 (~3 min)
 """
 import asyncio
 import dataclasses
 import json
+import os
+import signal
 import sys
 import tempfile
 import time
@@ -21,7 +24,7 @@ sys.path.insert(0, str(ROOT))
 
 from fleet_bridge.mqtt import BrokerSettings  # noqa: E402
 from fleet_bridge.share import FieldShare, pack  # noqa: E402
-from mission.config import FlightConfig, ShareConfig, load_mission  # noqa: E402
+from mission.config import FlightConfig, ShareConfig, dump_mission, load_mission  # noqa: E402
 from mission.coverage.controller import safety_filter  # noqa: E402
 from mission.sources import scenario_for  # noqa: E402
 from tests.test_mqtt import Broker  # noqa: E402  (the tests' Mosquitto on a free loopback port)
@@ -91,11 +94,37 @@ def _j_at(run: Path, times) -> dict:
     return {f"J({t:g})": round(float(np.interp(t, ts["t"], ts["J"]) / ts["J"][0]), 4) for t in times}
 
 
+async def _crew(tmp: Path, name: str, m, broker_port: int | None) -> dict:
+    """One crew as it runs: `fleet-bridge emulate` for its vehicles and `fleet-bridge fly` (with --share when
+    a broker is given), each its own process. Two bridges in one process shared one event loop and fell
+    behind their vehicles on 2 cores (0.29 m across bridges at 1.5x)."""
+    from tests.conftest import free_udp_base
+    from tests.test_shared_field import _emulator
+
+    (tmp / f"{name}.toml").write_text(dump_mission(m))
+    base = free_udp_base(m.fleet.n)
+    emu = _emulator(base, m.fleet.start, m, 1.0)
+    cmd = [sys.executable, "-m", "fleet_bridge.cli", "fly", str(tmp / f"{name}.toml"), "--out", str(tmp / name),
+           "--backend", "pymavlink", "--accept-risk", "--no-status"]
+    for i in range(m.fleet.n):
+        cmd += ["--vehicle", f"udpin://0.0.0.0:{base + i}"]
+    if broker_port is not None:
+        cmd += ["--share", f"127.0.0.1:{broker_port}", "--mission-id", "bench", "--bridge", name]
+    try:
+        fly = await asyncio.create_subprocess_exec(*cmd, stdout=asyncio.subprocess.DEVNULL,
+                                                   stderr=asyncio.subprocess.PIPE)
+        _, err = await fly.communicate()
+    finally:
+        emu.send_signal(signal.SIGINT)
+        emu.wait(timeout=30)
+    if fly.returncode != 0:
+        raise RuntimeError(f"crew {name}: fly exited {fly.returncode}: {err.decode()[-2000:]}")
+    return json.loads((tmp / name / "summary.json").read_text())
+
+
 async def _flight(tmp: Path, orchard: bool) -> dict:
     """``orchard``: the ifac2022 field (60 x 97.5 m) for 240 s, the vehicles along its edge 2.5 m apart;
-    else the test's 40 x 40 m for 60 s."""
-    from fleet_bridge.flight import demo
-    from tests.conftest import free_udp_base
+    else the test's 40 x 40 m for 60 s. Every crew in real time, its bridge and its emulator each a process."""
     from tests.test_shared_field import across
 
     if orchard:
@@ -105,27 +134,26 @@ async def _flight(tmp: Path, orchard: bool) -> dict:
     times = [duration * q / 6 for q in range(1, 7)]
 
     def mission(s):
-        return field(s, *size, duration=duration)
+        m = field(s, *size, duration=duration)
+        return m.model_copy(update={"flight": m.flight.model_copy(update={"end_fraction": 0.0,
+                                                                           "time_limit": duration})})
     broker = Broker(tmp).start()
-    fs = FlightConfig(end_fraction=0.0, time_limit=duration)
     out: dict = {"bench": "share.flight", "field": f"{size[0]:g} x {size[1]:g} m", "speed_factor": 1.0,
-                 "duration_s": duration}
+                 "duration_s": duration, "processes": "one bridge and one emulator per crew"}
     try:
-        one = await demo(6, tmp / "one", "pymavlink", free_udp_base(6), speed_factor=1.0, mission=mission(starts),
-                         settings=fs)
+        one = await _crew(tmp, "one", mission(starts), None)
         t0 = time.monotonic()
-        a, b = await asyncio.gather(
-            demo(3, tmp / "a", "pymavlink", free_udp_base(3), speed_factor=1.0, mission=mission(starts[:3]),
-                 settings=fs, share=cfg(broker.port, "a")),
-            demo(3, tmp / "b", "pymavlink", free_udp_base(3) + 7, speed_factor=1.0, mission=mission(starts[3:]),
-                 settings=fs, share=cfg(broker.port, "b")))
+        a, b = await asyncio.gather(_crew(tmp, "a", mission(starts[:3]), broker.port),
+                                    _crew(tmp, "b", mission(starts[3:]), broker.port))
         wall = time.monotonic() - t0
     finally:
         broker.stop()
-    out["1x6"] = {**_j_at(tmp / "one", times), "min_separation": round(one["min_separation"], 2)}
+    out["1x6"] = {**_j_at(tmp / "one", times), "t_10pct": one["t_10pct"],
+                  "min_separation": round(one["min_separation"], 2)}
     for name, s in (("2x3 bridge a", a), ("2x3 bridge b", b)):
         sh = s["share"]
-        out[name] = {**_j_at(tmp / name[-1], times), "min_separation_own": round(s["min_separation"], 2),
+        out[name] = {**_j_at(tmp / name[-1], times), "t_10pct": s["t_10pct"],
+                     "min_separation_own": round(s["min_separation"], 2),
                      "messages_sent_per_s": round(sh["sent"] / wall, 1),
                      "bytes_per_vehicle_per_s": round(sh["sent_bytes"] / wall / 3),
                      "merge_ms_per_message": round(1e3 * sh["merge_s"] / max(sh["received"], 1), 3),
@@ -135,8 +163,9 @@ async def _flight(tmp: Path, orchard: bool) -> dict:
 
 
 def bench_flight() -> dict:
+    keep = os.environ.get("FLEET_BRIDGE_BENCH_KEEP")      # a directory: the run directories are kept there
     with tempfile.TemporaryDirectory() as d:
-        return asyncio.run(_flight(Path(d), "--orchard" in sys.argv))
+        return asyncio.run(_flight(Path(keep or d), "--orchard" in sys.argv))
 
 
 # -- sim: 5 x 20 drones in virtual time -------------------------------------------------------------------------
