@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import math
 import os
 import re
@@ -42,6 +43,9 @@ PREFIX = "fleet-bridge/v1"
 
 
 PASSWORD_ENV = "FLEET_BRIDGE_MQTT_PASSWORD"
+CLOSE_WAIT_S = 3.0     # s the publisher waits for its client to close, twice at most
+
+log = logging.getLogger(__name__)
 TOPIC_BAD = re.compile(r"[+#/\x00-\x1f\x7f]")
 
 
@@ -182,7 +186,15 @@ class Publisher:
         self._stop.set()
         if self._task:
             self._task.cancel()
-            await asyncio.gather(self._task, return_exceptions=True)
+            # aiomqtt (2.5) waits for the broker's end of the disconnect without a timeout: bounded here, and
+            # cancelled once more if it is still waiting (a CI run's `simulate --broker` never exited)
+            for _ in range(2):
+                done, _pending = await asyncio.wait({self._task}, timeout=CLOSE_WAIT_S)
+                if done:
+                    break
+                self._task.cancel()
+            else:
+                log.warning("MQTT: the broker did not confirm the disconnect within %.0f s", 2 * CLOSE_WAIT_S)
 
     def _client(self) -> Any:
         import aiomqtt
