@@ -149,6 +149,8 @@ async def session(url: str) -> dict:
             await _sample(link, 0.05, samples, modes)
             north.append(_north(link))
         out["stop_m"] = round(max(north) - n0, 1)       # how far a zero velocity setpoint lets it run on
+        out["stop_trace"] = [(round(t - t_step - STEP_S, 2), round(vn, 2)) for t, vn, *_ in samples
+                             if t >= t_step + STEP_S][::2]
         link.streaming = False                     # the companion stops: the autopilot's own failsafe
         out["failsafe_s"] = await _until(link, lambda: link.state.mode != "OFFBOARD", 10, samples, modes)
         out["failsafe_mode"] = link.state.mode
@@ -182,7 +184,10 @@ TOLERANCES = {
     "hover_alt": ("abs", 2.0),
     "failsafe_s": ("abs", 1.1),       # both seen through 1 Hz heartbeats
     "top_speed": ("rel", 0.1),
-    "stop_m": ("abs", 1.3),          # PX4 runs on longer (a slow tail, 0.4 m/s after 1.5 s): 2.9 m vs 1.9 m
+    # PX4 runs on longer: it holds 2.6 m/s for 0.25 s before braking and keeps a tail of 0.46-0.31 m/s from
+    # 1.5 s to 3 s, the emulator 0.2-0.17 (stop_trace). 2.9 vs 1.9 m, 3.0 vs 1.8 alone (2026-12-22), 3.1 vs
+    # 1.7 in a loaded CI: a known deviation of the velocity-only response (docs/model.md), not a margin
+    "stop_m": ("abs", 1.6),
     "t63_s": ("abs", 0.4),
     "overshoot": ("abs", 0.1),
     "rtl_max_alt": ("abs", 3.0),

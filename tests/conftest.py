@@ -9,6 +9,13 @@ from mission.config import load_mission
 DATA = Path(__file__).resolve().parent / "data"      # test inputs shipped with the repository (README there)
 os.environ.setdefault("MPLBACKEND", "Agg")
 
+# The tests that run one at a time on one xdist worker: those that bind PX4 SITL's fixed ports (14540+i, its
+# GCS 14550) or fly a real SITL, and the real-time emulated flights too short of slack to fly beside them (at a
+# 2.5-3x speed factor PX4's 1 s offboard-loss window is 0.33-0.4 s of wall time, and with three PX4 SITL
+# instances on the other core a bridge fell that far behind: the 20-vehicle demo, 2026-12-23, and the MQTT
+# demo, 2026-12-24, each lost its whole fleet to Return once)
+SITL_WORKER = pytest.mark.xdist_group("px4-ports")
+
 
 def small_mission(**over) -> "Mission":  # noqa: F821
     """A 20 m x 20 m field with the ifac2022 gains: fast enough for many runs."""
@@ -23,19 +30,32 @@ def rng():
     return np.random.default_rng(12345)
 
 
+_HANDED_OUT: set[int] = set()
+
+
 def free_udp_base(n: int) -> int:
-    """A base port with n consecutive free UDP ports on localhost."""
+    """A base port with n consecutive free UDP ports on localhost. Each xdist worker draws from its own slice
+    of 20000-32000 (below the ephemeral range), and never the same port twice: a port found free is bound
+    by a process that starts seconds later, and a fresh-clone CI lost one to another worker's draw meanwhile."""
     import random
     import socket
 
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    worker = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0")[2:] or 0)
+    span = 12000 // max(workers, 1)
+    lo = 20000 + worker * span
     for _ in range(200):
-        base = random.randint(20000, 32000 - n)        # below the ephemeral range
+        base = random.randint(lo, lo + span - n)
+        ports = set(range(base, base + n))
+        if ports & _HANDED_OUT:
+            continue
         socks = []
         try:
-            for i in range(n):
+            for p in ports:
                 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                s.bind(("0.0.0.0", base + i))
+                s.bind(("0.0.0.0", p))
                 socks.append(s)
+            _HANDED_OUT.update(ports)
             return base
         except OSError:
             continue

@@ -27,6 +27,7 @@ from fleet_bridge.replay import replay
 from mission.config import FlightConfig, load_mission
 from mission.coverage.metrics import min_separation
 
+from .conftest import SITL_WORKER
 from .relay import LinkRelay
 from .test_bridge import SMALL, events, phases, read_ts
 from .test_px4 import _read
@@ -36,9 +37,6 @@ PX4_PACKAGE = os.environ.get("FLEET_BRIDGE_PX4_SITL", "")
 pytestmark = pytest.mark.skipif(not PACKAGE or not Path(PACKAGE).exists(),
                                 reason="no ArduCopter SITL package: set FLEET_BRIDGE_ARDUPILOT_SITL to its tree or "
                                        ".tar.gz")
-# one SITL test at a time, on the PX4 tests' worker: instances send to PX4 SITL's ports (14540+i), and the mixed
-# fleet runs PX4 itself
-SITL = pytest.mark.xdist_group("px4-ports")
 M = mavutil.mavlink
 API, GCS = 15540, 15570     # off PX4's ports unless a test says otherwise
 AUTO, GUIDED, LOITER = 3, 4, 5
@@ -103,7 +101,7 @@ class ArduPilot:
                                                     M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, LOITER, 0, 0, 0, 0, 0)
 
 
-@SITL
+@SITL_WORKER
 def test_ardupilot_sitl_command_runs_instances_and_leaves_nothing_behind(tmp_path):
     """As px4-sitl: instance i sends to UDP 14540+i with system id i+1, it stays in the foreground, SIGTERM
     stops every instance; and nothing of ArduPilot listens on TCP."""
@@ -147,7 +145,7 @@ def _tcp_listeners(work: Path) -> list[str]:
     return rows
 
 
-@SITL
+@SITL_WORKER
 async def test_fly_ardupilot_vehicles_in_guided_a_pilot_taking_one_a_link_lost_on_another(tmp_path):
     """Three ArduCopter vehicles at 2x, flown with --set-params: FS_GCS_ENABLE (0) and BATT_FS_LOW_ACT (0)
     written and read back; fence uploaded, read back and enabled; armed and taken off in GUIDED; velocity
@@ -205,7 +203,7 @@ async def test_fly_ardupilot_vehicles_in_guided_a_pilot_taking_one_a_link_lost_o
     assert s["min_separation"] > m.controller.d_ca
 
 
-@SITL
+@SITL_WORKER
 async def test_ardupilot_gcs_failsafe_when_the_bridge_is_no_longer_heard(tmp_path):
     """One ArduCopter vehicle at 2x, flown with --set-params (FS_GCS_ENABLE 5, Land). During coverage the
     bridge's transmissions stop reaching it (its telemetry still arrives): FS_GCS_TIMEOUT later ArduCopter says
@@ -248,7 +246,7 @@ def _flown(tlog: Path) -> tuple[list[int], list[int]]:
     return modes, reached
 
 
-@SITL
+@SITL_WORKER
 async def test_lanes_flown_as_ardupilot_auto_missions(tmp_path):
     """plan.execution = "mission" on three ArduCopter vehicles at 2x: each one's survey lanes uploaded (its home
     as item 0) before it arms, flown in AUTO to the last waypoint, then GUIDED for the rest, and landed; the
@@ -296,7 +294,7 @@ async def test_lanes_flown_as_ardupilot_auto_missions(tmp_path):
     assert again["photos_captured"] >= len(rows), again
 
 
-@SITL
+@SITL_WORKER
 @pytest.mark.skipif(not PX4_PACKAGE or not Path(PX4_PACKAGE).exists(), reason="no PX4 SITL package")
 async def test_a_mixed_fleet_px4_and_ardupilot(tmp_path):
     """Vehicles 1 and 2 are PX4 SIH, vehicle 3 ArduCopter, in one mission at real time: each taken off, flown

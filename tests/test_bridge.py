@@ -50,10 +50,10 @@ def phases(out, sysid: int) -> list[str]:
 
 
 @contextlib.contextmanager
-def emulate_process(*args: str):
+def emulate_process(*args: str, base: int | None = None):
     """`fleet-bridge emulate --vehicles 3 ARGS` in a process of its own, as a user starts it; yields the three
     `--vehicle` options that reach it, and stops it with SIGINT at the end."""
-    base = free_udp_base(3)
+    base = base or free_udp_base(3)
     emu = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "emulate", "--vehicles", "3", "--listen-base",
                             "0", "--base-port", str(base), *args], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                            text=True)
@@ -298,15 +298,23 @@ async def test_losing_every_link_ends_the_run_within_seconds(tmp_path, backend):
                 await asyncio.sleep(0.1)
             await asyncio.sleep(2.0)
             await fleet.stop()
-            died["wall"] = time.monotonic()
+            died["wall"] = time.time()
         asyncio.get_running_loop().create_task(kill())
 
     s = await demo(3, tmp_path, backend, base, speed_factor=2.0, mission=m,
                    settings=FlightConfig(end_fraction=0.0, time_limit=60.0), on_fleet=kill_later)
-    took = time.monotonic() - died["wall"]
     assert s["outcome"] == "vehicles_lost" and s["completed"] is False
-    assert took < 8.0, f"{took:.1f} s from the loss to the end"      # silent after 1.5 s, one land attempt
     ev = events(tmp_path)
+    # silent after 1.5 s, then one land attempt to every vehicle at once (2.0 s and 4.6-5.6 s to the end on an
+    # idle machine, 8.2 s with four processes on two cores): the attempts fail together, not one timeout
+    # (3 x 0.5 s) after another
+    lost_at = [e["wall"] for e in ev if e["event"] == "phase" and e["phase"] == "lost"]
+    failed_at = [e["wall"] for e in ev if e["event"] == "link_error" and ("command 21 not acknowledged" in e["error"]
+                                                                          or "land failed" in e["error"])]
+    end_at = next(e["wall"] for e in ev if e["event"] == "end")
+    assert len(lost_at) == 3 and max(lost_at) - died["wall"] < 5.0, (lost_at, died)
+    assert len(failed_at) == 3 and max(failed_at) - min(failed_at) < 1.0, failed_at
+    assert end_at - died["wall"] < 15.0, f"{end_at - died['wall']:.1f} s from the loss to the end"
     lost = next(e for e in ev if e["event"] == "lost")["vehicles"]
     assert set(lost) == {"1", "2", "3"} and all(v["armed"] and v["alt"] > 5 for v in lost.values())
     assert sum(e["event"] == "vehicle_out" for e in ev) == 3
@@ -321,20 +329,29 @@ def test_a_pilot_who_takes_over_during_take_off_keeps_the_vehicle(tmp_path):
     m.write_text('preset = "ifac2022"\nname = "small"\n[field]\nx = [0.0, 20.0]\ny = [0.0, 20.0]\n'
                  '[fleet]\nstart = [[4.0, 2.0], [8.0, 2.0], [12.0, 2.0]]\n[run]\nduration = 40.0\n')
     stats = tmp_path / "stats.json"
-    with emulate_process("--mission", str(m), "--speed-factor", "2", "--rc-takeover-at", "1:15", "--stats-json",
-                         str(stats)) as vehicles:
-        r = subprocess.run([sys.executable, "-m", "fleet_bridge.cli", "fly", str(m), *vehicles, "--backend",
+    # the bridge waits for its vehicles (started first), so the emulator's clock starts when the bridge can
+    # fly: an arming at vehicle time 16 s, after the switch, on a loaded machine whose bridge started slowly
+    # after the emulator (a fresh clone, 2026-12-22) made the switch one on the ground
+    base = free_udp_base(3)
+    vehicles = [a for i in range(3) for a in ("--vehicle", f"udpin://0.0.0.0:{base + i}")]
+    fly = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "fly", str(m), *vehicles, "--backend",
                             "pymavlink", "--accept-risk", "--no-status", "--out", str(tmp_path / "run")],
-                           capture_output=True, text=True, timeout=240)
-    assert r.returncode == 0, r.stdout + r.stderr
-    last = r.stdout.strip().splitlines()[-1]
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        with emulate_process("--mission", str(m), "--speed-factor", "2", "--rc-takeover-at", "1:15",
+                             "--stats-json", str(stats), base=base):
+            out, err = fly.communicate(timeout=240)
+    finally:
+        fly.kill()
+    assert fly.returncode == 0, out + err
+    last = out.strip().splitlines()[-1]
     assert last.startswith("outcome completed") and "vehicle 1 pilot" in last, last
     ev = events(tmp_path / "run")
     take = [e for e in ev if e["event"] == "pilot_takeover"]
     assert len(take) == 1 and take[0]["vehicle"] == 1 and take[0]["mode"] == "POSCTL"
     assert 1 not in next(e for e in ev if e["event"] == "ending")["vehicles"]
-    # at 2x the switch at vehicle time 15 s comes during the climb, just after it or, when the bridge starts
-    # slowly on a loaded machine, in the first seconds of coverage (seen in a fresh clone): the CLI can only
+    # at 2x the switch at vehicle time 15 s comes during the climb, just after it or in the first seconds of
+    # coverage, as the bridge's preflight is quick or slow: the CLI can only
     # time it. Each phase is held deterministically by test_manager's in-climb, in-coverage and landing cases
     ph = phases(tmp_path / "run", 1)
     assert ph[-1] == "pilot" and ph[-2] in ("taking_off", "at_altitude", "in_coverage"), ph

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from .conftest import free_udp_base
+from .conftest import SITL_WORKER, free_udp_base
 
 
 def fb(*args, check=True):
@@ -76,6 +76,7 @@ def test_bench_prints_one_json_object():
     assert res["reference_grid"] == [94, 140] and "CVXOPT" in res["reference"]
 
 
+@SITL_WORKER
 def test_a_20_vehicle_demo_completes_and_exits_0(tmp_path):
     """20 vehicles: MAVSDK 4.1 fails with 20 or more links (a corrupted fence upload, an abort on exit: rc 134),
     so the demo says so and flies them with pymavlink, to the end: all 20 to the coverage goal, none lost or

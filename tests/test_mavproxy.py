@@ -19,10 +19,12 @@ import pytest
 from fleet_bridge.px4_sitl import Px4Fleet
 from sim.emulator import EmulatedFleet
 
+from .conftest import SITL_WORKER
+
 MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).with_name("mavproxy.py"))
 PACKAGE = os.environ.get("FLEET_BRIDGE_PX4_SITL", "")
 pytestmark = [pytest.mark.skipif(not Path(MAVPROXY).exists(), reason="MAVProxy is not installed (test extras)"),
-              pytest.mark.xdist_group("px4-ports")]   # PX4 SITL's fixed ports (14540+, its GCS 14550)
+              SITL_WORKER]
 
 # what the operator reads, in order (PX4 SIH, measured with this session); "#" stands for any number
 EXPECTED_TEXTS = [

@@ -2,6 +2,7 @@
 import asyncio
 import io
 import json
+import os
 import shutil
 import signal
 import socket
@@ -17,12 +18,32 @@ from fleet_bridge.flight import demo
 from fleet_bridge.mqtt import SCHEMA, BrokerSettings
 from mission.config import FlightConfig
 
-from .conftest import free_udp_base
+from .conftest import SITL_WORKER, free_udp_base
 from .test_bridge import small_mission
 
 MOSQUITTO = shutil.which("mosquitto") or ("/usr/sbin/mosquitto" if Path("/usr/sbin/mosquitto").exists() else None)
 pytestmark = pytest.mark.skipif(MOSQUITTO is None, reason="mosquitto is not installed (.ci/run installs it)")
 SCHEMAS = json.loads(SCHEMA.read_text())
+
+
+COLD_START_S = 180.0      # s a simulate subprocess may take to publish: its first run compiles the kernels
+
+
+def simulate_live(tmp_path: Path, port: int) -> subprocess.Popen:
+    """`simulate --broker` in a process of its own, which dumps its threads' stacks on SIGABRT."""
+    return subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "simulate", "--duration", "60", "--quiet",
+                             "--out", str(tmp_path / "run"), "--broker", f"127.0.0.1:{port}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONFAULTHANDLER": "1"})
+
+
+def finish(p: subprocess.Popen) -> str:
+    """Its stderr once it has exited; if it hangs, where (its stacks) in the failure."""
+    try:
+        return p.communicate(timeout=COLD_START_S)[1]
+    except subprocess.TimeoutExpired:
+        p.send_signal(signal.SIGABRT)
+        pytest.fail(f"simulate --broker did not exit:\n{p.communicate(timeout=30)[1][-6000:]}")
 
 
 def free_tcp_port() -> int:
@@ -89,6 +110,7 @@ def validate(msgs):
         jsonschema.validate(payload, {**SCHEMAS["$defs"][kind_of(topic)], "$defs": SCHEMAS["$defs"]})
 
 
+@SITL_WORKER
 async def test_demo_publishes_valid_telemetry(tmp_path, broker):
     msgs, stop = [], asyncio.Event()
     sub = asyncio.create_task(collect(broker.port, msgs, stop))
@@ -170,12 +192,17 @@ async def test_broker_down_mid_mission_never_stops_it(tmp_path, broker):
 async def test_simulate_publishes_and_watch_shows_it(tmp_path, broker):
     from fleet_bridge.watch import watch
 
-    p = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "simulate", "--duration", "60", "--quiet",
-                          "--out", str(tmp_path / "run"), "--broker", f"127.0.0.1:{broker.port}"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = simulate_live(tmp_path, broker.port)
     screen = io.StringIO()
-    missions = await watch(BrokerSettings("127.0.0.1", broker.port), "+", seconds=8.0, out=screen)
-    _out, err = p.communicate(timeout=60)
+    # watched a few seconds at a time until coverage shows: in a fresh clone the simulator first compiles its
+    # kernels (16 s on an idle machine; a loaded CI once took over a minute)
+    end = time.monotonic() + COLD_START_S
+    while True:
+        missions = await watch(BrokerSettings("127.0.0.1", broker.port), "+", seconds=4.0, out=screen)
+        seen = missions.get("ifac2022", {}).get("coverage")
+        if (seen and seen["J_fraction"] < 1.0) or p.poll() is not None or time.monotonic() > end:
+            break
+    err = finish(p)
     assert p.returncode == 0, err
     m = missions["ifac2022"]
     assert set(m["vehicles"]) == {1, 2, 3} and m["coverage"]["J_fraction"] < 1.0
@@ -190,14 +217,12 @@ async def test_watch_web_serves_the_page_fed_from_mqtt(tmp_path, broker):
     from fleet_bridge.watch import watch
 
     port = free_tcp_port()
-    p = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "simulate", "--duration", "60", "--quiet",
-                          "--out", str(tmp_path / "run"), "--broker", f"127.0.0.1:{broker.port}"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = simulate_live(tmp_path, broker.port)
     seen = {}
 
     async def poll():
         async with aiohttp.ClientSession() as s:
-            for _ in range(80):
+            for _ in range(int(COLD_START_S / 0.1)):        # however long the simulator's cold start takes
                 await asyncio.sleep(0.1)
                 try:
                     st = await (await s.get(f"http://127.0.0.1:{port}/api/state")).json()
@@ -213,11 +238,12 @@ async def test_watch_web_serves_the_page_fed_from_mqtt(tmp_path, broker):
                     seen["command"] = r.status
                     return
 
-    task = asyncio.create_task(poll())
-    await watch(BrokerSettings("127.0.0.1", broker.port), "+", seconds=8.0, out=io.StringIO(),
-                web=("127.0.0.1", port))
-    await task
-    p.communicate(timeout=60)
+    view = asyncio.create_task(watch(BrokerSettings("127.0.0.1", broker.port), "+", seconds=COLD_START_S,
+                                     out=io.StringIO(), web=("127.0.0.1", port)))
+    await poll()
+    view.cancel()
+    await asyncio.gather(view, return_exceptions=True)
+    finish(p)
     st = seen["state"]
     assert st["mission"] == "ifac2022" and 0 < st["J_fraction"] < 1.0
     assert [v["id"] for v in st["vehicles"]] == [1, 2, 3] and all(v["mode"] == "SIMULATED" for v in st["vehicles"])

@@ -27,7 +27,7 @@ from mission.coverage.metrics import min_separation
 from sim.emulator import EmulatedFleet
 
 from . import conformance
-from .conftest import free_udp_base
+from .conftest import SITL_WORKER, free_udp_base
 from .pilot import Pilot
 from .relay import LinkRelay
 from .test_bridge import SMALL, events, phases, read_ts
@@ -36,7 +36,7 @@ PACKAGE = os.environ.get("FLEET_BRIDGE_PX4_SITL", "")
 pytestmark = [
     pytest.mark.skipif(not PACKAGE or not Path(PACKAGE).exists(),
                        reason="no PX4 SITL package: set FLEET_BRIDGE_PX4_SITL to a PX4 SITL tree or its .tar.gz"),
-    pytest.mark.xdist_group("px4-ports"),      # PX4 SITL's fixed ports: one test at a time on one worker
+    SITL_WORKER,
 ]
 
 

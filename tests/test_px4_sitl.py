@@ -8,7 +8,9 @@ from fleet_bridge.ardupilot_sitl import ArduCopterFleet
 from fleet_bridge.px4_sitl import Px4Fleet
 from fleet_bridge.sitl import SitlError
 
-pytestmark = pytest.mark.xdist_group("px4-ports")    # binds PX4 SITL's fixed ports
+from .conftest import SITL_WORKER
+
+pytestmark = SITL_WORKER
 
 HOME = [(47.0, 8.0, 400.0)]
 

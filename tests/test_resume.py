@@ -77,7 +77,7 @@ def test_resume_after_a_bridge_crash(tmp_path):
     assert all(not v["armed"] for v in emu_report["vehicles"])
 
 
-def _emulator(base: int, home: tuple[float, ...], stats, speed_factor: float = 4):
+def _emulator(base: int, home: tuple[float, ...], stats, speed_factor: float):
     """`fleet-bridge emulate` for three vehicles at the small mission's start (fresh batteries each start)."""
     lat, lon, alt = home
     emu = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "emulate", "--vehicles", "3", "--listen-base", "0", "--base-port",
@@ -103,7 +103,9 @@ def test_two_sorties_from_the_command_line_with_a_battery_swap(tmp_path):
     vehicles = functools.reduce(operator.iadd, (["--vehicle", f"udpin://0.0.0.0:{base + i}"] for i in range(3)), [])
     runs = []
     for args in (["fly", str(tmp_path / "mission.toml"), "--out", str(out)], ["fly", "--continue", str(out)]):
-        emu = _emulator(base, home, tmp_path / "emu.json")
+        # 3x: at 4x the autopilots' 1 s offboard-loss window is 0.25 s of the bridge's wall time, and one
+        # fresh-clone run lost all three to Return when the bridge was held up that long on a loaded machine
+        emu = _emulator(base, home, tmp_path / "emu.json", speed_factor=3)
         try:
             runs.append(subprocess.run([sys.executable, "-m", "fleet_bridge.cli", *args, *vehicles, "--backend",
                                         "pymavlink", "--accept-risk", "--no-status"], capture_output=True, text=True,
