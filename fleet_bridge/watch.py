@@ -85,6 +85,7 @@ async def _listen(client: Any, mission: str, seconds: float | None, out: TextIO,
     async with client as c:
         await c.subscribe(f"{PREFIX}/{mission}/#")
         last = 0.0
+        drawn = True           # nothing new since the last frame
         # one receive kept pending across the half-second wake-ups: cancelling it on a timeout (wait_for)
         # dropped a message aiomqtt had already taken from its queue
         pending: asyncio.Future | None = None
@@ -120,11 +121,19 @@ async def _listen(client: Any, mission: str, seconds: float | None, out: TextIO,
                     m["events"].append(payload)
                 elif kind == "vehicles":
                     m["vehicles"][int(parts[4])] = payload
+                drawn = False
                 if time.monotonic() - last > 1.0:
                     last = time.monotonic()
-                    out.write("\x1b[2J\x1b[H" + render(missions, invalid) + "\n")
-                    out.flush()
+                    _draw(out, missions, invalid)
+                    drawn = True
         finally:
             if pending is not None:
                 pending.cancel()
+    if not drawn:        # what came in the last second before --seconds ran out is on screen too
+        _draw(out, missions, invalid)
     return missions
+
+
+def _draw(out: TextIO, missions: dict, invalid: int) -> None:
+    out.write("\x1b[2J\x1b[H" + render(missions, invalid) + "\n")
+    out.flush()

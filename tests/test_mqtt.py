@@ -277,3 +277,28 @@ async def test_watch_skips_what_the_schema_refuses_and_keeps_escapes_off_the_ter
     assert missions["_invalid"] == 6 and "invalid message(s) skipped" in text
     assert "OFFBOARD" in text and "\x1b]0" not in text and "\x07" not in text
     assert text.count("\x1b[2J") == text.count("\x1b[2J\x1b[H")     # only watch's own screen clears
+
+
+async def test_watch_shows_what_came_in_its_last_second(broker):
+    """The screen is redrawn at most once a second; what arrives after the last frame, before --seconds runs out,
+    is drawn once more at the end (a coverage report 0.3 s after the status was missing from the screen)."""
+    import aiomqtt
+
+    from fleet_bridge.watch import watch
+
+    async def send():
+        await asyncio.sleep(1.0)
+        async with aiomqtt.Client("127.0.0.1", broker.port) as c:
+            await c.publish("fleet-bridge/v1/m1/status", json.dumps({"v": 1, "state": "online"}))
+            await asyncio.sleep(0.3)
+            await c.publish("fleet-bridge/v1/m1/coverage", json.dumps(
+                {"v": 1, "t": 12.5, "J": 40.0, "J_fraction": 0.4, "I": [0.0], "h": [0.0], "slack": [0.0], "speed": [1.0]}))
+
+    screen = io.StringIO()
+    task = asyncio.create_task(send())
+    missions = await watch(BrokerSettings("127.0.0.1", broker.port), "m1", seconds=2.5, out=screen)
+    await task
+    assert missions["m1"]["coverage"]["J_fraction"] == 0.4
+    frames = screen.getvalue().split("\x1b[2J\x1b[H")[1:]
+    assert len(frames) == 2 and "J/J0" not in frames[0], frames
+    assert "mission m1: online   t =    12.5 s   J/J0 = 0.400" in frames[-1], frames
