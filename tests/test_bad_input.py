@@ -66,17 +66,36 @@ CASES = [
 
 
 @pytest.mark.parametrize("name, files, argv, says", CASES, ids=[c[0] for c in CASES])
-def test_bad_input_exits_2_with_one_clear_line(tmp_path, name, files, argv, says):
+def test_bad_input_exits_2_with_one_clear_line(tmp_path, monkeypatch, capfd, name, files, argv, says):
+    """The command line's main() in this process (the rc `fleet-bridge` exits with; an exception other than
+    its own errors escapes it and fails the test as a traceback would): 1.5 s less a case than a process each.
+    The tests below start the real process."""
+    from fleet_bridge.cli import main
+
     for fname, text in files.items():
         (tmp_path / fname).write_text(text)
     if argv[0] in ("simulate",) and "--out" not in argv:
         argv = [*argv, "--out", "run", "--quiet"]
-    r = subprocess.run([sys.executable, "-m", "fleet_bridge.cli", *argv], cwd=tmp_path, capture_output=True,
-                       text=True, timeout=60)
-    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
-    assert "Traceback" not in r.stderr
-    assert says in r.stderr, r.stderr[-2000:]
-    assert len(r.stderr) < 4000                   # a line or a short list, not a dump of the input
+    monkeypatch.chdir(tmp_path)
+    try:
+        rc = main(argv)
+    except SystemExit as e:                       # argparse's own refusals
+        rc = e.code
+    err = capfd.readouterr().err
+    assert rc == 2, (rc, err[-2000:])
+    assert says in err, err[-2000:]
+    assert len(err) < 4000                        # a line or a short list, not a dump of the input
+
+
+def test_bad_input_in_a_process_of_its_own(tmp_path):
+    """One case as a user meets it: `fleet-bridge` exits 2 with the short list and no traceback."""
+    _, files, argv, says = CASES[0]
+    for fname, text in files.items():
+        (tmp_path / fname).write_text(text)
+    r = subprocess.run([sys.executable, "-m", "fleet_bridge.cli", *argv, "--out", "run", "--quiet"], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert says in r.stderr and len(r.stderr) < 4000, r.stderr[-2000:]
 
 
 def test_a_port_in_use_is_named(tmp_path):
