@@ -47,8 +47,7 @@ def score(points: np.ndarray, track_lengths: np.ndarray, tri_deg: np.ndarray, sa
           region: Box | None = None) -> dict:
     """reconstruction.json's scores (see the module doc) and per-sample recovery for the figure."""
     if region is not None:
-        keep = (samples[:, 0] >= region.x0) & (samples[:, 0] <= region.x1) & (samples[:, 1] >= region.y0) \
-            & (samples[:, 1] <= region.y1)
+        keep = region.contains(samples)
         samples, normals = samples[keep], normals[keep]
     canopy = np.zeros(len(points), bool)
     err = np.zeros(0)
