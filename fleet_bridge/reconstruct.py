@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from mission.camera.photos import half_fov_tan
 from mission.camera.reconstruction import score, triangulation_angles
 from mission.errors import FleetBridgeError
 
@@ -129,10 +130,8 @@ def reconstruct(run: str | Path, out: str | Path, photos: str | Path | None = No
 
 def _overlap_distance(m: Any, height: float) -> float:
     """How far apart two photos may be and still share ground: the footprint's diagonal at that height."""
-    cam = m.camera
-    half_w = height * math.tan(math.radians(cam.hfov_deg / 2))
-    half_h = height * math.tan(math.radians(cam.vfov_deg / 2))
-    return 2.0 * math.hypot(half_w, half_h)
+    th, tv = half_fov_tan(m.camera)
+    return 2.0 * height * math.hypot(th, tv)
 
 
 def _score(rec: Any, orchard: Any, images: int, radius: float, m: Any) -> dict:

@@ -143,10 +143,15 @@ def cam_from_world(ph: Photos, heading_deg: float) -> np.ndarray:
     return np.stack([right, -up, axis], axis=1)
 
 
+def half_fov_tan(cam: CameraConfig) -> tuple[float, float]:
+    """tan of half the horizontal and vertical fields of view: the image's half-extent at unit depth."""
+    return math.tan(math.radians(cam.hfov_deg / 2)), math.tan(math.radians(cam.vfov_deg / 2))
+
+
 def focal_px(cam: CameraConfig, size: tuple[int, int]) -> tuple[float, float]:
     """Focal lengths (fx, fy) in pixels of the camera's fields of view on a ``size`` = (w, h) image."""
-    return (size[0] / 2 / math.tan(math.radians(cam.hfov_deg / 2)),
-            size[1] / 2 / math.tan(math.radians(cam.vfov_deg / 2)))
+    th, tv = half_fov_tan(cam)
+    return size[0] / 2 / th, size[1] / 2 / tv
 
 
 def _chunks(n: int) -> Iterator[slice]:
@@ -163,7 +168,7 @@ def coverage_quality(points: np.ndarray, ph: Photos, cam: CameraConfig, heading_
         return _summary(points, views, sectors, np.zeros(P), len(ph))
     axis, right, up = _camera_axes(ph, heading_deg)
     cams = np.stack([ph.x, ph.y, ph.z], axis=1)
-    th, tv = math.tan(math.radians(cam.hfov_deg / 2)), math.tan(math.radians(cam.vfov_deg / 2))
+    th, tv = half_fov_tan(cam)
     cos_min = math.cos(math.radians(MIN_OFF_NADIR_DEG))
     rays_sum = np.zeros((P, 3))
 
