@@ -1,15 +1,20 @@
 """A pilot on a PX4 SITL vehicle: a second MAVLink client on its GCS port that holds the sticks (MANUAL_CONTROL,
 as QGroundControl's joystick does; PX4 SITL has no RC) and switches to Position when a condition on what the
-vehicle reports first holds, as a pilot's mode switch would. It also sets parameters and injects failures."""
+vehicle reports first holds, as a pilot's mode switch would. It also sets parameters.
+
+The pilot runs in a process of its own, as an RC transmitter is its own device: PX4 calls manual control lost
+after COM_RC_LOSS_T (0.5 s) without sticks, and a thread of the loaded test process once stalled that long
+(PX4 then put the piloted vehicle in Hold). The test reads what the pilot saw through a pipe."""
 from __future__ import annotations
 
 import asyncio
 import math
+import multiprocessing as mp
 import struct
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
+from multiprocessing.connection import Connection
 
 from pymavlink import mavutil
 
@@ -29,76 +34,127 @@ class Seen:
     texts: list[str] = field(default_factory=list)
 
 
+@dataclass(frozen=True)
+class InMode:
+    """When the pilot takes over: armed, in `mode` for at least `for_s`, and the height within (above, below)."""
+
+    mode: str
+    above: float = -math.inf
+    below: float = math.inf
+    for_s: float = 0.0
+
+    def holds(self, seen: Seen) -> bool:
+        if not (seen.armed and seen.mode == self.mode and self.above < seen.height < self.below):
+            return False
+        entered = next(t for t, md in reversed(seen.modes) if md == self.mode)
+        return time.time() - entered >= self.for_s
+
+
+def _heard(m, seen: Seen, params: dict, pipe: Connection) -> None:
+    kind = m.get_type()
+    if kind == "HEARTBEAT" and m.type != M.MAV_TYPE_GCS:
+        mode = mavutil.mode_string_v10(m)
+        if mode != seen.mode:
+            seen.modes.append((time.time(), mode))
+        seen.mode, seen.armed = mode, bool(m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+        pipe.send(("state", time.time(), mode, seen.armed))
+    elif kind == "LOCAL_POSITION_NED":
+        seen.height = -m.z
+        pipe.send(("height", seen.height))
+    elif kind == "STATUSTEXT":
+        pipe.send(("text", m.text))
+    elif kind == "PARAM_VALUE" and params.pop(m.param_id, None) is not None:
+        pipe.send(("param", m.param_id))
+
+
+def _fly(instance: int, take: InMode | None, sticks: bool, pipe: Connection) -> None:
+    """The pilot's process: sticks and heartbeat at their rates, what the vehicle says sent up the pipe,
+    parameter sets taken from it."""
+    sysid = instance + 1
+    conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{18570 + instance}", source_system=240 + instance)
+    seen, took, beat = Seen(), None, 0.0
+    params: dict[str, tuple[float, int]] = {}
+    while True:
+        if pipe.poll(0):
+            cmd = pipe.recv()
+            if cmd == "stop":
+                break
+            params[cmd[0]] = (cmd[1], cmd[2])
+            beat = 0.0                                              # sent now, then each second until echoed
+        now = time.time()
+        if now - beat >= 1.0:
+            conn.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            for name, (raw, kind) in params.items():
+                conn.mav.param_set_send(sysid, 1, name.encode(), raw, kind)
+            beat = now
+        if sticks:
+            conn.mav.manual_control_send(sysid, 0, 0, 500, 0, 0)      # sticks centred: hold
+        while (m := conn.recv_match(blocking=False)) is not None:
+            if m.get_srcSystem() == sysid:
+                _heard(m, seen, params, pipe)
+        if take is not None and took is None and take.holds(seen):
+            took = time.time()
+            pipe.send(("took", took))
+        if took is not None and seen.mode != "POSCTL" and now - took < 5.0:
+            conn.mav.command_long_send(sysid, 1, M.MAV_CMD_DO_SET_MODE, 0, *POSCTL, 0, 0, 0, 0, 0)
+        time.sleep(1.0 / STICK_HZ)
+    conn.close()
+
+
 class Pilot:
-    def __init__(self, instance: int, take_when: Callable[[Seen], bool] | None = None, sticks: bool = True):
-        self.sticks = sticks                   # a pilot's RC (else a ground station without a joystick)
+    def __init__(self, instance: int, take_when: InMode | None = None, sticks: bool = True):
         self.sysid = instance + 1
-        self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{18570 + instance}", source_system=240 + instance)
-        self.take_when = take_when
         self.seen = Seen()
         self.took: float | None = None     # wall clock of the switch
         self.gps_lost: list[float] = []    # wall clock of a GPS loss it caused
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=f"pilot-{self.sysid}", daemon=True)
+        self._echoed: set[str] = set()
+        self._pipe, child = mp.Pipe()
+        self._proc = mp.get_context("spawn").Process(target=_fly, args=(instance, take_when, sticks, child),
+                                                     name=f"pilot-{self.sysid}", daemon=True)
+        self._reader = threading.Thread(target=self._read, name=f"pilot-{self.sysid}-seen", daemon=True)
 
     def __enter__(self) -> Pilot:
-        self._thread.start()
+        self._proc.start()
+        self._reader.start()
         return self
 
     def __exit__(self, *exc) -> None:
-        self._stop.set()
-        self._thread.join(timeout=5.0)
-        self.conn.close()
-
-    def _run(self) -> None:
-        """A thread of its own, as an RC is: the bridge's event loop stalling must not stall the sticks
-        (PX4 calls manual control lost after COM_RC_LOSS_T, 0.5 s)."""
-        beat = 0.0
-        while not self._stop.is_set():
-            now = time.time()
-            if now - beat >= 1.0:
-                self.conn.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-                beat = now
-            if self.sticks:
-                self.conn.mav.manual_control_send(self.sysid, 0, 0, 500, 0, 0)      # sticks centred: hold
-            self._read()
-            if self.take_when is not None and self.took is None and self.seen.armed and self.take_when(self.seen):
-                self.took = time.time()
-            if self.took is not None and self.seen.mode != "POSCTL" and now - self.took < 5.0:
-                self.conn.mav.command_long_send(self.sysid, 1, M.MAV_CMD_DO_SET_MODE, 0, *POSCTL, 0, 0, 0, 0, 0)
-            self._stop.wait(1.0 / STICK_HZ)
+        self._pipe.send("stop")
+        self._proc.join(timeout=5.0)
+        if self._proc.is_alive():
+            self._proc.kill()
+        self._reader.join(timeout=5.0)
 
     def _read(self) -> None:
-        while (m := self.conn.recv_match(blocking=False)) is not None:
-            if m.get_srcSystem() != self.sysid:
-                continue
-            kind = m.get_type()
-            if kind == "HEARTBEAT" and m.type != M.MAV_TYPE_GCS:
-                mode = mavutil.mode_string_v10(m)
-                if mode != self.seen.mode:
-                    self.seen.modes.append((time.time(), mode))
-                self.seen.mode, self.seen.armed = mode, bool(m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
-            elif kind == "LOCAL_POSITION_NED":
-                self.seen.height = -m.z
-            elif kind == "STATUSTEXT":
-                self.seen.texts.append(m.text)
+        """What the pilot's process saw, into `seen` (a thread: the test's loop may be busy)."""
+        while True:
+            try:
+                what, *v = self._pipe.recv()
+            except (EOFError, OSError):
+                return
+            if what == "state":
+                if v[1] != self.seen.mode:
+                    self.seen.modes.append((v[0], v[1]))
+                self.seen.mode, self.seen.armed = v[1], v[2]
+            elif what == "height":
+                self.seen.height = v[0]
+            elif what == "text":
+                self.seen.texts.append(v[0])
+            elif what == "took":
+                self.took = v[0]
+            elif what == "param":
+                self._echoed.add(v[0])
 
     def modes_since(self, wall: float) -> list[str]:
         return [md for t, md in self.seen.modes if t >= wall]
 
     async def param(self, name: str, value: float, integer: bool = True) -> None:
-        """Set a parameter and wait for PX4 to echo it."""
+        """Set a parameter (sent again each second by the pilot's process) and wait for PX4 to echo it."""
         kind = M.MAV_PARAM_TYPE_INT32 if integer else M.MAV_PARAM_TYPE_REAL32
         raw = struct.unpack("f", struct.pack("i", int(value)))[0] if integer else value   # PX4: int32 bytewise
-        for _ in range(20):
-            self.conn.mav.param_set_send(self.sysid, 1, name.encode(), raw, kind)
-            await asyncio.sleep(0.25)
-            m = self.conn.messages.get("PARAM_VALUE")
-            if m is not None and m.param_id == name:
+        self._pipe.send((name, raw, kind))
+        for _ in range(50):
+            await asyncio.sleep(0.1)
+            if name in self._echoed:
                 return
         raise TimeoutError(f"PX4 did not echo {name}")
-
-    def inject_gps_off(self) -> None:
-        """PX4's failure injection (needs SYS_FAILURE_EN 1): every GPS receiver stops."""
-        self.conn.mav.command_long_send(self.sysid, 1, M.MAV_CMD_INJECT_FAILURE, 0, M.FAILURE_UNIT_SENSOR_GPS,
-                                        M.FAILURE_TYPE_OFF, 0, 0, 0, 0, 0)

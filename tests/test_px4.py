@@ -28,7 +28,7 @@ from sim.emulator import EmulatedFleet
 
 from . import conformance
 from .conftest import SITL_WORKER, free_udp_base
-from .pilot import Pilot
+from .pilot import InMode, Pilot
 from .relay import LinkRelay
 from .test_bridge import SMALL, events, phases, read_ts
 
@@ -200,14 +200,8 @@ async def test_pilots_take_px4_vehicles_at_take_off_in_coverage_and_landing(px4,
     pilot's: armed, airborne and in Position at the end, never switched again by the bridge; the mission is
     completed (every vehicle in safe hands)."""
     m = small_mission()
-    since: list[float] = []
-
-    def covering_for_8_s(seen) -> bool:
-        if seen.mode == "OFFBOARD" and not since:
-            since.append(time.time())
-        return seen.mode == "OFFBOARD" and time.time() - since[0] > 8.0
-    pilots = [Pilot(0, lambda seen: seen.mode == "TAKEOFF" and seen.height > 4.0), Pilot(1, covering_for_8_s),
-              Pilot(2, lambda seen: seen.mode == "LAND" and seen.height < m.fleet.z_c - 1.5)]
+    pilots = [Pilot(0, InMode("TAKEOFF", above=4.0)), Pilot(1, InMode("OFFBOARD", for_s=8.0)),
+              Pilot(2, InMode("LAND", below=m.fleet.z_c - 1.5))]
     with contextlib.ExitStack() as stack:
         for p in pilots:
             stack.enter_context(p)
