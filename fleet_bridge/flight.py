@@ -223,9 +223,6 @@ async def fly(req: FlyRequest, links: list[VehicleLink] | None = None,
     share_cfg = req.share or m.share
     # a shared field flies AACC: a lane plan is one bridge's alone
     to_plan = latest is None and plan_file is None and not dry_run and share_cfg is None
-    if m.plan.execution == "mission" and backend == "mavsdk" and links is None:
-        raise InputError("plan.execution = \"mission\": the lanes are uploaded as missions with the pymavlink "
-                         "backend (--backend pymavlink)")
     frame = FieldFrame(m.field.origin, m.field.heading_deg)
     tlogs = out / "tlogs"
     tlogs.mkdir(parents=True, exist_ok=True)

@@ -17,15 +17,17 @@ from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.camera import CameraAsync
 from mavsdk.asyncio.plugins.geofence import FenceType, GeofenceAsync, GeofenceData, Point, Polygon
 from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
+from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
 from mavsdk.asyncio.plugins.offboard import OffboardAsync
 from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 from mavsdk.plugins.mavlink_direct import MavlinkMessage
+from mavsdk.plugins.mission_raw import MissionItem as RawItem
 from mavsdk.plugins.offboard import PositionNedYaw, VelocityNedYaw
 from pymavlink.dialects.v20 import common as mav
 
 from .autopilots import PX4
-from .link import LinkError, Target, VehicleLink, clock
+from .link import LinkError, MissionItem, Target, VehicleLink, clock
 from .mavlink_link import CAMERA_ID
 
 _SDKS: dict[str, Mavsdk] = {}
@@ -65,6 +67,7 @@ class MavsdkLink(VehicleLink):
         self.direct: Any = None
         self.camera: Any = None
         self.geofence: Any = None
+        self.mission: Any = None
 
     async def connect(self, timeout: float = 15.0) -> None:
         sdk = _SDKS.get(self.url)
@@ -98,6 +101,7 @@ class MavsdkLink(VehicleLink):
         self.direct = MavlinkDirectAsync(self.system)
         self.camera = CameraAsync(self.system)
         self.geofence = GeofenceAsync(self.system)
+        self.mission = MissionRawAsync(self.system)
         self._tasks = [asyncio.create_task(self._listen()), asyncio.create_task(self._stream())]
         await self.telemetry.set_rate_position(20.0)               # GLOBAL_POSITION_INT: the tick ...
         await self.telemetry.set_rate_position_velocity_ned(20.0)  # ... LOCAL_POSITION_NED: the height
@@ -215,6 +219,16 @@ class MavsdkLink(VehicleLink):
         return [(p.latitude_deg, p.longitude_deg) for poly in fence.polygons
                 if poly.fence_type == FenceType.INCLUSION for p in poly.points]
 
+    async def upload_mission(self, items: list[MissionItem]) -> None:
+        """Through MAVSDK's MissionRaw plugin: the items as MISSION_ITEM_INT, positions in 1e-7 degrees."""
+        raw = [RawItem(seq, it.frame, it.command, int(seq == 0), 1, *it.params, round(it.lat * 1e7),
+                       round(it.lon * 1e7), it.alt, mav.MAV_MISSION_TYPE_MISSION) for seq, it in enumerate(items)]
+        await self._call("upload mission", self.mission.upload_mission(raw))
+
+    async def start_mission(self) -> None:
+        self.streaming = False
+        await self._call("start mission", self.mission.start_mission())
+
     async def get_param(self, name: str, integer: bool) -> float:
         getter = self.param.get_param_int if integer else self.param.get_param_float
         return await self._call(f"read {name}", getter(name))
@@ -231,11 +245,11 @@ class MavsdkLink(VehicleLink):
         await asyncio.gather(*self._tasks, *self._sends, return_exceptions=True)
         # every plugin goes before the Mavsdk instance it lives in, not whenever the garbage collector runs
         for plugin in (self.action, self.offboard, self.param, self.telemetry, self.direct, self.camera,
-                       self.geofence):
+                       self.geofence, self.mission):
             if plugin is not None:
                 plugin.destroy()
         self.action = self.offboard = self.param = self.telemetry = self.direct = self.camera = None
-        self.geofence = None
+        self.geofence = self.mission = None
         if self.tlog:
             self.tlog.close()
         if getattr(self, "_registered", False):

@@ -284,8 +284,10 @@ async def test_faults_injected_into_px4(px4, tmp_path):
 
 async def test_lanes_flown_as_px4_missions_beside_the_emulator(px4, tmp_path):
     """plan.execution = "mission": each vehicle's survey lanes uploaded to PX4 and flown in AUTO.MISSION, the
-    bridge streaming nothing meanwhile and covering from the positions reported; then offboard. The same
-    mission against the emulator at the same homes, in the same run: both fly all their lanes, the emulator
+    bridge streaming nothing meanwhile and covering from the positions reported; then offboard. PX4 is flown
+    through MAVSDK (its MissionRaw plugin), the emulator through pymavlink's mission protocol, so both backends'
+    missions fly in one run. The same mission against the emulator at the same homes, at the same time: both
+    fly all their lanes, the emulator
     in PX4's time (sim.mission_flight flies PX4's own trajectory: 8.5-10.8 s a lane on PX4, 8.2-9.7 emulated);
     PX4's switch to Hold when its mission is finished is not taken for a failsafe."""
     m = load_mission(preset="ifac2022", overrides={**SMALL, "plan": {"planner": "survey", "execution": "mission"}})
@@ -297,7 +299,7 @@ async def test_lanes_flown_as_px4_missions_beside_the_emulator(px4, tmp_path):
             return await fly(FlyRequest(m, [f"udpin://0.0.0.0:{base + i}" for i in range(3)], tmp_path / "emu",
                                         "pymavlink", settings=settings, accept_risk=True))
     real, emu = await asyncio.gather(
-        fly(FlyRequest(m, [api_url(i) for i in range(3)], tmp_path / "px4", "pymavlink", settings=settings,
+        fly(FlyRequest(m, [api_url(i) for i in range(3)], tmp_path / "px4", "mavsdk", settings=settings,
                        accept_risk=True)), emulated())
     flown = {}
     for name, out in (("px4", tmp_path / "px4"), ("emu", tmp_path / "emu")):
