@@ -12,15 +12,14 @@ from mission.coverage.paths import PathFollower
 from mission.coverage.rows import least_distance
 from mission.frames import FieldFrame
 from mission.vehicle.px4 import BRAKE_DELAY_S
+from mission.vehicle.waypoints import ACCEPT_M, SETTLE_S
 
 from .autopilots import Role
 from .crew import Crew, Member
 from .link import MissionItem, clock
 from .steering import Steering
 
-ACCEPT_M = 1.0       # m: a waypoint's acceptance radius (param 2); a lane's end is a turn, reached close to it
 SEPARATE_M = 1.0     # m beyond d_ca + margin at which a pair on missions is taken into offboard
-SETTLE_S = 1.5       # s after its last waypoint before a vehicle is taken into offboard (PX4 holds first)
 
 
 def lane_items(way: np.ndarray, frame: FieldFrame, z_c: float, speed: float,
