@@ -19,6 +19,7 @@ from mission.frames import FieldFrame
 from mission.plans.planner import Choice
 from mission.scenario import Scenario
 from mission.sources import scenario_for
+from mission.vehicle.px4 import PARAMS
 from mission.vehicle.response import OffboardResponse
 
 from . import planfile
@@ -131,10 +132,12 @@ async def _run_with_signals(mgr: MissionManager, rec: RunRecorder, judged: bool 
 
 def plan_for_flight(sc: Scenario, fs: FlightConfig) -> Choice | None:
     """The plan before take-off, with PX4's response to the flight's setpoints (the emulator's, fitted to SIH),
-    the flight's look-ahead and the safety filter it flies."""
+    the flight's look-ahead and the safety filter it flies; lanes flown as missions (plan.execution) with
+    PX4's own trajectory at its default parameters."""
     n = sc.mission.fleet.n
+    missions = {k: float(v) for k, (v, _) in PARAMS.items()} if sc.mission.plan.execution == "mission" else None
     return sc.plan_flight(log.info,
-                          lambda: OffboardResponse(n, fs.setpoint == "velocity"), fs.lookahead, fs)
+                          lambda: OffboardResponse(n, fs.setpoint == "velocity"), fs.lookahead, fs, missions)
 
 
 @dataclass

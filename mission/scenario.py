@@ -56,13 +56,14 @@ class Scenario:
 
     def plan_flight(self, progress: Callable[[str], None] | None = None,
                     dynamics: Callable[[], Dynamics] | None = None, lookahead: float = 0.0,
-                    flight: FlightConfig | None = None) -> Choice | None:
+                    flight: FlightConfig | None = None, missions: dict[str, float] | None = None) -> Choice | None:
         """The plan before take-off, as the mission asks (plan.planner): chosen by simulation from the current
-        psi (auto; with the vehicles' ``dynamics`` and the ``flight``'s look-ahead and safety filter when
-        given), a survey, or none (AACC alone). Kept for every later step()."""
+        psi (auto; with the vehicles' ``dynamics``, the ``flight``'s look-ahead and safety filter and the
+        autopilot's parameters for lanes flown as ``missions`` when given), a survey, or none (AACC alone).
+        Kept for every later step()."""
         p = self.mission.plan
         if self.plan is None and p.planner == "auto":
-            self.plan = choose(self, progress, dynamics, lookahead, flight)
+            self.plan = choose(self, progress, dynamics, lookahead, flight, missions)
         elif self.plan is None and p.planner in ("survey", "crosshatch"):
             pattern: Pattern = "crosshatch" if p.planner == "crosshatch" else "lanes"
             self.plan = survey(self, pattern, p.spacing or 2 * self.mission.sensing.sigma)

@@ -94,3 +94,18 @@ async def test_a_pilot_takes_a_vehicle_flying_its_mission(tmp_path):
     lanes = next(e for e in ev if e["event"] == "lanes_flown")
     assert sorted(lanes["vehicles"]) == [1, 3] and lanes["t"] > take[0]["t"]
     assert s["outcome"] == "completed"
+
+
+@pytest.mark.looptime
+async def test_lanes_flown_as_missions_are_predicted_with_the_autopilots_trajectory(tmp_path):
+    """The planner flies a mission-executed lane plan as PX4 flies its waypoints (mission.vehicle.waypoints, the
+    emulated autopilots' own trajectory), then AACC: the prediction is within 5 % of the flight's time to 10 %
+    of J0. (Predicted as an offboard flight it said 40.4 s; the missions took 48.4 s.)"""
+    m = mission(plan={"planner": "auto", "execution": "mission"})
+    await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.1, time_limit=150))
+    plan = next(e for e in events(tmp_path) if e["event"] == "plan")
+    _head, a = read_ts(tmp_path)
+    hit = np.flatnonzero(a[:, 1] <= 0.1 * a[0, 1])
+    assert plan["chosen"] != "aacc" and hit.size, plan
+    flown = a[hit[0], 0]
+    assert abs(plan["t_target_s"] - flown) <= 0.05 * flown, (plan["chosen"], plan["t_target_s"], flown)

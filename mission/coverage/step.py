@@ -142,19 +142,20 @@ class Dynamics(Protocol):
 
 def kinematic_ticks(step: CoverageStep, start: np.ndarray, dt: float, n_ticks: int, lag: float = 0.0,
                     dynamics: Dynamics | None = None, lookahead: float = 0.0,
-                    report: Callable[[np.ndarray, np.ndarray, float], np.ndarray] | None = None
-                    ) -> Iterator[TickRecord]:
+                    report: Callable[[np.ndarray, np.ndarray, float], np.ndarray] | None = None,
+                    t0: float = 0.0) -> Iterator[TickRecord]:
     """Ticks 0..n_ticks of drones that fly what they are commanded: single integrators with a first-order
     velocity ``lag``, or the given ``dynamics``; ``lookahead`` s: the planner steers on p + v lookahead, as a
     flight does; ``report(p, v, dt)``: where they say they are (what the coverage and the steering see; e.g.
-    OffboardResponse.reported), else where they are. The simulator's loop and the planner's rollouts. Each
-    record carries the velocity flown from its tick on (what a vehicle would report next)."""
+    OffboardResponse.reported), else where they are; ``t0``: the mission time of tick 0. The simulator's loop
+    and the planner's rollouts. Each record carries the velocity flown from its tick on (what a vehicle would
+    report next)."""
     alpha = 1.0 - math.exp(-dt / lag) if lag > 0 else 1.0
     p = np.asarray(start, dtype=float).copy()
     v = np.zeros_like(p)
     seen = p
     for k in range(n_ticks + 1):
-        rec = step(k * dt, dt, seen, v, steer=seen + lookahead * v if lookahead else None)
+        rec = step(t0 + k * dt, dt, seen, v, steer=seen + lookahead * v if lookahead else None)
         v = dynamics(v, rec.cmd.u, dt) if dynamics is not None else v + alpha * (rec.cmd.u - v)
         yield dataclasses.replace(rec, v=v)
         p = p + v * dt

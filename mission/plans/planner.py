@@ -35,6 +35,7 @@ from mission.coverage.paths import PathFollower
 from mission.coverage.step import CoverageStep, Dynamics, kinematic_ticks
 from mission.plans.survey import Area, Footprint, LanePlan, Pattern, survey_paths
 from mission.vehicle.response import Lanes, OffboardResponse, Steering, fly_lanes
+from mission.vehicle.waypoints import SETTLE_S, fly_missions
 
 
 class Planned(Protocol):
@@ -196,19 +197,36 @@ def screen(plan: LanePlan, stencil: Stencil, psi: np.ndarray, start: np.ndarray,
 
 def fly_exactly(sc: Planned, plan: LanePlan | None, psi: np.ndarray, horizon: float, target: float,
                 dynamics: Callable[[], Dynamics] | None = None, lookahead: float = 0.0,
-                flight: FlightConfig | None = None) -> tuple[float | None, float]:
+                flight: FlightConfig | None = None,
+                missions: dict[str, float] | None = None) -> tuple[float | None, float]:
     """(time to J <= target, J at the end) of the mission flown with ``plan`` on a copy of psi, stopping at
     ``horizon``: the tick, controller and safety filter of the run (a ``flight``'s, with its vehicles'
-    dynamics, when given)."""
+    dynamics, when given). ``missions``: the autopilot's parameters, where each vehicle's lanes are flown as
+    its own mission (plan.execution = "mission"): PX4's waypoint trajectory until every vehicle has flown its
+    lanes and settled (mission.vehicle.waypoints), then the controller from there, as a flight goes on."""
     m = sc.mission
+    dt, n_ticks = m.run.dt, int(round(horizon / m.run.dt))
     ctrl = safety_filter(m, sc.flight_box, m.fleet.n, sc.controller.nominal, flight)
-    ctrl.follow(plan, m.run.dt)
+    ctrl.follow(plan, dt)
     state = ImportanceState(sc.grid, psi, m.sensing.delta, m.importance.update)
     step = CoverageStep(state, sc.stencil, ctrl, ctrl.gamma, m.sensing.sigma, m.sensing.delta, 1 << 30)
     j = state.J
+    start, k0 = sc.start, 0
+    if plan is not None and missions is not None and ctrl.plan is not None:
+        track, done = fly_missions(plan.paths, sc.start, m.fleet.u_max, missions, dt, n_ticks)
+        k0 = min(n_ticks, int(done.max()) + int(round(SETTLE_S / dt)))
+        for k in range(k0):
+            here = track[min(k, len(track) - 1)]
+            ahead = track[min(k + 1, len(track) - 1)]
+            rec = step(k * dt, dt, here, (ahead - here) / dt, command=False)
+            j = rec.J
+            if j <= target:
+                return rec.t, j
+        ctrl.plan.finish()
+        start = track[min(k0, len(track) - 1)]
     dyn = None if dynamics is None else dynamics()
-    for rec in kinematic_ticks(step, sc.start, m.run.dt, int(round(horizon / m.run.dt)), m.run.velocity_lag,
-                               dyn, lookahead, getattr(dyn, "reported", None)):
+    for rec in kinematic_ticks(step, start, dt, n_ticks - k0, m.run.velocity_lag, dyn, lookahead,
+                               getattr(dyn, "reported", None), t0=k0 * dt):
         j = rec.J
         if j <= target:
             return rec.t, j
@@ -217,9 +235,11 @@ def fly_exactly(sc: Planned, plan: LanePlan | None, psi: np.ndarray, horizon: fl
 
 def choose(sc: Planned, progress: Callable[[str], None] | None = None,
            dynamics: Callable[[], Dynamics] | None = None, lookahead: float = 0.0,
-           flight: FlightConfig | None = None) -> Choice:
+           flight: FlightConfig | None = None, missions: dict[str, float] | None = None) -> Choice:
     """The fastest of AACC and the lane plans to J <= plan.target J0 within the mission's duration; for a
-    flight, with its vehicles' ``dynamics`` (a factory: each rollout gets fresh ones) and look-ahead."""
+    flight, with its vehicles' ``dynamics`` (a factory: each rollout gets fresh ones) and look-ahead, and the
+    autopilot's parameters where lanes are flown as ``missions`` (the exact stage flies them so; screening
+    ranks the plans as offboard flights)."""
     t0 = time.perf_counter()
     m = sc.mission
     psi = sc.state.psi.copy()
@@ -271,7 +291,7 @@ def choose(sc: Planned, progress: Callable[[str], None] | None = None,
     for i in finalists:
         cand = plans[i] if i < len(plans) else None
         limit = horizon if best is None or not np.isfinite(best[0]) else best[0]
-        t, j = fly_exactly(sc, cand, psi, limit, target, dynamics, lookahead, flight)
+        t, j = fly_exactly(sc, cand, psi, limit, target, dynamics, lookahead, flight, missions)
         row = rows[i]
         row["t_target_s"] = None if t is None else round(t, 2)
         if t is None and limit < horizon:
