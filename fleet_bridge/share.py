@@ -101,7 +101,8 @@ class Peer:
     ledger: PeerLedger
     vehicles: list[PeerVehicle] = field(default_factory=list)
     heard_wall: float = -math.inf       # time.monotonic() of its last tick
-    tick: int = -1                      # its last tick number (older positions are dropped)
+    tick: int = -1                      # its last tick number (older positions are dropped) ...
+    tick_epoch: int = -1                # ... in this epoch of it (a resumed bridge counts its ticks afresh)
     state: str = "online"              # online, ending (its coverage is over, its vehicles land), done, offline
     lost: bool = False                  # reported lost (silent, or its last will)
 
@@ -256,9 +257,9 @@ class FieldShare:
             e = m["exposure"]
             cells, values = unpack(e, self.size)
             self._apply(peer.ledger.delta(m["epoch"], e["seq"], cells, values))
-        if m["epoch"] < peer.ledger.epoch or (m["epoch"] == peer.ledger.epoch and m["tick"] <= peer.tick):
+        if (m["epoch"], m["tick"]) <= (peer.tick_epoch, peer.tick):
             return                      # older positions than what we have
-        peer.tick = m["tick"]
+        peer.tick_epoch, peer.tick = m["epoch"], m["tick"]
         peer.heard_wall = time.monotonic()
         peer.state = "online"
         peer.vehicles = [PeerVehicle(f"{peer.bridge}:{v['sysid']}", np.array([v["x"], v["y"]], float),

@@ -148,6 +148,26 @@ def test_a_peer_that_falls_silent_is_reported_lost_and_kept_clear_of():
     assert "share_peer_back" in dict(share.merge())
 
 
+def test_a_peer_resumed_in_a_new_epoch_is_back_at_its_first_tick():
+    """A bridge killed at its tick 140 and resumed counts its ticks afresh in a new epoch: its first report
+    (carrying exposure, so its ledger takes the new epoch first) is heard at once, not dropped until its tick
+    passes the old one (CI: the other bridge ended 5.7 s after the resume, never seeing it back)."""
+    share, _, grid = _share()
+    vehicle = {"sysid": 2, "x": 3.0, "y": 4.0, "vx": 0.0, "vy": 0.0, "z": 10.0, "observing": True, "airborne": True}
+    old = {"v": 1, "bridge": "b", "epoch": 7, "grid": grid_key(grid), "tick": 140, "t": 7.0, "vehicles": [vehicle]}
+    share.receive("fleet-bridge/v1/share/f1/b/tick", json.dumps(old).encode())
+    share.merge()
+    share.receive("fleet-bridge/v1/share/f1/b/status", json.dumps(
+        {"v": 1, "bridge": "b", "epoch": 7, "grid": grid_key(grid), "state": "offline"}).encode())
+    assert "share_peer_lost" in dict(share.merge())
+    new = {**old, "epoch": 9, "tick": 0, "t": 7.04, "vehicles": [{**vehicle, "x": 5.0}],
+           "exposure": {"seq": 0, **pack(np.array([3]), np.array([0.5]))}}
+    share.receive("fleet-bridge/v1/share/f1/b/tick", json.dumps(new).encode())
+    assert "share_peer_back" in dict(share.merge())
+    live, _ = share.neighbours()
+    assert [(v.name, v.p[0]) for v in live] == [("b:2", 5.0)]
+
+
 def test_watch_web_shows_every_bridge_of_a_shared_field_apart():
     """Two bridges whose vehicles both have system ids 1-3, watched together: six vehicles, each named."""
     from fleet_bridge.live import LiveState
