@@ -286,9 +286,10 @@ async def test_lanes_flown_as_ardupilot_auto_missions(tmp_path):
         assert [int(r["index"]) for r in mine] == list(range(1, len(mine) + 1))
         assert mine[0]["file"] == f"vehicle{k}_camera_00001.jpg"
         assert all(abs(float(r["pitch_deg"]) + 90.0) < 20.0 for r in mine)     # nadir, as the vehicle leans
-        for r in mine[::7]:      # on the track: within what it flies between the photo and the nearest tick
-            i = np.argmin(np.abs(a[:, 0] - float(r["t"])))
-            assert np.hypot(*(P[i, k - 1] - [float(r["x"]), float(r["y"])])) < 0.6, (k, r)
+        for r in mine[::7]:      # on the track, near its time (a loaded machine's ticks see positions late)
+            near = np.abs(a[:, 0] - float(r["t"])) <= 0.5
+            gap = np.hypot(*(P[near, k - 1] - [float(r["x"]), float(r["y"])]).T)
+            assert gap.min() < 0.3, (k, r, gap.min())
     # the tlogs hold them too: the replay finds every photo of the coverage (and those before it)
     again = replay(sorted((out / "tlogs").glob("*.tlog")), tmp_path / "replay", m)
     assert again["photos_captured"] >= len(rows), again
