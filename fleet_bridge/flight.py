@@ -23,6 +23,7 @@ from mission.vehicle.px4 import PARAMS
 from mission.vehicle.response import OffboardResponse
 
 from . import planfile
+from .autopilots import PX4
 from .link import LinkError, VehicleLink
 from .live import LiveState
 from .manager import MissionManager, Outlets, PreflightError
@@ -130,12 +131,14 @@ async def _run_with_signals(mgr: MissionManager, rec: RunRecorder, judged: bool 
                 pass
 
 
-def plan_for_flight(sc: Scenario, fs: FlightConfig) -> Choice | None:
+def plan_for_flight(sc: Scenario, fs: FlightConfig, px4: bool = True) -> Choice | None:
     """The plan before take-off, with PX4's response to the flight's setpoints (the emulator's, fitted to SIH),
     the flight's look-ahead and the safety filter it flies; lanes flown as missions (plan.execution) with
-    PX4's own trajectory at its default parameters."""
+    PX4's own trajectory at its default parameters where every vehicle is a ``px4`` (ArduCopter's waypoint
+    navigation does not stop at lane ends: its missions flew within 6 % of the offboard prediction)."""
     n = sc.mission.fleet.n
-    missions = {k: float(v) for k, (v, _) in PARAMS.items()} if sc.mission.plan.execution == "mission" else None
+    as_missions = px4 and sc.mission.plan.execution == "mission"
+    missions = {k: float(v) for k, (v, _) in PARAMS.items()} if as_missions else None
     return sc.plan_flight(log.info,
                           lambda: OffboardResponse(n, fs.setpoint == "velocity"), fs.lookahead, fs, missions)
 
@@ -296,7 +299,7 @@ async def _connect_and_fly(sc: Scenario, links: list[VehicleLink], frame: FieldF
     if to_plan:     # the gate first, so that a refusal costs seconds; then the plan, the links kept alive
         await _judged(mgr, rec)
         # the flight's own settings: its braking as the preflight found the vehicles' autopilots
-        choice = await asyncio.to_thread(plan_for_flight, sc, mgr.s)
+        choice = await asyncio.to_thread(plan_for_flight, sc, mgr.s, all(mb.st.family is PX4 for mb in mgr.fleet))
         if choice is not None:
             log.info("%s", choice.describe(sc.mission.plan.target))
             rec.planned(choice)

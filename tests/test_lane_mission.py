@@ -21,11 +21,11 @@ from .test_planning import mission
 async def test_lanes_flown_as_the_autopilots_missions(tmp_path):
     """plan.execution = "mission" on the in-memory autopilots: each vehicle's lanes are uploaded before it arms
     and flown by its autopilot in mission mode, no setpoint streamed meanwhile; psi follows the positions they
-    report; once every mission is flown the fleet goes on in offboard (AACC) to the target (5 % of J0: the
-    lanes alone come within 11 % of it)."""
+    report; once every mission is flown the fleet goes on in offboard (AACC) to the target (1 % of J0: the
+    planner's choice for missions, a crosshatch, flies its lanes to 1.2 %)."""
     m = mission(plan={"planner": "auto", "execution": "mission"})
     s = await demo(3, tmp_path, "memory", mission=m,
-                   settings=FlightConfig(end_fraction=0.05, time_limit=150, setpoint="velocity"))
+                   settings=FlightConfig(end_fraction=0.01, time_limit=150, setpoint="velocity"))
     ev = events(tmp_path)
     kinds = [e["event"] for e in ev]
     plan = next(e for e in ev if e["event"] == "plan")
