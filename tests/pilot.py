@@ -53,11 +53,13 @@ class InMode:
 def _heard(m, seen: Seen, params: dict, pipe: Connection) -> None:
     kind = m.get_type()
     if kind == "HEARTBEAT" and m.type != M.MAV_TYPE_GCS:
-        mode = mavutil.mode_string_v10(m)
+        mode, armed = mavutil.mode_string_v10(m), bool(m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
         if mode != seen.mode:
             seen.modes.append((time.time(), mode))
-        seen.mode, seen.armed = mode, bool(m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
-        pipe.send(("state", time.time(), mode, seen.armed))
+            pipe.send(("mode", *seen.modes[-1]))
+        if armed != seen.armed:
+            pipe.send(("armed", armed))
+        seen.mode, seen.armed = mode, armed
     elif kind == "LOCAL_POSITION_NED":
         seen.height = -m.z
         pipe.send(("height", seen.height))
@@ -132,10 +134,11 @@ class Pilot:
                 what, *v = self._pipe.recv()
             except (EOFError, OSError):
                 return
-            if what == "state":
-                if v[1] != self.seen.mode:
-                    self.seen.modes.append((v[0], v[1]))
-                self.seen.mode, self.seen.armed = v[1], v[2]
+            if what == "mode":
+                self.seen.modes.append((v[0], v[1]))
+                self.seen.mode = v[1]
+            elif what == "armed":
+                self.seen.armed = v[0]
             elif what == "height":
                 self.seen.height = v[0]
             elif what == "text":
