@@ -19,7 +19,7 @@ from mission.frames import FieldFrame
 from mission.plans.planner import Choice
 from mission.scenario import Scenario
 from mission.sources import scenario_for
-from mission.vehicle.px4 import PARAMS
+from mission.vehicle.px4 import defaults
 from mission.vehicle.response import OffboardResponse
 
 from . import planfile
@@ -138,7 +138,7 @@ def plan_for_flight(sc: Scenario, fs: FlightConfig, px4: bool = True) -> Choice 
     navigation does not stop at lane ends: its missions flew within 6 % of the offboard prediction)."""
     n = sc.mission.fleet.n
     as_missions = px4 and sc.mission.plan.execution == "mission"
-    missions = {k: float(v) for k, (v, _) in PARAMS.items()} if as_missions else None
+    missions = defaults() if as_missions else None
     return sc.plan_flight(log.info,
                           lambda: OffboardResponse(n, fs.setpoint == "velocity"), fs.lookahead, fs, missions)
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mission.coverage.geometry import inside_polygon
-from mission.vehicle.px4 import BRAKE_DELAY_S, FENCE_ACTIONS, OFFBOARD_LOSS_ACTIONS, PARAMS, Mode
+from mission.vehicle.px4 import BRAKE_DELAY_S, FENCE_ACTIONS, OFFBOARD_LOSS_ACTIONS, Mode, defaults
 from mission.vehicle.response import TAU, horizontal_step
 
 from .estimate import Estimate
@@ -71,7 +71,7 @@ CRITICAL, INFO = 2, 6      # MAV_SEVERITY of PX4's messages (measured: refusals 
 class Vehicle:
     def __init__(self, sysid: int, params: dict[str, float] | None = None):
         self.sysid = sysid
-        self.params = {k: v for k, (v, _) in PARAMS.items()}
+        self.params = defaults()
         self.params["MAV_SYS_ID"] = sysid
         if params:
             self.params.update(params)

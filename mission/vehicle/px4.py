@@ -97,3 +97,8 @@ PARAMS: dict[str, tuple[float, str]] = {
     "NAV_ACC_RAD": (10.0, REAL),      # a mission waypoint's acceptance radius where its item gives none
     "NAV_MC_ALT_RAD": (0.8, REAL),    # ... and a multicopter's in altitude
 }
+
+
+def defaults() -> dict[str, float]:
+    """Every parameter of PARAMS at its default: a fresh dict, for a vehicle to set its own."""
+    return {k: v for k, (v, _) in PARAMS.items()}
