@@ -65,6 +65,13 @@ CASES = [
 ]
 
 
+def _prepared(tmp_path, files: dict[str, str], argv: list[str]) -> list[str]:
+    """A case's input files written; its command line with a run directory where it simulates."""
+    for fname, text in files.items():
+        (tmp_path / fname).write_text(text)
+    return [*argv, "--out", "run", "--quiet"] if argv[0] == "simulate" and "--out" not in argv else argv
+
+
 @pytest.mark.parametrize("name, files, argv, says", CASES, ids=[c[0] for c in CASES])
 def test_bad_input_exits_2_with_one_clear_line(tmp_path, monkeypatch, capfd, name, files, argv, says):
     """The command line's main() in this process (the rc `fleet-bridge` exits with; an exception other than
@@ -72,10 +79,7 @@ def test_bad_input_exits_2_with_one_clear_line(tmp_path, monkeypatch, capfd, nam
     The tests below start the real process."""
     from fleet_bridge.cli import main
 
-    for fname, text in files.items():
-        (tmp_path / fname).write_text(text)
-    if argv[0] in ("simulate",) and "--out" not in argv:
-        argv = [*argv, "--out", "run", "--quiet"]
+    argv = _prepared(tmp_path, files, argv)
     monkeypatch.chdir(tmp_path)
     try:
         rc = main(argv)
@@ -90,9 +94,7 @@ def test_bad_input_exits_2_with_one_clear_line(tmp_path, monkeypatch, capfd, nam
 def test_bad_input_in_a_process_of_its_own(tmp_path):
     """One case as a user meets it: `fleet-bridge` exits 2 with the short list and no traceback."""
     _, files, argv, says = CASES[0]
-    for fname, text in files.items():
-        (tmp_path / fname).write_text(text)
-    r = subprocess.run([sys.executable, "-m", "fleet_bridge.cli", *argv, "--out", "run", "--quiet"], cwd=tmp_path,
+    r = subprocess.run([sys.executable, "-m", "fleet_bridge.cli", *_prepared(tmp_path, files, argv)], cwd=tmp_path,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-2000:]
     assert says in r.stderr and len(r.stderr) < 4000, r.stderr[-2000:]
