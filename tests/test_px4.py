@@ -287,9 +287,9 @@ async def test_lanes_flown_as_px4_missions_beside_the_emulator(px4, tmp_path):
     bridge streaming nothing meanwhile and covering from the positions reported; then offboard. PX4 is flown
     through MAVSDK (its MissionRaw plugin), the emulator through pymavlink's mission protocol, so both backends'
     missions fly in one run. The same mission against the emulator at the same homes, at the same time: both
-    fly all their lanes, the emulator
-    in PX4's time (sim.mission_flight flies PX4's own trajectory: 8.5-10.8 s a lane on PX4, 8.2-9.7 emulated);
-    PX4's switch to Hold when its mission is finished is not taken for a failsafe."""
+    fly all their lanes, the emulator in PX4's time (it flies PX4's own trajectory, mission.vehicle.waypoints:
+    8.5-10.8 s a lane on PX4, 8.2-9.7 emulated); PX4's switch to Hold when its mission is finished is not taken
+    for a failsafe."""
     m = load_mission(preset="ifac2022", overrides={**SMALL, "plan": {"planner": "survey", "execution": "mission"}})
     base = free_udp_base(3)
     settings = FlightConfig(end_fraction=0.0, time_limit=60.0)
