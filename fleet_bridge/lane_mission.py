@@ -15,11 +15,16 @@ from mission.vehicle.px4 import BRAKE_DELAY_S
 from mission.vehicle.waypoints import ACCEPT_M, SETTLE_S
 
 from .autopilots import Role
-from .crew import Crew, Member
+from .crew import Crew
 from .link import MissionItem, clock
 from .steering import Steering
 
-SEPARATE_M = 1.0     # m beyond d_ca + margin at which a pair on missions is taken into offboard
+# A pair on missions is taken into offboard while braking can still keep it SEPARATE_M beyond d_ca + margin,
+# counting SWITCH_S on at its speed before the offboard setpoints count (a tick, the link's 0.1 s of setpoints
+# before the mode switch, its acknowledgement). A fixed 1 m fired on PX4 as two vehicles 2.47 m apart set off
+# in line for their first waypoints, the one behind 0.4 m/s faster for a second (the orchard, session 21).
+SEPARATE_M = 0.5     # m
+SWITCH_S = 0.3       # s
 
 
 def lane_items(way: np.ndarray, frame: FieldFrame, z_c: float, speed: float,
@@ -36,17 +41,25 @@ def lane_items(way: np.ndarray, frame: FieldFrame, z_c: float, speed: float,
     return items
 
 
-def _stop(mb: Member, brake: float) -> np.ndarray:
-    """Where a vehicle told to stop now comes to rest: PX4 stops v (BRAKE_DELAY_S + |v| / 2 brake) ahead."""
-    return mb.p + mb.v * (BRAKE_DELAY_S + float(np.hypot(*mb.v)) / (2.0 * brake))
+def closing_in(p: np.ndarray, v: np.ndarray, q: np.ndarray, w: np.ndarray, need: float, brake: float) -> bool:
+    """Two vehicles at p and q flying v and w close in and, taken into offboard now, would come within ``need``
+    + SEPARATE_M of each other: each runs on SWITCH_S + BRAKE_DELAY_S (PX4's run-on into a new mode) at its
+    speed, then brakes at ``brake`` m/s2 (both on straight lines: the nearest approach on that segment)."""
+    if float((p - q) @ (v - w)) >= 0.0:
+        return False
+
+    def stop(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return x + u * (SWITCH_S + BRAKE_DELAY_S + float(np.hypot(*u)) / (2.0 * brake))
+    return least_distance(*(p - q), *(stop(p, v) - stop(q, w))) < need + SEPARATE_M
 
 
 async def watch(crew: Crew, steering: Steering, need: float, brake: float, follower: PathFollower | None) -> None:
     """One coverage tick's watch over the vehicles that fly their lanes as missions. Both of a pair closing in
-    that would come within ``need`` + SEPARATE_M of each other braking (at ``brake`` m/s2, from now) go on in
-    offboard: the rest of their lanes flown by the bridge, through the safety filter that keeps them apart
-    (PX4's Hold only stops a vehicle, and two held ones drifted to 0.2 m). Once every one still on its mission
-    has flown it, they go on in offboard too (the controller's plan marked flown: AACC, or a survey's hold)."""
+    that would come within ``need`` + SEPARATE_M of each other braking (at ``brake`` m/s2, after SWITCH_S on)
+    go on in offboard: the rest of their lanes flown by the bridge, through the safety filter that keeps them
+    apart (PX4's Hold only stops a vehicle, and two held ones drifted to 0.2 m). Once every one still on its
+    mission has flown it, they go on in offboard too (the controller's plan marked flown: AACC, or a survey's
+    hold)."""
     flying = [mb for mb in crew.flying() if mb.flies is Role.MISSION]
     if not flying:
         return
@@ -54,10 +67,9 @@ async def watch(crew: Crew, steering: Steering, need: float, brake: float, follo
         if mb.flies is not Role.MISSION:
             continue                      # taken into offboard this tick, with the other of its pair
         for o in crew.flying():
-            d = float(np.hypot(*(mb.p - o.p)))
-            if o is mb or float((mb.p - o.p) @ (mb.v - o.v)) >= 0.0 or \
-                    least_distance(*(mb.p - o.p), *(_stop(mb, brake) - _stop(o, brake))) >= need + SEPARATE_M:
+            if o is mb or not closing_in(mb.p, mb.v, o.p, o.v, need, brake):
                 continue
+            d = float(np.hypot(*(mb.p - o.p)))
             pair = [v for v in (mb, o) if v.flies is Role.MISSION]
             for v in pair:
                 steering.stop(v)

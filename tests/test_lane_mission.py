@@ -47,9 +47,10 @@ async def test_lanes_flown_as_the_autopilots_missions(tmp_path):
 
 
 
-async def _fly_paths(tmp_path, paths: list[np.ndarray], seconds: float, faults: dict | None = None) -> dict:
-    """The small orchard flown with these lanes as a plan file, each vehicle's as its mission."""
-    m = mission(plan={"planner": "auto", "execution": "mission"})
+async def _fly_paths(tmp_path, paths: list[np.ndarray], seconds: float, faults: dict | None = None,
+                     execution: str = "mission") -> dict:
+    """The small orchard flown with these lanes as a plan file, each vehicle's as its mission (or in offboard)."""
+    m = mission(plan={"planner": "auto", "execution": execution})
     settings = FlightConfig(end_fraction=0.0, time_limit=seconds, setpoint="velocity")
     planfile.write(tmp_path / "plan.json", Choice("crafted", LanePlan("lanes", 2.5, paths, "hold"), None, [], 0.0),
                    scenario_for(m), settings)
@@ -61,10 +62,24 @@ async def _fly_paths(tmp_path, paths: list[np.ndarray], seconds: float, faults: 
                                     plan_file=tmp_path / "plan.json", accept_risk=True), links=list(mem.links()))
 
 
+def test_the_watch_tells_a_pair_setting_off_in_line_from_one_closing_in():
+    """The watch's rule on states PX4 SIH reported: vehicles 2 and 3 of the orchard 1.5 s into their missions,
+    2.47 m apart in line, the one behind 0.4 m/s faster for a moment (they never came closer: 2.47 m was the
+    run's least separation), are left on their missions; the same pair closing at 2 m/s, and two head-on at
+    5 m/s each 16 m apart, are taken into offboard. need = d_ca + margin (1 m), braking at 3 m/s2."""
+    p, v = np.array([8.886, 0.433]), np.array([2.40, -0.19])
+    q, w = np.array([11.347, 0.567]), np.array([2.02, -0.08])
+    assert not closing_in(p, v, q, w, 1.0, 3.0)
+    assert closing_in(p, v, q, w - [1.6, 0.0], 1.0, 3.0)
+    assert closing_in(np.array([0.0, 0.0]), np.array([5.0, 0.0]), np.array([16.0, 0.3]), np.array([-5.0, 0.0]),
+                      1.0, 3.0)
+    assert not closing_in(q, w, p, v - [0.5, 0.0], 1.0, 3.0)          # the one behind slower: parting
+
+
 @pytest.mark.looptime
 async def test_two_missions_head_on_go_on_in_offboard_round_each_other(tmp_path):
     """Vehicles 1 and 2 fly the same line towards each other (vehicle 2 turns round at its far end into it): as
-    soon as braking from then would bring them within d_ca + margin + 1 m, both go on in offboard, where the
+    soon as braking from then would bring them within d_ca + margin + 0.5 m, both go on in offboard, where the
     safety filter flies them round each other. Nobody comes within d_ca, nobody is lost or handed over; vehicle 3 flies its own mission to its end."""
     paths = [np.array([[4.0, 12.0], [26.0, 12.0]]), np.array([[26.0, 12.0], [4.0, 12.0]]),
              np.array([[26.0, 2.0], [26.0, 8.0]])]
