@@ -481,8 +481,12 @@ class MissionManager:
             mb.read(self.frame)
         P = np.array([mb.p for mb in members])
         V = np.array([mb.v for mb in members])
-        # the command takes effect after the link latency and the vehicle's velocity lag
-        ahead = np.clip(P + self.s.lookahead * V, [box.x0, box.y0], [box.x1, box.y1])
+        # the command takes effect after the link latency and the vehicle's velocity lag; the look-ahead stays in
+        # the box, or no further out than the vehicle is: one outside (PX4's velocity loop carries a vehicle on
+        # at a lane's end, its integral winding down over seconds) is steered back by the box rows, where a
+        # look-ahead put on the edge let it creep on to the geofence (the orchard on PX4, session 21)
+        lo, hi = np.array([box.x0, box.y0]), np.array([box.x1, box.y1])
+        ahead = np.clip(P + self.s.lookahead * V, np.minimum(lo, P), np.maximum(hi, P))
         obs = exposure(np.array([mb.z for mb in members]), self.m.fleet.z_c, self.m.sensing.sigma, self._lowest)
         others = others_ahead = None
         if self.share is not None:

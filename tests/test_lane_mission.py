@@ -6,6 +6,7 @@ import pytest
 
 from fleet_bridge import planfile
 from fleet_bridge.flight import FlyRequest, demo, fly, start_homes
+from fleet_bridge.lane_mission import closing_in
 from fleet_bridge.memory_link import MemoryFleet
 from mission.config import FlightConfig
 from mission.coverage.metrics import min_separation
@@ -124,3 +125,39 @@ async def test_lanes_flown_as_missions_are_predicted_with_the_autopilots_traject
     assert plan["chosen"] != "aacc" and hit.size, plan
     flown = a[hit[0], 0]
     assert abs(plan["t_target_s"] - flown) <= 0.05 * flown, (plan["chosen"], plan["t_target_s"], flown)
+
+
+@pytest.mark.looptime
+async def test_a_vehicle_carried_past_the_box_at_its_lanes_end_is_steered_back(tmp_path):
+    """Velocity setpoints, offboard: vehicle 2's lanes end at the field's edge at 5 m/s, heading out, while
+    vehicle 1 flies on (to 45 s); then all hold (a survey's end). PX4's velocity loop (as emulated: its
+    integral winds down over 15 s) carries vehicle 2 on past its end with 0 commanded; the box rows steer it
+    back once it is out of the flight box, where a look-ahead held on the box's edge let it creep on to the
+    geofence (PX4 SIH, the orchard: 10 m out), as the hold did after the plan."""
+    lanes = [[[x, 4.0], [x, 28.0], [x + 1.0, 28.0], [x + 1.0, 4.0]] for x in (2.0, 4.0, 6.0, 8.0)]
+    paths = [np.array(lanes).reshape(-1, 2)[:-1], np.array([[12.0, 28.0], [12.0, 0.0]]),
+             np.array([[24.0, 4.0], [24.0, 28.0], [26.0, 28.0], [26.0, 4.0]])]
+    s = await _fly_paths(tmp_path, paths, 70.0, execution="offboard")
+    box = scenario_for(mission()).flight_box
+    _, a = read_ts(tmp_path / "run")
+    y2 = a[:, 4 + 4]
+    assert y2.min() < 0.0                                      # carried on past its last waypoint
+    assert y2.min() > box.y0 - 1.0, y2.min()                   # at most a metre out, not on to the geofence
+    assert y2[-1] > box.y0 - 0.1, y2[-1]                       # and back on the edge, held there
+    assert s["outcome"] == "completed"
+
+
+@pytest.mark.looptime
+async def test_a_surveys_hold_keeps_a_vehicle_carried_on_past_its_end_in_the_box(tmp_path):
+    """Velocity setpoints, offboard: the survey's lanes end (vehicle 2's last, at the field's edge at 5 m/s,
+    heading out) and the fleet holds. The hold goes through the safety filter as the plan did: vehicle 2,
+    carried on by PX4's velocity loop with 0 commanded, is steered back at the flight box's edge (a hold of 0
+    for every vehicle, unfiltered, let it run on over 2 m out of the box in 40 s)."""
+    paths = [np.array([[4.0, 8.0]]), np.array([[12.0, 28.0], [12.0, 0.0]]), np.array([[20.0, 8.0]])]
+    s = await _fly_paths(tmp_path, paths, 40.0, execution="offboard")
+    box = scenario_for(mission()).flight_box
+    _, a = read_ts(tmp_path / "run")
+    y2 = a[:, 4 + 4]
+    assert y2.min() < 0.0 and y2.min() > box.y0 - 1.0, y2.min()
+    assert y2[-1] > box.y0 - 0.1, y2[-1]
+    assert s["outcome"] == "completed"

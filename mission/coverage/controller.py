@@ -148,14 +148,17 @@ class CoverageController:
         p = np.ascontiguousarray(positions, dtype=float)
         n, cfg = self.n, self.config
         terms = coverage_terms(view, state.psi, self.sigma, self.delta)
-        planned = self.plan is not None and not self.plan.done()
-        if self.plan is not None and not planned and self.hold_after_plan:       # a survey's end: hold
-            return Command(u=self._zero.copy(), I=terms.rate, h=terms.rate, slack=np.zeros(n),
-                           u_nom=self._zero.copy(), solved=True)
+        on_plan = self.plan is not None and not self.plan.done()
+        # a survey's end: hold, through the filter as the plan was (a real vehicle told 0 may run on: PX4's
+        # velocity loop carries one on for seconds; the box and collision rows bring it back)
+        holding = self.plan is not None and not on_plan and self.hold_after_plan
+        planned = on_plan or holding
         level = 0.0 if planned else self.gamma(state)
-        if planned:
+        if on_plan:
             assert self.plan is not None
             u_nom = self.plan.command(p)
+        elif holding:
+            u_nom = self._zero
         else:
             u_nom = self.nominal.command(p, state, others) if self.nominal is not None else self._zero
         u_nom = np.ascontiguousarray(u_nom, dtype=float)
