@@ -21,9 +21,10 @@ from .steering import Steering
 
 # A pair on missions is taken into offboard while braking can still keep it SEPARATE_M beyond d_ca + margin,
 # counting SWITCH_S on at its speed before the offboard setpoints count (a tick, the link's 0.1 s of setpoints
-# before the mode switch, its acknowledgement). A fixed 1 m fired on PX4 as two vehicles 2.47 m apart set off
-# in line for their first waypoints, the one behind 0.4 m/s faster for a second (the orchard, session 21).
-SEPARATE_M = 0.5     # m
+# before the mode switch, its acknowledgement). On the orchard PX4's vehicles 2 and 3 set off in line for
+# their first waypoints, 2.0-2.5 m apart, for a moment the one behind a little faster: a fixed 1 m beyond need
+# fired at 2.47 m, 0.5 m at 1.74 m (session 22), and both went on in offboard for the rest of their lanes.
+SEPARATE_M = 0.25    # m
 SWITCH_S = 0.3       # s
 
 

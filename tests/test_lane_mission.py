@@ -64,13 +64,16 @@ async def _fly_paths(tmp_path, paths: list[np.ndarray], seconds: float, faults: 
 
 
 def test_the_watch_tells_a_pair_setting_off_in_line_from_one_closing_in():
-    """The watch's rule on states PX4 SIH reported: vehicles 2 and 3 of the orchard 1.5 s into their missions,
-    2.47 m apart in line, the one behind 0.4 m/s faster for a moment (they never came closer: 2.47 m was the
-    run's least separation), are left on their missions; the same pair closing at 2 m/s, and two head-on at
-    5 m/s each 16 m apart, are taken into offboard. need = d_ca + margin (1 m), braking at 3 m/s2."""
+    """The watch's rule on states PX4 SIH reported: vehicles 2 and 3 of the orchard 1.5-2 s into their missions,
+    in line for their first waypoints, the one behind a little faster for a moment (2.47 m apart and 0.4 m/s
+    faster in one flight, 1.68 m and 0.12 m/s in another), are left on their missions; the same pair closing
+    at 2 m/s, and two head-on at 5 m/s each 16 m apart, are taken into offboard. need = d_ca + margin (1 m),
+    braking at 3 m/s2."""
     p, v = np.array([8.886, 0.433]), np.array([2.40, -0.19])
     q, w = np.array([11.347, 0.567]), np.array([2.02, -0.08])
     assert not closing_in(p, v, q, w, 1.0, 3.0)
+    assert not closing_in(np.array([10.450, 0.522]), np.array([2.94, -0.42]), np.array([12.125, 0.811]),
+                          np.array([2.82, -0.35]), 1.0, 3.0)
     assert closing_in(p, v, q, w - [1.6, 0.0], 1.0, 3.0)
     assert closing_in(np.array([0.0, 0.0]), np.array([5.0, 0.0]), np.array([16.0, 0.3]), np.array([-5.0, 0.0]),
                       1.0, 3.0)
@@ -80,7 +83,7 @@ def test_the_watch_tells_a_pair_setting_off_in_line_from_one_closing_in():
 @pytest.mark.looptime
 async def test_two_missions_head_on_go_on_in_offboard_round_each_other(tmp_path):
     """Vehicles 1 and 2 fly the same line towards each other (vehicle 2 turns round at its far end into it): as
-    soon as braking from then would bring them within d_ca + margin + 0.5 m, both go on in offboard, where the
+    soon as braking from then would bring them within d_ca + margin + 0.25 m, both go on in offboard, where the
     safety filter flies them round each other. Nobody comes within d_ca, nobody is lost or handed over; vehicle 3 flies its own mission to its end."""
     paths = [np.array([[4.0, 12.0], [26.0, 12.0]]), np.array([[26.0, 12.0], [4.0, 12.0]]),
              np.array([[26.0, 2.0], [26.0, 8.0]])]
