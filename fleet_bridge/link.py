@@ -26,6 +26,7 @@ SETPOINT_TTL = 0.5        # s wall: a setpoint not refreshed within this is repl
 SETPOINT_STREAM_HZ = 20.0
 TIME_JUMP_S = 2.0         # s: a position whose vehicle time jumps further than this (beyond the wall time
 TIME_RATE_MAX = 10.0      # elapsed, times this many: emulators run faster than real time) is not believed
+AIRBORNE = (mav.MAV_LANDED_STATE_TAKEOFF, mav.MAV_LANDED_STATE_IN_AIR, mav.MAV_LANDED_STATE_LANDING)
 Z_RESET_STEP_M = 0.5      # m: a local z step this much beyond the reported climb between two messages ...
 Z_RESET_WINDOW_S = 0.5    # s: ... at most this far apart is an estimator height reset, not motion
 
@@ -145,6 +146,11 @@ class VehicleState:
         return self.landed_state == mav.MAV_LANDED_STATE_ON_GROUND
 
     @property
+    def airborne(self) -> bool:
+        """Said to be in the air (taking off, flying, landing); False on the ground or before it says."""
+        return self.landed_state in AIRBORNE
+
+    @property
     def gps_ok(self) -> bool:
         return self.gps_fix >= 3 and bool(self.sensors_healthy & mav.MAV_SYS_STATUS_SENSOR_GPS)
 
@@ -201,12 +207,22 @@ class VehicleState:
         elif name == "STATUSTEXT":
             self.texts.append((int(f["severity"]), mavlink_text(f["text"]).strip(), now))
         elif name == "HOME_POSITION":
-            self.home = (f["latitude"] * 1e-7, f["longitude"] * 1e-7, f["altitude"] / 1000.0)
-            self.home_local = (f["x"], f["y"], f["z"])
+            self._home(f)
         elif name in ("CAMERA_IMAGE_CAPTURED", "CAMERA_FEEDBACK"):
             self._photo(name, f)
         elif name in ("MISSION_CURRENT", "MISSION_ITEM_REACHED"):
             self._mission_progress(name, f)
+
+    def _home(self, f: dict) -> None:
+        home = (f["latitude"] * 1e-7, f["longitude"] * 1e-7, f["altitude"] / 1000.0)
+        local = (f["x"], f["y"], f["z"])
+        if self.home is not None and self.home_local is not None and self.airborne:
+            # in the air home's altitude stays that of the ground the vehicle took off from: PX4 moves it for
+            # 120 s after take-off (HomePosition's altitude correction, COM_HOME_EN: on SIH by up to 1.9 m every
+            # 2 s), and a height against it had the altitude loop chase the jumps
+            home = (home[0], home[1], self.home[2])
+            local = (local[0], local[1], self.home_local[2])
+        self.home, self.home_local = home, local
 
     def _photo(self, name: str, f: dict) -> None:
         if name == "CAMERA_IMAGE_CAPTURED":

@@ -35,7 +35,7 @@ from mission.errors import FleetBridgeError
 from mission.frames import FieldFrame
 from mission.sources import scenario_for
 
-from .link import FEEDBACK_NOT_PHOTO, euler_deg, mavlink_text
+from .link import AIRBORNE, FEEDBACK_NOT_PHOTO, euler_deg, mavlink_text
 from .rundir import RunRecorder, read_timeseries
 
 MAX_GAP = 1.0
@@ -155,13 +155,20 @@ class _TlogReader:
         self.reboots: dict[int, list] = {}
         self.local_z: dict[int, list] = {}         # (t, LOCAL_POSITION_NED z)
         self.home_z: dict[int, float] = {}         # HOME_POSITION z, the same local frame
+        self.flown: set[int] = set()               # said to be airborne (EXTENDED_SYS_STATE) since the log began
 
     def take(self, m: Any) -> None:
         sid, kind = m.get_srcSystem(), m.get_type()
         if kind == "HOME_POSITION":
-            if valid_fix([m.latitude * 1e-7], [m.longitude * 1e-7])[0]:
+            # home as it was when the vehicle took off, as a flight keeps it (fleet_bridge.link: PX4 moves its
+            # altitude for 120 s after take-off, and sets a new home where it lands)
+            if valid_fix([m.latitude * 1e-7], [m.longitude * 1e-7])[0] and \
+                    (sid not in self.home or sid not in self.flown):
                 self.home[sid] = (m.latitude * 1e-7, m.longitude * 1e-7, m.altitude / 1000.0)
                 self.home_z[sid] = float(m.z)
+        elif kind == "EXTENDED_SYS_STATE":
+            if m.landed_state in AIRBORNE:
+                self.flown.add(sid)
         elif kind == "LOCAL_POSITION_NED":
             self.local_z.setdefault(sid, []).append((m.time_boot_ms / 1000.0 + self.offset.get(sid, 0.0), m.z))
         elif kind == "GPS_RAW_INT":
@@ -255,7 +262,7 @@ def read_tlog(path: Path) -> list[Track]:
     while True:
         try:
             m = log.recv_match(type=["GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "HOME_POSITION", "GPS_RAW_INT",
-                                     "CAMERA_IMAGE_CAPTURED", "CAMERA_FEEDBACK"])
+                                     "EXTENDED_SYS_STATE", "CAMERA_IMAGE_CAPTURED", "CAMERA_FEEDBACK"])
         except Exception:
             break
         if m is None:

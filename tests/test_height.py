@@ -56,3 +56,24 @@ def test_the_emulator_reports_a_smooth_local_height_and_a_jumpy_relative_alt():
     assert 0.3 < local.std() < 0.7                            # ... and wanders about 0.5 m at 5 m/s, as SIH's
     assert np.abs(np.diff(rel)).max() > 1.0                   # relative_alt jumps by metres between messages
     assert np.mean(np.abs(np.diff(rel)) > 0.5) > 0.01
+
+
+def _home(z: float, alt_mm: int) -> dict:
+    return {"latitude": 445_905_605, "longitude": 74_917_301, "altitude": alt_mm, "x": 0.0, "y": 0.0, "z": z}
+
+
+def test_in_the_air_home_keeps_the_altitude_of_the_ground_it_took_off_from():
+    """PX4 moves home's altitude (HOME_POSITION altitude and z together) for 120 s after take-off: the height
+    stays against the ground the vehicle took off from; landed, home is taken as PX4 sets it again."""
+    st = VehicleState(1)
+    feed(st, "EXTENDED_SYS_STATE", {"vtol_state": 0, "landed_state": 1})
+    feed(st, "HOME_POSITION", _home(-0.17, 300_000))
+    feed(st, "LOCAL_POSITION_NED", {"time_boot_ms": 1000, "x": 0.0, "y": 0.0, "z": -10.17, "vx": 0, "vy": 0,
+                                    "vz": 0})
+    assert abs(st.height - 10.0) < 1e-9
+    feed(st, "EXTENDED_SYS_STATE", {"vtol_state": 0, "landed_state": 2})
+    feed(st, "HOME_POSITION", _home(-1.03, 300_860))           # PX4's correction: home 0.86 m higher
+    assert abs(st.height - 10.0) < 1e-9 and st.home is not None and st.home[2] == 300.0
+    feed(st, "EXTENDED_SYS_STATE", {"vtol_state": 0, "landed_state": 1})
+    feed(st, "HOME_POSITION", _home(-0.40, 300_230))
+    assert abs(st.height - 9.77) < 1e-9 and st.home[2] == 300.23

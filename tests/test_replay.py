@@ -9,7 +9,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from fleet_bridge.flight import demo
 from fleet_bridge.link import Tlog
-from fleet_bridge.replay import ReplayError, read_ulog, replay
+from fleet_bridge.replay import ReplayError, read_tlog, read_ulog, replay
 from fleet_bridge.report import report
 from mission.config import FlightConfig, load_mission
 
@@ -219,3 +219,43 @@ def test_a_dataflash_log_with_a_no_fix_start_and_camera_replays(tmp_path):
     rows = list(csv.DictReader((tmp_path / "run" / "images.csv").read_text().splitlines()))
     assert len(rows) == photos and float(rows[0]["yaw_deg"]) == pytest.approx(90.0)
     assert float(rows[0]["pitch_deg"]) == pytest.approx(-90.0)
+
+
+def test_a_tlog_replays_heights_against_the_home_the_vehicle_took_off_from(tmp_path):
+    """As PX4 logs it: home set on the ground, then moved in the air (its altitude corrections after take-off,
+    HOME_POSITION's altitude and z together) and set afresh 75 m away where the vehicle lands. The replay takes
+    the height against the home of the take-off, as a flight does: 10 m all along (9.65 m against the last
+    home); and that home is the field's origin."""
+    path = tmp_path / "px4.tlog"
+    log = Tlog(path)
+    ap = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+    lat0, lon0, ground = 44.5905605, 7.4917301, 300.0
+    wall, boot = 1.7e9, 30.0
+
+    def send(msg):
+        log.write_packet(msg.pack(ap), wall=wall)
+
+    def home(lat, lon, z):
+        send(mav.MAVLink_home_position_message(int(lat * 1e7), int(lon * 1e7), int((ground - z) * 1000), 0.0, 0.0, z,
+                                                [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0))
+
+    send(mav.MAVLink_gps_raw_int_message(int(boot * 1e6), 3, int(lat0 * 1e7), int(lon0 * 1e7), 0, 100, 100, 0, 0, 12))
+    send(mav.MAVLink_extended_sys_state_message(0, mav.MAV_LANDED_STATE_ON_GROUND))
+    home(lat0, lon0, -0.17)
+    send(mav.MAVLink_extended_sys_state_message(0, mav.MAV_LANDED_STATE_IN_AIR))
+    for k in range(300):                                          # 60 s at 5 Hz, 10 m above the ground
+        if k % 10 == 5:
+            home(lat0, lon0, -0.17 - (0.86 if k % 20 == 5 else 0.35))   # PX4 moving home's altitude up
+        if k == 290:
+            send(mav.MAVLink_extended_sys_state_message(0, mav.MAV_LANDED_STATE_ON_GROUND))
+            home(lat0 + 0.0006, lon0 + 0.0006, -0.40)
+        z = -10.17
+        send(mav.MAVLink_local_position_ned_message(int(boot * 1000), 0.0, 0.0, z, 0.0, 0.0, 0.0))
+        send(mav.MAVLink_global_position_int_message(int(boot * 1000), int(lat0 * 1e7), int(lon0 * 1e7),
+                                                      int((ground + 10.0) * 1000), 10_000, 0, 0, 0, 0))
+        boot += 0.2
+        wall += 0.2
+    log.close()
+    (tr,) = read_tlog(path)
+    assert tr.rel is not None and np.allclose(tr.rel, 10.0, atol=1e-6), (tr.rel.min(), tr.rel.max())
+    assert tr.home is not None and tr.home[:2] == pytest.approx((lat0, lon0), abs=1e-7)
