@@ -200,8 +200,8 @@ class MemoryLink(VehicleLink):
         if bad:
             raise LinkError(f"{self}: mission refused: MAV_MISSION_UNSUPPORTED (item {bad[0]})")
         mv = self.mv
-        mv.model.mission.load([mission_step(it.command, it.params, round(it.lat, 7), round(it.lon, 7), it.alt, mv.home)
-                               for it in items])
+        mv.model.mission.load([mission_step(it.command, it.frame, it.params, round(it.lat, 7), round(it.lon, 7),
+                                            it.alt, mv.home) for it in items])
 
     async def start_mission(self) -> None:
         self.streaming = False

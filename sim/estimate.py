@@ -7,11 +7,17 @@ from mission.vehicle.response import WANDER_PER_MS, WANDER_TAU_S, LowPassedOU
 
 
 class Estimate:
-    """The errors of what PX4 SIH's estimator reports (README, issue 26), seeded per vehicle:
+    """The errors of what PX4 SIH reports (README, issue 26), seeded per vehicle:
 
-    - its local height wanders from where the vehicle holds it, smoothly (0.08 m at most between messages
-      48 ms apart; std 0.48 m, correlation 0.46 after 2 s, on 40 m lanes at 5 m/s): time constant
-      HEIGHT_TAU_S, std 0.1 m per m/s of horizontal speed;
+    - its local height estimate wanders off the vehicle's height, slowly: PX4's ULog ground truth on the
+      orchard's lanes at 3-4 m/s gave an estimate-minus-truth std of 0.22-0.34 m, changing by 0.13-0.16 m
+      (std) over 2 s: time constant HEIGHT_TAU_S, std HEIGHT_PER_MS per m/s of horizontal speed. (Fitted
+      before as 0.48 m and 1.25 s against HOME_POSITION z, which PX4 itself was moving: next item.) PX4's
+      position loops hold the estimate, so the vehicle's own height is what wanders;
+    - PX4 corrects home's altitude for 120 s after take-off (commander's HomePosition, COM_HOME_EN: GNSS
+      against baro), HOME_POSITION's altitude and local z moving together: on SIH every 2 s three times in
+      four, to a shift of 0.60 m on average (std 0.46 m, within -0.74..1.68 m; three vehicles). A mission's
+      altitudes above home move with it;
     - GLOBAL_POSITION_INT's altitude sits off the local one by an offset that stays put and jumps about 1.2
       times a second (std 0.52 m, within +-1.6 m; jumps of up to 2.6 m);
     - its horizontal position wanders off the integral of the velocity it reports (the orchard's lanes at
@@ -21,7 +27,9 @@ class Estimate:
       taken to be still, as the height's is.
     """
 
-    HEIGHT_PER_MS, HEIGHT_TAU_S = 0.1, 1.25
+    HEIGHT_PER_MS, HEIGHT_TAU_S = 0.075, 3.4
+    HOME_WINDOW_S, HOME_PERIOD_S, HOME_CHANCE = 120.0, 2.0, 0.75
+    HOME_SHIFT_MEAN, HOME_SHIFT_STD, HOME_SHIFT_MAX = 0.60, 0.46, 1.9
     JUMP_RATE, JUMP_STD, JUMP_MAX = 1.2, 0.55, 1.6
 
     def __init__(self, seed: int):
@@ -29,6 +37,8 @@ class Estimate:
         self._height = LowPassedOU(self.HEIGHT_TAU_S, (1,))
         self._horizontal = LowPassedOU(WANDER_TAU_S, (2,))
         self.global_offset = 0.0  # m the reported global altitude is above the reported local height
+        self.home_shift = 0.0     # m PX4 has moved home's altitude up since the vehicle armed
+        self._home_due = 0.0      # s after take-off of its next correction
 
     @property
     def local(self) -> float:
@@ -40,9 +50,22 @@ class Estimate:
         """m the reported position is off the vehicle's own, north and east."""
         return self._horizontal.value
 
-    def step(self, dt: float, speed: float) -> None:
+    def step(self, dt: float, speed: float, since_takeoff: float | None = None) -> None:
+        """One step of ``dt`` at ``speed`` (m/s horizontal); ``since_takeoff``: s since it left the ground
+        (None: on the ground, where home's altitude is set afresh at arming)."""
         self._height.step(dt, self.HEIGHT_PER_MS * speed, self.rng.standard_normal(1))
         self._horizontal.step(dt, WANDER_PER_MS * speed, self.rng.standard_normal(2))
         if self.rng.random() < self.JUMP_RATE * dt:
             self.global_offset = float(np.clip(self.JUMP_STD * self.rng.standard_normal(), -self.JUMP_MAX,
                                                self.JUMP_MAX))
+        if since_takeoff is None:
+            self._home_due = self.HOME_PERIOD_S
+        elif since_takeoff >= self._home_due and self._home_due <= self.HOME_WINDOW_S:
+            self._home_due += self.HOME_PERIOD_S
+            if self.rng.random() < self.HOME_CHANCE:
+                self.home_shift = float(np.clip(self.HOME_SHIFT_MEAN + self.HOME_SHIFT_STD * self.rng.standard_normal(),
+                                                -self.HOME_SHIFT_MAX, self.HOME_SHIFT_MAX))
+
+    def armed(self) -> None:
+        """PX4 sets home where the vehicle arms: the corrections start from there."""
+        self.home_shift = 0.0

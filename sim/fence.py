@@ -41,13 +41,18 @@ def local_polygon(points: list[tuple[float, float]], home: tuple[float, float, f
     return np.column_stack([n, e])
 
 
-def mission_step(command: int, params: tuple[float, float, float, float], lat: float, lon: float, alt: float,
-                 home: tuple[float, float, float]) -> Step:
-    """A mission item as the vehicle flies it: north/east metres from home, ``alt`` above home."""
+RELATIVE_FRAMES = (mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+
+
+def mission_step(command: int, frame: int, params: tuple[float, float, float, float], lat: float, lon: float,
+                 alt: float, home: tuple[float, float, float]) -> Step:
+    """A mission item as the vehicle flies it: north/east metres from home, its altitude above home (``alt``
+    above home in a relative frame, else above sea level)."""
     if command != mav.MAV_CMD_NAV_WAYPOINT:
         return Step(command, params, np.zeros(2), 0.0)
     e, n, _ = geodetic_to_enu(lat, lon, home[2], home)
-    return Step(command, params, np.array([float(n), float(e)]), alt)
+    relative = frame in RELATIVE_FRAMES
+    return Step(command, params, np.array([float(n), float(e)]), alt if relative else alt - home[2], relative)
 
 
 @dataclass
@@ -149,9 +154,8 @@ class FenceStore:
         self._ack(peer, mission_type, mav.MAV_MISSION_ACCEPTED)
 
     def _step(self, it: Any) -> Step:
-        relative = it.frame in (mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
-        return mission_step(it.command, (it.param1, it.param2, it.param3, it.param4), it.x * 1e-7, it.y * 1e-7,
-                            float(it.z) if relative else float(it.z) - self.home[2], self.home)
+        return mission_step(it.command, it.frame, (it.param1, it.param2, it.param3, it.param4), it.x * 1e-7,
+                            it.y * 1e-7, float(it.z), self.home)
 
     def clear(self, m: Any) -> None:
         if m.mission_type in (FENCE, mav.MAV_MISSION_TYPE_ALL):

@@ -21,12 +21,13 @@ from mission.vehicle.waypoints import Trajectory
 @dataclass
 class Step:
     """One uploaded item as the vehicle flies it: its command, params 1-4, north/east from home and the
-    altitude above home."""
+    altitude above home (``relative``: above home as the autopilot moves it, else above where home was)."""
 
     command: int
     params: tuple[float, float, float, float]
     ne: np.ndarray
     alt: float
+    relative: bool = True
 
 
 @dataclass
@@ -54,10 +55,12 @@ class MissionFlight:
             return mav.MISSION_STATE_NO_MISSION
         return mav.MISSION_STATE_COMPLETE if self.complete else mav.MISSION_STATE_ACTIVE
 
-    def velocity(self, here: np.ndarray, alt: float, params: dict[str, float], dt: float) -> np.ndarray | None:
+    def velocity(self, here: np.ndarray, alt: float, params: dict[str, float], dt: float,
+                 home_shift: float = 0.0) -> np.ndarray | None:
         """The NED velocity target from ``here`` (north, east) at ``alt``, one step of ``dt`` on: the
         trajectory's velocity and the position loop's pull onto it; the items done on the way are passed.
-        None: nothing left to fly (the caller holds)."""
+        ``home_shift``: m the autopilot has moved home's altitude up (relative items move with it). None:
+        nothing left to fly (the caller holds)."""
         while self.seq < len(self.steps) and self.steps[self.seq].command != mav.MAV_CMD_NAV_WAYPOINT:
             st = self.steps[self.seq]
             if st.command == mav.MAV_CMD_DO_CHANGE_SPEED and st.params[1] > 0:
@@ -69,15 +72,16 @@ class MissionFlight:
             return None
         wp = self.steps[self.seq]
         accept = wp.params[1] if wp.params[1] > 0 else params["NAV_ACC_RAD"]
-        if float(np.hypot(*(wp.ne - here))) <= accept and abs(alt - wp.alt) <= params["NAV_MC_ALT_RAD"]:
+        wp_alt = wp.alt + (home_shift if wp.relative else 0.0)
+        if float(np.hypot(*(wp.ne - here))) <= accept and abs(alt - wp_alt) <= params["NAV_MC_ALT_RAD"]:
             self.reached.append(self.seq)
             self.seq += 1
             self.traj.leg_from = wp.ne.copy()
-            return self.velocity(here, alt, params, dt)
+            return self.velocity(here, alt, params, dt, home_shift)
         self.traj.advance(wp.ne, self._next(self.seq), accept, self.speed or params["MPC_XY_CRUISE"], here, params, dt)
         v = np.zeros(3)
         v[:2] = self.traj.target(here, params)
-        v[2] = -(wp.alt - alt)              # NED down: a 1/s loop on the altitude
+        v[2] = -(wp_alt - alt)              # NED down: a 1/s loop on the altitude
         return v
 
     def last_waypoint(self) -> Step | None:

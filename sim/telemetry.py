@@ -156,9 +156,11 @@ def message(v: Vehicle, home: tuple[float, float, float], msg_id: int) -> tuple[
         return "EXTENDED_SYS_STATE", {"vtol_state": mav.MAV_VTOL_STATE_UNDEFINED, "landed_state": v.landed_state}
     if msg_id == mav.MAVLINK_MSG_ID_HOME_POSITION:
         lat, lon, alt = home
-        return "HOME_POSITION", {"latitude": int(lat * 1e7), "longitude": int(lon * 1e7), "altitude": int(alt * 1000),
-                                 "x": 0.0, "y": 0.0, "z": 0.0, "q": [1.0, 0.0, 0.0, 0.0], "approach_x": 0.0,
-                                 "approach_y": 0.0, "approach_z": 0.0, "time_usec": int(v.t * 1e6)}
+        shift = v.estimate.home_shift              # PX4's correction of home's altitude after take-off
+        return "HOME_POSITION", {"latitude": int(lat * 1e7), "longitude": int(lon * 1e7),
+                                 "altitude": int(round((alt + shift) * 1000)), "x": 0.0, "y": 0.0, "z": -shift,
+                                 "q": [1.0, 0.0, 0.0, 0.0], "approach_x": 0.0, "approach_y": 0.0, "approach_z": 0.0,
+                                 "time_usec": int(v.t * 1e6)}
     if msg_id == mav.MAVLINK_MSG_ID_BATTERY_STATUS:
         cells = [int(1000 * (3.5 + 0.7 * v.battery))] * 4 + [65535] * 6
         return "BATTERY_STATUS", {"id": 0, "battery_function": mav.MAV_BATTERY_FUNCTION_ALL,

@@ -95,6 +95,7 @@ class Vehicle:
         self.estimate = Estimate(sysid)
         self.not_ready = {"arm": 0, "offboard": 0}   # requests to refuse or ignore before it takes them (tests)
         self._landed_since: float | None = 0.0
+        self._airborne_t = 0.0                  # when it last left the ground
         self._armed_at = 0.0
         self._flew = False
         self._rtl_phase = 0
@@ -186,6 +187,7 @@ class Vehicle:
         self.armed = True
         self._armed_at = self.t
         self._flew = False
+        self.estimate.armed()
         self.note("armed")
         self.say(INFO, "Armed by external command")
 
@@ -301,7 +303,8 @@ class Vehicle:
         self._respond(target, dt)
         self.pos += self.vel * dt
         self._ground(dt)
-        self.estimate.step(dt, 0.0 if self.landed else math.hypot(self.vel[0], self.vel[1]))
+        self.estimate.step(dt, 0.0 if self.landed else math.hypot(self.vel[0], self.vel[1]),
+                           None if self.landed else self.t - self._airborne_t)
         self._check_fence()
         speed2 = float(self.vel @ self.vel)
         if self.armed:
@@ -360,7 +363,8 @@ class Vehicle:
         if m is Mode.RTL:
             return self._rtl()
         if m is Mode.MISSION:
-            to = self.mission.velocity(self.estimated[:2], self.altitude, P, dt)
+            # PX4 flies its estimate to the items' altitudes (relative ones above home as it corrects it)
+            to = self.mission.velocity(self.estimated[:2], self.reported_altitude, P, dt, self.estimate.home_shift)
             if to is not None:
                 return to
             if self.mission.complete:                  # done: PX4 holds where it is (measured on SIH)
@@ -442,6 +446,7 @@ class Vehicle:
         elif self.landed and self.pos[2] < -0.05:
             self.landed = False
             self._flew = True
+            self._airborne_t = self.t
             self._landed_since = None
             self.note("airborne")
             self.say(INFO, "Takeoff detected")

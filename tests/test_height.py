@@ -43,7 +43,7 @@ def test_the_emulator_reports_a_smooth_local_height_and_a_jumpy_relative_alt():
     v.pos[:] = (0.0, 0.0, -10.0)
     v.vel[:] = (5.0, 0.0, 0.0)
     rel, local = [], []
-    for k in range(2000):                          # 40 s at 50 Hz, at 5 m/s (position kept: only the estimate)
+    for k in range(6000):                          # 120 s at 50 Hz, at 5 m/s (position kept: only the estimate)
         v.t += 0.02
         v.estimate.step(0.02, 5.0)
         if k % 2:
@@ -53,9 +53,11 @@ def test_the_emulator_reports_a_smooth_local_height_and_a_jumpy_relative_alt():
             local.append(-lo["z"])
     rel, local = np.array(rel), np.array(local)
     assert np.abs(np.diff(local)).max() < 0.1                 # the local height moves smoothly ...
-    assert 0.3 < local.std() < 0.7                            # ... and wanders about 0.5 m at 5 m/s, as SIH's
+    assert 0.2 < local.std() < 0.6                            # ... and wanders off the vehicle's, as SIH's
     assert np.abs(np.diff(rel)).max() > 1.0                   # relative_alt jumps by metres between messages
     assert np.mean(np.abs(np.diff(rel)) > 0.5) > 0.01
+
+
 
 
 def _home(z: float, alt_mm: int) -> dict:
@@ -77,3 +79,25 @@ def test_in_the_air_home_keeps_the_altitude_of_the_ground_it_took_off_from():
     feed(st, "EXTENDED_SYS_STATE", {"vtol_state": 0, "landed_state": 1})
     feed(st, "HOME_POSITION", _home(-0.40, 300_230))
     assert abs(st.height - 9.77) < 1e-9 and st.home[2] == 300.23
+
+
+def test_the_emulated_px4_corrects_home_altitude_for_two_minutes_after_take_off():
+    """As PX4 SIH does: HOME_POSITION's altitude and z move together, in steps 2 s apart, for 120 s after
+    take-off, then stay; re-armed, home is where the vehicle arms."""
+    v = Vehicle(3)
+    v.arm(force=True)
+    seen = []
+    for k in range(200 * 50):
+        v.t += 0.02
+        v.estimate.step(0.02, 4.0, v.t)
+        if k % 25 == 0:
+            h = message(v, HOME, 242)[1]
+            seen.append((v.t, h["z"], h["altitude"] / 1000.0 - HOME[2]))
+    a = np.array(seen)
+    assert np.allclose(a[:, 1], -a[:, 2], atol=1e-3)            # the altitude and z move together
+    early, late = a[a[:, 0] <= 120.0], a[a[:, 0] > 122.5]
+    steps = np.flatnonzero(np.abs(np.diff(early[:, 1])) > 1e-9)
+    assert len(steps) > 30 and np.ptp(early[:, 1]) > 1.0         # dozens of corrections, a metre apart
+    assert np.ptp(late[:, 1]) == 0.0                             # then none
+    v.estimate.armed()
+    assert message(v, HOME, 242)[1]["z"] == 0.0
