@@ -29,16 +29,19 @@ SWITCH_S = 0.3       # s
 
 
 def lane_items(way: np.ndarray, frame: FieldFrame, z_c: float, speed: float,
-               home: tuple[float, float, float] | None = None) -> list[MissionItem]:
-    """The speed (ground speed, m/s), then a waypoint at z_c above home for each of the lanes' waypoints;
-    ``home`` first where the autopilot keeps its home as item 0 (ArduPilot)."""
+               home: tuple[float, float, float] | None = None, ground_amsl: float | None = None) -> list[MissionItem]:
+    """The speed (ground speed, m/s), then a waypoint at z_c above home for each of the lanes' waypoints (or,
+    given ``ground_amsl``, z_c above that altitude, as altitudes above sea level: PX4); ``home`` first where
+    the autopilot keeps its home as item 0 (ArduPilot)."""
     items = [] if home is None else [MissionItem(mav.MAV_CMD_NAV_WAYPOINT, mav.MAV_FRAME_GLOBAL,
                                                  (0.0, 0.0, 0.0, 0.0), home[0], home[1], home[2])]
     items.append(MissionItem(mav.MAV_CMD_DO_CHANGE_SPEED, mav.MAV_FRAME_MISSION, (1.0, float(speed), -1.0, 0.0)))
+    alt_frame, alt = (mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, float(z_c)) if ground_amsl is None else \
+        (mav.MAV_FRAME_GLOBAL, float(ground_amsl) + float(z_c))
     for x, y in np.asarray(way, dtype=float).reshape(-1, 2):
         lat, lon, _ = frame.to_geodetic(float(x), float(y), 0.0)
-        items.append(MissionItem(mav.MAV_CMD_NAV_WAYPOINT, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT,
-                                 (0.0, ACCEPT_M, 0.0, math.nan), float(lat), float(lon), float(z_c)))
+        items.append(MissionItem(mav.MAV_CMD_NAV_WAYPOINT, alt_frame, (0.0, ACCEPT_M, 0.0, math.nan), float(lat),
+                                 float(lon), alt))
     return items
 
 

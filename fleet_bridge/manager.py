@@ -306,9 +306,13 @@ class MissionManager:
         if lp is None:
             self.event("warning", text="plan.execution = \"mission\" but the plan is AACC alone: flown in offboard")
             return {}
-        home = {mb.index: mb.st.home if mb.st.family.mission_home else None for mb in self.fleet}
-        return {i: lane_items(lp.paths[i], self.frame, self.m.fleet.z_c, self.m.fleet.u_max, h)
-                for i, h in home.items()}
+        missions = {}
+        for mb in self.fleet:
+            fam, home = mb.st.family, mb.st.home
+            missions[mb.index] = lane_items(lp.paths[mb.index], self.frame, self.m.fleet.z_c, self.m.fleet.u_max,
+                                            home if fam.mission_home else None,
+                                            home[2] if fam.mission_amsl and home is not None else None)
+        return missions
 
     def _sorties_planned(self) -> int:
         """The run's sorties: those flown before this one and what this one's plan still needs."""

@@ -1,10 +1,17 @@
 """The height a flight takes: LOCAL_POSITION_NED z against home's local z, not PX4's jumpy relative_alt, with
 the estimator's height resets taken out; and the emulator reports both as PX4 SIH does."""
 import numpy as np
+import pytest
 
+from fleet_bridge.flight import FlyRequest, fly, start_homes
 from fleet_bridge.link import VehicleState
+from fleet_bridge.memory_link import MemoryFleet
+from mission.config import FlightConfig
 from sim.telemetry import message
 from sim.vehicle import Vehicle
+
+from .test_bridge import read_ts
+from .test_planning import mission
 
 HOME = (44.59, 7.49, 300.0)
 
@@ -58,8 +65,6 @@ def test_the_emulator_reports_a_smooth_local_height_and_a_jumpy_relative_alt():
     assert np.mean(np.abs(np.diff(rel)) > 0.5) > 0.01
 
 
-
-
 def _home(z: float, alt_mm: int) -> dict:
     return {"latitude": 445_905_605, "longitude": 74_917_301, "altitude": alt_mm, "x": 0.0, "y": 0.0, "z": z}
 
@@ -101,3 +106,23 @@ def test_the_emulated_px4_corrects_home_altitude_for_two_minutes_after_take_off(
     assert np.ptp(late[:, 1]) == 0.0                             # then none
     v.estimate.armed()
     assert message(v, HOME, 242)[1]["z"] == 0.0
+
+
+@pytest.mark.looptime
+@pytest.mark.parametrize("execution", ["offboard", "mission"])
+async def test_the_height_is_held_above_the_ground_while_px4_moves_home(tmp_path, execution):
+    """The emulated PX4 corrects home's altitude after take-off as PX4 SIH does (0.6 m up on average, every
+    2 s for 120 s). In offboard the height is held against the ground the vehicle took off from, and the lanes
+    flown as missions are uploaded above sea level from home's altitude at upload: within 0.5 m of z_c for
+    99 % of the coverage on both. (Against the moving home the offboard flight held 86 %; relative mission
+    altitudes, which PX4 moves with home, 41 %: PX4's own ULog ground truth had them 1.2 m high.)"""
+    m = mission(plan={"planner": "auto", "execution": execution})
+    settings = FlightConfig(end_fraction=0.0, time_limit=100.0, setpoint="velocity")
+    async with MemoryFleet(homes=start_homes(m)) as mem:
+        s = await fly(FlyRequest(m, [], tmp_path / "run", "memory", settings=settings, accept_risk=True),
+                      links=list(mem.links()))
+        shifts = [mv.model.estimate.home_shift for mv in mem.vehicles]
+    assert s["outcome"] == "completed" and min(abs(x) for x in shifts) > 0.05, shifts   # home was moved
+    _, a = read_ts(tmp_path / "run")
+    z = a[:, -3:]
+    assert np.mean(np.abs(z - m.fleet.z_c) <= 0.5) >= 0.99
