@@ -117,7 +117,8 @@ class Vehicle:
     @property
     def estimated(self) -> np.ndarray:
         """Where its estimator puts it (NED from home): what it reports and what its position loops hold, as
-        PX4's do; the height it holds is its own (the reported one wanders off it: ``reported_altitude``)."""
+        PX4's do. In height a mission flies the estimate too (``reported_altitude``); the other modes hold
+        the vehicle's own height, the reported one wandering off it."""
         return np.array([self.pos[0] + self.estimate.north_east[0], self.pos[1] + self.estimate.north_east[1],
                          self.pos[2]])
 
