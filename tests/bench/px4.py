@@ -63,6 +63,30 @@ def summary_row(kind: str, run: Path) -> dict:
     return row
 
 
+def truth_row(run: Path) -> dict:
+    """PX4 SIH's own ground truth (its ULog's vehicle_local_position_groundtruth): the height above the ground
+    each vehicle took off from while the bridge covered with it, against z_c."""
+    from pyulog import ULog
+
+    ev = [json.loads(line) for line in (run / "events.jsonl").read_text().splitlines()]
+    start = next((e for e in ev if e["event"] == "coverage_start"), None)
+    logs = sorted((run / "px4").glob("instance_*/log/*/*.ulg"))
+    if start is None or not logs:
+        return {}
+    ts = read_timeseries(run)
+    z_c = json.loads((run / "summary.json").read_text()).get("z_c", 10.0)
+    h = []
+    for i, path in enumerate(logs, 1):
+        g = ULog(str(path), ["vehicle_local_position_groundtruth"]).get_dataset(
+            "vehicle_local_position_groundtruth").data
+        covering = np.isfinite(ts[f"z{i}"])           # boot clocks of instances started together: within 0.1 s
+        t_boot = start["vehicle_time"] + ts["t"][covering]
+        h.append(g["z"][0] - np.interp(t_boot, g["timestamp"] / 1e6, g["z"]))
+    a = np.concatenate(h)
+    return {"truth_height_mean_m": round(float(a.mean()), 2),
+            "within_0.5m_truth": round(float(np.mean(np.abs(a - z_c) <= 0.5)), 3)}
+
+
 def orchard_row(kind: str, run: Path) -> dict:
     """The orchard flight against its plan: predicted and flown t10, J every minute, height, speed."""
     s = json.loads((run / "summary.json").read_text())
@@ -80,7 +104,7 @@ def orchard_row(kind: str, run: Path) -> dict:
     lanes = next((e for e in ev if e["event"] == "lanes_flown"), None)       # plan.execution = "mission"
     row.update({"plan": plan.get("chosen"), "t10_predicted_s": plan.get("t_target_s"),
                 "t10_flown_s": None if flown is None else round(flown, 1), "outcome": s.get("outcome"),
-                **({"missions_flown_s": lanes["t"]} if lanes else {})})
+                **({"missions_flown_s": lanes["t"]} if lanes else {}), **truth_row(run)})
     return row
 
 
