@@ -1,5 +1,7 @@
 """The height a flight takes: LOCAL_POSITION_NED z against home's local z, not PX4's jumpy relative_alt, with
 the estimator's height resets taken out; and the emulator reports both as PX4 SIH does."""
+import asyncio
+
 import numpy as np
 import pytest
 
@@ -118,11 +120,18 @@ async def test_the_height_is_held_above_the_ground_while_px4_moves_home(tmp_path
     altitudes, which PX4 moves with home, 41 %: PX4's own ULog ground truth had them 1.2 m high.)"""
     m = mission(plan={"planner": "auto", "execution": execution})
     settings = FlightConfig(end_fraction=0.0, time_limit=100.0, setpoint="velocity")
+    moved = [0.0, 0.0, 0.0]
     async with MemoryFleet(homes=start_homes(m)) as mem:
+        async def watch_homes() -> None:         # how far each emulated PX4 moved its home during the flight
+            while True:
+                for k, mv in enumerate(mem.vehicles):
+                    moved[k] = max(moved[k], abs(mv.model.estimate.home_shift))
+                await asyncio.sleep(0.5)
+        watching = asyncio.create_task(watch_homes())
         s = await fly(FlyRequest(m, [], tmp_path / "run", "memory", settings=settings, accept_risk=True),
                       links=list(mem.links()))
-        shifts = [mv.model.estimate.home_shift for mv in mem.vehicles]
-    assert s["outcome"] == "completed" and min(abs(x) for x in shifts) > 0.05, shifts   # home was moved
+        watching.cancel()
+    assert s["outcome"] == "completed" and min(moved) > 0.5, moved          # home was moved, by decimetres
     _, a = read_ts(tmp_path / "run")
     z = a[:, -3:]
     assert np.mean(np.abs(z - m.fleet.z_c) <= 0.5) >= 0.99
