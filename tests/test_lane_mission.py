@@ -140,13 +140,17 @@ async def test_a_vehicle_carried_past_the_box_at_its_lanes_end_is_steered_back(t
     lanes = [[[x, 4.0], [x, 28.0], [x + 1.0, 28.0], [x + 1.0, 4.0]] for x in (2.0, 4.0, 6.0, 8.0)]
     paths = [np.array(lanes).reshape(-1, 2)[:-1], np.array([[12.0, 28.0], [12.0, 0.0]]),
              np.array([[24.0, 4.0], [24.0, 28.0], [26.0, 28.0], [26.0, 4.0]])]
-    s = await _fly_paths(tmp_path, paths, 70.0, execution="offboard")
+    _assert_carried_out_and_back(tmp_path, await _fly_paths(tmp_path, paths, 70.0, execution="offboard"))
+
+
+def _assert_carried_out_and_back(tmp_path, s: dict) -> None:
+    """Vehicle 2 went on past its last waypoint (the field's edge, y = 0), at most a metre out of the flight
+    box, not on to the geofence, and ended back on the box's edge, held there."""
     box = scenario_for(mission()).flight_box
     _, a = read_ts(tmp_path / "run")
     y2 = a[:, 4 + 4]
-    assert y2.min() < 0.0                                      # carried on past its last waypoint
-    assert y2.min() > box.y0 - 1.0, y2.min()                   # at most a metre out, not on to the geofence
-    assert y2[-1] > box.y0 - 0.1, y2[-1]                       # and back on the edge, held there
+    assert y2.min() < 0.0 and y2.min() > box.y0 - 1.0, y2.min()
+    assert y2[-1] > box.y0 - 0.1, y2[-1]
     assert s["outcome"] == "completed"
 
 
@@ -157,10 +161,4 @@ async def test_a_surveys_hold_keeps_a_vehicle_carried_on_past_its_end_in_the_box
     carried on by PX4's velocity loop with 0 commanded, is steered back at the flight box's edge (a hold of 0
     for every vehicle, unfiltered, let it run on over 2 m out of the box in 40 s)."""
     paths = [np.array([[4.0, 8.0]]), np.array([[12.0, 28.0], [12.0, 0.0]]), np.array([[20.0, 8.0]])]
-    s = await _fly_paths(tmp_path, paths, 40.0, execution="offboard")
-    box = scenario_for(mission()).flight_box
-    _, a = read_ts(tmp_path / "run")
-    y2 = a[:, 4 + 4]
-    assert y2.min() < 0.0 and y2.min() > box.y0 - 1.0, y2.min()
-    assert y2[-1] > box.y0 - 0.1, y2[-1]
-    assert s["outcome"] == "completed"
+    _assert_carried_out_and_back(tmp_path, await _fly_paths(tmp_path, paths, 40.0, execution="offboard"))
