@@ -63,18 +63,16 @@ def summary_row(kind: str, run: Path) -> dict:
     return row
 
 
-def truth_row(run: Path) -> dict:
+def truth_row(run: Path, ev: list[dict], ts: dict, z_c: float) -> dict:
     """PX4 SIH's own ground truth (its ULog's vehicle_local_position_groundtruth): the height above the ground
-    each vehicle took off from while the bridge covered with it, against z_c."""
+    each vehicle took off from while the bridge covered with it (the run's events ``ev`` and timeseries
+    ``ts``), against z_c."""
     from pyulog import ULog
 
-    ev = [json.loads(line) for line in (run / "events.jsonl").read_text().splitlines()]
     start = next((e for e in ev if e["event"] == "coverage_start"), None)
     logs = sorted((run / "px4").glob("instance_*/log/*/*.ulg"))
     if start is None or not logs:
         return {}
-    ts = read_timeseries(run)
-    z_c = json.loads((run / "summary.json").read_text()).get("z_c", 10.0)
     h = []
     for i, path in enumerate(logs, 1):
         g = ULog(str(path), ["vehicle_local_position_groundtruth"]).get_dataset(
@@ -104,7 +102,7 @@ def orchard_row(kind: str, run: Path) -> dict:
     lanes = next((e for e in ev if e["event"] == "lanes_flown"), None)       # plan.execution = "mission"
     row.update({"plan": plan.get("chosen"), "t10_predicted_s": plan.get("t_target_s"),
                 "t10_flown_s": None if flown is None else round(flown, 1), "outcome": s.get("outcome"),
-                **({"missions_flown_s": lanes["t"]} if lanes else {}), **truth_row(run)})
+                **({"missions_flown_s": lanes["t"]} if lanes else {}), **truth_row(run, ev, ts, s.get("z_c", 10.0))})
     return row
 
 
