@@ -157,7 +157,10 @@ class EmulatedCamera:
         """Heartbeat at 1 Hz and the photos that are due, in the vehicle's time."""
         t = self.v.model.t
         if self.distance > 0:
-            here = (float(self.v.model.pos[0]), float(self.v.model.pos[1]))
+            # PX4's camera_trigger measures the distance on its local position estimate, where the photo's
+            # position comes from too (on the vehicle's own track the gaps came 0.33 m short of 3 m)
+            est = self.v.model.estimated
+            here = (float(est[0]), float(est[1]))
             if self._last_shot_at is None:
                 self._last_shot_at = here
             elif math.dist(here, self._last_shot_at) >= self.distance:
