@@ -171,10 +171,13 @@ async def test_broker_down_mid_mission_never_stops_it(tmp_path, broker):
     mgrs = []
 
     async def outage():
+        # off the event loop: a broker slow to start on a loaded machine blocked the bridge's loop here, its
+        # setpoints stopped and the emulated PX4s took their offboard-loss failsafe (a 3 s block hands over all
+        # three, a shorter one some: a CI run ended at 15.7 % of J0)
         await asyncio.sleep(6.0)
-        broker.stop()
+        await asyncio.to_thread(broker.stop)
         await asyncio.sleep(3.0)
-        broker.start()
+        await asyncio.to_thread(broker.start)
 
     task = asyncio.create_task(outage())
     s = await demo(3, tmp_path / "run", "pymavlink", free_udp_base(3), speed_factor=2.0, mission=small_mission(),
