@@ -7,6 +7,7 @@ or handed over the same way whichever phase it is in.
 from __future__ import annotations
 
 import asyncio
+import math
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 
@@ -128,7 +129,7 @@ class Crew:
         self.mission_time = mission_time
         self.aborted = asyncio.Event()
         self.changed = asyncio.Event()         # any vehicle reported anything
-        self.last_tick_gap = 0.0               # clock() between the last two ticks: the bridge's own stalls
+        self.stall: tuple[float, float] = (0.0, -math.inf)   # the bridge's last own stall: its length, when it ended
         self.unnamed: dict[int, Callable[[], None]] = {}   # failsafes not yet reported: waiting for their name
         for mb in self.fleet:
             mb.link.state.listeners.add(self.changed.set)
@@ -237,9 +238,11 @@ class Crew:
         bridge stops streaming to it (commanding no mode) and goes on with the others."""
         st = mb.st
         kind = "pilot_takeover" if st.in_role(Role.PILOT) else "autopilot_failsafe"
-        stall = self.last_tick_gap > self.s.own_stall_s
+        # the failsafe shows a heartbeat or more after the stall that caused it, by when the ticks run again
+        gap, ended = self.stall
+        stall = gap > self.s.own_stall_s and clock() - ended < FAILSAFE_TEXT_S
         mb.link.streaming = False
-        detail = (f"after a bridge stall of {self.last_tick_gap:.2f} s without setpoints: the autopilot's "
+        detail = (f"after a bridge stall of {gap:.2f} s without setpoints: the autopilot's "
                   "offboard-loss failsafe, caused by the bridge") if stall else \
             "the vehicle left OFFBOARD without the bridge asking: it is no longer commanded"
         report = {"vehicle": st.sysid, "mode": st.mode, "bridge_stall": stall, "detail": detail}

@@ -445,7 +445,9 @@ class MissionManager:
                 continue
             members = self.crew.flying()
             now = clock()
-            self.crew.last_tick_gap = 0.0 if self._last_tick_wall is None else now - self._last_tick_wall
+            gap = 0.0 if self._last_tick_wall is None else now - self._last_tick_wall
+            if gap > self.s.own_stall_s:
+                self.crew.stall = (gap, now)
             self._last_tick_wall = now
             rec = self._tick(members, self.t_offset + t_now, t_now - t_prev)
             t_prev = t_now

@@ -3,6 +3,7 @@
 The manager's fault logic is tested in virtual time on in-memory vehicles (test_manager.py);
 these flights prove the real backends, the emulator and the sockets together.
 """
+import asyncio
 import contextlib
 import csv
 import json
@@ -21,10 +22,6 @@ from mission.coverage.metrics import min_separation
 from sim.emulator import EmulatedFleet
 
 from .conftest import free_udp_base
-
-# Real-time flights over UDP on a shared 2-core machine: a test that loses a race with the scheduler is
-# run once more (the same assertions); a real defect fails both times.
-
 
 SMALL = {"name": "small", "field": {"x": [0.0, 24.0], "y": [0.0, 24.0]},
          "fleet": {"start": [[4.0, 2.0], [8.0, 2.0], [12.0, 2.0]]}, "run": {"duration": 120.0}}
@@ -114,6 +111,26 @@ async def test_mission_with_loss_and_latency(tmp_path):
                fleet_options={"loss": 0.1, "latency": 0.1}, on_fleet=fleets.append)
     check_flight(tmp_path, fleets[0], m, 0.5)
     assert all(v.stats.dropped_in > 0 for v in fleets[0].vehicles)
+
+
+async def test_a_failsafe_the_bridges_own_stall_caused_is_blamed_on_the_bridge(tmp_path):
+    """The bridge's loop held up 3 s in coverage (a blocking call, an overloaded companion computer): the
+    emulated PX4s lose their setpoints and take their offboard-loss failsafe. The failsafe shows a heartbeat
+    after the stall, when the ticks run again, and it is still the bridge's stall that caused it."""
+    async def block(mgr):
+        while mgr.ticks < 40:                  # 2 s into coverage
+            await asyncio.sleep(0.05)
+        time.sleep(3.0)  # noqa: ASYNC251 - the stall itself
+
+    tasks = []
+    await demo(3, tmp_path, "pymavlink", free_udp_base(3), speed_factor=2.0, mission=small_mission(),
+               settings=FlightConfig(end_fraction=0.1, time_limit=60),
+               on_manager=lambda mgr: tasks.append(asyncio.create_task(block(mgr))))
+    await tasks[0]
+    fs = [json.loads(line) for line in (tmp_path / "events.jsonl").read_text().splitlines()]
+    fs = [e for e in fs if e["event"] == "autopilot_failsafe"]
+    assert sorted(e["vehicle"] for e in fs) == [1, 2, 3]
+    assert all(e["bridge_stall"] and "bridge stall of 3." in e["detail"] for e in fs), fs
 
 
 def test_sigint_lands_everyone_and_keeps_the_run(tmp_path):
