@@ -278,9 +278,11 @@ FENCE_TOLERANCES = {
     "offboard": ("same", None),
     "breach_mode": ("same", None),
     "geofence_said": ("same", None),
-    # PX4 SIH's own spread from the same 3 m/s breach, 11 runs (tests/bench/px4.py fence, 2026-12-17/18): 1.9,
-    # 1.9, 1.9, 2.0, 2.1, 2.1, 3.3, 4.0, 4.9, 5.1, 5.2 m (two modes: about 2 m, and 4-5 m); the emulator stops
-    # 2.5 m past, inside it. The tolerance is that spread, so PX4's far mode is not a failure
-    "stopped_past_fence_m": ("abs", 3.0),
+    # PX4 SIH's own spread from the same 3 m/s breach (tests/bench/px4.py fence): 11 runs on 2026-12-17/18, 1.9,
+    # 1.9, 1.9, 2.0, 2.1, 2.1, 3.3, 4.0, 4.9, 5.1, 5.2 m (two modes: about 2 m, and 4-5 m); 6 on 2026-12-24
+    # beside a busy core, 1.2, 1.6, 1.7, 2.0, 2.2, 3.5 m; and 6.8 m once in a fresh-clone CI run (its geofence
+    # check late on a loaded machine). The emulator stops 2.5 m past, inside it. The tolerance is that spread
+    # (2.5 m to 6.8 m, 4.3 m), so PX4's far mode is not a failure; an emulator that does not hold fails it
+    "stopped_past_fence_m": ("abs", 4.5),
     "land": ("same", None),
 }
