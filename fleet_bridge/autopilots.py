@@ -52,6 +52,8 @@ class Family:
     mission_amsl: bool = True                       # a mission's altitudes above sea level, from home's at upload:
                                                     # PX4 moves home's altitude for 120 s after take-off and its
                                                     # relative ones with it (1.2 m too high on SIH, ULog truth)
+    velocity_lags: bool = True                      # its velocity loop closes a velocity setpoint slowly (PX4: 75 %
+                                                    # at once, the rest over 15 s on SIH): the bridge inverts it
 
     def mode_name(self, custom_mode: int) -> str:
         if self.names is None:
@@ -107,7 +109,7 @@ ARDUCOPTER = Family(
     camera_component=mav.MAV_COMP_ID_AUTOPILOT1,      # AP_Camera (CAM1_TYPE): it answers and reports photos
     # trajectory setpoints on its SITL: the probe mission's closest approach 0.47 m (d_ca 0.5), 4.0 m with
     # velocity ones, and a J(40) of 0.20 against 0.09 (2026-12-18): velocity setpoints only
-    trajectory_setpoints=False, mission_amsl=False)
+    trajectory_setpoints=False, mission_amsl=False, velocity_lags=False)
 
 FAMILIES = {f.autopilot: f for f in (PX4, ARDUCOPTER)}
 

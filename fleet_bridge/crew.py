@@ -15,6 +15,7 @@ import numpy as np
 
 from mission.config import FlightConfig
 from mission.frames import FieldFrame
+from mission.vehicle.response import VelocityInverse
 
 from .autopilots import Role
 from .lifecycle import ESCAPES, Lifecycle, Out, Phase
@@ -58,6 +59,8 @@ class Member:
     v: np.ndarray = field(default_factory=lambda: np.zeros(2))
     ref: np.ndarray | None = None       # field xy of its trajectory reference (trajectory setpoints)
     to_local: tuple | None = None       # (home it was made for, offset, matrix): field xy -> its local NE
+    velocity_loop: VelocityInverse | None = None   # its autopilot's velocity loop, followed ...
+    sent_wall: float = 0.0              # ... as of the last velocity setpoint
 
     @property
     def st(self) -> VehicleState:

@@ -504,8 +504,9 @@ class MissionManager:
             others_ahead = others + self.s.lookahead * np.array([v.v for v in theirs]).reshape(-1, 2)
         c0 = time.perf_counter()
         try:
+            ctrl = self._controller(tuple(mb.index for mb in members))
             rec = self._step(t, dt, P, V, steer=ahead, observing=obs, others=others, others_steer=others_ahead,
-                             planner=self._controller(tuple(mb.index for mb in members)))
+                             planner=ctrl)
         except Exception as e:
             self._hold_all(f"controller fault: {e!r}")
             self.event("controller_fault", error=repr(e))
@@ -516,7 +517,8 @@ class MissionManager:
             self.event("tick_overrun", compute_s=compute)
             return None
         streamed = [k for k, mb in enumerate(members) if mb.flies is Role.OFFBOARD]    # not missions flown
-        self.steering.send([members[k] for k in streamed], rec.cmd.u[streamed], dt)
+        self.steering.send([members[k] for k in streamed], rec.cmd.u[streamed], dt,
+                           correct=ctrl.plan is None or ctrl.plan.done())
         z = np.full(len(self.fleet), np.nan)
         index = [mb.index for mb in members]
         z[index] = [mb.z for mb in members]

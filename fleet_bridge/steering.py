@@ -2,7 +2,13 @@
 
 Trajectory setpoints carry each vehicle's reference forward by its velocity, so the reference only ever goes
 where the safety filter sent it, kept within ``leash`` of where the vehicle will be; the autopilot's position
-loop closes the lag and holds z_c itself. Velocity setpoints hold z_c with a vertical P-loop on the height.
+loop closes the lag and holds z_c itself. Velocity setpoints hold z_c with a vertical P-loop on the height;
+to an autopilot whose velocity loop lags (PX4) and off a lane plan, they are what its loop turns into the
+filtered velocity (mission.vehicle.response.VelocityInverse, flight.velocity_correction), so the vehicle flies
+it and stops where the filter brakes it. On a plan's lanes they stay as the planner predicted them (the lag
+model, within 2 % on PX4 SIH): the follower closes the track itself, and with the lag the planner keeps choosing
+the lanes PX4 flies best (a planner without the lag chose the orchard's missions on 2.22 m lanes, 235 s to
+10 % of J0 emulated, against 2.5 m and 218 s).
 """
 from __future__ import annotations
 
@@ -12,10 +18,13 @@ import numpy as np
 
 from mission.config import FlightConfig
 from mission.frames import FieldFrame, geodetic_to_enu
+from mission.vehicle.response import VelocityInverse
 
 from .crew import Member
 from .link import Target, clock
 
+RESTART_S = 0.5          # s without a velocity setpoint sent: PX4's velocity loop is followed afresh
+SENT_CAP = 2.0           # a corrected velocity setpoint is at most this many times u_max
 POSITION_GAIN = 1.0      # 1/s: the autopilot's position loop on a trajectory setpoint (PX4 MPC_XY_P 0.95, the
                          # emulator 1.0; the larger bounds the speed for both)
 
@@ -24,14 +33,17 @@ class Steering:
     def __init__(self, frame: FieldFrame, settings: FlightConfig, z_c: float, u_max: float):
         self.frame, self.s, self.z_c, self.u_max = frame, settings, z_c, u_max
 
-    def send(self, members: list[Member], u: np.ndarray, dt: float) -> None:
-        """Each member's filtered field-frame velocity ``u`` (a row each), for a tick of ``dt``."""
+    def send(self, members: list[Member], u: np.ndarray, dt: float, correct: bool = False) -> None:
+        """Each member's filtered field-frame velocity ``u`` (a row each), for a tick of ``dt``; ``correct``:
+        velocity setpoints through PX4's velocity loop inverted (off a lane plan: see the module's docstring)."""
         ne = self.frame.velocity_to_ned(u)
         for mb, uf, (vn, ve) in zip(members, u, ne):
             local = self._local(mb)
             if local is None:
                 vd = -float(np.clip(self.s.z_gain * (self.z_c - mb.st.height), -self.s.vz_max, self.s.vz_max))
-                mb.link.set_velocity(vn, ve, vd)
+                if self._corrects(mb):
+                    vn, ve = self.frame.velocity_to_ned(self._corrected(mb, uf, dt, correct)[None, :])[0]
+                mb.link.set_velocity(float(vn), float(ve), vd)
                 continue
             # where the vehicle is now: its report carried on over the report's age
             anchor = mb.p + mb.v * max(0.0, clock() - mb.st.position_wall)
@@ -41,6 +53,7 @@ class Steering:
     def stop(self, mb: Member) -> None:
         """Brake to a stop: at the point where braking at brake_decel ends (trajectory), or zero velocity."""
         local = self._local(mb)
+        mb.velocity_loop = None          # a stop is one setpoint, held: what follows starts afresh
         if local is None:
             mb.link.set_velocity(0.0, 0.0, 0.0)
             return
@@ -48,6 +61,19 @@ class Steering:
         speed = float(np.hypot(*mb.v))
         mb.ref = mb.p + mb.v * speed / (2.0 * self.s.brake_decel)
         mb.link.set_target(Target((0.0, 0.0, 0.0), local(mb.ref)))
+
+    def _corrects(self, mb: Member) -> bool:
+        return self.s.velocity_correction and mb.st.family.velocity_lags
+
+    def _corrected(self, mb: Member, u: np.ndarray, dt: float, invert: bool) -> np.ndarray:
+        """The velocity setpoint for ``u``, through the vehicle's velocity loop inverted (``invert``) or as it is,
+        its integral followed either way; followed afresh when the bridge has not streamed velocities to it for a
+        while (a mission flown, a stop held: position-controlled modes close their own error)."""
+        now = clock()
+        if mb.velocity_loop is None or now - mb.sent_wall > RESTART_S:
+            mb.velocity_loop = VelocityInverse()
+        mb.sent_wall = now
+        return mb.velocity_loop.correct(u, mb.v, dt, SENT_CAP * self.u_max, invert)
 
     def _lead(self, lead: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The reference's lead on the vehicle, cut to ``leash`` and so that the autopilot's velocity setpoint

@@ -188,6 +188,11 @@ class FlightConfig(_Model):
     # z_c) with the QP's velocity fed forward, the autopilot's position loop holding z and closing the lag.
     # velocity is the default by measurement on PX4 SIH (README: the orchard 254 against 263 s to 10 % of J0)
     setpoint: Literal["trajectory", "velocity"] = "velocity"
+    # off a lane plan, velocity setpoints through the autopilot's velocity loop inverted where it lags (PX4:
+    # fleet_bridge.steering): the vehicle flies the filtered velocity and stops where the filter brakes it. Off
+    # by default until two things it brings are solved (README): 0.6-0.7 m past the flight box at 5 m/s, and
+    # one flight of a silent vehicle's obstacle entered 1.02 m (0.2 m in others; 0.9 m without)
+    velocity_correction: bool = False
     leash: float = Field(1.0, gt=0)                      # m a trajectory reference may lead the vehicle's position
     z_gain: float = Field(1.0, gt=0)                     # 1/s, the velocity mode's vertical loop on the height
     vz_max: float = Field(1.0, gt=0)                     # m/s

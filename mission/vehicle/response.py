@@ -108,6 +108,34 @@ class OffboardResponse:
         return v
 
 
+class VelocityInverse:
+    """PX4's velocity loop inverted, for one vehicle's velocity-only setpoints: PX4 (SIH, measured) reaches
+    VEL_FF of a velocity setpoint at once and closes the rest with an integral over VEL_TI, the same slowly
+    when told to stop, so a vehicle the safety filter brakes runs on for seconds. The integral is followed as
+    PX4 keeps it (the setpoint sent less the velocity reported, over VEL_TI), and the setpoint sent is the one
+    PX4's loop turns into the wanted velocity: (u - integral) / VEL_FF. (A disturbance observer that took the
+    shortfall as independent of the setpoint kept pushing a vehicle on for a second after the filter stopped
+    it at the box's edge: the shortfall falls with the setpoint at once.)"""
+
+    def __init__(self) -> None:
+        self.integral = np.zeros(2)
+        self.sent = np.zeros(2)
+
+    def correct(self, u: np.ndarray, v: np.ndarray, dt: float, cap: float, invert: bool = True) -> np.ndarray:
+        """The setpoint to send for a wanted ``u`` with the vehicle reporting ``v``, a tick of ``dt`` after the
+        last; its length at most ``cap``. ``invert`` False: ``u`` as it is, the integral still followed (a lane
+        plan's 200 s wind it up, and the vehicle runs on with it after)."""
+        self.integral += (self.sent - np.asarray(v, dtype=float)) * (dt / VEL_TI)
+        sent = np.array(u, dtype=float)
+        if invert:
+            sent = (sent - self.integral) / VEL_FF
+            speed = float(np.hypot(*sent))
+            if speed > cap:
+                sent = sent * (cap / speed)
+        self.sent = sent
+        return sent
+
+
 class Lanes(NamedTuple):
     """A lane plan as the follower reads it: waypoints (N, W, 2), padded, and each path's length (N,)."""
 
