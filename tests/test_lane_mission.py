@@ -49,10 +49,11 @@ async def test_lanes_flown_as_the_autopilots_missions(tmp_path):
 
 
 async def _fly_paths(tmp_path, paths: list[np.ndarray], seconds: float, faults: dict | None = None,
-                     execution: str = "mission") -> dict:
-    """The small orchard flown with these lanes as a plan file, each vehicle's as its mission (or in offboard)."""
+                     execution: str = "mission", **flight) -> dict:
+    """The small orchard flown with these lanes as a plan file, each vehicle's as its mission (or in offboard);
+    ``flight``: settings other than the default."""
     m = mission(plan={"planner": "auto", "execution": execution})
-    settings = FlightConfig(end_fraction=0.0, time_limit=seconds, setpoint="velocity")
+    settings = FlightConfig(end_fraction=0.0, time_limit=seconds, setpoint="velocity", **flight)
     planfile.write(tmp_path / "plan.json", Choice("crafted", LanePlan("lanes", 2.5, paths, "hold"), None, [], 0.0),
                    scenario_for(m), settings)
     async with MemoryFleet(homes=start_homes(m)) as mem:
@@ -141,6 +142,24 @@ async def test_a_vehicle_carried_past_the_box_at_its_lanes_end_is_steered_back(t
     paths = [np.array(lanes).reshape(-1, 2)[:-1], np.array([[12.0, 28.0], [12.0, 0.0]]),
              np.array([[24.0, 4.0], [24.0, 28.0], [26.0, 28.0], [26.0, 4.0]])]
     _assert_carried_out_and_back(tmp_path, await _fly_paths(tmp_path, paths, 70.0, execution="offboard"))
+
+
+@pytest.mark.looptime
+async def test_a_surveys_hold_through_px4s_velocity_loop_inverted_stops_a_vehicle_in_its_braking(tmp_path):
+    """The survey's end of the test above with flight.velocity_correction: the hold is sent through PX4's
+    velocity loop inverted, the integral its lane wound up taken off: vehicle 2 stops 2.8 m past its lane's end
+    (braking from the follower's speed there), where without it ran on 5.2 m, to the flight box's edge."""
+    paths = [np.array([[4.0, 8.0]]), np.array([[12.0, 28.0], [12.0, 0.0]]), np.array([[20.0, 8.0]])]
+    runs = {}
+    for corrected in (False, True):
+        out = tmp_path / str(corrected)
+        out.mkdir()
+        s = await _fly_paths(out, paths, 40.0, execution="offboard", velocity_correction=corrected)
+        assert s["outcome"] == "completed"
+        _, a = read_ts(out / "run")
+        runs[corrected] = a[:, 4 + 4]
+    stopped, ran_on = runs[True].min(), runs[False].min()
+    assert stopped > -3.5 and ran_on < stopped - 2.0, (ran_on, stopped)
 
 
 def _assert_carried_out_and_back(tmp_path, s: dict) -> None:
