@@ -144,24 +144,6 @@ async def test_a_vehicle_carried_past_the_box_at_its_lanes_end_is_steered_back(t
     _assert_carried_out_and_back(tmp_path, await _fly_paths(tmp_path, paths, 70.0, execution="offboard"))
 
 
-@pytest.mark.looptime
-async def test_a_surveys_hold_through_px4s_velocity_loop_inverted_stops_a_vehicle_in_its_braking(tmp_path):
-    """The survey's end of the test above with flight.velocity_correction: the hold is sent through PX4's
-    velocity loop inverted, the integral its lane wound up taken off: vehicle 2 stops 2.8 m past its lane's end
-    (braking from the follower's speed there), where without it ran on 5.2 m, to the flight box's edge."""
-    paths = [np.array([[4.0, 8.0]]), np.array([[12.0, 28.0], [12.0, 0.0]]), np.array([[20.0, 8.0]])]
-    runs = {}
-    for corrected in (False, True):
-        out = tmp_path / str(corrected)
-        out.mkdir()
-        s = await _fly_paths(out, paths, 40.0, execution="offboard", velocity_correction=corrected)
-        assert s["outcome"] == "completed"
-        _, a = read_ts(out / "run")
-        runs[corrected] = a[:, 4 + 4]
-    stopped, ran_on = runs[True].min(), runs[False].min()
-    assert stopped > -3.5 and ran_on < stopped - 2.0, (ran_on, stopped)
-
-
 def _assert_carried_out_and_back(tmp_path, s: dict) -> None:
     """Vehicle 2 went on past its last waypoint (the field's edge, y = 0), at most a metre out of the flight
     box, not on to the geofence, and ended back on the box's edge, held there."""
@@ -173,11 +155,31 @@ def _assert_carried_out_and_back(tmp_path, s: dict) -> None:
     assert s["outcome"] == "completed"
 
 
+# a survey's end: vehicle 2's last lane ends at the field's edge at 5 m/s, heading out; the others hover
+SURVEY_END = [np.array([[4.0, 8.0]]), np.array([[12.0, 28.0], [12.0, 0.0]]), np.array([[20.0, 8.0]])]
+
+
 @pytest.mark.looptime
 async def test_a_surveys_hold_keeps_a_vehicle_carried_on_past_its_end_in_the_box(tmp_path):
     """Velocity setpoints, offboard: the survey's lanes end (vehicle 2's last, at the field's edge at 5 m/s,
     heading out) and the fleet holds. The hold goes through the safety filter as the plan did: vehicle 2,
     carried on by PX4's velocity loop with 0 commanded, is steered back at the flight box's edge (a hold of 0
     for every vehicle, unfiltered, let it run on over 2 m out of the box in 40 s)."""
-    paths = [np.array([[4.0, 8.0]]), np.array([[12.0, 28.0], [12.0, 0.0]]), np.array([[20.0, 8.0]])]
-    _assert_carried_out_and_back(tmp_path, await _fly_paths(tmp_path, paths, 40.0, execution="offboard"))
+    _assert_carried_out_and_back(tmp_path, await _fly_paths(tmp_path, SURVEY_END, 40.0, execution="offboard"))
+
+
+@pytest.mark.looptime
+async def test_a_surveys_hold_through_px4s_velocity_loop_inverted_stops_a_vehicle_in_its_braking(tmp_path):
+    """The survey's end of the test above with flight.velocity_correction: the hold is sent through PX4's
+    velocity loop inverted, the integral its lane wound up taken off: vehicle 2 stops 2.8 m past its lane's end
+    (braking from the follower's speed there), where without it ran on 5.2 m, to the flight box's edge."""
+    runs = {}
+    for corrected in (False, True):
+        out = tmp_path / str(corrected)
+        out.mkdir()
+        s = await _fly_paths(out, SURVEY_END, 40.0, execution="offboard", velocity_correction=corrected)
+        assert s["outcome"] == "completed"
+        _, a = read_ts(out / "run")
+        runs[corrected] = a[:, 4 + 4]
+    stopped, ran_on = runs[True].min(), runs[False].min()
+    assert stopped > -3.5 and ran_on < stopped - 2.0, (ran_on, stopped)
