@@ -127,8 +127,7 @@ async def test_a_failsafe_the_bridges_own_stall_caused_is_blamed_on_the_bridge(t
                settings=FlightConfig(end_fraction=0.1, time_limit=60),
                on_manager=lambda mgr: tasks.append(asyncio.create_task(block(mgr))))
     await tasks[0]
-    fs = [json.loads(line) for line in (tmp_path / "events.jsonl").read_text().splitlines()]
-    fs = [e for e in fs if e["event"] == "autopilot_failsafe"]
+    fs = [e for e in events(tmp_path) if e["event"] == "autopilot_failsafe"]
     assert sorted(e["vehicle"] for e in fs) == [1, 2, 3]
     assert all(e["bridge_stall"] and "bridge stall of 3." in e["detail"] for e in fs), fs
 
