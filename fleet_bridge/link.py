@@ -87,6 +87,7 @@ class VehicleState:
     local_ned: tuple[float, float, float] | None = None    # LOCAL_POSITION_NED x, y, z (the estimator's frame)
     home_local: tuple[float, float, float] | None = None   # HOME_POSITION x, y, z in that frame
     z_resets: float = 0.0             # m: the local z's reset steps since (taken out of the height)
+    flew: bool = False                # airborne since it armed: home's altitude stays latched until it disarms
     _local_t: float = 0.0             # vehicle time of the last LOCAL_POSITION_NED
     vel_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
     position_wall: float = 0.0        # loop time it arrived
@@ -188,10 +189,12 @@ class VehicleState:
             self.heartbeat_wall = now
             self.autopilot = f["autopilot"]
             self.armed = bool(f["base_mode"] & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+            self.flew = self.flew and self.armed
             cm = f["custom_mode"]
             self.mode = self.family.mode_name(cm)
         elif name == "EXTENDED_SYS_STATE":
             self.landed_state = f["landed_state"]
+            self.flew = self.flew or self.airborne
         elif name == "SYS_STATUS":
             self.sensors_healthy = f["onboard_control_sensors_health"]
             self.sensors_present = f["onboard_control_sensors_present"]
@@ -216,10 +219,12 @@ class VehicleState:
     def _home(self, f: dict) -> None:
         home = (f["latitude"] * 1e-7, f["longitude"] * 1e-7, f["altitude"] / 1000.0)
         local = (f["x"], f["y"], f["z"])
-        if self.home is not None and self.home_local is not None and self.airborne:
-            # in the air home's altitude stays that of the ground the vehicle took off from: PX4 moves it for
-            # 120 s after take-off (HomePosition's altitude correction, COM_HOME_EN: on SIH by up to 1.9 m every
-            # 2 s), and a height against it had the altitude loop chase the jumps
+        if self.home is not None and self.home_local is not None and (self.airborne or self.flew):
+            # from take-off to disarming home's altitude stays that of the ground the vehicle took off from.
+            # PX4 moves it for 120 s after take-off (HomePosition's altitude correction, COM_HOME_EN: on SIH by
+            # up to 1.9 m every 2 s), and a height against it had the altitude loop chase the jumps. Landed, it
+            # goes on (heights of -0.6..+0.8 m read before disarming, PX4 SIH); disarmed, PX4 sets home where
+            # the vehicle landed
             home = (home[0], home[1], self.home[2])
             local = (local[0], local[1], self.home_local[2])
         self.home, self.home_local = home, local

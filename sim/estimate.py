@@ -37,7 +37,7 @@ class Estimate:
         self._height = LowPassedOU(self.HEIGHT_TAU_S, (1,))
         self._horizontal = LowPassedOU(WANDER_TAU_S, (2,))
         self.global_offset = 0.0  # m the reported global altitude is above the reported local height
-        self.home_shift = 0.0     # m PX4 has moved home's altitude up since the vehicle armed
+        self.home_shift = 0.0     # m PX4 has moved home's altitude up since it set home
         self._home_due = 0.0      # s after take-off of its next correction
 
     @property
@@ -66,6 +66,6 @@ class Estimate:
                 self.home_shift = float(np.clip(self.HOME_SHIFT_MEAN + self.HOME_SHIFT_STD * self.rng.standard_normal(),
                                                 -self.HOME_SHIFT_MAX, self.HOME_SHIFT_MAX))
 
-    def armed(self) -> None:
-        """PX4 sets home where the vehicle arms: the corrections start from there."""
+    def home_set(self) -> None:
+        """PX4 set home afresh (where the vehicle arms, or where it landed): the corrections start from there."""
         self.home_shift = 0.0

@@ -155,10 +155,11 @@ def message(v: Vehicle, home: tuple[float, float, float], msg_id: int) -> tuple[
     if msg_id == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
         return "EXTENDED_SYS_STATE", {"vtol_state": mav.MAV_VTOL_STATE_UNDEFINED, "landed_state": v.landed_state}
     if msg_id == mav.MAVLINK_MSG_ID_HOME_POSITION:
-        lat, lon, alt = home
+        n, e, d = map(float, v.home_ned)
         shift = v.estimate.home_shift              # PX4's correction of home's altitude after take-off
-        return "HOME_POSITION", {"latitude": int(lat * 1e7), "longitude": int(lon * 1e7),
-                                 "altitude": int(round((alt + shift) * 1000)), "x": 0.0, "y": 0.0, "z": -shift,
+        lat, lon, alt = enu_to_geodetic(e, n, -d + shift, home)
+        return "HOME_POSITION", {"latitude": int(round(lat * 1e7)), "longitude": int(round(lon * 1e7)),
+                                 "altitude": int(round(alt * 1000)), "x": n, "y": e, "z": d - shift,
                                  "q": [1.0, 0.0, 0.0, 0.0], "approach_x": 0.0, "approach_y": 0.0, "approach_z": 0.0,
                                  "time_usec": int(v.t * 1e6)}
     if msg_id == mav.MAVLINK_MSG_ID_BATTERY_STATUS:

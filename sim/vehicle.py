@@ -76,7 +76,8 @@ class Vehicle:
         if params:
             self.params.update(params)
         self.t = 0.0
-        self.pos = np.zeros(3)        # NED from home
+        self.pos = np.zeros(3)        # NED from where it started
+        self.home_ned = np.zeros(3)   # where PX4 holds home in that frame (its estimate where it was set)
         self.vel = np.zeros(3)
         self.yaw = 0.0
         self.armed = False
@@ -188,9 +189,20 @@ class Vehicle:
         self.armed = True
         self._armed_at = self.t
         self._flew = False
-        self.estimate.armed()
+        self._set_home()
         self.note("armed")
         self.say(INFO, "Armed by external command")
+
+    def _set_home(self) -> None:
+        """PX4 sets home where its estimate puts the vehicle (commander's HomePosition::setHomePosition)."""
+        self.home_ned = np.array([*self.estimated[:2], -self.reported_altitude])
+        self.estimate.home_set()
+
+    def _home_moved(self) -> bool:
+        """Landed and disarmed, PX4 sets home again once the vehicle is more than 1 m across or 1.5 m up or
+        down from it (HomePosition's kMinHomePositionChangeEPH/EPV; PX4 SIH set it 25 m away at disarming)."""
+        here = np.array([*self.estimated[:2], -self.reported_altitude])
+        return bool(np.hypot(*(here[:2] - self.home_ned[:2])) > 1.0 or abs(here[2] - self.home_ned[2]) > 1.5)
 
     def disarm(self, force: bool = False, why: str = "external command") -> None:
         if not self.landed and not force:
@@ -304,6 +316,8 @@ class Vehicle:
         self._respond(target, dt)
         self.pos += self.vel * dt
         self._ground(dt)
+        if self.landed and not self.armed and self._home_moved():
+            self._set_home()
         self.estimate.step(dt, 0.0 if self.landed else math.hypot(self.vel[0], self.vel[1]),
                            None if self.landed else self.t - self._airborne_t)
         self._check_fence()
@@ -383,7 +397,7 @@ class Vehicle:
         """PX4's RTL: within RTL_MIN_DIST of home it returns at the altitude it has, else at RTL_RETURN_ALT or
         higher (measured on PX4 SIH from a 2.5 m hover: "start return at 491 m (4 m above destination)")."""
         P = self.params
-        if float(np.hypot(*self.estimated[:2])) < P["RTL_MIN_DIST"]:
+        if float(np.hypot(*(self.estimated[:2] - self.home_ned[:2]))) < P["RTL_MIN_DIST"]:
             return self.altitude
         return max(P["RTL_RETURN_ALT"], self.altitude)
 
@@ -403,14 +417,14 @@ class Vehicle:
                 self.hold_point = self.estimated
             return v
         if self._rtl_phase == 1:                  # fly home at cruise speed
-            d = -self.estimated[:2]
+            d = self.home_ned[:2] - self.estimated[:2]
             dist = float(np.hypot(*d))
             v = np.zeros(3)
             v[:2] = d / max(dist, 1e-9) * min(P["MPC_XY_CRUISE"], POS_GAIN * dist)
             v[2] = POS_GAIN * (self.hold_point[2] - self.pos[2])
             if dist < 0.5:
                 self._rtl_phase = 2
-                self.hold_point = np.array([0.0, 0.0, self.pos[2]])
+                self.hold_point = np.array([*self.home_ned[:2], self.pos[2]])
                 self.say(INFO, "RTL: land at destination")
             return v
         v = self._hold(self.hold_point)           # descend and land

@@ -67,25 +67,46 @@ def test_the_emulator_reports_a_smooth_local_height_and_a_jumpy_relative_alt():
     assert np.mean(np.abs(np.diff(rel)) > 0.5) > 0.01
 
 
-def _home(z: float, alt_mm: int) -> dict:
-    return {"latitude": 445_905_605, "longitude": 74_917_301, "altitude": alt_mm, "x": 0.0, "y": 0.0, "z": z}
+def _home(z: float, alt_mm: int, x: float = 0.0, y: float = 0.0) -> dict:
+    return {"latitude": 445_905_605, "longitude": 74_917_301, "altitude": alt_mm, "x": x, "y": y, "z": z}
 
 
-def test_in_the_air_home_keeps_the_altitude_of_the_ground_it_took_off_from():
-    """PX4 moves home's altitude (HOME_POSITION altitude and z together) for 120 s after take-off: the height
-    stays against the ground the vehicle took off from; landed, home is taken as PX4 sets it again."""
+def _heartbeat(armed: bool) -> dict:
+    return {"autopilot": 12, "base_mode": 129 if armed else 1, "custom_mode": 0}
+
+
+def _at(z: float) -> dict:
+    return {"time_boot_ms": 1000, "x": 0.0, "y": 0.0, "z": z, "vx": 0, "vy": 0, "vz": 0}
+
+
+def test_from_take_off_to_disarming_home_keeps_the_altitude_of_the_ground_it_took_off_from():
+    """What PX4 SIH sent (2026-12-24, one vehicle flown 25 m and landed; HOME_POSITION at 4 Hz): home set at
+    arming (z -0.50), then moved by PX4's altitude correction in the air and on the ground again (z -1.33 to
+    +0.79 while the local z stood at -0.3), and set where it landed at disarming, just before the disarmed
+    heartbeat. The height stays against the take-off ground until the vehicle disarms (it read 0.75 m on the
+    ground before), then home is PX4's again."""
     st = VehicleState(1)
+    feed(st, "HEARTBEAT", _heartbeat(True))
     feed(st, "EXTENDED_SYS_STATE", {"vtol_state": 0, "landed_state": 1})
-    feed(st, "HOME_POSITION", _home(-0.17, 300_000))
-    feed(st, "LOCAL_POSITION_NED", {"time_boot_ms": 1000, "x": 0.0, "y": 0.0, "z": -10.17, "vx": 0, "vy": 0,
-                                    "vz": 0})
+    feed(st, "HOME_POSITION", _home(-0.50, 147))               # set at arming, where it stands
+    feed(st, "LOCAL_POSITION_NED", _at(-10.50))
     assert abs(st.height - 10.0) < 1e-9
     feed(st, "EXTENDED_SYS_STATE", {"vtol_state": 0, "landed_state": 2})
-    feed(st, "HOME_POSITION", _home(-1.03, 300_860))           # PX4's correction: home 0.86 m higher
-    assert abs(st.height - 10.0) < 1e-9 and st.home is not None and st.home[2] == 300.0
+    feed(st, "HOME_POSITION", _home(0.79, -1135))              # PX4's correction: home 1.29 m lower
+    assert abs(st.height - 10.0) < 1e-9 and st.home is not None and st.home[2] == 0.147
     feed(st, "EXTENDED_SYS_STATE", {"vtol_state": 0, "landed_state": 1})
-    feed(st, "HOME_POSITION", _home(-0.40, 300_230))
-    assert abs(st.height - 9.77) < 1e-9 and st.home[2] == 300.23
+    feed(st, "LOCAL_POSITION_NED", _at(-0.34))                 # down, still armed, and PX4 goes on moving home
+    feed(st, "HOME_POSITION", _home(0.40, -743))
+    assert abs(st.height + 0.16) < 1e-9
+    feed(st, "HOME_POSITION", _home(-0.25, -96, x=25.44, y=-0.71))     # home set where it landed ...
+    assert abs(st.height + 0.16) < 1e-9 and st.home_local == (25.44, -0.71, -0.50)
+    feed(st, "HEARTBEAT", _heartbeat(False))                  # ... then the disarmed heartbeat
+    assert abs(st.height + 0.16) < 1e-9
+    feed(st, "HOME_POSITION", _home(-1.33, 978, x=25.44, y=-0.71))     # disarmed: home is PX4's
+    assert abs(st.height + 0.99) < 1e-9 and st.home[2] == 0.978
+    feed(st, "HEARTBEAT", _heartbeat(True))                   # armed again: PX4 sets home where it arms
+    feed(st, "HOME_POSITION", _home(-0.34, 140, x=25.44, y=-0.71))
+    assert abs(st.height) < 1e-9 and st.home[2] == 0.140
 
 
 def test_the_emulated_px4_corrects_home_altitude_for_two_minutes_after_take_off():
@@ -106,8 +127,38 @@ def test_the_emulated_px4_corrects_home_altitude_for_two_minutes_after_take_off(
     steps = np.flatnonzero(np.abs(np.diff(early[:, 1])) > 1e-9)
     assert len(steps) > 30 and np.ptp(early[:, 1]) > 1.0         # dozens of corrections, a metre apart
     assert np.ptp(late[:, 1]) == 0.0                             # then none
-    v.estimate.armed()
+    v.estimate.home_set()
     assert message(v, HOME, 242)[1]["z"] == 0.0
+
+
+def _landed_height(v: Vehicle) -> float:
+    return message(v, HOME, 242)[1]["z"] - message(v, HOME, 32)[1]["z"]
+
+
+def test_the_emulated_px4_sets_home_where_it_lands_at_disarming():
+    """As PX4 SIH did 25 m from where it took off: landed and disarmed, home is set where the vehicle stands
+    (HOME_POSITION's position, z and altitude) and PX4's altitude correction starts from there; a vehicle
+    back within 1 m of home keeps it."""
+    for away, moved in ((25.0, True), (0.6, False)):
+        v = Vehicle(2)
+        v.arm(force=True)
+        v.takeoff(10.0)
+        for _ in range(40 * 50):                   # 40 s: up, and PX4's corrections move home meanwhile
+            v.step(0.02)
+        v.pos[:2] = v.hold_point[:2] = (away, 0.0)
+        v.land()
+        while v.armed:
+            v.step(0.02)
+            assert v.t < 120.0
+        v.step(0.02)
+        h = message(v, HOME, 242)[1]
+        if moved:
+            assert abs(h["x"] - away) < 0.5 and abs(_landed_height(v)) < 0.05
+            assert abs((h["latitude"] * 1e-7 - HOME[0]) * 111_132 - away) < 0.6
+            assert abs(h["altitude"] / 1000.0 - HOME[2] + h["z"]) < 0.01
+        else:
+            assert h["x"] == 0.0 and h["latitude"] == round(HOME[0] * 1e7)
+            assert abs(_landed_height(v) + v.estimate.home_shift) < 0.05
 
 
 @pytest.mark.looptime
