@@ -3,6 +3,7 @@ conformance session (tests/conformance.py) against PX4 and the emulator.
 
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py            # the three-way mission (about 2 min)
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py setpoints  # the probe mission per setpoint mode
+    FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py setpoints --runs 5 --mode trajectory  # their spread
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py orchard [velocity|trajectory|mission]  # (25 min)
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py conformance
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py soak --runs 20   # 20 small missions per backend
@@ -112,15 +113,45 @@ async def orchard(package: str, modes: tuple[str, ...] = ("trajectory", "velocit
     return await per_mode(package, m, m.flight.model_copy(update={"end_fraction": 0.0}), 2.0, orchard_row, modes)
 
 
-async def setpoint_modes(package: str) -> list[dict]:
-    """The probe mission with each setpoint mode, on the emulator (real time) and on PX4 SITL."""
+async def setpoint_modes(package: str, runs: int = 1, modes: tuple[str, ...] = ("trajectory", "velocity")
+                         ) -> list[dict]:
+    """The probe mission with each setpoint mode, on the emulator (real time) and on PX4 SITL, ``runs`` times
+    each; with more than one run, a row per mode and autopilot with the spread of J(40) (AACC on PX4 is
+    chaotic: one flight of the same code gave J(40) 0.056, another 0.149)."""
     m = load_mission(preset="ifac2022", overrides=FIELD)
-    return await per_mode(package, m, FlightConfig(end_fraction=0.0, time_limit=SECONDS), 1.0, summary_row)
+    rows = []
+    for k in range(runs):
+        rows += [{"flight": k + 1, **r} for r in await per_mode(
+            package, m, FlightConfig(end_fraction=0.0, time_limit=SECONDS), 1.0, summary_row, modes,
+            f"flight{k + 1}" if runs > 1 else "")]
+    if runs > 1:
+        rows += spread(rows)
+    return rows
+
+
+def spread(rows: list[dict]) -> list[dict]:
+    """Per setpoint mode: J(40) and the closest approach over the flights of each autopilot, and the emulator's
+    median J(40) against PX4's (the issue's goal: within 10 %)."""
+    out = []
+    for mode in dict.fromkeys(r["setpoint"] for r in rows):
+        per = {}
+        for who in ("emulator", "PX4"):
+            mine = [r for r in rows if r["setpoint"] == mode and r["run"].startswith(who) and "J_40s" in r]
+            j = np.array([r["J_40s"] for r in mine])
+            per[who] = {"flights": len(mine), "J_40s": [float(x) for x in j],
+                        "J_40s_median": float(np.median(j)) if j.size else None,
+                        "J_40s_range": [float(j.min()), float(j.max())] if j.size else None,
+                        "min_separation_m": min((r["min_separation_m"] for r in mine), default=None)}
+        e, p = per["emulator"]["J_40s_median"], per["PX4"]["J_40s_median"]
+        out.append({"setpoint": mode, "spread": per,
+                    "emulator_median_vs_px4": None if not e or not p else round(e / p - 1.0, 3)})
+    return out
 
 
 async def per_mode(package: str, m, flight: FlightConfig, speed: float, row,
-                   modes: tuple[str, ...] = ("trajectory", "velocity")) -> list[dict]:
-    """The mission with each setpoint mode, on the emulator at ``speed`` and on 3 PX4 SITL vehicles."""
+                   modes: tuple[str, ...] = ("trajectory", "velocity"), sub: str = "") -> list[dict]:
+    """The mission with each setpoint mode, on the emulator at ``speed`` and on 3 PX4 SITL vehicles (their run
+    directories under ``sub``, if given)."""
     rows = []
     keep = os.environ.get("FLEET_BRIDGE_BENCH_KEEP")      # a directory: the run directories are kept there
     with tempfile.TemporaryDirectory() as scratch:
@@ -131,7 +162,7 @@ async def per_mode(package: str, m, flight: FlightConfig, speed: float, row,
                 if mode == "mission" else m
             backend = "pymavlink" if mode == "mission" else "mavsdk"
             fs = flight.model_copy(update={"setpoint": "velocity" if mode == "mission" else mode})
-            out = Path(tmp) / mode
+            out = Path(tmp) / sub / mode
             await demo(3, out / "emu", backend, free_udp_base(3), speed_factor=speed, mission=mm, settings=fs)
             rows.append({"setpoint": mode, **row(f"emulator ({backend}, {speed:g}x)", out / "emu")})
             await demo_px4(3, out / "px4", package, backend, mission=mm, settings=fs)
@@ -255,14 +286,19 @@ if __name__ == "__main__":
     package = os.environ.get("FLEET_BRIDGE_PX4_SITL")
     if not package:
         sys.exit("set FLEET_BRIDGE_PX4_SITL to a PX4 SITL tree or its .tar.gz")
-    if sys.argv[1:2] in (["soak"], ["fence"]):
+    if sys.argv[1:2] in (["soak"], ["fence"]) or (sys.argv[1:2] == ["setpoints"] and len(sys.argv) > 2):
         ap = argparse.ArgumentParser(prog=f"px4.py {sys.argv[1]}")
-        ap.add_argument("--runs", type=int, default=20 if sys.argv[1] == "soak" else 8)
+        ap.add_argument("--runs", type=int, default={"soak": 20, "fence": 8}.get(sys.argv[1], 1))
         ap.add_argument("--backend", choices=("mavsdk", "pymavlink"), action="append")
+        ap.add_argument("--mode", choices=("trajectory", "velocity"), action="append", help="setpoints: the modes")
         a = ap.parse_args(sys.argv[2:])
         with stdout_to_stderr():
-            out = asyncio.run(soak(package, a.runs, a.backend or ["mavsdk", "pymavlink"]) if sys.argv[1] == "soak"
-                              else fence_spread(package, a.runs))
+            if sys.argv[1] == "setpoints":
+                out = [{"bench": "px4-setpoints", **row} for row in asyncio.run(setpoint_modes(
+                    package, a.runs, tuple(a.mode or ("trajectory", "velocity"))))]
+            else:
+                out = asyncio.run(soak(package, a.runs, a.backend or ["mavsdk", "pymavlink"]) if sys.argv[1] == "soak"
+                                  else fence_spread(package, a.runs))
         for row in out:
             print(json.dumps(row), flush=True)
         sys.exit(0)
