@@ -112,4 +112,5 @@ async def _landed(crew: Crew, flying: list[Member], home_modes: tuple[Role, ...]
     for mb in flying:       # armed, and stopped reporting on its way down: lost (what is still watched and
         if mb.life.phase is Phase.LANDING and mb not in watched:     # armed stays landing: not seen down)
             mb.life.to(Phase.LOST, "silent while landing")
-    crew.event("landed", vehicles={mb.sysid: {"armed": mb.st.armed, "alt": round(mb.st.height, 2)} for mb in flying})
+    crew.event("landed", vehicles={mb.sysid: {"armed": mb.st.armed, "alt": round(
+        mb.st.height if mb.st.landed_height is None else mb.st.landed_height, 2)} for mb in flying})

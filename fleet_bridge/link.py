@@ -88,6 +88,7 @@ class VehicleState:
     home_local: tuple[float, float, float] | None = None   # HOME_POSITION x, y, z in that frame
     z_resets: float = 0.0             # m: the local z's reset steps since (taken out of the height)
     flew: bool = False                # airborne since it armed: home's altitude stays latched until it disarms
+    landed_height: float | None = None    # the height as it disarmed after flying (then PX4 moves home)
     _local_t: float = 0.0             # vehicle time of the last LOCAL_POSITION_NED
     vel_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
     position_wall: float = 0.0        # loop time it arrived
@@ -184,14 +185,7 @@ class VehicleState:
         elif name == "LOCAL_POSITION_NED":
             self._local(f)
         elif name == "HEARTBEAT":
-            if f.get("autopilot") == mav.MAV_AUTOPILOT_INVALID:
-                return
-            self.heartbeat_wall = now
-            self.autopilot = f["autopilot"]
-            self.armed = bool(f["base_mode"] & mav.MAV_MODE_FLAG_SAFETY_ARMED)
-            self.flew = self.flew and self.armed
-            cm = f["custom_mode"]
-            self.mode = self.family.mode_name(cm)
+            self._heartbeat(f, now)
         elif name == "EXTENDED_SYS_STATE":
             self.landed_state = f["landed_state"]
             self.flew = self.flew or self.airborne
@@ -215,6 +209,20 @@ class VehicleState:
             self._photo(name, f)
         elif name in ("MISSION_CURRENT", "MISSION_ITEM_REACHED"):
             self._mission_progress(name, f)
+
+    def _heartbeat(self, f: dict, now: float) -> None:
+        if f.get("autopilot") == mav.MAV_AUTOPILOT_INVALID:     # a ground station's
+            return
+        self.heartbeat_wall = now
+        self.autopilot = f["autopilot"]
+        armed = bool(f["base_mode"] & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+        if self.flew and not armed:
+            self.landed_height = self.height
+        elif armed and not self.armed:
+            self.landed_height = None
+        self.armed = armed
+        self.flew = self.flew and armed
+        self.mode = self.family.mode_name(f["custom_mode"])
 
     def _home(self, f: dict) -> None:
         home = (f["latitude"] * 1e-7, f["longitude"] * 1e-7, f["altitude"] / 1000.0)

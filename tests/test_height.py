@@ -84,7 +84,7 @@ def test_from_take_off_to_disarming_home_keeps_the_altitude_of_the_ground_it_too
     arming (z -0.50), then moved by PX4's altitude correction in the air and on the ground again (z -1.33 to
     +0.79 while the local z stood at -0.3), and set where it landed at disarming, just before the disarmed
     heartbeat. The height stays against the take-off ground until the vehicle disarms (it read 0.75 m on the
-    ground before), then home is PX4's again."""
+    ground before), and is kept as the landed height; then home is PX4's again."""
     st = VehicleState(1)
     feed(st, "HEARTBEAT", _heartbeat(True))
     feed(st, "EXTENDED_SYS_STATE", {"vtol_state": 0, "landed_state": 1})
@@ -100,13 +100,15 @@ def test_from_take_off_to_disarming_home_keeps_the_altitude_of_the_ground_it_too
     assert abs(st.height + 0.16) < 1e-9
     feed(st, "HOME_POSITION", _home(-0.25, -96, x=25.44, y=-0.71))     # home set where it landed ...
     assert abs(st.height + 0.16) < 1e-9 and st.home_local == (25.44, -0.71, -0.50)
+    assert st.landed_height is None
     feed(st, "HEARTBEAT", _heartbeat(False))                  # ... then the disarmed heartbeat
     assert abs(st.height + 0.16) < 1e-9
     feed(st, "HOME_POSITION", _home(-1.33, 978, x=25.44, y=-0.71))     # disarmed: home is PX4's
     assert abs(st.height + 0.99) < 1e-9 and st.home[2] == 0.978
+    assert st.landed_height is not None and abs(st.landed_height + 0.16) < 1e-9     # what it read as it disarmed
     feed(st, "HEARTBEAT", _heartbeat(True))                   # armed again: PX4 sets home where it arms
     feed(st, "HOME_POSITION", _home(-0.34, 140, x=25.44, y=-0.71))
-    assert abs(st.height) < 1e-9 and st.home[2] == 0.140
+    assert abs(st.height) < 1e-9 and st.home[2] == 0.140 and st.landed_height is None
 
 
 def test_the_emulated_px4_corrects_home_altitude_for_two_minutes_after_take_off():
