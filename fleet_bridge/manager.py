@@ -43,6 +43,7 @@ if TYPE_CHECKING:
 __all__ = ["MissionManager", "Outlets", "PreflightError"]
 
 PARAM_TRIES = 3     # reads of one autopilot setting before the preflight reports it unreadable
+REPORT_WAIT_S = 1.0  # s the coverage loop waits for the reference vehicle's next position
 
 
 
@@ -462,16 +463,20 @@ class MissionManager:
                 return
 
     async def _next_report(self) -> float | None:
-        """Wait (at most a second) for the reference vehicle's next position; drop the silent ones.
+        """Wait (at most REPORT_WAIT_S) for the reference vehicle's next position; drop the silent ones.
 
         Returns the coverage time of the reference's last report, or None when no vehicle is left.
         """
         ref = self._reference()
         if ref is None:
             return None
-        await ref.st.next_position(1.0)
+        asked = clock()
+        await ref.st.next_position(REPORT_WAIT_S)
         now = clock()
-        silent = [mb for mb in self.crew.flying() if now - mb.st.position_wall > self.s.silent_after]
+        # a wait that overran by a stall was the bridge's own: the others' reports are still queued, so their
+        # silence is judged on the next report, not now (the loop held 3 s once dropped all three as lost)
+        held = now - asked > REPORT_WAIT_S + self.s.own_stall_s
+        silent = [] if held else [mb for mb in self.crew.flying() if now - mb.st.position_wall > self.s.silent_after]
         for mb in silent:
             self.crew.drop(mb, None, "silent: no position reports")
         # told to land all at once: a lost fleet ends in one command timeout, not one per vehicle in turn
