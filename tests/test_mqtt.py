@@ -115,7 +115,9 @@ async def test_demo_publishes_valid_telemetry(tmp_path, broker):
     msgs, stop = [], asyncio.Event()
     sub = asyncio.create_task(collect(broker.port, msgs, stop))
     await asyncio.sleep(0.3)
-    await demo(3, tmp_path / "run", "pymavlink", free_udp_base(3), speed_factor=3.0, mission=small_mission(),
+    # at 2x: in a loaded full run (3 workers beside PX4 SITL) the first ticks of coverage once took 0.6 s of wall
+    # time, 1.8 s of vehicle time at 3x and past PX4's 1 s offboard-loss timeout: all three took RTL at 1.36 s
+    await demo(3, tmp_path / "run", "pymavlink", free_udp_base(3), speed_factor=2.0, mission=small_mission(),
                settings=FlightConfig(end_fraction=0.5, time_limit=60),
                broker=BrokerSettings("127.0.0.1", broker.port))
     await asyncio.sleep(0.5)
