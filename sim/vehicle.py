@@ -117,9 +117,10 @@ class Vehicle:
 
     @property
     def estimated(self) -> np.ndarray:
-        """Where its estimator puts it (NED from home): what it reports and what its position loops hold, as
-        PX4's do. In height a mission flies the estimate too (``reported_altitude``); the other modes hold
-        the vehicle's own height, the reported one wandering off it."""
+        """Where its estimator puts it (NED from where it started): what it reports and what its position loops
+        hold, as PX4's do. In height a mission and offboard position setpoints fly the estimate too
+        (``reported_altitude``); the other modes hold the vehicle's own height, the reported one wandering
+        off it (not measured on SIH apart from those two)."""
         return np.array([self.pos[0] + self.estimate.north_east[0], self.pos[1] + self.estimate.north_east[1],
                          self.pos[2]])
 
@@ -388,8 +389,10 @@ class Vehicle:
         if m is Mode.OFFBOARD and self.setpoint is not None:
             sp = self.setpoint
             v = np.zeros(3) if sp.vel is None else sp.vel.copy()
-            if sp.pos is not None:
-                v += POS_GAIN * (sp.pos - self.estimated)
+            if sp.pos is not None:            # PX4 holds its estimate there, in height too (the reported height
+                here = self.estimated         # of SIH on trajectory setpoints: within 0.5 m of z_c 99-100 %)
+                here[2] = -self.reported_altitude
+                v += POS_GAIN * (sp.pos - here)
             return v
         return self._hold(self.hold_point)       # HOLD, POSCTL, ALTCTL, READY
 
