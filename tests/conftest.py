@@ -1,4 +1,6 @@
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -63,3 +65,18 @@ def free_udp_base(n: int) -> int:
             for s in socks:
                 s.close()
     raise RuntimeError("no free UDP ports")
+
+
+def emulate(base: int, vehicles: int, home: tuple[float, ...], spacing: float, speed_factor: float,
+            *extra: str) -> subprocess.Popen:
+    """`fleet-bridge emulate` in a process of its own (as users run it), once it has said where its vehicles
+    are (its first four lines)."""
+    lat, lon, alt = home
+    emu = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "emulate", "--vehicles", str(vehicles),
+                            "--base-port", str(base), "--listen-base", "0", "--home", f"{lat},{lon},{alt}",
+                            "--spacing", str(spacing), "--speed-factor", str(speed_factor), *extra],
+                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    assert emu.stdout is not None
+    for _ in range(4):
+        emu.stdout.readline()
+    return emu

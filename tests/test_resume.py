@@ -13,7 +13,7 @@ import numpy as np
 from mission.config import dump_mission
 from mission.frames import FieldFrame
 
-from .conftest import free_udp_base
+from .conftest import emulate, free_udp_base
 from .test_bridge import small_mission
 
 # Real-time flights over UDP on a shared 2-core machine: a test that loses a race with the scheduler is
@@ -35,7 +35,7 @@ def test_resume_after_a_bridge_crash(tmp_path):
     home = tuple(float(v) for v in frame.to_geodetic(4.0, 2.0, 0.0))
     base = free_udp_base(3)
     stats = tmp_path / "emu.json"
-    emu = _emulator(base, home, stats, speed_factor=2)
+    emu = emulate(base, 3, home, 4, 2, "--stats-json", str(stats))
     out = tmp_path / "run"
     vehicles = functools.reduce(operator.iadd, (["--vehicle", f"udpin://0.0.0.0:{base + i}"] for i in range(3)), [])
     try:
@@ -77,18 +77,6 @@ def test_resume_after_a_bridge_crash(tmp_path):
     assert all(not v["armed"] for v in emu_report["vehicles"])
 
 
-def _emulator(base: int, home: tuple[float, ...], stats, speed_factor: float):
-    """`fleet-bridge emulate` for three vehicles at the small mission's start (fresh batteries each start)."""
-    lat, lon, alt = home
-    emu = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "emulate", "--vehicles", "3", "--listen-base", "0", "--base-port",
-                            str(base), "--listen-base", "0", "--home", f"{lat},{lon},{alt}", "--spacing", "4",
-                            "--speed-factor", str(speed_factor), "--stats-json", str(stats)],
-                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    for _ in range(4):
-        emu.stdout.readline()
-    return emu
-
-
 def test_two_sorties_from_the_command_line_with_a_battery_swap(tmp_path):
     """A 60 s mission on 1.4-minute batteries: `fly` flies the first sortie and exits 5; the emulator restarts
     (the batteries swapped) and `fly --continue` flies the second from the same psi to the mission's end."""
@@ -105,7 +93,7 @@ def test_two_sorties_from_the_command_line_with_a_battery_swap(tmp_path):
     for args in (["fly", str(tmp_path / "mission.toml"), "--out", str(out)], ["fly", "--continue", str(out)]):
         # 3x: at 4x the autopilots' 1 s offboard-loss window is 0.25 s of the bridge's wall time, and one
         # fresh-clone run lost all three to Return when the bridge was held up that long on a loaded machine
-        emu = _emulator(base, home, tmp_path / "emu.json", speed_factor=3)
+        emu = emulate(base, 3, home, 4, 3, "--stats-json", str(tmp_path / "emu.json"))
         try:
             runs.append(subprocess.run([sys.executable, "-m", "fleet_bridge.cli", *args, *vehicles, "--backend",
                                         "pymavlink", "--accept-risk", "--no-status"], capture_output=True, text=True,

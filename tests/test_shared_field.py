@@ -17,7 +17,7 @@ from fleet_bridge.rundir import read_timeseries
 from mission.config import FlightConfig, ShareConfig, dump_mission, load_mission
 from mission.frames import FieldFrame
 
-from .conftest import free_udp_base
+from .conftest import emulate, free_udp_base
 from .test_mqtt import MOSQUITTO, Broker
 
 pytestmark = [pytest.mark.skipif(MOSQUITTO is None, reason="mosquitto is not installed (.ci/run installs it)"),
@@ -139,24 +139,14 @@ async def test_two_bridges_of_three_fly_one_field_as_one_bridge_of_six(tmp_path,
     assert across(tmp_path / "a", tmp_path / "b") >= NEED
 
 
-def _emulator(base, starts, m, speed):
-    frame = FieldFrame(m.field.origin, m.field.heading_deg)
-    lat, lon, alt = (float(v) for v in frame.to_geodetic(*starts[0], 0.0))
-    emu = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "emulate", "--vehicles", str(len(starts)),
-                            "--base-port", str(base), "--listen-base", "0", "--home", f"{lat},{lon},{alt}",
-                            "--spacing", str(starts[1][0] - starts[0][0]), "--speed-factor", str(speed)],
-                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    for _ in range(4):
-        emu.stdout.readline()
-    return emu
-
-
 async def test_a_killed_bridge_is_kept_clear_of_reported_lost_and_resumes_where_the_field_is(tmp_path):
     broker = Broker(tmp_path).start()
     mb = field(STARTS[3:], duration=25.0)
     (tmp_path / "b.toml").write_text(dump_mission(mb))
     base = free_udp_base(3)
-    emu = _emulator(base, STARTS[3:], mb, SPEED)
+    frame = FieldFrame(mb.field.origin, mb.field.heading_deg)
+    home = tuple(float(v) for v in frame.to_geodetic(*STARTS[3], 0.0))
+    emu = emulate(base, 3, home, STARTS[4][0] - STARTS[3][0], SPEED)
     vehicles = functools.reduce(operator.iadd, (["--vehicle", f"udpin://0.0.0.0:{base + i}"] for i in range(3)), [])
     run_b = tmp_path / "b"
     fly_b = [sys.executable, "-m", "fleet_bridge.cli", "fly", *vehicles, "--backend", "pymavlink", "--accept-risk",
