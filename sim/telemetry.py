@@ -145,8 +145,7 @@ def message(v: Vehicle, home: tuple[float, float, float], msg_id: int) -> tuple[
                                        "relative_alt": int(round((alt - home[2]) * 1000)),
                                        "vx": vn, "vy": ve, "vz": vd, "hdg": int(math.degrees(v.yaw) % 360 * 100)}
     if msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-        x, y = map(float, v.estimated[:2])
-        z = -v.reported_altitude
+        x, y, z = map(float, v.reported)
         vx, vy, vz = map(float, v.vel)
         return "LOCAL_POSITION_NED", {"time_boot_ms": tb, "x": x, "y": y, "z": z, "vx": vx, "vy": vy, "vz": vz}
     if msg_id == mav.MAVLINK_MSG_ID_ATTITUDE:

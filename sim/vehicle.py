@@ -130,6 +130,14 @@ class Vehicle:
         return self.altitude + self.estimate.local
 
     @property
+    def reported(self) -> np.ndarray:
+        """Its estimate in height too (NED): LOCAL_POSITION_NED's x, y, z, and what PX4 holds on position
+        setpoints and sets home at."""
+        est = self.estimated
+        est[2] = -self.reported_altitude
+        return est
+
+    @property
     def landed_state(self) -> int:
         """MAV_LANDED_STATE: 1 on ground, 2 in air, 3 taking off, 4 landing."""
         if self.landed:
@@ -196,14 +204,14 @@ class Vehicle:
 
     def _set_home(self) -> None:
         """PX4 sets home where its estimate puts the vehicle (commander's HomePosition::setHomePosition)."""
-        self.home_ned = np.array([*self.estimated[:2], -self.reported_altitude])
+        self.home_ned = self.reported
         self.estimate.home_set()
 
     def _home_moved(self) -> bool:
         """Landed and disarmed, PX4 sets home again once the vehicle is more than 1 m across or 1.5 m up or
         down from it (HomePosition's kMinHomePositionChangeEPH/EPV; PX4 SIH set it 25 m away at disarming)."""
-        here = np.array([*self.estimated[:2], -self.reported_altitude])
-        return bool(np.hypot(*(here[:2] - self.home_ned[:2])) > 1.0 or abs(here[2] - self.home_ned[2]) > 1.5)
+        d = self.reported - self.home_ned
+        return bool(np.hypot(d[0], d[1]) > 1.0 or abs(d[2]) > 1.5)
 
     def disarm(self, force: bool = False, why: str = "external command") -> None:
         if not self.landed and not force:
@@ -390,9 +398,7 @@ class Vehicle:
             sp = self.setpoint
             v = np.zeros(3) if sp.vel is None else sp.vel.copy()
             if sp.pos is not None:            # PX4 holds its estimate there, in height too (the reported height
-                here = self.estimated         # of SIH on trajectory setpoints: within 0.5 m of z_c 99-100 %)
-                here[2] = -self.reported_altitude
-                v += POS_GAIN * (sp.pos - here)
+                v += POS_GAIN * (sp.pos - self.reported)     # of SIH on trajectory setpoints: within 0.5 m 99-100 %)
             return v
         return self._hold(self.hold_point)       # HOLD, POSCTL, ALTCTL, READY
 
