@@ -125,6 +125,16 @@ class VehicleState:
         return self.alt_rel
 
     @property
+    def ground_amsl(self) -> float:
+        """m above sea level of the ground it takes off from, in the frame PX4 flies altitudes above sea level
+        in: GLOBAL_POSITION_INT's altitude is its local estimate moved to the origin (their sum held within 0.02
+        m on SIH). HOME_POSITION's altitude is the fallback only: before PX4's first arming it comes from the
+        GNSS, -1.09..+0.85 m off that frame in six SIH tlogs, and a take-off to it plus z_c ended 9.1 m up."""
+        if math.isfinite(self.alt_amsl):
+            return self.alt_amsl - (self.height if self.airborne or self.flew else 0.0)
+        return self.home[2] if self.home is not None else math.nan
+
+    @property
     def family(self) -> Family:
         """Its autopilot's family (PX4 until a heartbeat says otherwise)."""
         return family(self.autopilot)

@@ -312,7 +312,7 @@ class MissionManager:
             fam, home = mb.st.family, mb.st.home
             missions[mb.index] = lane_items(lp.paths[mb.index], self.frame, self.m.fleet.z_c, self.m.fleet.u_max,
                                             home if fam.mission_home else None,
-                                            home[2] if fam.mission_amsl and home is not None else None)
+                                            mb.st.ground_amsl if fam.mission_amsl else None)
         return missions
 
     def _sorties_planned(self) -> int:

@@ -202,8 +202,7 @@ class MavlinkLink(VehicleLink, asyncio.DatagramProtocol):
         await self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0)
 
     async def takeoff(self, alt_rel: float) -> None:
-        home = self.state.home
-        alt = alt_rel if self.state.family.takeoff_alt_relative else home[2] + alt_rel if home else math.nan
+        alt = alt_rel if self.state.family.takeoff_alt_relative else self.state.ground_amsl + alt_rel
         await self.command(mav.MAV_CMD_NAV_TAKEOFF, math.nan, 0, 0, math.nan, math.nan, math.nan, alt)
 
     async def land(self) -> None:

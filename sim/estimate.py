@@ -18,8 +18,13 @@ class Estimate:
       against baro), HOME_POSITION's altitude and local z moving together: on SIH every 2 s three times in
       four, to a shift of 0.60 m on average (std 0.46 m, within -0.74..1.68 m; three vehicles). A mission's
       altitudes above home move with it;
-    - GLOBAL_POSITION_INT's altitude sits off the local one by an offset that stays put and jumps about 1.2
-      times a second (std 0.52 m, within +-1.6 m; jumps of up to 2.6 m);
+    - GLOBAL_POSITION_INT's relative_alt sits off the local height above home by an offset that stays put and
+      jumps about 1.2 times a second (std 0.52 m, within +-1.6 m; jumps of up to 2.6 m), as the GNSS altitude
+      does (GPS_RAW_INT). Its ``alt`` does not: PX4's global position is its local one moved to the origin
+      (alt + LOCAL_POSITION_NED z = GPS_GLOBAL_ORIGIN's altitude within 0.02 m, std 0.002-0.016 m, in six
+      SIH tlogs);
+    - before its first arming PX4 sets home from the GNSS altitude (HOME_POSITION z 0, its altitude off the
+      origin's by -1.09..+0.85 m in those six tlogs); at arming it sets it from the estimate;
     - its horizontal position wanders off the integral of the velocity it reports (the orchard's lanes at
       4 m/s: std of the change over 1, 2, 5, 10, 20 and 40 s 0.22, 0.43, 0.90, 1.25, 1.58 and 1.76 m per
       axis): time constant 5 s, std 0.29 m per m/s (1.18 m at 4 m/s) fits all six within 5 %
@@ -36,7 +41,8 @@ class Estimate:
         self.rng = np.random.default_rng(seed)
         self._height = LowPassedOU(self.HEIGHT_TAU_S, (1,))
         self._horizontal = LowPassedOU(WANDER_TAU_S, (2,))
-        self.global_offset = 0.0  # m the reported global altitude is above the reported local height
+        self.global_offset = 0.0  # m the GNSS altitude (and relative_alt) is above the reported local height
+        self.home_from_gnss = True   # home not yet set from the estimate (before the first arming)
         self.home_shift = 0.0     # m PX4 has moved home's altitude up since it set home
         self._home_due = 0.0      # s after take-off of its next correction
 
@@ -69,3 +75,4 @@ class Estimate:
     def home_set(self) -> None:
         """PX4 set home afresh (where the vehicle arms, or where it landed): the corrections start from there."""
         self.home_shift = 0.0
+        self.home_from_gnss = False

@@ -101,9 +101,14 @@ class Streams:
 
 
 def geodetic(v: Vehicle, home: tuple[float, float, float]) -> tuple[float, float, float]:
-    """Where the vehicle's global estimate says it is: its altitude off the local one (sim.estimate)."""
+    """Where the vehicle's global estimate says it is: its local estimate moved to the origin, as PX4's is."""
     n, e, _ = v.estimated
-    return enu_to_geodetic(float(e), float(n), v.reported_altitude + v.estimate.global_offset, home)
+    return enu_to_geodetic(float(e), float(n), v.reported_altitude, home)
+
+
+def home_up(v: Vehicle) -> float:
+    """m home is above the origin in the estimate, as PX4 corrects it for 120 s after take-off (sim.estimate)."""
+    return -float(v.home_ned[2]) + v.estimate.home_shift
 
 
 def message(v: Vehicle, home: tuple[float, float, float], msg_id: int) -> tuple[str, dict] | None:
@@ -130,6 +135,7 @@ def message(v: Vehicle, home: tuple[float, float, float], msg_id: int) -> tuple[
             "errors_count4": 0}
     if msg_id == mav.MAVLINK_MSG_ID_GPS_RAW_INT:
         lat, lon, alt = geodetic(v, home)
+        alt += v.estimate.global_offset                 # the GNSS altitude, off the estimate's
         fix, sats = (3, 12) if v.gps_ok else (0, 0)
         return "GPS_RAW_INT", {"time_usec": int(v.t * 1e6), "fix_type": fix, "lat": int(lat * 1e7),
                                "lon": int(lon * 1e7), "alt": int(alt * 1000), "eph": 80, "epv": 120,
@@ -142,7 +148,8 @@ def message(v: Vehicle, home: tuple[float, float, float], msg_id: int) -> tuple[
         vn, ve, vd = (int(round(100 * x)) for x in v.vel)
         return "GLOBAL_POSITION_INT", {"time_boot_ms": tb, "lat": int(round(lat * 1e7)), "lon": int(round(lon * 1e7)),
                                        "alt": int(round(alt * 1000)),
-                                       "relative_alt": int(round((alt - home[2]) * 1000)),
+                                       "relative_alt": int(round((alt - home[2] - home_up(v)
+                                                                  + v.estimate.global_offset) * 1000)),
                                        "vx": vn, "vy": ve, "vz": vd, "hdg": int(math.degrees(v.yaw) % 360 * 100)}
     if msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
         x, y, z = map(float, v.reported)
@@ -155,10 +162,11 @@ def message(v: Vehicle, home: tuple[float, float, float], msg_id: int) -> tuple[
         return "EXTENDED_SYS_STATE", {"vtol_state": mav.MAV_VTOL_STATE_UNDEFINED, "landed_state": v.landed_state}
     if msg_id == mav.MAVLINK_MSG_ID_HOME_POSITION:
         n, e, d = map(float, v.home_ned)
-        shift = v.estimate.home_shift              # PX4's correction of home's altitude after take-off
-        lat, lon, alt = enu_to_geodetic(e, n, -d + shift, home)
+        gnss = v.estimate.global_offset if v.estimate.home_from_gnss else 0.0    # before the first arming
+        lat, lon, alt = enu_to_geodetic(e, n, home_up(v) + gnss, home)
+        z = d - v.estimate.home_shift              # PX4's correction moves home's local z with its altitude
         return "HOME_POSITION", {"latitude": int(round(lat * 1e7)), "longitude": int(round(lon * 1e7)),
-                                 "altitude": int(round(alt * 1000)), "x": n, "y": e, "z": d - shift,
+                                 "altitude": int(round(alt * 1000)), "x": n, "y": e, "z": z,
                                  "q": [1.0, 0.0, 0.0, 0.0], "approach_x": 0.0, "approach_y": 0.0, "approach_z": 0.0,
                                  "time_usec": int(v.t * 1e6)}
     if msg_id == mav.MAVLINK_MSG_ID_BATTERY_STATUS:

@@ -7,11 +7,14 @@ import pytest
 
 from fleet_bridge.flight import FlyRequest, fly, start_homes
 from fleet_bridge.link import VehicleState
+from fleet_bridge.mavlink_link import MavlinkLink
 from fleet_bridge.memory_link import MemoryFleet
 from mission.config import FlightConfig
+from sim.emulator import EmulatedFleet
 from sim.telemetry import message
-from sim.vehicle import Vehicle
+from sim.vehicle import Mode, Vehicle
 
+from .conftest import free_udp_base
 from .test_bridge import read_ts
 from .test_planning import mission
 
@@ -109,6 +112,53 @@ def test_from_take_off_to_disarming_home_keeps_the_altitude_of_the_ground_it_too
     feed(st, "HEARTBEAT", _heartbeat(True))                   # armed again: PX4 sets home where it arms
     feed(st, "HOME_POSITION", _home(-0.34, 140, x=25.44, y=-0.71))
     assert abs(st.height) < 1e-9 and st.home[2] == 0.140 and st.landed_height is None
+
+
+def test_the_ground_a_take_off_climbs_from_is_the_global_estimate_not_px4s_first_home():
+    """What PX4 SIH sent before and at its first arming (2026-12-23, test_faults_injected_into_px4's vehicle 1):
+    HOME_POSITION from the GNSS (altitude -0.788, z 0) while GLOBAL_POSITION_INT's altitude plus the local z
+    stood at the origin's 0.179. A take-off to that home's altitude plus z_c ended at 9.1 m."""
+    st = VehicleState(1)
+    feed(st, "HEARTBEAT", _heartbeat(False))
+    feed(st, "HOME_POSITION", _home(0.0, -788))
+    feed(st, "LOCAL_POSITION_NED", _at(0.004))
+    feed(st, "GLOBAL_POSITION_INT", {"time_boot_ms": 1000, "lat": 445_905_605, "lon": 74_917_301, "alt": 175,
+                                     "relative_alt": 197, "vx": 0, "vy": 0, "vz": 0, "hdg": 0})
+    assert abs(st.ground_amsl - 0.175) < 1e-9                   # where it stands, not home's -0.788
+    feed(st, "HEARTBEAT", _heartbeat(True))
+    feed(st, "HOME_POSITION", _home(0.0048, 173))               # set at arming, from the estimate
+    feed(st, "EXTENDED_SYS_STATE", {"vtol_state": 0, "landed_state": 2})
+    feed(st, "LOCAL_POSITION_NED", _at(-9.1))
+    feed(st, "GLOBAL_POSITION_INT", {"time_boot_ms": 1500, "lat": 445_905_605, "lon": 74_917_301, "alt": 9280,
+                                     "relative_alt": 8836, "vx": 0, "vy": 0, "vz": 0, "hdg": 0})
+    assert abs(st.ground_amsl - 0.1752) < 1e-3                  # in the air: its altitude less its height
+
+
+async def test_an_emulated_take_off_climbs_z_c_above_the_ground_though_px4s_first_home_is_a_metre_low():
+    """The emulated PX4 sets its first home from the GNSS altitude, as SIH does; here 1 m low. The
+    pymavlink take-off (param 7 above sea level) still ends at z_c, measured as the flight measures it."""
+    base = free_udp_base(1)
+    async with EmulatedFleet(1, base_port=base, speed_factor=4.0) as fleet:
+        model = fleet.vehicles[0].model
+        model.estimate.JUMP_RATE, model.estimate.global_offset = 0.0, -1.0      # the GNSS 1 m low, and staying
+        link = MavlinkLink(f"udpin://0.0.0.0:{base}")
+        await link.connect()
+        try:
+            while link.state.home is None or link.state.alt_amsl != link.state.alt_amsl:
+                await asyncio.sleep(0.05)
+            assert link.state.home[2] - fleet.homes[0][2] < -0.99            # PX4's first home: a metre low
+            await link.arm()
+            await link.takeoff(10.0)
+            end = fleet.t + 30.0
+            while not (model.mode is Mode.HOLD and model.altitude > 5.0):
+                assert fleet.t < end, model.events[-3:]
+                await asyncio.sleep(0.05)
+            await fleet.sleep(1.0)
+            # within the take-off's run-on as it stops climbing (0.2 m here; PX4 SIH settled within 0.15 m of
+            # its target), where the first home's altitude put it 1 m low
+            assert abs(link.state.height - 10.0) < 0.3 and abs(model.reported_altitude - 10.0) < 0.3
+        finally:
+            await link.close()
 
 
 def test_the_emulated_px4_corrects_home_altitude_for_two_minutes_after_take_off():
