@@ -12,7 +12,7 @@ from mission.coverage.paths import PathFollower
 from mission.coverage.rows import least_distance
 from mission.frames import FieldFrame
 from mission.vehicle.px4 import BRAKE_DELAY_S
-from mission.vehicle.waypoints import ACCEPT_M, SETTLE_S
+from mission.vehicle.waypoints import SETTLE_S, acceptance
 
 from .autopilots import Role
 from .crew import Crew
@@ -38,10 +38,11 @@ def lane_items(way: np.ndarray, frame: FieldFrame, z_c: float, speed: float,
     items.append(MissionItem(mav.MAV_CMD_DO_CHANGE_SPEED, mav.MAV_FRAME_MISSION, (1.0, float(speed), -1.0, 0.0)))
     alt_frame, alt = (mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, float(z_c)) if ground_amsl is None else \
         (mav.MAV_FRAME_GLOBAL, float(ground_amsl) + float(z_c))
-    for x, y in np.asarray(way, dtype=float).reshape(-1, 2):
+    way = np.asarray(way, dtype=float).reshape(-1, 2)
+    for (x, y), radius in zip(way, acceptance(way)):
         lat, lon, _ = frame.to_geodetic(float(x), float(y), 0.0)
-        items.append(MissionItem(mav.MAV_CMD_NAV_WAYPOINT, alt_frame, (0.0, ACCEPT_M, 0.0, math.nan), float(lat),
-                                 float(lon), alt))
+        items.append(MissionItem(mav.MAV_CMD_NAV_WAYPOINT, alt_frame, (0.0, float(radius), 0.0, math.nan),
+                                 float(lat), float(lon), alt))
     return items
 
 

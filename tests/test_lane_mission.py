@@ -3,16 +3,19 @@ the bridge's watch (separation, pilots, the end of the missions) and the switch 
 
 import numpy as np
 import pytest
+from pymavlink.dialects.v20 import common as mav
 
 from fleet_bridge import planfile
 from fleet_bridge.flight import FlyRequest, demo, fly, start_homes
-from fleet_bridge.lane_mission import closing_in
+from fleet_bridge.lane_mission import closing_in, lane_items
 from fleet_bridge.memory_link import MemoryFleet
 from mission.config import FlightConfig
 from mission.coverage.metrics import min_separation
+from mission.frames import FieldFrame
 from mission.plans.planner import Choice
 from mission.plans.survey import LanePlan
 from mission.sources import scenario_for
+from mission.vehicle.waypoints import acceptance
 
 from .test_bridge import events, phases, read_ts
 from .test_planning import mission
@@ -62,6 +65,19 @@ async def _fly_paths(tmp_path, paths: list[np.ndarray], seconds: float, faults: 
                 setattr(mem.vehicles[k].faults, name, value)
         return await fly(FlyRequest(m, [], tmp_path / "run", "memory", settings=settings,
                                     plan_file=tmp_path / "plan.json", accept_risk=True), links=list(mem.links()))
+
+
+def test_a_lane_after_a_hop_starts_at_a_wider_acceptance_radius():
+    """PX4 runs on past a lane's end and misses the 1 m radius of the hop's end by centimetres, then wanders
+    for seconds: the waypoint that ends a hop and starts a lane takes 1.5 m, lane ends and the first and last
+    waypoints 1 m."""
+    way = np.array([[0.0, 0.0], [40.0, 0.0], [40.0, 2.5], [0.0, 2.5], [0.0, 5.0], [40.0, 5.0]])
+    items = lane_items(way, FieldFrame((44.59, 7.49, 0.0), 0.0), 10.0, 5.0)
+    radii = [it.params[1] for it in items if it.command == mav.MAV_CMD_NAV_WAYPOINT]
+    assert radii == [1.0, 1.0, 1.5, 1.0, 1.5, 1.0]
+    # a crosshatch's long turn legs are lanes too: no wider radius where no hop ends
+    cross = np.array([[0.0, 0.0], [40.0, 0.0], [40.0, 20.0], [0.0, 20.0]])
+    assert acceptance(cross).tolist() == [1.0, 1.0, 1.0, 1.0]
 
 
 def test_the_watch_tells_a_pair_setting_off_in_line_from_one_closing_in():

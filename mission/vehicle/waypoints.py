@@ -20,6 +20,11 @@ from mission.vehicle.response import horizontal_step
 
 L1_M = 5.0            # PX4's look-ahead on the leg while turning (PositionSmoothing::_getL1Point)
 ACCEPT_M = 1.0        # m: a lane waypoint's acceptance radius (its param 2); a lane's end is a turn, reached close
+# m: that of the end of a hop between lanes (the next lane's start). PX4 SIH runs on past a lane's end and came
+# to 1.05-1.1 m of the hop's end, then wandered 3-5 s before it was within 1 m (hops of 2.0-5.1 s, the orchard's
+# 3.0-7.5 s); at 1.5 m its hops took 0.3-2.3 s, the lanes as long (40 m lanes at 5 m/s, 2.5 m apart, 2026-12-24)
+HOP_ACCEPT_M = 1.5
+HOP_M = L1_M          # m: a leg shorter than this, between two longer ones, is a hop
 SETTLE_S = 1.5        # s after its last waypoint before a vehicle is taken into offboard (PX4 holds first)
 
 
@@ -119,10 +124,21 @@ class Trajectory:
         return closest + u * (math.sqrt(l1 * l1 - cross * cross) if l1 > cross else 0.0)
 
 
+def acceptance(way: np.ndarray) -> np.ndarray:
+    """Each waypoint's acceptance radius in a lane mission: HOP_ACCEPT_M where a hop ends and a lane starts,
+    ACCEPT_M elsewhere."""
+    way = np.asarray(way, dtype=float).reshape(-1, 2)
+    radii = np.full(len(way), ACCEPT_M)
+    if len(way) > 2:
+        legs = np.hypot(*np.diff(way, axis=0).T)             # legs[k]: from waypoint k to k + 1
+        radii[1:-1][(legs[:-1] < HOP_M) & (legs[1:] >= HOP_M)] = HOP_ACCEPT_M
+    return radii
+
+
 def fly_missions(paths: list[np.ndarray], start: np.ndarray, cruise: float, params: dict[str, float], dt: float,
                  n_ticks: int) -> tuple[np.ndarray, np.ndarray]:
     """Vehicles at ``start`` (N, 2), at altitude, each flying its path's waypoints as a mission at ``cruise``
-    (its speed item) with ACCEPT_M acceptance, as PX4 does (the trajectory above, the vehicle following it
+    (its speed item) with the acceptance radii of ``acceptance``, as PX4 does (the trajectory above, the vehicle following it
     with PX4's velocity response, mission.vehicle.response): their positions (n_ticks, N, 2), a vehicle done
     holding where it braked, and the tick each reached its last waypoint (n_ticks if not)."""
     n = len(paths)
@@ -131,13 +147,14 @@ def fly_missions(paths: list[np.ndarray], start: np.ndarray, cruise: float, para
     trajs = [Trajectory() for _ in range(n)]
     for tr, here in zip(trajs, p):
         tr.enter(here, np.zeros(2))
+    radii = [acceptance(way) for way in paths]
     seq = np.zeros(n, dtype=np.int64)
     done = np.full(n, n_ticks, dtype=np.int64)
     track = np.empty((n_ticks, n, 2))
     for k in range(n_ticks):
         track[k] = p
         for i, (tr, way) in enumerate(zip(trajs, paths)):
-            while seq[i] < len(way) and float(np.hypot(*(way[seq[i]] - p[i]))) <= ACCEPT_M:
+            while seq[i] < len(way) and float(np.hypot(*(way[seq[i]] - p[i]))) <= radii[i][seq[i]]:
                 tr.leg_from = way[seq[i]].copy()
                 seq[i] += 1
             if seq[i] >= len(way):
@@ -145,7 +162,7 @@ def fly_missions(paths: list[np.ndarray], start: np.ndarray, cruise: float, para
                 target[i] = 0.0                   # Hold: PX4 brakes to a stop
                 continue
             nxt = way[seq[i] + 1] if seq[i] + 1 < len(way) else None
-            tr.advance(way[seq[i]], nxt, ACCEPT_M, cruise, p[i], params, dt)
+            tr.advance(way[seq[i]], nxt, float(radii[i][seq[i]]), cruise, p[i], params, dt)
             target[i] = tr.target(p[i], params)
         if np.all(done < n_ticks):
             return track[:k + 1], done
