@@ -138,8 +138,8 @@ def acceptance(way: np.ndarray) -> np.ndarray:
 def fly_missions(paths: list[np.ndarray], start: np.ndarray, cruise: float, params: dict[str, float], dt: float,
                  n_ticks: int) -> tuple[np.ndarray, np.ndarray]:
     """Vehicles at ``start`` (N, 2), at altitude, each flying its path's waypoints as a mission at ``cruise``
-    (its speed item) with the acceptance radii of ``acceptance``, as PX4 does (the trajectory above, the vehicle following it
-    with PX4's velocity response, mission.vehicle.response): their positions (n_ticks, N, 2), a vehicle done
+    (its speed item) with the radii of ``acceptance``, as PX4 does (the trajectory above, the vehicle following
+    it with PX4's velocity response, mission.vehicle.response): their positions (n_ticks, N, 2), a vehicle done
     holding where it braked, and the tick each reached its last waypoint (n_ticks if not)."""
     n = len(paths)
     p = np.asarray(start, dtype=float).copy()
