@@ -178,10 +178,10 @@ TOLERANCES = {
     "modes": ("same", None),
     "heartbeat_hz": ("abs", 0.5),
     "position_hz": ("rel", 0.3),
-    # the height 2 s after a 5 m take-off: PX4 SIH 6.27, 6.28 and 6.75 m (local z against home's, 3 runs,
-    # 2026-12-18; 3.8-5.6 m when it was read from relative_alt); its take-off target is AMSL, from a global
-    # estimate that sits off the local frame by that much
-    "hover_alt": ("abs", 2.0),
+    # the height 2 s after a 5 m take-off: PX4 SIH 4.92 m, the emulator 5.05 (2026-12-24). It was 6.27-6.75
+    # m (3 runs, 2026-12-18) while the AMSL target came from PX4's first home, which it sets from the GNSS
+    # (VehicleState.ground_amsl)
+    "hover_alt": ("abs", 0.5),
     "failsafe_s": ("abs", 1.1),       # both seen through 1 Hz heartbeats
     "top_speed": ("rel", 0.1),
     # PX4 runs on longer: it holds 2.6 m/s for 0.25 s before braking and keeps a tail of 0.46-0.31 m/s from
