@@ -81,7 +81,7 @@ class ImportanceState:
         self.J = float(self.psi.sum())
 
 
-@njit("f8(f8[::1], i8[:, ::1], b1[:, ::1], f8[:, ::1], f8, b1)", cache=True)
+@njit("f8(f8[::1], i8[:, ::1], b1[:, ::1], f8[:, ::1], f8, b1)", cache=True, nogil=True)
 def _decay(psi: np.ndarray, idx: np.ndarray, own: np.ndarray, l: np.ndarray, delta_dt: float, exact: bool) -> float:
     """psi_k <- psi_k exp(-delta l dt) (or the Euler step) on each drone's own cells; what it removed."""
     removed = 0.0
@@ -97,7 +97,7 @@ def _decay(psi: np.ndarray, idx: np.ndarray, own: np.ndarray, l: np.ndarray, del
     return removed
 
 
-@njit("void(f8[::1], i8[:, ::1], b1[:, ::1], f8[::1])", cache=True)
+@njit("void(f8[::1], i8[:, ::1], b1[:, ::1], f8[::1])", cache=True, nogil=True)
 def _j_near(psi: np.ndarray, idx: np.ndarray, near: np.ndarray, out: np.ndarray) -> None:
     n, size = idx.shape
     for i in range(n):

@@ -95,7 +95,7 @@ _STENCIL_CELLS = numba.types.void(*(numba.typeof(e) for e in (
     LocalView(_I2, _B2, _F2, _F2, _F2, _B2))))
 
 
-@njit(_STENCIL_CELLS, cache=True)
+@njit(_STENCIL_CELLS, cache=True, nogil=True)
 def _stencil_cells(p: np.ndarray, grid: Grid, offsets: Offsets, reach: float, out: LocalView) -> None:
     """The stencil's cells around each position, into ``out``. A cell within R is the drone's own unless
     another drone is nearer to it (ties to the lower index); only drones within ``reach`` (2R plus a cell

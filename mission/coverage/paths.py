@@ -17,7 +17,7 @@ CROSS_GAIN = 1.0      # 1/s
 CROSS_SHARE = 0.5
 
 
-@njit("void(f8[:, :, ::1], i8[::1], f8[:, ::1], i8[::1], f8[:, ::1], f8, f8, f8[:, ::1])", cache=True)
+@njit("void(f8[:, :, ::1], i8[::1], f8[:, ::1], i8[::1], f8[:, ::1], f8, f8, f8[:, ::1])", cache=True, nogil=True)
 def steer(way: np.ndarray, lengths: np.ndarray, frm: np.ndarray, nxt: np.ndarray, q: np.ndarray, u_max: float,
           dt: float, u: np.ndarray) -> None:
     """The velocity ``u`` (N, 2) for drones at ``q`` flying the padded waypoints ``way`` (N, W, 2) with

@@ -28,7 +28,7 @@ _FEASIBLE = 1e-9       # a candidate may miss a row by this much (relative to 1 
 _IMPLIED = 1e-9        # a row a . u >= b with b < -(1 + this) bound |a| is met by every |u| <= bound
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _cost(x: float, y: float, pe: float, ps: float, ux: float, uy: float, gx: float, gy: float, c: float,
           ra: np.ndarray, rb: np.ndarray, m: int) -> float:
     """f at (x, y) if it meets the first m rows, else inf (NaN candidates fail every row)."""
@@ -41,7 +41,7 @@ def _cost(x: float, y: float, pe: float, ps: float, ux: float, uy: float, gx: fl
 
 
 @njit("void(f8[::1], f8[::1], f8[:, ::1], f8[:, ::1], f8[::1], f8[:, :, ::1], f8[:, ::1], f8, f8[:, ::1], b1[::1])",
-      cache=True)
+      cache=True, nogil=True)
 def _solve(pe: np.ndarray, ps: np.ndarray, u_nom: np.ndarray, ghat: np.ndarray, c: np.ndarray, a: np.ndarray,
            b: np.ndarray, bound: float, u: np.ndarray, ok: np.ndarray) -> None:
     n, rows = b.shape

@@ -75,7 +75,7 @@ _COVERAGE_TERMS = numba.types.void(*_signature(LocalView(_I2, _B2, _F2, _F2, _F2
                                                Terms(_F1, _F2, _F1)))
 
 
-@njit(_COVERAGE_TERMS, cache=True)
+@njit(_COVERAGE_TERMS, cache=True, nogil=True)
 def _coverage_terms(view: LocalView, psi: np.ndarray, sigma: float, delta: float, out: Terms) -> None:
     n, size = view.idx.shape
     for i in range(n):
@@ -106,7 +106,7 @@ _BARRIER_ROWS = numba.types.void(*_signature(
     Rows(_F3, _F2), Barrier(_F2, _F1, _F1, _F1)))
 
 
-@njit(_BARRIER_ROWS, cache=True)
+@njit(_BARRIER_ROWS, cache=True, nogil=True)
 def _barrier_rows(p: np.ndarray, u_nom: np.ndarray, terms: Terms, setting: Setting, walls: Walls, rows: Rows,
                   out: Barrier) -> None:
     """Per drone: the scaled coverage row ``out`` (Barrier); the speed polygon's rows, turned so that an edge
@@ -142,7 +142,7 @@ def barrier_rows(p: np.ndarray, u_nom: np.ndarray, terms: Terms, setting: Settin
     return out
 
 
-@njit("f8(f8, f8, f8, f8)", cache=True)      # typed: the lane-mission watch calls it from Python too
+@njit("f8(f8, f8, f8, f8)", cache=True, nogil=True)      # typed: the lane-mission watch calls it from Python too
 def least_distance(rx: float, ry: float, ax: float, ay: float) -> float:
     """The least |r| on the segment from r to a (at least 1e-9)."""
     ex, ey = ax - rx, ay - ry
@@ -151,7 +151,7 @@ def least_distance(rx: float, ry: float, ax: float, ay: float) -> float:
     return max(math.hypot(rx + s * ex, ry + s * ey), 1e-9)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _demand(d: float, D: float, Ddot: float, gain: float, alone: float, brake: float, delay: float,
             inner: float) -> float:
     """What a collision row asks of n . u_i at least distance d: -a_c (d^2 - D^2 (1 + margin)) / (2 d), inside
@@ -168,7 +168,7 @@ def _demand(d: float, D: float, Ddot: float, gain: float, alone: float, brake: f
 
 
 @njit("void(f8[:, :, ::1], f8[:, :, ::1], f8[:, ::1], f8[:, ::1], f8[:, ::1], f8[:, ::1], f8, f8, f8, "
-      "f8[:, ::1])", cache=True)
+      "f8[:, ::1])", cache=True, nogil=True)
 def _neighbour_demands(rel: np.ndarray, ahead: np.ndarray, D: np.ndarray, Ddot: np.ndarray, gain: np.ndarray,
                        alone: np.ndarray, brake: float, delay: float, inner: float, out: np.ndarray) -> None:
     """_demand for each drone's chosen neighbours (N, k): rel = p_i - p_j where they are, ahead the same at
@@ -180,7 +180,7 @@ def _neighbour_demands(rel: np.ndarray, ahead: np.ndarray, D: np.ndarray, Ddot: 
             out[i, q] = _demand(d, D[i, q], Ddot[i, q], gain[i, q], alone[i, q], brake, delay, inner)
 
 
-@njit("void(f8[:, ::1], f8[:, ::1], f8, f8, f8, f8, f8, f8[:, :, ::1], f8[:, ::1], i8)", cache=True)
+@njit("void(f8[:, ::1], f8[:, ::1], f8, f8, f8, f8, f8, f8[:, :, ::1], f8[:, ::1], i8)", cache=True, nogil=True)
 def _pair_rows(p: np.ndarray, now: np.ndarray, d_ca: float, gain: float, brake: float, delay: float, inner: float,
                normal: np.ndarray, bound: np.ndarray, start: int) -> None:
     """The collision rows against every other drone j, from column ``start``: n_ij . u_i >= _demand(d_ij). n_ij
@@ -204,7 +204,7 @@ _LIMIT_SPEED = numba.types.void(*_signature(_F2, np.zeros(1, np.bool_), Barrier(
                                              _F1))
 
 
-@njit(_LIMIT_SPEED, cache=True)
+@njit(_LIMIT_SPEED, cache=True, nogil=True)
 def _limit_speed(u: np.ndarray, ok: np.ndarray, barrier: Barrier, u_max: float, planned: bool,
                  slack: np.ndarray) -> None:
     """|u| <= u_max (the "clip" mode's cut; the polygon keeps it already), and the slack w = s (c - t) with

@@ -45,7 +45,7 @@ class LowPassedOU:
         self.value += (self.drive - self.value) * (1 - a)
 
 
-@njit("void(f8[:, ::1], f8[:, ::1], f8[:, ::1], f8, f8, f8, b1)", cache=True)
+@njit("void(f8[:, ::1], f8[:, ::1], f8[:, ::1], f8, f8, f8, b1)", cache=True, nogil=True)
 def horizontal_step(vel: np.ndarray, vint: np.ndarray, target: np.ndarray, dt: float, acc_max: float,
                     vel_max: float, velocity_only: bool) -> None:
     """One step of the horizontal velocity response of n vehicles, in place on vel and vint (n, 2): the
@@ -166,7 +166,7 @@ _FLY_LANES = numba.types.int64(*(numba.typeof(e) for e in (
     Airframe(0.0, 0.0, False, np.zeros((1, 2)), 0.0), np.zeros((1, 1, 2)), np.zeros((1, 1, 2)))))
 
 
-@njit(_FLY_LANES, cache=True)
+@njit(_FLY_LANES, cache=True, nogil=True)
 def _fly_lanes(lanes: Lanes, start: np.ndarray, steering: Steering, airframe: Airframe, noise: np.ndarray,
                track: np.ndarray) -> int:
     """The flight of a lane plan by vehicles with this response, steered on p + v lookahead, written into
