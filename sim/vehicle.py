@@ -373,10 +373,14 @@ class Vehicle:
                 return v
             since = self.t - self._takeoff_t0 - SPOOLUP_S
             v[2] = -P["MPC_TKO_SPEED"] * min(1.0, max(0.0, since) / TKO_RAMP_S)
-            if self.altitude >= self.takeoff_alt - 0.05:
+            if self.altitude >= self.takeoff_alt - P["NAV_MC_ALT_RAD"]:
+                # PX4 ends Takeoff within NAV_MC_ALT_RAD of its target (SIH: 0.26-0.86 m below a 10 m one in 12
+                # take-offs, then Loiter) and climbs the rest in Hold, slowing down: 4.44 m to 4.92 m in 2.3 s
+                # after a 5 m one, where the emulator ran on 0.3 m past it
                 self._set_mode(Mode.HOLD, "takeoff done")
+                self.hold_point[2] = -self.takeoff_alt
                 if self._tko_target is not None:       # then to the take-off target's position, as PX4 does
-                    self.hold_point = np.array([self._tko_target[0], self._tko_target[1], self.pos[2]])
+                    self.hold_point = np.array([self._tko_target[0], self._tko_target[1], -self.takeoff_alt])
                     self._tko_target = None
                 v = self._hold(self.hold_point)
             return v

@@ -178,7 +178,7 @@ TOLERANCES = {
     "modes": ("same", None),
     "heartbeat_hz": ("abs", 0.5),
     "position_hz": ("rel", 0.3),
-    # the height 2 s after a 5 m take-off: PX4 SIH 4.92 m, the emulator 5.05 (2026-12-24). It was 6.27-6.75
+    # the height 2 s after a 5 m take-off: PX4 SIH 4.92 and 4.78 m, the emulator 5.02 (2026-12-24). It was 6.27-6.75
     # m (3 runs, 2026-12-18) while the AMSL target came from PX4's first home, which it sets from the GNSS
     # (VehicleState.ground_amsl)
     "hover_alt": ("abs", 0.5),
