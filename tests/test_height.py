@@ -153,10 +153,10 @@ async def test_an_emulated_take_off_climbs_z_c_above_the_ground_though_px4s_firs
             while not (model.mode is Mode.HOLD and model.altitude > 5.0):
                 assert fleet.t < end, model.events[-3:]
                 await asyncio.sleep(0.05)
-            await fleet.sleep(1.0)
-            # within the take-off's run-on as it stops climbing (0.2 m here; PX4 SIH settled within 0.15 m of
-            # its target), where the first home's altitude put it 1 m low
-            assert abs(link.state.height - 10.0) < 0.3 and abs(model.reported_altitude - 10.0) < 0.3
+            await fleet.sleep(4.0)              # Hold climbs the last NAV_MC_ALT_RAD, slowing down, as PX4's
+            # settled within 0.15 m of z_c (PX4 SIH took off to 9.73-10.07 m), where the first home's altitude
+            # put it 1 m low
+            assert abs(link.state.height - 10.0) < 0.15 and abs(model.reported_altitude - 10.0) < 0.15
         finally:
             await link.close()
 
