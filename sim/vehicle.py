@@ -380,7 +380,7 @@ class Vehicle:
                 self._set_mode(Mode.HOLD, "takeoff done")
                 self.hold_point[2] = -self.takeoff_alt
                 if self._tko_target is not None:       # then to the take-off target's position, as PX4 does
-                    self.hold_point = np.array([self._tko_target[0], self._tko_target[1], -self.takeoff_alt])
+                    self.hold_point[:2] = self._tko_target
                     self._tko_target = None
                 v = self._hold(self.hold_point)
             return v
