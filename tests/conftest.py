@@ -67,14 +67,20 @@ def free_udp_base(n: int) -> int:
     raise RuntimeError("no free UDP ports")
 
 
-def emulate(base: int, vehicles: int, home: tuple[float, ...], spacing: float, speed_factor: float,
-            *extra: str) -> subprocess.Popen:
-    """`fleet-bridge emulate` in a process of its own (as users run it), once it has said where its vehicles
-    are (its first four lines)."""
-    lat, lon, alt = home
-    emu = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "emulate", "--vehicles", str(vehicles),
-                            "--base-port", str(base), "--listen-base", "0", "--home", f"{lat},{lon},{alt}",
-                            "--spacing", str(spacing), "--speed-factor", str(speed_factor), *extra],
+def emulate(base: int, vehicles: int, *extra: str, home: tuple[float, ...] | None = None,
+            spacing: float | None = None, speed_factor: float | None = None) -> subprocess.Popen:
+    """`fleet-bridge emulate --vehicles N` in a process of its own (as users run it), once it has said where its
+    vehicles are (its first four lines): ``home``, ``spacing`` and ``speed_factor`` as its options, ``extra``
+    any others."""
+    args = ["--vehicles", str(vehicles), "--base-port", str(base), "--listen-base", "0"]
+    if home is not None:
+        lat, lon, alt = home
+        args += ["--home", f"{lat},{lon},{alt}"]
+    if spacing is not None:
+        args += ["--spacing", str(spacing)]
+    if speed_factor is not None:
+        args += ["--speed-factor", str(speed_factor)]
+    emu = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "emulate", *args, *extra],
                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     assert emu.stdout is not None
     for _ in range(4):

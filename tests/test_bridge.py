@@ -21,7 +21,7 @@ from mission.config import FlightConfig, load_mission
 from mission.coverage.metrics import min_separation
 from sim.emulator import EmulatedFleet
 
-from .conftest import free_udp_base
+from .conftest import emulate, free_udp_base
 
 SMALL = {"name": "small", "field": {"x": [0.0, 24.0], "y": [0.0, 24.0]},
          "fleet": {"start": [[4.0, 2.0], [8.0, 2.0], [12.0, 2.0]]}, "run": {"duration": 120.0}}
@@ -51,12 +51,8 @@ def emulate_process(*args: str, base: int | None = None):
     """`fleet-bridge emulate --vehicles 3 ARGS` in a process of its own, as a user starts it; yields the three
     `--vehicle` options that reach it, and stops it with SIGINT at the end."""
     base = base or free_udp_base(3)
-    emu = subprocess.Popen([sys.executable, "-m", "fleet_bridge.cli", "emulate", "--vehicles", "3", "--listen-base",
-                            "0", "--base-port", str(base), *args], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-                           text=True)
+    emu = emulate(base, 3, *args)
     try:
-        for _ in range(4):
-            emu.stdout.readline()
         yield [a for i in range(3) for a in ("--vehicle", f"udpin://0.0.0.0:{base + i}")]
     finally:
         emu.send_signal(signal.SIGINT)

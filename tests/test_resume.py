@@ -35,7 +35,7 @@ def test_resume_after_a_bridge_crash(tmp_path):
     home = tuple(float(v) for v in frame.to_geodetic(4.0, 2.0, 0.0))
     base = free_udp_base(3)
     stats = tmp_path / "emu.json"
-    emu = emulate(base, 3, home, 4, 2, "--stats-json", str(stats))
+    emu = emulate(base, 3, "--stats-json", str(stats), home=home, spacing=4, speed_factor=2)
     out = tmp_path / "run"
     vehicles = functools.reduce(operator.iadd, (["--vehicle", f"udpin://0.0.0.0:{base + i}"] for i in range(3)), [])
     try:
@@ -93,7 +93,7 @@ def test_two_sorties_from_the_command_line_with_a_battery_swap(tmp_path):
     for args in (["fly", str(tmp_path / "mission.toml"), "--out", str(out)], ["fly", "--continue", str(out)]):
         # 3x: at 4x the autopilots' 1 s offboard-loss window is 0.25 s of the bridge's wall time, and one
         # fresh-clone run lost all three to Return when the bridge was held up that long on a loaded machine
-        emu = emulate(base, 3, home, 4, 3, "--stats-json", str(tmp_path / "emu.json"))
+        emu = emulate(base, 3, "--stats-json", str(tmp_path / "emu.json"), home=home, spacing=4, speed_factor=3)
         try:
             runs.append(subprocess.run([sys.executable, "-m", "fleet_bridge.cli", *args, *vehicles, "--backend",
                                         "pymavlink", "--accept-risk", "--no-status"], capture_output=True, text=True,

@@ -146,7 +146,7 @@ async def test_a_killed_bridge_is_kept_clear_of_reported_lost_and_resumes_where_
     base = free_udp_base(3)
     frame = FieldFrame(mb.field.origin, mb.field.heading_deg)
     home = tuple(float(v) for v in frame.to_geodetic(*STARTS[3], 0.0))
-    emu = emulate(base, 3, home, STARTS[4][0] - STARTS[3][0], SPEED)
+    emu = emulate(base, 3, home=home, spacing=STARTS[4][0] - STARTS[3][0], speed_factor=SPEED)
     vehicles = functools.reduce(operator.iadd, (["--vehicle", f"udpin://0.0.0.0:{base + i}"] for i in range(3)), [])
     run_b = tmp_path / "b"
     fly_b = [sys.executable, "-m", "fleet_bridge.cli", "fly", *vehicles, "--backend", "pymavlink", "--accept-risk",
