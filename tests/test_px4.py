@@ -81,6 +81,25 @@ def px4(tmp_path):
     assert not fleet.procs
 
 
+def assert_down(landed: dict, work: Path) -> None:
+    """Every vehicle of a ``landed`` event disarmed on the ground it took off from, by SIH's own ground truth in
+    the ULog PX4 wrote into ``work`` (logged from arming to disarming). The height the bridge read as it
+    disarmed is SIH's estimate, which wanders on its own: in 10 landings of test_px4_flies_the_mission
+    (2026-12-24) it read -1.07..+0.01 m (two CI runs: -1.17 and -1.16 m), with the truth 0.00-0.07 m off the
+    ground each time; the bound below only catches a height that is not from the ground at all (z_c, the
+    moving home)."""
+    from pyulog import ULog
+
+    for k, v in landed.items():
+        assert not v["armed"], landed
+        log = sorted((work / f"instance_{int(k) - 1}").glob("log/*/*.ulg"))[-1]
+        g = ULog(str(log), ["vehicle_local_position_groundtruth"]).get_dataset(
+            "vehicle_local_position_groundtruth").data["z"]
+        flew, down = float(g[0] - g.min()), float(g[0] - g[-1])
+        assert flew > 5.0 and abs(down) < 0.2, (k, v, {"flew_m": flew, "down_m": down})
+        assert abs(v["alt"]) < 2.0, (k, v)
+
+
 async def _beside_px4(px4, session, tolerances, table) -> tuple[dict, dict]:
     """The same scripted session against PX4 instance 0 and an emulated vehicle at its home, at the same time;
     the comparison table is written to ``table`` and every row must hold."""
@@ -180,12 +199,8 @@ async def test_px4_flies_the_mission(px4, tmp_path, backend):
         assert k in kinds, kinds
     assert kinds.count("vehicle_out") == (1 if takeover is not None else 0)
     landed = next(e for e in events(tmp_path) if e["event"] == "landed")["vehicles"]
-    assert all(not v["armed"] for v in landed.values()) and len(landed) == (2 if takeover is not None else 3)
-    # down, against the ground it took off from, as it disarmed: PX4 goes on moving home's altitude on the
-    # ground (heights of -0.6..+0.8 m read before home's altitude was held until disarming) and sets home where
-    # the vehicle stands after (1.1-1.25 m read when the last one disarmed); SIH's estimate itself ends up to
-    # 0.7 m off the take-off ground (its ULog ground truth: 0.0-0.1 m)
-    assert all(abs(v["alt"]) < 1.0 for v in landed.values()), landed
+    assert len(landed) == (2 if takeover is not None else 3)
+    assert_down(landed, tmp_path / "px4")
     _, a = read_ts(tmp_path)
     P = np.stack([a[:, [3 + 4 * i, 4 + 4 * i]] for i in range(3)], 1)
     assert min(min_separation(p) for p in P) >= m.controller.d_ca
@@ -323,7 +338,10 @@ async def test_lanes_flown_as_px4_missions_beside_the_emulator(px4, tmp_path):
         P = np.stack([a[:, [3 + 4 * i, 4 + 4 * i]] for i in range(3)], 1)
         assert min(min_separation(p) for p in P) >= m.controller.d_ca, name
         landed = next(e for e in ev if e["event"] == "landed")["vehicles"]
-        assert all(not v["armed"] and abs(v["alt"]) < 1.0 for v in landed.values()), (name, landed)
+        if name == "px4":
+            assert_down(landed, out)
+        else:           # the emulator's height estimate does not wander on the ground
+            assert all(not v["armed"] and abs(v["alt"]) < 0.3 for v in landed.values()), (name, landed)
     (tmp_path / "flown.json").write_text(json.dumps(flown))
     assert real["J_final_fraction"] < 0.5 and emu["J_final_fraction"] < 0.5
     # PX4's own flights of this plan took 48.7-55.2 s (its turns through the 1 m acceptance radius differ from
