@@ -54,6 +54,8 @@ class Family:
                                                     # relative ones with it (1.2 m too high on SIH, ULog truth)
     velocity_lags: bool = True                      # its velocity loop closes a velocity setpoint slowly (PX4: 75 %
                                                     # at once, the rest over 15 s on SIH): the bridge inverts it
+    stop_run_on_s: float = 0.0                      # s a velocity setpoint of 0 runs on before braking counts,
+                                                    # beyond what its parameters say (flight.brake_delay)
 
     def mode_name(self, custom_mode: int) -> str:
         if self.names is None:
@@ -81,7 +83,10 @@ PX4 = Family(
     asks={Role.OFFBOARD: (MAIN_OFFBOARD, 0), Role.HOLD: (MAIN_AUTO, SUB_LOITER),
           Role.MISSION: (MAIN_AUTO, SUB_MISSION)},
     bytewise_params=True, takeoff_needs_mode=False, takeoff_alt_relative=False, unused_param=math.nan,
-    failsafes=((r"^Geofence", "fence"),))     # PX4 SIH, measured; its other failsafes say "Failsafe activated"
+    failsafes=((r"^Geofence", "fence"),),     # PX4 SIH, measured; its other failsafes say "Failsafe activated"
+    # SIH told 0 from 2.56 m/s ran on 2.7-3.1 m in 3 s (the conformance session), where braking at MPC_ACC_HOR
+    # (3 m/s2) stops in 1.1 m: a run-on of 0.63-0.78 s before it
+    stop_run_on_s=0.7)
 
 ARDUCOPTER_MODES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL",
                     7: "CIRCLE", 9: "LAND", 11: "DRIFT", 13: "SPORT", 14: "FLIP", 15: "AUTOTUNE", 16: "POSHOLD",

@@ -68,6 +68,9 @@ def check_flight(out, fleet, m, end_fraction, settings_margin=0.0):
     alt = next(e for e in ev if e["event"] == "at_altitude")["altitudes"]
     assert all(abs(z - m.fleet.z_c) <= 0.5 for z in alt)
     assert "coverage_done" in kinds, kinds
+    # the filter brakes for PX4's run-on (autopilots.PX4.stop_run_on_s) at its MPC_ACC_HOR, read from each
+    braking = next(e for e in ev if e["event"] == "braking")
+    assert braking["value"] == {"decel": 3.0, "delay_s": 0.7} and len(braking["vehicles"]) == n, braking
     assert a[-1, 1] <= end_fraction * a[0, 1]
     z = a[:, -n:]
     assert np.nanmax(np.abs(z - m.fleet.z_c)) < 1.0                  # z_c held during coverage

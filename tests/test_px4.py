@@ -192,6 +192,8 @@ async def test_px4_flies_the_mission(px4, tmp_path, backend):
         ending = next(e for e in events(tmp_path) if e["event"] == "ending")
         assert 3 not in ending["vehicles"]                 # not sent to land: it stays where the operator put it
     fence = next(e for e in events(tmp_path) if e["event"] == "fence")      # PX4 keeps the flight box too
+    braking = next(e for e in events(tmp_path) if e["event"] == "braking")   # MPC_ACC_HOR read, the run-on added
+    assert braking["value"] == {"decel": 3.0, "delay_s": 0.7}, braking
     assert len(fence["report"]) == 3 and all(r["ok"] for r in fence["report"]), fence
     kinds = [e["event"] for e in events(tmp_path)]
     for k in ("preflight", "fence", "arming", "takeoff", "at_altitude", "offboard", "coverage_start", "time_limit",
