@@ -19,12 +19,11 @@ import pytest
 from fleet_bridge.px4_sitl import Px4Fleet
 from sim.emulator import EmulatedFleet
 
-from .conftest import SITL_WORKER
+from .conftest import SITL_WORKER, free_udp_base
 
 MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).with_name("mavproxy.py"))
 PACKAGE = os.environ.get("FLEET_BRIDGE_PX4_SITL", "")
-pytestmark = [pytest.mark.skipif(not Path(MAVPROXY).exists(), reason="MAVProxy is not installed (test extras)"),
-              SITL_WORKER]
+pytestmark = pytest.mark.skipif(not Path(MAVPROXY).exists(), reason="MAVProxy is not installed (test extras)")
 
 # what the operator reads, in order (PX4 SIH, measured with this session); "#" stands for any number
 EXPECTED_TEXTS = [
@@ -138,11 +137,13 @@ def check(result: dict) -> None:
 
 
 async def test_mavproxy_session_on_the_emulator(tmp_path):
-    async with EmulatedFleet(1, base_port=14670, homes=[HOME]):
-        result = await Session("udpin:0.0.0.0:14670", tmp_path / "mavproxy").run()
+    base = free_udp_base(1)        # off PX4's ports: it runs beside the SITL tests (32 s off their worker)
+    async with EmulatedFleet(1, base_port=base, homes=[HOME]):
+        result = await Session(f"udpin:0.0.0.0:{base}", tmp_path / "mavproxy").run()
     check(result)
 
 
+@SITL_WORKER
 @pytest.mark.skipif(not PACKAGE or not Path(PACKAGE).exists(),
                     reason="no PX4 SITL package: set FLEET_BRIDGE_PX4_SITL to a PX4 SITL tree or its .tar.gz")
 async def test_mavproxy_session_on_px4_ends_the_same_way(tmp_path):
