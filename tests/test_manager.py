@@ -36,7 +36,8 @@ async def test_mission_flies_lands_and_keeps_its_guarantees(tmp_path):
                on_fleet=fleets.append)
     every = [e["event"] for e in events(tmp_path)]
     kinds = [k for k in every if k not in ("phase", "camera_virtual", "camera_start")]
-    assert kinds[:7] == ["start", "preflight", "fence", "arming", "takeoff", "at_altitude", "offboard"]
+    # braking: the filter takes the emulated PX4's MPC_ACC_HOR and its velocity loop's run-on, before the fence
+    assert kinds[:8] == ["start", "preflight", "braking", "fence", "arming", "takeoff", "at_altitude", "offboard"]
     # the cameras start while offboard is entered, and before the coverage
     cams = [i for i, k in enumerate(every) if k.startswith("camera_")]
     assert cams and max(cams) < every.index("coverage_start") and min(cams) > every.index("at_altitude")

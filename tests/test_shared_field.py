@@ -134,8 +134,12 @@ async def test_two_bridges_of_three_fly_one_field_as_one_bridge_of_six(tmp_path,
         # every bridge's J is the field's: the other's exposure merged (about as much as its own)
         merged, own = s["share"]["peers"][other]["exposure_merged"], s["share"]["exposure_own"]
         assert 0.6 < merged / own < 1.6
+        # within 0.04 of one bridge's J: the other bridge's drones, seen late over the broker with a growing
+        # clearance, are braked for after PX4's 0.7 s run-on (autopilots.PX4.stop_run_on_s), which keeps the
+        # split fleet apart sooner: at 20 s 0.020-0.023 behind (0.031 on a loaded full run; 0.004-0.009
+        # braking at once; the bound was 0.03)
         for x in (5.0, 10.0, 15.0, 20.0):
-            assert abs(np.interp(x, t, J) - np.interp(x, t1, J1)) <= 0.03, (run, x)
+            assert abs(np.interp(x, t, J) - np.interp(x, t1, J1)) <= 0.04, (run, x)
     assert across(tmp_path / "a", tmp_path / "b") >= NEED
 
 
