@@ -84,8 +84,8 @@ def px4(tmp_path):
 def assert_down(landed: dict, work: Path) -> None:
     """Every vehicle of a ``landed`` event disarmed on the ground it took off from, by SIH's own ground truth in
     the ULog PX4 wrote into ``work`` (logged from arming to disarming). The height the bridge read as it
-    disarmed is SIH's estimate, which wanders on its own: in 10 landings of test_px4_flies_the_mission
-    (2026-12-24) it read -1.07..+0.01 m (two CI runs: -1.17 and -1.16 m), with the truth 0.00-0.07 m off the
+    disarmed is SIH's estimate, which wanders on its own: in 20 landings of test_px4_flies_the_mission
+    (2026-12-24) it read -1.19..+0.01 m (two CI runs: -1.17 and -1.16 m), with the truth 0.00-0.07 m off the
     ground each time; the bound below only catches a height that is not from the ground at all (z_c, the
     moving home)."""
     from pyulog import ULog
