@@ -61,11 +61,6 @@ class Outlets:
     share: FieldShare | None = None         # the field shared with other bridges (fly --share)
 
 
-def _run_on(braking: tuple[float, float] | None, run_on: float) -> tuple[float, float] | None:
-    """A vehicle's (deceleration, delay) with its family's own run-on taken as the least delay."""
-    return None if braking is None else (braking[0], max(braking[1], run_on))
-
-
 class MissionManager:
     def __init__(self, sc: Scenario, links: list[VehicleLink], frame: FieldFrame, recorder: RunRecorder,
                  settings: FlightConfig | None = None, outlets: Outlets | None = None):
@@ -242,7 +237,7 @@ class MissionManager:
         its velocity loop's run-on, Family.stop_run_on_s). Measured on ArduCopter's SITL, the probe mission's
         closest approach was 0.72-4.0 m without the run-on and 1.7-2.6 m with it (5 flights each; d_ca + margin
         1.0 m); PX4's: the README (the demo's closest approach)."""
-        can = {mb.sysid: _run_on(preflight.braking(mb.params, self.m.fleet.u_max), mb.st.family.stop_run_on_s)
+        can = {mb.sysid: preflight.braking(mb.params, self.m.fleet.u_max, mb.st.family.stop_run_on_s)
                for mb in self.fleet}
         known = [b for b in can.values() if b is not None]
         if not known:

@@ -102,18 +102,19 @@ def settings(family: Family) -> tuple[Setting, ...]:
     return ARDUCOPTER_SETTINGS if family is ARDUCOPTER else PX4_SETTINGS
 
 
-def braking(params: dict[str, float], speed: float) -> tuple[float, float] | None:
+def braking(params: dict[str, float], speed: float, run_on: float = 0.0) -> tuple[float, float] | None:
     """(m/s2, s): how hard a vehicle brakes from ``speed`` and how long it runs on before that, from its
     autopilot's acceleration limit and the jerk that ramps it up (ArduCopter); None if not read. Stopping from
     v at acceleration a reached at jerk j takes v^2/2a + v a/2j: the deceleration that stops in that distance,
     and a run-on of a/j on top, as measured on ArduCopter's SITL (its velocity vector turns within one
-    acceleration budget, so the braking part gets less of it than the model's)."""
+    acceleration budget, so the braking part gets less of it than the model's). ``run_on``: the least run-on,
+    the autopilot's own beyond its parameters (Family.stop_run_on_s: PX4's velocity loop)."""
     a, j = params.get("brake_accel"), params.get("brake_jerk")
     if not a or a <= 0:
         return None
     if not j or j <= 0 or speed <= 0:
-        return float(a), 0.0
-    return 1.0 / (1.0 / a + a / (j * speed)), float(a / j)
+        return float(a), float(run_on)
+    return 1.0 / (1.0 / a + a / (j * speed)), max(float(a / j), run_on)
 
 
 def row(check: str, ok: bool, detail: str) -> dict:

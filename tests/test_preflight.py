@@ -107,4 +107,6 @@ def test_braking_from_the_autopilots_limits():
 
     assert braking({"brake_accel": 2.5, "brake_jerk": 5.0}, 5.0) == pytest.approx((2.0, 0.5))
     assert braking({"brake_accel": 3.0}, 5.0) == (3.0, 0.0)
+    assert braking({"brake_accel": 3.0}, 5.0, run_on=0.7) == (3.0, 0.7)          # PX4's velocity loop
+    assert braking({"brake_accel": 2.5, "brake_jerk": 5.0}, 5.0, run_on=0.7) == pytest.approx((2.0, 0.7))
     assert braking({}, 5.0) is None and braking({"brake_accel": 0.0}, 5.0) is None
