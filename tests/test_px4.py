@@ -95,7 +95,9 @@ def assert_down(landed: dict, work: Path) -> None:
         log = sorted((work / f"instance_{int(k) - 1}").glob("log/*/*.ulg"))[-1]
         g = ULog(str(log), ["vehicle_local_position_groundtruth"]).get_dataset(
             "vehicle_local_position_groundtruth").data["z"]
-        flew, down = float(g[0] - g.min()), float(g[0] - g[-1])
+        # the ground is the log's lowest point (NED z largest): the log may begin a moment into the climb
+        # (0.24 m up once), so its first sample is not the ground
+        flew, down = float(g.max() - g.min()), float(g.max() - g[-1])
         assert flew > 5.0 and abs(down) < 0.2, (k, v, {"flew_m": flew, "down_m": down})
         assert abs(v["alt"]) < 2.0, (k, v)
 
