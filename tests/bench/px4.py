@@ -80,7 +80,7 @@ def truth_row(run: Path, ev: list[dict], ts: dict, z_c: float) -> dict:
             "vehicle_local_position_groundtruth").data
         covering = np.isfinite(ts[f"z{i}"])           # boot clocks of instances started together: within 0.1 s
         t_boot = start["vehicle_time"] + ts["t"][covering]
-        h.append(g["z"][0] - np.interp(t_boot, g["timestamp"] / 1e6, g["z"]))
+        h.append(g["z"].max() - np.interp(t_boot, g["timestamp"] / 1e6, g["z"]))   # the ground: its lowest point
     a = np.concatenate(h)
     return {"truth_height_mean_m": round(float(a.mean()), 2),
             "within_0.5m_truth": round(float(np.mean(np.abs(a - z_c) <= 0.5)), 3)}
