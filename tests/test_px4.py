@@ -28,6 +28,7 @@ from sim.emulator import EmulatedFleet
 
 from . import conformance
 from .conftest import SITL_WORKER, free_udp_base
+from .groundtruth import truth_heights
 from .pilot import InMode, Pilot
 from .relay import LinkRelay
 from .test_bridge import SMALL, events, phases, read_ts
@@ -88,16 +89,10 @@ def assert_down(landed: dict, work: Path) -> None:
     (2026-12-24) it read -1.19..+0.01 m (two CI runs: -1.17 and -1.16 m), with the truth 0.00-0.07 m off the
     ground each time; the bound below only catches a height that is not from the ground at all (z_c, the
     moving home)."""
-    from pyulog import ULog
-
     for k, v in landed.items():
         assert not v["armed"], landed
-        log = sorted((work / f"instance_{int(k) - 1}").glob("log/*/*.ulg"))[-1]
-        g = ULog(str(log), ["vehicle_local_position_groundtruth"]).get_dataset(
-            "vehicle_local_position_groundtruth").data["z"]
-        # the ground is the log's lowest point (NED z largest): the log may begin a moment into the climb
-        # (0.24 m up once), so its first sample is not the ground
-        flew, down = float(g.max() - g.min()), float(g.max() - g[-1])
+        _, h = truth_heights(sorted((work / f"instance_{int(k) - 1}").glob("log/*/*.ulg"))[-1])
+        flew, down = float(h.max()), float(h[-1])
         assert flew > 5.0 and abs(down) < 0.2, (k, v, {"flew_m": flew, "down_m": down})
         assert abs(v["alt"]) < 2.0, (k, v)
 

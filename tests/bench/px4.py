@@ -38,6 +38,7 @@ from sim.emulator import EmulatedFleet  # noqa: E402
 from sim.simulator import simulate  # noqa: E402
 from tests import conformance  # noqa: E402
 from tests.conftest import free_udp_base  # noqa: E402
+from tests.groundtruth import truth_heights  # noqa: E402
 
 FIELD = {"name": "bench-px4", "field": {"x": [0.0, 24.0], "y": [0.0, 24.0]},
          "fleet": {"start": [[4.0, 2.0], [8.0, 2.0], [12.0, 2.0]]}, "run": {"duration": 40.0}}
@@ -68,19 +69,15 @@ def truth_row(run: Path, ev: list[dict], ts: dict, z_c: float) -> dict:
     """PX4 SIH's own ground truth (its ULog's vehicle_local_position_groundtruth): the height above the ground
     each vehicle took off from while the bridge covered with it (the run's events ``ev`` and timeseries
     ``ts``), against z_c."""
-    from pyulog import ULog
-
     start = next((e for e in ev if e["event"] == "coverage_start"), None)
     logs = sorted((run / "px4").glob("instance_*/log/*/*.ulg"))
     if start is None or not logs:
         return {}
     h = []
     for i, path in enumerate(logs, 1):
-        g = ULog(str(path), ["vehicle_local_position_groundtruth"]).get_dataset(
-            "vehicle_local_position_groundtruth").data
+        t_log, above = truth_heights(path)
         covering = np.isfinite(ts[f"z{i}"])           # boot clocks of instances started together: within 0.1 s
-        t_boot = start["vehicle_time"] + ts["t"][covering]
-        h.append(g["z"].max() - np.interp(t_boot, g["timestamp"] / 1e6, g["z"]))   # the ground: its lowest point
+        h.append(np.interp(start["vehicle_time"] + ts["t"][covering], t_log, above))
     a = np.concatenate(h)
     return {"truth_height_mean_m": round(float(a.mean()), 2),
             "within_0.5m_truth": round(float(np.mean(np.abs(a - z_c) <= 0.5)), 3)}
