@@ -1,3 +1,4 @@
+import importlib
 import os
 import subprocess
 import sys
@@ -25,6 +26,16 @@ def small_mission(**over) -> "Mission":  # noqa: F821
             "fleet": {"start": [[2.0, 2.0], [5.0, 2.0]]}, "run": {"duration": 10.0}}
     from mission.config import merge
     return load_mission(preset="ifac2022", overrides=merge(base, over))
+
+
+def pytest_configure(config):
+    """xdist's controller, before it starts its workers: numba compiles the kernels into its cache once, and the
+    workers (and the vehicles' processes they start) load them, where in a fresh clone each would compile
+    them at the same time (15 s of CPU each)."""
+    if not hasattr(config, "workerinput") and config.getoption("numprocesses", None):
+        for kernels in ("mission.coverage.rows", "mission.coverage.importance", "mission.coverage.planar_qp",
+                        "mission.coverage.neighbourhood", "mission.coverage.paths", "mission.vehicle.response"):
+            importlib.import_module(kernels)
 
 
 @pytest.fixture
