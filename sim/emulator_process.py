@@ -31,11 +31,7 @@ class EmulatorProcess:
         self._proc: multiprocessing.process.BaseProcess | None = None
 
     async def __aenter__(self) -> EmulatorProcess:
-        # forked from a server process of its own, never from the bridge (its threads and sockets): the server
-        # imports the emulator once, so a bridge that starts fleets again and again (tests) does not pay that
-        # cold start each time (1.4 s of CPU)
-        ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload([__name__])
+        ctx = multiprocessing.get_context("spawn")      # no fork of the bridge's threads and sockets
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_serve, args=(self.n, self.options, child), daemon=True,
                                  name="fleet-bridge-emulator")
