@@ -71,7 +71,7 @@ class EmulatedVehicle(asyncio.DatagramProtocol):
         self.index = index
         self.sysid = fleet.sysids[index]
         self.home = home
-        self.model = Vehicle(self.sysid)
+        self.model = Vehicle(self.sysid, seed=fleet.seed)
         self.model.home_amsl = home[2]
         self.faults = Faults(loss_in=fleet.loss, loss_out=fleet.loss, latency=fleet.latency)
         self.stats = LinkStats()

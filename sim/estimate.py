@@ -37,8 +37,10 @@ class Estimate:
     HOME_SHIFT_MEAN, HOME_SHIFT_STD, HOME_SHIFT_MAX = 0.60, 0.46, 1.9
     JUMP_RATE, JUMP_STD, JUMP_MAX = 1.2, 0.55, 1.6
 
-    def __init__(self, seed: int):
-        self.rng = np.random.default_rng(seed)
+    def __init__(self, sysid: int, draw: int = 0):
+        """The errors of vehicle ``sysid``; another ``draw`` is another flight of the same vehicle. The estimate
+        is what makes a flight chaotic: on the probe mission six draws gave J(40) 0.068-0.243 (README)."""
+        self.rng = np.random.default_rng(sysid if draw == 0 else [draw, sysid])
         self._height = LowPassedOU(self.HEIGHT_TAU_S, (1,))
         self._horizontal = LowPassedOU(WANDER_TAU_S, (2,))
         self.global_offset = 0.0  # m the GNSS altitude (and relative_alt) is above the reported local height

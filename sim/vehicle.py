@@ -69,7 +69,9 @@ CRITICAL, INFO = 2, 6      # MAV_SEVERITY of PX4's messages (measured: refusals 
 
 
 class Vehicle:
-    def __init__(self, sysid: int, params: dict[str, float] | None = None):
+    def __init__(self, sysid: int, params: dict[str, float] | None = None, seed: int = 0):
+        """``seed``: the draw of its estimator's errors (sim.estimate); 0, the default, is the same draw for a
+        system id every time, so emulated flights repeat."""
         self.sysid = sysid
         self.params = defaults()
         self.params["MAV_SYS_ID"] = sysid
@@ -93,7 +95,7 @@ class Vehicle:
         self._takeoff_t0 = 0.0
         self._vint = np.zeros((1, 2))      # the slow part of the horizontal velocity response
         self.stats = SetpointStats()
-        self.estimate = Estimate(sysid)
+        self.estimate = Estimate(sysid, seed)
         self.not_ready = {"arm": 0, "offboard": 0}   # requests to refuse or ignore before it takes them (tests)
         self._landed_since: float | None = 0.0
         self._airborne_t = 0.0                  # when it last left the ground

@@ -473,3 +473,25 @@ def test_emulate_puts_the_vehicles_at_a_missions_starts(tmp_path):
     r = subprocess.run([sys.executable, "-m", "fleet_bridge.cli", "emulate", "--vehicles", "2", "--mission", str(mf)],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "3 start positions for --vehicles 2" in r.stderr, r.stderr
+
+
+async def test_a_fleets_seed_is_another_draw_of_its_estimators_errors():
+    """Seed 0 (the default) draws each vehicle's estimator errors from its system id, so emulated flights repeat;
+    another seed is another flight of the same vehicles, as each PX4 flight is (the probe bench flies one per
+    run: with the one draw the emulator gave the chaotic probe's J(40) 0.12 every time)."""
+    from sim.vehicle import Vehicle
+
+    def errors(v: Vehicle) -> np.ndarray:
+        for _ in range(500):                          # 10 s at 4 m/s
+            v.estimate.step(0.02, 4.0, 30.0)
+        return np.array([*v.estimate.north_east, v.estimate.local, v.estimate.global_offset])
+
+    first = errors(Vehicle(1))
+    assert np.array_equal(first, errors(Vehicle(1)))
+    assert np.abs(first[:2]).max() > 0.05                       # it did wander
+    other = errors(Vehicle(1, seed=3))
+    assert np.abs(other - first)[:2].max() > 0.05
+    assert np.array_equal(other, errors(Vehicle(1, seed=3)))
+    assert np.abs(errors(Vehicle(2, seed=3)) - other)[:2].max() > 0.05    # vehicles of one fleet differ too
+    async with EmulatedFleet(2, base_port=free_udp_base(2), seed=3) as fleet:
+        assert np.array_equal(errors(fleet.vehicles[0].model), other)

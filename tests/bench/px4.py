@@ -114,13 +114,14 @@ async def setpoint_modes(package: str, runs: int = 1, modes: tuple[str, ...] = (
                          ) -> list[dict]:
     """The probe mission with each setpoint mode, on the emulator (real time) and on PX4 SITL, ``runs`` times
     each; with more than one run, a row per mode and autopilot with the spread of J(40) (AACC on PX4 is
-    chaotic: one flight of the same code gave J(40) 0.056, another 0.149)."""
+    chaotic: one flight of the same code gave J(40) 0.056, another 0.149). Flight k's emulator draws its
+    estimators' errors afresh (EmulatedFleet seed k; the first is the default draw), as each PX4 flight does."""
     m = load_mission(preset="ifac2022", overrides=FIELD)
     rows = []
     for k in range(runs):
         rows += [{"flight": k + 1, **r} for r in await per_mode(
             package, m, FlightConfig(end_fraction=0.0, time_limit=SECONDS), 1.0, summary_row, modes,
-            f"flight{k + 1}" if runs > 1 else "")]
+            f"flight{k + 1}" if runs > 1 else "", seed=k)]
     if runs > 1:
         rows += spread(rows)
     return rows
@@ -146,9 +147,9 @@ def spread(rows: list[dict]) -> list[dict]:
 
 
 async def per_mode(package: str, m, flight: FlightConfig, speed: float, row,
-                   modes: tuple[str, ...] = ("trajectory", "velocity"), sub: str = "") -> list[dict]:
-    """The mission with each setpoint mode, on the emulator at ``speed`` and on 3 PX4 SITL vehicles (their run
-    directories under ``sub``, if given)."""
+                   modes: tuple[str, ...] = ("trajectory", "velocity"), sub: str = "", seed: int = 0) -> list[dict]:
+    """The mission with each setpoint mode, on the emulator at ``speed`` (its estimators' draw ``seed``) and on 3
+    PX4 SITL vehicles (their run directories under ``sub``, if given)."""
     rows = []
     keep = os.environ.get("FLEET_BRIDGE_BENCH_KEEP")      # a directory: the run directories are kept there
     with tempfile.TemporaryDirectory() as scratch:
@@ -160,7 +161,8 @@ async def per_mode(package: str, m, flight: FlightConfig, speed: float, row,
             backend = "pymavlink" if mode == "mission" else "mavsdk"
             fs = flight.model_copy(update={"setpoint": "velocity" if mode == "mission" else mode})
             out = Path(tmp) / sub / mode
-            await demo(3, out / "emu", backend, free_udp_base(3), speed_factor=speed, mission=mm, settings=fs)
+            await demo(3, out / "emu", backend, free_udp_base(3), speed_factor=speed, mission=mm, settings=fs,
+                       fleet_options={"seed": seed})
             rows.append({"setpoint": mode, **row(f"emulator ({backend}, {speed:g}x)", out / "emu")})
             await demo_px4(3, out / "px4", package, backend, mission=mm, settings=fs)
             rows.append({"setpoint": mode, **row(f"PX4 SITL SIH ({backend})", out / "px4")})
