@@ -39,7 +39,7 @@ class Estimate:
 
     def __init__(self, sysid: int, draw: int = 0):
         """The errors of vehicle ``sysid``; another ``draw`` is another flight of the same vehicle. The estimate
-        is what makes a flight chaotic: on the probe mission six draws gave J(40) 0.068-0.243 (README)."""
+        makes a chaotic flight differ: on the probe mission six draws gave J(40) 0.055-0.230 (README)."""
         self.rng = np.random.default_rng(sysid if draw == 0 else [draw, sysid])
         self._height = LowPassedOU(self.HEIGHT_TAU_S, (1,))
         self._horizontal = LowPassedOU(WANDER_TAU_S, (2,))
