@@ -335,7 +335,8 @@ def _factory(ev: EmulatedVehicle) -> Callable[[], EmulatedVehicle]:
 
 
 class EmulatedFleet:
-    """N vehicles in one asyncio loop; ``async with EmulatedFleet(...)`` starts and stops them."""
+    """N vehicles in one asyncio loop; ``async with EmulatedFleet(...)`` starts and stops them. ``seed``: the
+    draw of the links' losses and of the vehicles' estimator errors (0: the same every time)."""
 
     def __init__(self, n: int, base_port: int = 14540, home: tuple[float, float, float] = (47.397742, 8.545594, 488.0),
                  spacing: float = 2.5, speed_factor: float = 1.0, loss: float = 0.0, latency: float = 0.0,

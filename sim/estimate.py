@@ -37,10 +37,10 @@ class Estimate:
     HOME_SHIFT_MEAN, HOME_SHIFT_STD, HOME_SHIFT_MAX = 0.60, 0.46, 1.9
     JUMP_RATE, JUMP_STD, JUMP_MAX = 1.2, 0.55, 1.6
 
-    def __init__(self, sysid: int, draw: int = 0):
-        """The errors of vehicle ``sysid``; another ``draw`` is another flight of the same vehicle. The estimate
-        makes a chaotic flight differ: on the probe mission six draws gave J(40) 0.055-0.230 (README)."""
-        self.rng = np.random.default_rng(sysid if draw == 0 else [draw, sysid])
+    def __init__(self, sysid: int, seed: int = 0):
+        """The errors of vehicle ``sysid``; another ``seed`` is another flight of the same vehicle. The estimate
+        makes a chaotic flight differ: on the probe mission six seeds gave J(40) 0.055-0.230 (README)."""
+        self.rng = np.random.default_rng(sysid if seed == 0 else [seed, sysid])
         self._height = LowPassedOU(self.HEIGHT_TAU_S, (1,))
         self._horizontal = LowPassedOU(WANDER_TAU_S, (2,))
         self.global_offset = 0.0  # m the GNSS altitude (and relative_alt) is above the reported local height
