@@ -28,14 +28,15 @@ PHYSICS_HZ = 50.0
 class MemoryVehicle:
     """One simulated vehicle of the fleet with its stream rates and faults."""
 
-    def __init__(self, sysid: int, home: tuple[float, float, float], faults: Faults, seed: int):
+    def __init__(self, sysid: int, home: tuple[float, float, float], faults: Faults, seed: int, index: int):
+        """``seed``: the fleet's, as sim.emulator's: the draw of its link's losses and its estimator's errors."""
         self.sysid = sysid
         self.home = home
-        self.model = Vehicle(sysid)
+        self.model = Vehicle(sysid, seed=seed)
         self.faults = faults
         self.streams = Streams()
         self.link: MemoryLink | None = None
-        self.rng = random.Random(seed)
+        self.rng = random.Random(seed * 1000 + index)
         self.dropped_in = 0
         self.fence: list[tuple[float, float]] = []     # as uploaded (lat, lon), for the download
 
@@ -46,7 +47,7 @@ class MemoryFleet:
     def __init__(self, homes: list[tuple[float, float, float]], loss: float = 0.0, latency: float = 0.0,
                  sysids: list[int] | None = None, seed: int = 0):
         ids = sysids or list(range(1, len(homes) + 1))
-        self.vehicles = [MemoryVehicle(s, h, Faults(loss_in=loss, loss_out=loss, latency=latency), seed * 1000 + i)
+        self.vehicles = [MemoryVehicle(s, h, Faults(loss_in=loss, loss_out=loss, latency=latency), seed, i)
                          for i, (s, h) in enumerate(zip(ids, homes))]
         self.n = len(self.vehicles)
         self.t = 0.0
