@@ -495,5 +495,7 @@ async def test_a_fleets_seed_is_another_draw_of_its_estimators_errors():
     assert np.abs(errors(Vehicle(2, seed=3)) - other)[:2].max() > 0.05    # vehicles of one fleet differ too
     async with EmulatedFleet(2, base_port=free_udp_base(2), seed=3) as fleet:
         assert np.array_equal(errors(fleet.vehicles[0].model), other)
-    from fleet_bridge.memory_link import MemoryFleet                # the in-memory fleet's seed means the same
+    from fleet_bridge.memory_link import MemoryFleet
+
+    # the in-memory fleet's seed means the same
     assert np.array_equal(errors(MemoryFleet([(47.0, 8.0, 400.0)], seed=3).vehicles[0].model), other)
