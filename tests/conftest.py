@@ -31,11 +31,9 @@ def small_mission(**over) -> "Mission":  # noqa: F821
 def pytest_configure(config):
     """xdist's controller, before it starts its workers: numba compiles the kernels into its cache once, and the
     workers (and the vehicles' processes they start) load them, where in a fresh clone each would compile
-    them at the same time (15 s of CPU each)."""
+    them at the same time (15 s of CPU each). A flight's imports hold every kernel compiled at import."""
     if not hasattr(config, "workerinput") and config.getoption("numprocesses", None):
-        for kernels in ("mission.coverage.rows", "mission.coverage.importance", "mission.coverage.planar_qp",
-                        "mission.coverage.neighbourhood", "mission.coverage.paths", "mission.vehicle.response"):
-            importlib.import_module(kernels)
+        importlib.import_module("fleet_bridge.flight")
 
 
 @pytest.fixture
