@@ -282,6 +282,19 @@ def _off_path(track: np.ndarray, path: np.ndarray) -> np.ndarray:
     return np.min(np.hypot(*(track[:, None, :] - near).transpose(2, 0, 1)), axis=1)
 
 
+class _Stepped:
+    """A response stepped in Python (no OffboardResponse: flown_track does not compile it)."""
+
+    def __init__(self, r):
+        self.r = r
+
+    def __call__(self, v, u, dt):
+        return self.r(v, u, dt)
+
+    def reported(self, p, v, dt):
+        return self.r.reported(p, v, dt)
+
+
 def test_the_compiled_flight_reports_the_wander_the_python_one_does():
     """With PX4 SIH's position wander (a flight's prediction), the compiled lane flight and the Python stepping
     of the same response and wander draw the same errors: the same reported track; and the follower holds
@@ -290,21 +303,11 @@ def test_the_compiled_flight_reports_the_wander_the_python_one_does():
     from mission.sources import scenario_for
     from mission.vehicle.response import OffboardResponse
 
-    class Stepped:                 # stepped in Python: no OffboardResponse
-        def __init__(self, r):
-            self.r = r
-
-        def __call__(self, v, u, dt):
-            return self.r(v, u, dt)
-
-        def reported(self, p, v, dt):
-            return self.r.reported(p, v, dt)
-
     sc = scenario_for(mission())
     m = sc.mission
     lp = lane_plans(sc.field, sc.footprint(), m.fleet.n, m.sensing.sigma)[0]
     fast, last = flown_track(lp, sc.start, m.fleet.u_max, m.run.dt, 1200, OffboardResponse(m.fleet.n), 0.3)
-    slow, last_py = flown_track(lp, sc.start, m.fleet.u_max, m.run.dt, 1200, Stepped(OffboardResponse(m.fleet.n)),
+    slow, last_py = flown_track(lp, sc.start, m.fleet.u_max, m.run.dt, 1200, _Stepped(OffboardResponse(m.fleet.n)),
                                 0.3)
     assert last == last_py
     np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-9)
@@ -313,3 +316,21 @@ def test_the_compiled_flight_reports_the_wander_the_python_one_does():
     for i, path in enumerate(lp.paths):          # ... but what it reports stays on its lanes
         off = _off_path(fast[40:, i], path)
         assert np.median(off) < 0.5, (i, np.median(off))     # 0.32-0.39 m; 0.13-0.2 m without the wander
+
+
+def test_another_wander_seed_is_another_draw_in_the_compiled_flight_and_the_python_one():
+    """OffboardResponse(seed=k) (tests/bench/probe.py: many PX4-like flights of one mission) draws other errors,
+    and the compiled lane flight draws the same ones as the Python stepping: both take the response's own seed."""
+    from mission.plans.planner import flown_track
+    from mission.sources import scenario_for
+    from mission.vehicle.response import OffboardResponse
+
+    sc = scenario_for(mission())
+    m = sc.mission
+    lp = lane_plans(sc.field, sc.footprint(), m.fleet.n, m.sensing.sigma)[0]
+    args = (lp, sc.start, m.fleet.u_max, m.run.dt, 600)
+    default, _ = flown_track(*args, OffboardResponse(m.fleet.n), 0.3)
+    fast, _ = flown_track(*args, OffboardResponse(m.fleet.n, seed=7), 0.3)
+    slow, _ = flown_track(*args, _Stepped(OffboardResponse(m.fleet.n, seed=7)), 0.3)
+    np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-9)
+    assert np.abs(fast - default).max() > 0.1

@@ -80,14 +80,16 @@ class OffboardResponse:
     position loop closing the lag."""
 
     def __init__(self, n: int, velocity_only: bool = True, acc: float = ACC_HOR, vmax: float = XY_VEL_MAX,
-                 wander: float = WANDER_PER_MS):
-        """``wander``: the reported position's wander, m per m/s of speed (0: reported where it is)."""
+                 wander: float = WANDER_PER_MS, seed: int = WANDER_SEED):
+        """``wander``: the reported position's wander, m per m/s of speed (0: reported where it is); ``seed``
+        its draw (the planner's one draw for every plan, unless another is asked for)."""
         self.acc, self.vmax = float(acc), float(vmax)
         self.vint = np.zeros((n, 2))
         self.velocity_only = velocity_only
         self.wander_per_ms = float(wander)
         self._ou = LowPassedOU(WANDER_TAU_S, (n, 2))
-        self._rng = np.random.default_rng(WANDER_SEED)
+        self.seed = seed
+        self._rng = np.random.default_rng(seed)
 
     def reported(self, p: np.ndarray, v: np.ndarray, dt: float) -> np.ndarray:
         """Where the vehicles at ``p`` flying ``v`` say they are, one tick on."""
@@ -99,7 +101,7 @@ class OffboardResponse:
 
     def noise(self, n_ticks: int) -> np.ndarray:
         """The standard normals ``reported`` would draw over n_ticks (for the compiled fly_lanes)."""
-        return np.random.default_rng(WANDER_SEED).standard_normal((n_ticks, *self._ou.value.shape))
+        return np.random.default_rng(self.seed).standard_normal((n_ticks, *self._ou.value.shape))
 
     def __call__(self, v: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
         v = np.array(v, dtype=float)
