@@ -4,6 +4,7 @@ conformance session (tests/conformance.py) against PX4 and the emulator.
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py            # the three-way mission (about 2 min)
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py setpoints  # the probe mission per setpoint mode
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py setpoints --runs 5 --mode trajectory  # their spread
+    FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py setpoints --runs 3 --mode velocity --nominal centroid
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py orchard [velocity|trajectory|mission]  # (25 min)
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py conformance
     FLEET_BRIDGE_PX4_SITL=PACKAGE python tests/bench/px4.py soak --runs 20   # 20 small missions per backend
@@ -110,16 +111,17 @@ async def orchard(package: str, modes: tuple[str, ...] = ("trajectory", "velocit
     return await per_mode(package, m, m.flight.model_copy(update={"end_fraction": 0.0}), 2.0, orchard_row, modes)
 
 
-async def setpoint_modes(package: str, runs: int = 1, modes: tuple[str, ...] = ("trajectory", "velocity")
-                         ) -> list[dict]:
+async def setpoint_modes(package: str, runs: int = 1, modes: tuple[str, ...] = ("trajectory", "velocity"),
+                         nominal: str = "zero") -> list[dict]:
     """The probe mission with each setpoint mode, on the emulator (real time) and on PX4 SITL, ``runs`` times
     each; with more than one run, a row per mode and autopilot with the spread of J(40) (AACC on PX4 is
     chaotic: one flight of the same code gave J(40) 0.056, another 0.149). Flight k's emulator draws its
-    estimators' errors afresh (EmulatedFleet seed k; the first is the default draw), as each PX4 flight does."""
-    m = load_mission(preset="ifac2022", overrides=FIELD)
+    estimators' errors afresh (EmulatedFleet seed k; the first is the default draw), as each PX4 flight does.
+    ``nominal``: the controller's nominal input, the seed's ("zero") or the Voronoi centroid's."""
+    m = load_mission(preset="ifac2022", overrides={**FIELD, "controller": {"nominal": nominal}})
     rows = []
     for k in range(runs):
-        rows += [{"flight": k + 1, **r} for r in await per_mode(
+        rows += [{"flight": k + 1, "nominal": nominal, **r} for r in await per_mode(
             package, m, FlightConfig(end_fraction=0.0, time_limit=SECONDS), 1.0, summary_row, modes,
             f"flight{k + 1}" if runs > 1 else "", seed=k)]
     if runs > 1:
@@ -290,11 +292,13 @@ if __name__ == "__main__":
         ap.add_argument("--runs", type=int, default={"soak": 20, "fence": 8}.get(sys.argv[1], 1))
         ap.add_argument("--backend", choices=("mavsdk", "pymavlink"), action="append")
         ap.add_argument("--mode", choices=("trajectory", "velocity"), action="append", help="setpoints: the modes")
+        ap.add_argument("--nominal", choices=("zero", "centroid"), default="zero",
+                        help="setpoints: the controller's nominal input (tests/bench/probe.py: the spread of each)")
         a = ap.parse_args(sys.argv[2:])
         with stdout_to_stderr():
             if sys.argv[1] == "setpoints":
                 out = [{"bench": "px4-setpoints", **row} for row in asyncio.run(setpoint_modes(
-                    package, a.runs, tuple(a.mode or ("trajectory", "velocity"))))]
+                    package, a.runs, tuple(a.mode or ("trajectory", "velocity")), a.nominal))]
             else:
                 out = asyncio.run(soak(package, a.runs, a.backend or ["mavsdk", "pymavlink"]) if sys.argv[1] == "soak"
                                   else fence_spread(package, a.runs))
