@@ -351,6 +351,10 @@ class EmulatedFleet:
             raise InputError(f"--loss {loss}: allowed 0 <= P < 1")
         if not (math.isfinite(latency) and latency >= 0):
             raise InputError(f"--latency {latency}: must be a finite number >= 0")
+        for flag, first in (("--base-port", base_port), ("--listen-base", listen_base or 1)):
+            if not 1 <= first <= 65536 - n:        # every vehicle's port i = first + i a UDP port
+                raise InputError(f"{flag} {first}: {n} vehicles need UDP ports {first}..{first + n - 1}, "
+                                 f"within 1..65535")
         self.n, self.base_port, self.speed_factor = n, base_port, speed_factor
         self.loss, self.latency, self.seed = loss, latency, seed
         self.listen_base, self.target_host = listen_base, target_host
