@@ -115,8 +115,8 @@ def map_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("ortho")
     p.add_argument("--bands", default="B,G,R,RE,NIR")
     p.add_argument("--labels", help="canopy mask GeoTIFF as labels (default: ndvi-otsu pseudo-labels)")
-    p.add_argument("--steps", type=int, default=300)
-    p.add_argument("--tile", type=int, default=64)
+    p.add_argument("--steps", type=positive_int, default=300)
+    p.add_argument("--tile", type=positive_int, default=64, help="training tile, px (a multiple of 4)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=positive_int, default=None,
                    help="CPU threads for training (default: every core)")

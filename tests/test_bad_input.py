@@ -2,8 +2,11 @@
 import socket
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
+
+ORTHO = Path(__file__).parent / "data" / "multispectral_rows_615.tif"
 
 BOMB = "\n".join(["a: &a [x, x, x, x, x, x, x, x, x]"] +
                  [f"{c}: &{c} [{', '.join(['*' + p] * 9)}]" for p, c in zip("abcdef", "bcdefg")]) + "\n"
@@ -47,6 +50,10 @@ CASES = [
     ("coverage-quality on nothing", {}, ["coverage-quality", "missing_run"], "missing_run"),
     ("train-segmenter on no threads", {}, ["train-segmenter", "o.tif", "--threads", "0", "--out", "m.onnx"],
      "--threads: 0: a whole number > 0"),
+    ("train-segmenter for no steps", {}, ["train-segmenter", "o.tif", "--steps", "0", "--out", "m.onnx"],
+     "--steps: 0: a whole number > 0"),
+    ("train-segmenter on tiles the U-Net cannot halve", {}, ["train-segmenter", str(ORTHO), "--tile", "6", "--out",
+                                                              "m.onnx"], "--tile 6: a multiple of 4 px"),
     ("synth-orchard of no size", {}, ["synth-orchard", "--size", "0,0", "--out", "o.tif"], "--size: 0,0: W and H"),
     ("synth-orchard size garbage", {}, ["synth-orchard", "--size", "big", "--out", "o.tif"], "give W,H"),
     ("synth-orchard pixel nan", {}, ["synth-orchard", "--pixel", "nan", "--out", "o.tif"], "--pixel: nan"),

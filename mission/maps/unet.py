@@ -62,6 +62,8 @@ def train(r: Raster, labels: np.ndarray, out: str | Path, steps: int = 300, tile
           seed: int = 0, source: str = "", threads: int | None = None) -> dict:
     """Train on random tiles of a raster with per-pixel labels (valid pixels only); export ONNX. ``threads``:
     torch's CPU threads (default every core)."""
+    if tile < 4 or tile % 4:
+        raise PriorityError(f"--tile {tile}: a multiple of 4 px, at least 4 (the U-Net halves it twice)")
     try:
         import torch
     except ImportError:
