@@ -24,7 +24,7 @@ from .cli_flight import (
 )
 from .cli_maps import map_commands
 from .cli_photos import photo_commands
-from .cli_types import positive_arg
+from .cli_types import finite_arg, positive_arg
 
 if TYPE_CHECKING:
     from mission.scenario import Scenario
@@ -172,6 +172,12 @@ def _mission_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--mission", help="a mission file (.toml or .yaml); it may name `preset = ...` to extend")
 
 
+def _home_args(p: argparse.ArgumentParser) -> None:
+    """Where a command puts its vehicles: vehicle 1's home and the others' spacing eastwards."""
+    p.add_argument("--home", default="47.397742,8.545594,488.0", help="LAT,LON,ALT of vehicle 1")
+    p.add_argument("--spacing", type=finite_arg, default=2.5, help="m between homes, eastwards")
+
+
 def _live_outputs(p: argparse.ArgumentParser, func: Callable[[argparse.Namespace], int]) -> None:
     """A flight command's live outputs (MQTT, the console and the operator page), and what runs it."""
     broker_options(p)
@@ -232,8 +238,7 @@ def parser() -> argparse.ArgumentParser:
     p = sub.add_parser("px4-sitl", help="run N PX4 SITL (SIH) instances in the foreground; Ctrl-C stops them")
     p.add_argument("--vehicles", type=int, default=3)
     p.add_argument("--package", required=True, help="PX4 SITL tree (bin/px4 and etc/) or its .tar.gz")
-    p.add_argument("--home", default="47.397742,8.545594,488.0", help="LAT,LON,ALT of vehicle 1")
-    p.add_argument("--spacing", type=float, default=2.5, help="m between homes, eastwards")
+    _home_args(p)
     p.add_argument("--workdir", help="instances' working directories (default: a temporary folder, removed)")
     p.set_defaults(func=cmd_px4_sitl)
 
@@ -242,8 +247,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--vehicles", type=int, default=3)
     p.add_argument("--package", required=True, help="ArduCopter SITL tree (bin/arducopter and params/copter.parm) "
                                                     "or its .tar.gz")
-    p.add_argument("--home", default="47.397742,8.545594,488.0", help="LAT,LON,ALT of vehicle 1")
-    p.add_argument("--spacing", type=float, default=2.5, help="m between homes, eastwards")
+    _home_args(p)
     p.add_argument("--speedup", type=float, default=1.0, help="simulation speed over real time (ArduPilot's own)")
     p.add_argument("--first-instance", type=int, default=0, metavar="K",
                    help="number the instances from K (system id K+1, UDP 14540+K): beside PX4 SITL instances 0..K-1")
@@ -299,8 +303,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--base-port", type=int, default=14540, help="vehicle i sends to this + i")
     p.add_argument("--listen-base", type=int, default=14580, help="vehicle i listens on this + i (0: any)")
     p.add_argument("--mission", help="put the vehicles at this mission's start positions (instead of --home)")
-    p.add_argument("--home", default="47.397742,8.545594,488.0", help="LAT,LON,ALT of vehicle 1")
-    p.add_argument("--spacing", type=float, default=2.5, help="m between homes, eastwards")
+    _home_args(p)
     p.add_argument("--speed-factor", type=float, default=1.0)
     p.add_argument("--loss", type=float, default=0.0, help="packet loss probability, each direction")
     p.add_argument("--latency", type=float, default=0.0, help="added latency, s, each direction")

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from mission.maps.priority import PriorityError
 
-from .cli_types import finite_arg, latlon_arg, positive_arg, positive_int, positive_or_zero_arg, size_arg
+from .cli_types import finite_arg, latlon_arg, positive_arg, positive_int, positive_or_zero_arg, seed_arg, size_arg
 
 
 def cmd_priority_map(args: argparse.Namespace) -> int:
@@ -117,7 +117,7 @@ def map_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--labels", help="canopy mask GeoTIFF as labels (default: ndvi-otsu pseudo-labels)")
     p.add_argument("--steps", type=positive_int, default=300)
     p.add_argument("--tile", type=positive_int, default=64, help="training tile, px (a multiple of 4)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed_arg, default=0)
     p.add_argument("--threads", type=positive_int, default=None,
                    help="CPU threads for training (default: every core)")
     p.add_argument("--out", required=True, help="the ONNX model to write")
@@ -131,5 +131,5 @@ def map_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--heading", type=finite_arg, default=0.0, help="bearing of the rows, degrees")
     p.add_argument("--origin", type=latlon_arg, default=(44.590556, 7.491667), help="LAT,LON of the field corner")
     p.add_argument("--crs", default="utm", help="utm or EPSG:4326")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed_arg, default=0)
     p.set_defaults(func=cmd_synth_orchard)

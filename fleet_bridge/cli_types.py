@@ -25,6 +25,17 @@ def positive_int(text: str) -> int:
     return v
 
 
+def seed_arg(text: str) -> int:
+    """A random draw's seed: numpy's generators take whole numbers >= 0 only."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text}: a whole number >= 0") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text}: a whole number >= 0")
+    return v
+
+
 def positive_or_zero_arg(text: str) -> float:
     v = float(text)
     if not math.isfinite(v) or v < 0:
@@ -92,6 +103,8 @@ def home_arg(spec: str) -> tuple[float, float, float]:
         raise InputError(f"--home {spec!r}: expected LAT,LON,ALT") from None
     if not (-90 <= lat <= 90 and -180 <= lon <= 180):
         raise InputError(f"--home {spec!r}: latitude in [-90, 90], longitude in [-180, 180]")
+    if not math.isfinite(alt):
+        raise InputError(f"--home {spec!r}: the altitude must be a finite number of metres")
     return lat, lon, alt
 
 
