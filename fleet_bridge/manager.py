@@ -531,7 +531,9 @@ class MissionManager:
         z[index] = [mb.z for mb in members]
         # vehicles out of the partition are NaN: they no longer take part in the mission
         full = rec.expanded(index, len(self.fleet))
-        self.rec.record(full, z=z)
+        sent = np.full((len(self.fleet), 2), np.nan)
+        sent[[index[k] for k in streamed]] = rec.cmd.u[streamed]
+        self.rec.record(full, z=z, sent=sent)
         self._take_captures()
         if self.share is not None:
             self.share.tick(self._shared_vehicles(members, obs), t)

@@ -450,5 +450,5 @@ def replay(paths: list[str | Path], out: str | Path, mission: Mission | None = N
         present = np.flatnonzero(np.isfinite(P[:, 0]))
         obs = exposure(z[present], m.fleet.z_c, m.sensing.sigma, lowest) if gated else None
         r = step(float(tk), dt, P[present], vel[k, present, :2], observing=obs, command=False)
-        rec.record(r.expanded(present, n), z=z)
+        rec.record(r.expanded(present, n), z=z, sent=np.full((n, 2), np.nan))     # a log holds no commands
     return rec.close(completed=True, replayed=[str(p) for p in logs])

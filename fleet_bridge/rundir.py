@@ -2,7 +2,8 @@
 
     mission.toml      the mission as used (every value resolved)
     timeseries.csv    t,J,J_near,x1,y1,vx1,vy1,...,xN,yN,vxN,vyN  (one row per tick)
-    controller.csv    t, I_i, h_i, slack_i, speed_i, J_near_i per drone, solver status
+    controller.csv    t, I_i, h_i, slack_i, speed_i, J_near_i per drone, solver status, then ux_i, uy_i per
+                      drone: the velocity sent (field frame; empty where none was)
     summary.json      J0, final J, times to 10 % / 1 % of J0, max speed, min separation, dropped mass
     psi/              psi0.npy, one psi_NNNNNN.npy per snapshot, index.csv (k, t), latest.npy/.json
                       (the resume state, rewritten every second)
@@ -141,7 +142,8 @@ class RunRecorder:
         if not resume:
             self._ts.writerow(timeseries_header(self.n, altitude))
             self._ctl.writerow(["t"] + [f"{k}{i}" for k in ("I", "h", "slack", "speed", "J_near")
-                                        for i in range(1, self.n + 1)] + ["solved"])
+                                        for i in range(1, self.n + 1)] + ["solved"]
+                               + [f"u{a}{i}" for i in range(1, self.n + 1) for a in "xy"])
             self._idx.writerow(["k", "t", "J"])
         comp = sc.compression
         self.event("start", mission=sc.mission.name, drones=self.n, grid=list(sc.grid.shape),
@@ -177,8 +179,10 @@ class RunRecorder:
         if self.on_event is not None:
             self.on_event(rec)
 
-    def record(self, rec: TickRecord, z: np.ndarray | None = None) -> None:
-        """One tick's row in timeseries.csv and controller.csv, and its psi snapshot when one is due."""
+    def record(self, rec: TickRecord, z: np.ndarray | None = None, sent: np.ndarray | None = None) -> None:
+        """One tick's row in timeseries.csv and controller.csv, and its psi snapshot when one is due. ``sent``:
+        the velocity each vehicle was sent (N, 2; NaN: none), a flight's commands against what it flew; by
+        default the command itself (a simulation flies it as it is)."""
         t, p, v, cmd = rec.t, rec.p, rec.v, rec.cmd
         row = [f"{t:.3f}", f"{rec.J:.6g}", f"{rec.j_near[0]:.6g}"]
         for i in range(self.n):
@@ -187,8 +191,10 @@ class RunRecorder:
             row += [f"{zi:.3f}" for zi in (z if z is not None else np.full(self.n, np.nan))]
         self._ts.writerow(row)
         speed = np.hypot(v[:, 0], v[:, 1])
+        u = cmd.u if sent is None else sent
         self._ctl.writerow([f"{t:.3f}"] + [f"{x:.6g}" for arr in (cmd.I, cmd.h, cmd.slack, speed, rec.j_near)
-                                           for x in arr] + [int(cmd.solved)])
+                                           for x in arr] + [int(cmd.solved)]
+                           + ["" if not math.isfinite(x) else f"{x:.4f}" for x in u.ravel()])
         self.summary.tick(t, rec.J, p, v)
         self.qp_failures += not cmd.solved
         if self.camera is not None and self.virtual_camera:

@@ -37,6 +37,15 @@ def read_ts(out):
     return rows[0], np.array([[float(x) for x in r] for r in rows[1:]])
 
 
+def read_sent(out) -> tuple[np.ndarray, np.ndarray]:
+    """controller.csv's t and the velocity each vehicle was sent (T, N, 2; NaN where none was)."""
+    with open(out / "controller.csv") as f:
+        rows = list(csv.DictReader(f))
+    n = sum(1 for k in rows[0] if k.startswith("ux"))
+    u = np.array([[[float(r[f"u{a}{i}"] or "nan") for a in "xy"] for i in range(1, n + 1)] for r in rows])
+    return np.array([float(r["t"]) for r in rows]), u
+
+
 def events(out):
     return [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
 

@@ -17,7 +17,7 @@ from mission.plans.survey import LanePlan
 from mission.sources import scenario_for
 from mission.vehicle.waypoints import acceptance
 
-from .test_bridge import events, phases, read_ts
+from .test_bridge import events, phases, read_sent, read_ts
 from .test_planning import mission
 
 
@@ -46,6 +46,11 @@ async def test_lanes_flown_as_the_autopilots_missions(tmp_path):
     t_lanes = lanes["t"]
     J = a[:, 1] / a[0, 1]
     assert J[np.searchsorted(a[:, 0], t_lanes)] < 0.35
+    # controller.csv records no velocity sent while the autopilots fly their missions, and the offboard ones after
+    t_sent, u = read_sent(tmp_path)
+    flying = t_sent < t_lanes - 1.0
+    assert flying.sum() > 100 and np.all(np.isnan(u[flying]))
+    assert np.all(np.isfinite(u[t_sent > t_lanes + 1.0]))
     P = np.stack([a[:, [3 + 4 * i, 4 + 4 * i]] for i in range(3)], 1)
     assert min(min_separation(p) for p in P) >= m.controller.d_ca
 

@@ -20,7 +20,7 @@ from mission.coverage.metrics import min_separation
 from mission.frames import FieldFrame
 from mission.vehicle.px4 import Mode
 
-from .test_bridge import SMALL, events, phases, read_ts
+from .test_bridge import SMALL, events, phases, read_sent, read_ts
 
 pytestmark = pytest.mark.looptime
 
@@ -52,6 +52,15 @@ async def test_mission_flies_lands_and_keeps_its_guarantees(tmp_path):
     assert np.nanmax(np.hypot(V[..., 0], V[..., 1])) <= m.fleet.u_max + 0.05
     assert min(min_separation(p) for p in P) >= m.controller.d_ca
     assert np.nanmax(np.abs(a[:, -3:] - m.fleet.z_c)) < 1.0
+    # the velocities sent are recorded beside what the vehicles flew: within u_max, and each vehicle's followed
+    # by its own flight half a second on (the emulated PX4's velocity loop lags; 0.73-0.84 per axis)
+    t_sent, u = read_sent(tmp_path)
+    assert np.array_equal(t_sent, a[:, 0]) and np.all(np.isfinite(u))
+    assert np.hypot(u[..., 0], u[..., 1]).max() <= m.fleet.u_max + 1e-6
+    lag = int(round(0.5 / m.run.dt))
+    for i in range(3):
+        for k in range(2):
+            assert np.corrcoef(u[:-lag, i, k], V[lag:, i, k])[0, 1] > 0.6, (i, k)
     for v in fleets[0].vehicles:
         assert v.model.landed and not v.model.armed
         assert v.model.stats.max_gap_offboard <= 0.11          # 20 Hz stream, no gap in virtual time
