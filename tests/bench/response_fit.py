@@ -86,7 +86,9 @@ def flight(log: Path, run: Path | None, vehicle: int, seconds: float) -> tuple[n
     coarse = min(np.arange(first - 600.0, first + 600.0, 0.5), key=miss)
     off = min(np.arange(coarse - 0.5, coarse + 0.5, 0.005), key=miss)
     recorded = (t >= ts_m[0] + off) & (t <= ts_m[-1] + off)      # the record starts with the coverage
-    return held(ts_m + off, u, t[recorded]), truth[recorded], "bridge 20 Hz"
+    # the match is loose where the controller chatters (the seed's AACC: 1 % of its ticks change it by 2-8 m/s), as PX4's
+    # log stamps when it published, not when the setpoint left the bridge
+    return held(ts_m + off, u, t[recorded]), truth[recorded], f"bridge 20 Hz, aligned to {math.sqrt(miss(off)):.2f} m/s"
 
 
 def respond(u: np.ndarray, v0: np.ndarray, ff: float, tau: float, acc: float) -> np.ndarray:
