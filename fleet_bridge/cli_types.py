@@ -15,25 +15,24 @@ def positive_arg(text: str) -> float:
     return v
 
 
-def positive_int(text: str) -> int:
+def _whole(text: str, least: int) -> int:
+    """A whole number at least ``least``."""
     try:
-        v = int(text)
+        v: int | None = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text}: a whole number > 0") from None
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"{text}: a whole number > 0")
+        v = None
+    if v is None or v < least:
+        raise argparse.ArgumentTypeError(f"{text}: a whole number {'> 0' if least == 1 else f'>= {least}'}")
     return v
+
+
+def positive_int(text: str) -> int:
+    return _whole(text, 1)
 
 
 def seed_arg(text: str) -> int:
     """A random draw's seed: numpy's generators take whole numbers >= 0 only."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text}: a whole number >= 0") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"{text}: a whole number >= 0")
-    return v
+    return _whole(text, 0)
 
 
 def positive_or_zero_arg(text: str) -> float:
