@@ -52,15 +52,21 @@ class RunDirError(FleetBridgeError, ValueError):
 
 def read_timeseries(run_dir: str | Path) -> dict[str, np.ndarray]:
     """timeseries.csv as columns by name; a row a crash left half-written is skipped."""
-    path = Path(run_dir) / "timeseries.csv"
+    return read_table(run_dir, "timeseries.csv")
+
+
+def read_table(run_dir: str | Path, name: str) -> dict[str, np.ndarray]:
+    """One of the run's CSV files as columns by name, an empty cell NaN (controller.csv's velocity where none
+    was sent); a row a crash left half-written is skipped."""
+    path = Path(run_dir) / name
     if not path.exists():
-        raise RunDirError(f"{Path(run_dir)}: not a run directory (timeseries.csv missing)")
+        raise RunDirError(f"{Path(run_dir)}: not a run directory ({name} missing)")
     with open(path) as f:
         rows = list(csv.reader(f))
     if not rows:
         raise RunDirError(f"{path}: empty")
     head = rows[0]
-    body = np.array([[float(x) for x in r] for r in rows[1:] if len(r) == len(head)]).reshape(-1, len(head))
+    body = np.array([[float(x or "nan") for x in r] for r in rows[1:] if len(r) == len(head)]).reshape(-1, len(head))
     return {h: body[:, i] for i, h in enumerate(head)}
 
 

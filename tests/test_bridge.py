@@ -17,6 +17,7 @@ import pytest
 from pymavlink import mavutil
 
 from fleet_bridge.flight import FlyRequest, demo, fly
+from fleet_bridge.rundir import read_table
 from mission.config import FlightConfig, load_mission
 from mission.coverage.metrics import min_separation
 from sim.emulator import EmulatedFleet
@@ -39,11 +40,9 @@ def read_ts(out):
 
 def read_sent(out) -> tuple[np.ndarray, np.ndarray]:
     """controller.csv's t and the velocity each vehicle was sent (T, N, 2; NaN where none was)."""
-    with open(out / "controller.csv") as f:
-        rows = list(csv.DictReader(f))
-    n = sum(1 for k in rows[0] if k.startswith("ux"))
-    u = np.array([[[float(r[f"u{a}{i}"] or "nan") for a in "xy"] for i in range(1, n + 1)] for r in rows])
-    return np.array([float(r["t"]) for r in rows]), u
+    c = read_table(out, "controller.csv")
+    n = sum(1 for k in c if k.startswith("ux"))
+    return c["t"], np.stack([np.stack([c[f"ux{i}"], c[f"uy{i}"]], 1) for i in range(1, n + 1)], 1)
 
 
 def events(out):

@@ -48,18 +48,19 @@ def px4_log(log: Path) -> dict:
 
 def sent_ned(run: Path, vehicle: int) -> tuple[np.ndarray, np.ndarray] | None:
     """The bridge's record of what it sent the vehicle (controller.csv), its mission clock and north-east."""
-    import csv
-
+    from fleet_bridge.rundir import read_table
     from mission.config import load_mission
     from mission.frames import FieldFrame
 
-    with open(run / "controller.csv") as f:
-        rows = [r for r in csv.DictReader(f) if r.get(f"ux{vehicle}")]
-    if not rows:
+    c = read_table(run, "controller.csv")
+    if f"ux{vehicle}" not in c:
+        return None
+    keep = np.isfinite(c[f"ux{vehicle}"])
+    if not keep.any():
         return None
     m = load_mission(path=run / "mission.toml")
-    u = np.array([[float(r[f"ux{vehicle}"]), float(r[f"uy{vehicle}"])] for r in rows])
-    return np.array([float(r["t"]) for r in rows]), FieldFrame(m.field.origin, m.field.heading_deg).velocity_to_ned(u)
+    u = np.stack([c[f"ux{vehicle}"][keep], c[f"uy{vehicle}"][keep]], 1)
+    return c["t"][keep], FieldFrame(m.field.origin, m.field.heading_deg).velocity_to_ned(u)
 
 
 def held(ts: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarray:
