@@ -22,22 +22,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from mission.config import FlightConfig, load_mission  # noqa: E402
+from mission.config import FlightConfig  # noqa: E402
 from mission.plans.planner import fly_exactly  # noqa: E402
 from mission.sources import scenario_for  # noqa: E402
 from mission.vehicle.response import OffboardResponse  # noqa: E402
-from tests.bench.px4 import FIELD, SECONDS, summary_row  # noqa: E402
+from tests.bench.px4 import FIELD, SECONDS, probe_mission, summary_row  # noqa: E402
 
 AT = (10.0, 20.0, 30.0, 40.0)
 GOAL = 0.10
-
-
-def mission(nominal: str, start: list | None = None):
-    overrides = json.loads(json.dumps(FIELD))
-    overrides["controller"] = {"nominal": nominal}
-    if start is not None:
-        overrides["fleet"]["start"] = start
-    return load_mission(preset="ifac2022", overrides=overrides)
 
 
 def j_at(sc, flight: FlightConfig | None, dynamics) -> list[float]:
@@ -88,7 +80,7 @@ def main() -> None:
     flight = FlightConfig(end_fraction=0.0, time_limit=SECONDS, setpoint=args.setpoint)
     rng = np.random.default_rng(1)
     for nominal in ("zero", "centroid"):
-        sc = scenario_for(mission(nominal))
+        sc = scenario_for(probe_mission(nominal))
         rows = [j_at(sc, flight, lambda d=d: OffboardResponse(3, args.setpoint == "velocity", seed=d))
                 for d in range(args.draws)]
         print(json.dumps({"nominal": nominal, "setpoint": args.setpoint, **stats("PX4 model", rows)}), flush=True)
@@ -96,12 +88,12 @@ def main() -> None:
         rows = []
         for d in range(args.draws):
             start = base + (rng.normal(0.0, args.starts_cm / 100.0, base.shape) if d else 0.0)
-            rows.append(j_at(scenario_for(mission(nominal, start.tolist())), None, None))
+            rows.append(j_at(scenario_for(probe_mission(nominal, start.tolist())), None, None))
         print(json.dumps({"nominal": nominal, "starts_cm": args.starts_cm, **stats("single integrators", rows)}),
               flush=True)
         if args.memory:
             with tempfile.TemporaryDirectory() as tmp:
-                rows = [flown(mission(nominal), flight, k, Path(tmp) / f"flight{k}") for k in range(args.memory)]
+                rows = [flown(probe_mission(nominal), flight, k, Path(tmp) / f"flight{k}") for k in range(args.memory)]
             print(json.dumps({"nominal": nominal, "setpoint": args.setpoint, **stats("emulated autopilots", rows)}),
                   flush=True)
 

@@ -46,6 +46,13 @@ FIELD = {"name": "bench-px4", "field": {"x": [0.0, 24.0], "y": [0.0, 24.0]},
 SECONDS = 40.0
 
 
+def probe_mission(nominal: str = "zero", start: list | None = None):
+    """The 40 s probe mission with the controller's nominal input (the seed's "zero", or "centroid"), its starts
+    moved if given."""
+    fleet = {**FIELD["fleet"], **({} if start is None else {"start": start})}
+    return load_mission(preset="ifac2022", overrides={**FIELD, "fleet": fleet, "controller": {"nominal": nominal}})
+
+
 def summary_row(kind: str, run: Path) -> dict:
     s = json.loads((run / "summary.json").read_text())
     ts = read_timeseries(run)
@@ -118,7 +125,7 @@ async def setpoint_modes(package: str, runs: int = 1, modes: tuple[str, ...] = (
     chaotic: one flight of the same code gave J(40) 0.056, another 0.149). Flight k's emulator draws its
     estimators' errors afresh (EmulatedFleet seed k; the first is the default draw), as each PX4 flight does.
     ``nominal``: the controller's nominal input, the seed's ("zero") or the Voronoi centroid's."""
-    m = load_mission(preset="ifac2022", overrides={**FIELD, "controller": {"nominal": nominal}})
+    m = probe_mission(nominal)
     rows = []
     for k in range(runs):
         rows += [{"flight": k + 1, "nominal": nominal, **r} for r in await per_mode(
