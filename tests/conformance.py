@@ -248,6 +248,9 @@ async def fence_session(url: str) -> dict:
         await _sample(link, 2.0, samples, modes)
         link.set_velocity(0.0, 0.0, 0.0)
         out["offboard"] = await _result(link.start_offboard())
+        # heartbeats are 1 Hz and late on a loaded machine: a fixed wait read a stale HOLD once (CI, 2026-12-25),
+        # ended the breach before it began and left PX4 in offboard without setpoints
+        await _until(link, lambda: link.state.mode == "OFFBOARD", 5, samples, modes)
         await _sample(link, 1.0, samples, modes)
         east = []
 
@@ -265,6 +268,8 @@ async def fence_session(url: str) -> dict:
         await _sample(link, 4.0, samples, modes)        # it stops where the failsafe holds it
         out["stopped_past_fence_m"] = round(east_m() - FENCE_HALF_M, 1)
         out["geofence_said"] = any("Geofence" in t for _, t, _ in link.state.texts)
+        out["modes"] = list(modes)
+        out["texts"] = [t for _, t, _ in link.state.texts]
         out["land"] = await _result(link.land())
         await _until(link, lambda: not link.state.armed, 60, samples, modes)
     return out

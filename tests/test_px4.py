@@ -110,7 +110,7 @@ async def _beside_px4(px4, session, tolerances, table) -> tuple[dict, dict]:
     table.write_text(conformance.table(rows))
     table.with_suffix(".json").write_text(json.dumps({"px4": real, "emulator": emu}))
     bad = [r for r in rows if not r["ok"]]
-    assert not bad, conformance.table(bad)
+    assert not bad, f"{conformance.table(bad)}\nPX4's modes {real.get('modes')}, texts {real.get('texts')}"
     return real, emu
 
 
