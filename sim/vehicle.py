@@ -1,7 +1,8 @@
 """One PX4-like multirotor: flight modes, arming, offboard and kinematics, in simulated time, no I/O.
 
 Kinematics: the horizontal velocity response of mission.vehicle.response (time constant
-TAU) towards the mode's velocity target, with the acceleration limit MPC_ACC_HOR
+TAU, TAU_VELOCITY to offboard velocity setpoints) towards the mode's velocity target, with
+the acceleration limit MPC_ACC_HOR (tilt only, ACC_TILT, to offboard velocity setpoints)
 and the speed limits MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP/DN. The horizontal
 response, the take-off spool-up and the failsafe without RC follow what the
 real PX4 SITL (SIH) does in the same scripted session (tests/conformance.py). Positions are local
@@ -18,7 +19,7 @@ import numpy as np
 
 from mission.coverage.geometry import inside_polygon
 from mission.vehicle.px4 import BRAKE_DELAY_S, FENCE_ACTIONS, OFFBOARD_LOSS_ACTIONS, Mode, defaults
-from mission.vehicle.response import TAU, horizontal_step
+from mission.vehicle.response import ACC_TILT, TAU, TAU_VELOCITY, horizontal_step
 
 from .estimate import Estimate
 from .mission_flight import MissionFlight
@@ -451,10 +452,12 @@ class Vehicle:
         sp = self.setpoint
         # PX4 SIH's velocity loop lags (mission.vehicle.response) where nothing closes the position: velocity-only
         # setpoints, and a mission's trajectory, which its position loop follows and slows to the lag
-        velocity_only = not self.landed and (self.mode is Mode.MISSION or (
-            self.mode is Mode.OFFBOARD and sp is not None and sp.pos is None))
+        offboard_velocity = not self.landed and self.mode is Mode.OFFBOARD and sp is not None and sp.pos is None
+        velocity_only = offboard_velocity or (not self.landed and self.mode is Mode.MISSION)
+        # offboard velocity setpoints meet PX4's velocity loop alone, limited by tilt (not MPC_ACC_HOR)
+        tau, acc = (TAU_VELOCITY, ACC_TILT) if offboard_velocity else (TAU, P["MPC_ACC_HOR"])
         horizontal_step(self.vel[:2].reshape(1, 2), self._vint, np.ascontiguousarray(target[:2]).reshape(1, 2), dt,
-                        P["MPC_ACC_HOR"], P["MPC_XY_VEL_MAX"], velocity_only)
+                        acc, P["MPC_XY_VEL_MAX"], velocity_only, tau)
         vz = min(max(target[2], -P["MPC_Z_VEL_MAX_UP"]), P["MPC_Z_VEL_MAX_DN"])
         self.vel[2] += (vz - self.vel[2]) * min(1.0, dt / TAU)
 

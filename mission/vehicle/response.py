@@ -15,7 +15,15 @@ from numba import njit
 
 from mission.coverage.paths import steer
 
-TAU = 0.35            # s, velocity response
+TAU = 0.35            # s, velocity response where a trajectory leads it (missions, position-controlled modes)
+# To velocity-only offboard setpoints PX4 answers with its velocity PID alone (PositionControl::_velocityControl:
+# acceleration = MPC_XY_VEL_P_ACC 1.8 x the error, damped by MPC_XY_VEL_D_ACC 0.2, against SIH's drag), limited
+# by tilt only: MPC_ACC_HOR bounds its trajectory generators, not offboard setpoints. Fitted on PX4 SIH
+# (tests/bench/response_fit.py, 2026-12-25): this lag and no acceleration limit that binds halve the model's
+# error over 18 whole probe flights (0.49 against 0.91 m/s RMS) and over the conformance step and stop (0.13
+# against 0.21 m/s)
+TAU_VELOCITY = 0.7    # s
+ACC_TILT = 9.81       # m/s2: g tan(MPC_TILTMAX_AIR 45 deg)
 # Measured on the PX4 SITL (SIH) build with the same scripted session (tests/conformance.py):
 VEL_FF = 0.75         # a horizontal velocity target is first reached to this fraction (2.3 of 3 m/s in 2 s) ...
 VEL_TI = 15.0         # s ... and the rest is closed slowly (2.43 m/s after 5 s)
@@ -45,16 +53,16 @@ class LowPassedOU:
         self.value += (self.drive - self.value) * (1 - a)
 
 
-@njit("void(f8[:, ::1], f8[:, ::1], f8[:, ::1], f8, f8, f8, b1)", cache=True, nogil=True)
+@njit("void(f8[:, ::1], f8[:, ::1], f8[:, ::1], f8, f8, f8, b1, f8)", cache=True, nogil=True)
 def horizontal_step(vel: np.ndarray, vint: np.ndarray, target: np.ndarray, dt: float, acc_max: float,
-                    vel_max: float, velocity_only: bool) -> None:
+                    vel_max: float, velocity_only: bool, tau: float) -> None:
     """One step of the horizontal velocity response of n vehicles, in place on vel and vint (n, 2): the
-    target cut to vel_max, first-order towards it with the acceleration limit. To velocity-only offboard
-    setpoints PX4 SIH (measured) first reaches VEL_FF of the target and closes the rest slowly (the integral
-    ``vint``, the same slowing down as speeding up); position-controlled modes close their own error (vint is
-    reset). Compiled: every emulated vehicle takes this step 50 times a simulated second."""
+    target cut to vel_max, first-order (time constant tau) towards it with the acceleration limit. To
+    velocity-only setpoints PX4 SIH (measured) first reaches VEL_FF of the target and closes the rest slowly
+    (the integral ``vint``, the same slowing down as speeding up); position-controlled modes close their own
+    error (vint is reset). Compiled: every emulated vehicle takes this step 50 times a simulated second."""
     lim = acc_max * dt
-    gain = min(1.0, dt / TAU)
+    gain = min(1.0, dt / tau)
     for i in range(vel.shape[0]):
         hx, hy = target[i, 0], target[i, 1]
         hs = math.hypot(hx, hy)
@@ -76,14 +84,17 @@ def horizontal_step(vel: np.ndarray, vint: np.ndarray, target: np.ndarray, dt: f
 
 class OffboardResponse:
     """N vehicles' horizontal response to offboard setpoints: ``v = response(v, u, dt)``. Velocity-only
-    setpoints first reach VEL_FF of u; trajectory setpoints (position with u fed forward) reach u, the
-    position loop closing the lag."""
+    setpoints first reach VEL_FF of u, through PX4's velocity loop alone (TAU_VELOCITY, ACC_TILT); trajectory
+    setpoints (position with u fed forward) reach u, the position loop closing the lag."""
 
-    def __init__(self, n: int, velocity_only: bool = True, acc: float = ACC_HOR, vmax: float = XY_VEL_MAX,
+    def __init__(self, n: int, velocity_only: bool = True, acc: float | None = None, vmax: float = XY_VEL_MAX,
                  wander: float = WANDER_PER_MS, seed: int = WANDER_SEED):
-        """``wander``: the reported position's wander, m per m/s of speed (0: reported where it is); ``seed``
-        its draw (the planner's one draw for every plan, unless another is asked for)."""
-        self.acc, self.vmax = float(acc), float(vmax)
+        """``acc``: the acceleration limit (None: the setpoint kind's); ``wander``: the reported position's
+        wander, m per m/s of speed (0: reported where it is); ``seed`` its draw (the planner's one draw for
+        every plan, unless another is asked for)."""
+        self.acc = float(acc if acc is not None else ACC_TILT if velocity_only else ACC_HOR)
+        self.tau = TAU_VELOCITY if velocity_only else TAU
+        self.vmax = float(vmax)
         self.vint = np.zeros((n, 2))
         self.velocity_only = velocity_only
         self.wander_per_ms = float(wander)
@@ -106,7 +117,7 @@ class OffboardResponse:
     def __call__(self, v: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
         v = np.array(v, dtype=float)
         horizontal_step(v, self.vint, np.ascontiguousarray(u, dtype=float), dt, self.acc, self.vmax,
-                        self.velocity_only)
+                        self.velocity_only, self.tau)
         return v
 
 
@@ -161,11 +172,12 @@ class Airframe(NamedTuple):
     velocity_only: bool
     vint: np.ndarray
     wander: float
+    tau: float
 
 
 _FLY_LANES = numba.types.int64(*(numba.typeof(e) for e in (
     Lanes(np.zeros((1, 1, 2)), np.zeros(1, np.int64)), np.zeros((1, 2)), Steering(0.0, 0.0, 0.0),
-    Airframe(0.0, 0.0, False, np.zeros((1, 2)), 0.0), np.zeros((1, 1, 2)), np.zeros((1, 1, 2)))))
+    Airframe(0.0, 0.0, False, np.zeros((1, 2)), 0.0, 0.0), np.zeros((1, 1, 2)), np.zeros((1, 1, 2)))))
 
 
 @njit(_FLY_LANES, cache=True, nogil=True)
@@ -197,7 +209,7 @@ def _fly_lanes(lanes: Lanes, start: np.ndarray, steering: Steering, airframe: Ai
         steer(way, lengths, frm, nxt, q, u_max, dt, u)
         if np.all(nxt >= lengths):
             return k + 1
-        horizontal_step(v, airframe.vint, u, dt, airframe.acc, airframe.vmax, airframe.velocity_only)
+        horizontal_step(v, airframe.vint, u, dt, airframe.acc, airframe.vmax, airframe.velocity_only, airframe.tau)
         for i in range(n):
             p[i, 0] += v[i, 0] * dt
             p[i, 1] += v[i, 1] * dt
@@ -214,7 +226,8 @@ def fly_lanes(lanes: Lanes, start: np.ndarray, steering: Steering, response: Off
     """The reported track (n_ticks, N, 2) of ``response``'s vehicles flying the lanes from ``start``, and the
     tick after which every one is done (n_ticks if not); response.vint is advanced."""
     track = np.empty((n_ticks, len(start), 2))
-    airframe = Airframe(response.acc, response.vmax, response.velocity_only, response.vint, response.wander_per_ms)
+    airframe = Airframe(response.acc, response.vmax, response.velocity_only, response.vint, response.wander_per_ms,
+                        response.tau)
     last = _fly_lanes(lanes, np.ascontiguousarray(start, dtype=float), steering, airframe,
                       response.noise(n_ticks), track)
     return track, int(last)

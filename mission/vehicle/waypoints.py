@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mission.vehicle.response import horizontal_step
+from mission.vehicle.response import TAU, horizontal_step
 
 L1_M = 5.0            # PX4's look-ahead on the leg while turning (PositionSmoothing::_getL1Point)
 ACCEPT_M = 1.0        # m: a lane waypoint's acceptance radius (its param 2); a lane's end is a turn, reached close
@@ -167,6 +167,6 @@ def fly_missions(paths: list[np.ndarray], start: np.ndarray, cruise: float, para
         if np.all(done < n_ticks):
             return track[:k + 1], done
         # the velocity loop lags as it does under velocity-only setpoints (PX4 SIH, as the emulator flies it)
-        horizontal_step(v, vint, target, dt, params["MPC_ACC_HOR"], params["MPC_XY_VEL_MAX"], True)
+        horizontal_step(v, vint, target, dt, params["MPC_ACC_HOR"], params["MPC_XY_VEL_MAX"], True, TAU)
         p += v * dt
     return track, done

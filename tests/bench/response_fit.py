@@ -23,7 +23,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from mission.vehicle.response import ACC_HOR, TAU, VEL_FF, VEL_TI, XY_VEL_MAX  # noqa: E402
+from mission.vehicle.response import ACC_TILT, TAU_VELOCITY, VEL_FF, VEL_TI, XY_VEL_MAX  # noqa: E402
 
 DT = 0.02                 # the emulator's physics step
 OFFBOARD = 14             # vehicle_status.nav_state
@@ -123,8 +123,8 @@ def main() -> None:
     where = [(p.parents[4] if p.parents[3].name == "px4" else None, int(p.parents[2].name.split("_")[-1]) + 1)
              for p in logs]
     flights = [flight(p, run, vehicle, args.seconds) for p, (run, vehicle) in zip(logs, where)]
-    model = (VEL_FF, TAU, ACC_HOR)
-    grid = list(itertools.product((0.6, 0.75, 0.9), (0.2, 0.35, 0.5, 0.7), (3.0, 5.0, 10.0)))
+    model = (VEL_FF, TAU_VELOCITY, ACC_TILT)
+    grid = list(itertools.product((0.6, 0.75, 0.9), (0.35, 0.5, 0.7, 0.85, 1.0), (3.0, 5.0, ACC_TILT)))
     score = {g: float(np.mean([rms(u, tr, *g) for u, tr, _ in flights])) for g in grid}
     best = min(score, key=score.__getitem__)
     print(json.dumps({
