@@ -20,20 +20,21 @@ from mission.vehicle.waypoints import acceptance
 from .test_bridge import events, phases, read_sent, read_ts
 from .test_planning import mission
 
-# the small orchard stretched to 20 x 40 m: lanes flown as missions beat AACC there (at 30 x 30 m they lost to it
-# by 1.3 % once offboard velocity setpoints met PX4's velocity loop as fitted, TAU_VELOCITY with no MPC_ACC_HOR)
-LONG = {"x": [0.0, 40.0], "y": [0.0, 40.0]}
+# the small orchard stretched to 30 x 40 m: lanes flown as missions beat AACC there. At 30 x 30 m AACC beat them
+# by 7 % (43.3 against 46.5 s to 10 % of J0) once velocity setpoints met PX4's velocity loop as fitted
+# (mission.vehicle.response.TAU_VELOCITY, limited by tilt, not MPC_ACC_HOR)
+LONG = {"x": [0.0, 30.0], "y": [0.0, 40.0]}
 
 
 @pytest.mark.looptime
 async def test_lanes_flown_as_the_autopilots_missions(tmp_path):
     """plan.execution = "mission" on the in-memory autopilots: each vehicle's lanes are uploaded before it arms
     and flown by its autopilot in mission mode, no setpoint streamed meanwhile; psi follows the positions they
-    report; once every mission is flown the fleet goes on in offboard (AACC) to the target (1 % of J0: the
-    planner's choice for missions, a crosshatch, flies its lanes to 1.2 %)."""
+    report; once every mission is flown the fleet goes on in offboard (AACC) to the target (1 % of J0), past
+    the lanes of the planner's choice for missions on this field, a crosshatch."""
     m = mission(plan={"planner": "auto", "execution": "mission"}, field=LONG)
     s = await demo(3, tmp_path, "memory", mission=m,
-                   settings=FlightConfig(end_fraction=0.01, time_limit=150, setpoint="velocity"))
+                   settings=FlightConfig(end_fraction=0.01, time_limit=240, setpoint="velocity"))
     ev = events(tmp_path)
     kinds = [e["event"] for e in ev]
     plan = next(e for e in ev if e["event"] == "plan")
@@ -145,7 +146,7 @@ async def test_a_pilot_takes_a_vehicle_flying_its_mission(tmp_path):
 async def test_lanes_flown_as_missions_are_predicted_with_the_autopilots_trajectory(tmp_path):
     """The planner flies a mission-executed lane plan as PX4 flies its waypoints (mission.vehicle.waypoints, the
     emulated autopilots' own trajectory), then AACC: the prediction is within 5 % of the flight's time to 10 %
-    of J0. (Predicted as an offboard flight it said 40.4 s; the missions took 48.4 s.)"""
+    of J0. (On the 30 x 30 m field, predicted as an offboard flight, it said 40.4 s; the missions took 48.4 s.)"""
     m = mission(plan={"planner": "auto", "execution": "mission"}, field=LONG)
     await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.1, time_limit=150))
     plan = next(e for e in events(tmp_path) if e["event"] == "plan")

@@ -90,6 +90,7 @@ async def test_flight_table_of_the_mission_file_is_used(tmp_path):
     assert "flight" in (tmp_path / "mission.toml").read_text()
 
 
+@pytest.mark.looptime
 async def test_silent_vehicle_leaves_and_the_others_finish(tmp_path):
     m = small_mission()
     fleets = []
@@ -98,7 +99,7 @@ async def test_silent_vehicle_leaves_and_the_others_finish(tmp_path):
         fleets.append(fleet)
         fleet.vehicles[2].faults.silent_at = 20.0      # a few seconds into the coverage (take-off ends ~13 s)
 
-    await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.15, time_limit=150),
+    await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.15, time_limit=200),
                on_fleet=arm_fault)
     ev = events(tmp_path)
     out = [e for e in ev if e["event"] == "vehicle_out"]

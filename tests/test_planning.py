@@ -177,12 +177,14 @@ def test_head_on_lanes_on_the_vehicles_response_with_a_look_ahead_stay_apart(off
     rows written on them let the drones through (the 3-vehicle demo met at 0.13 m, the 20-vehicle one at
     0.05 m); and the single integrator's barrier brakes later than 3 m/s2 can stop. Written on where the
     drones are, braking for where they are heading and no faster than they can stop, they keep d_ca."""
+    from fleet_bridge.autopilots import PX4
     from mission.coverage.step import kinematic_ticks
     from mission.vehicle.response import OffboardResponse
 
-    # the controller a flight makes (manager._controller): braking at flight.brake_decel
+    # the controller a flight on PX4 makes (manager._controller): braking at flight.brake_decel after PX4's
+    # velocity loop's run-on
     m = mission(fleet={"start": [[2.0, 10.0], [22.0, 10.0 + offset]]}, run={"duration": 20.0},
-                controller={"brake_decel": 3.0})
+                controller={"brake_decel": 3.0, "brake_delay": PX4.stop_run_on_s})
     sc = scenario_for(m)
     follower = PathFollower([np.array([[22.0, 10.0]]), np.array([[2.0, 10.0 + offset]])], m.fleet.u_max, m.run.dt)
     step = sc.step()

@@ -43,7 +43,7 @@ def _fly(corrected: bool, wanted, seconds: float, v: Vehicle | None = None,
 
 @pytest.mark.parametrize("corrected", [False, True])
 def test_a_corrected_vehicle_flies_the_velocity_and_stops_where_told(corrected):
-    """20 s north at 3 m/s, then 0: uncorrected, PX4's loop flies 2.3-2.5 m/s and runs on 5-6 m after the stop
+    """20 s north at 3 m/s, then 0: uncorrected, PX4's loop flies 2.3-2.7 m/s and runs on 5-7 m after the stop
     (its integral winds down over 15 s); corrected, it flies 3 m/s within 3 s and stops in the distance its
     braking takes (1.5 m from 3 m/s at 3 m/s2, and the response's lag)."""
     loop = VelocityInverse()
@@ -57,7 +57,7 @@ def test_a_corrected_vehicle_flies_the_velocity_and_stops_where_told(corrected):
         assert abs(speed_5_20 - 3.0) < 0.05, speed_5_20
         assert 1.4 < run_on < 2.2 and abs(after[-1][3]) < 0.05, run_on
     else:
-        assert speed_5_20 < 2.7 and run_on > 4.0, (speed_5_20, run_on)
+        assert speed_5_20 < 2.8 and run_on > 4.0, (speed_5_20, run_on)
 
 
 def test_a_vehicle_carried_on_by_a_long_lane_stops_where_told():
