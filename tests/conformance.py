@@ -186,7 +186,8 @@ TOLERANCES = {
     "top_speed": ("rel", 0.1),
     # PX4 runs on longer: it holds 2.6 m/s for 0.25 s before braking and keeps a tail of 0.46-0.31 m/s from
     # 1.5 s to 3 s, the emulator 0.2-0.17 (stop_trace). 2.9 vs 1.9 m, 3.0 vs 1.8 alone (2026-12-22), 3.1 vs
-    # 1.7 in a loaded CI: a known deviation of the velocity-only response (docs/model.md), not a margin
+    # 1.7 in a loaded CI; 3.1 vs 2.2 m with the velocity loop's fitted lag (TAU_VELOCITY, 2026-12-25): a known
+    # deviation of the velocity-only response (docs/model.md), not a margin
     "stop_m": ("abs", 1.6),
     "t63_s": ("abs", 0.4),
     "overshoot": ("abs", 0.1),
