@@ -166,7 +166,9 @@ def fly_missions(paths: list[np.ndarray], start: np.ndarray, cruise: float, para
             target[i] = tr.target(p[i], params)
         if np.all(done < n_ticks):
             return track[:k + 1], done
-        # the velocity loop lags as it does under velocity-only setpoints (PX4 SIH, as the emulator flies it)
+        # PX4's velocity loop behind its trajectory (as the emulator flies it): the velocity-only shortfall and
+        # integral, at the 0.35 s lag and MPC_ACC_HOR this model was fitted with (the trajectory feeds its
+        # acceleration forward, so not the offboard velocity setpoints' TAU_VELOCITY)
         horizontal_step(v, vint, target, dt, params["MPC_ACC_HOR"], params["MPC_XY_VEL_MAX"], True, TAU)
         p += v * dt
     return track, done
