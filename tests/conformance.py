@@ -76,6 +76,17 @@ async def _arm(link: MavlinkLink, samples: list, modes: list) -> tuple[str, floa
     return result, round(clock() - t_arm, 1)
 
 
+async def _offboard(link: MavlinkLink, samples: list, modes: list) -> str:
+    """OFFBOARD from a hover, a zero velocity streaming, and a second more once a heartbeat shows it (they are
+    1 Hz and late on a loaded machine: a fixed wait read a stale HOLD once (CI, 2026-12-25), ended the fence
+    session's breach before it began and left PX4 in offboard without setpoints); the autopilot's answer."""
+    link.set_velocity(0.0, 0.0, 0.0)
+    result = await _result(link.start_offboard())
+    await _until(link, lambda: link.state.mode == "OFFBOARD", 5, samples, modes)
+    await _sample(link, 1.0, samples, modes)
+    return result
+
+
 @contextlib.asynccontextmanager
 async def _vehicle(url: str):
     """The session's link to the vehicle, connected; whatever happens, the vehicle ends landed."""
@@ -134,9 +145,7 @@ async def session(url: str) -> dict:
         await _sample(link, 2.0, samples, modes)
         out["hover_alt"] = round(link.state.height, 2)
         out["climb_trace"] = [(round(t - t_climb, 2), round(a, 2)) for t, _, _, a, _ in samples if t >= t_climb][::5]
-        link.set_velocity(0.0, 0.0, 0.0)
-        out["offboard_with_stream"] = await _result(link.start_offboard())
-        await _sample(link, 1.0, samples, modes)
+        out["offboard_with_stream"] = await _offboard(link, samples, modes)
         t_step = clock()
         while clock() - t_step < STEP_S:
             link.set_velocity(STEP_SPEED, 0.0, 0.0)
@@ -247,12 +256,7 @@ async def fence_session(url: str) -> dict:
         await _result(link.takeoff(TAKEOFF_ALT))
         await _until(link, lambda: link.state.height >= TAKEOFF_ALT - 0.3, 40, samples, modes)
         await _sample(link, 2.0, samples, modes)
-        link.set_velocity(0.0, 0.0, 0.0)
-        out["offboard"] = await _result(link.start_offboard())
-        # heartbeats are 1 Hz and late on a loaded machine: a fixed wait read a stale HOLD once (CI, 2026-12-25),
-        # ended the breach before it began and left PX4 in offboard without setpoints
-        await _until(link, lambda: link.state.mode == "OFFBOARD", 5, samples, modes)
-        await _sample(link, 1.0, samples, modes)
+        out["offboard"] = await _offboard(link, samples, modes)
         east = []
 
         def east_m() -> float:
