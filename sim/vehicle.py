@@ -19,7 +19,7 @@ import numpy as np
 
 from mission.coverage.geometry import inside_polygon
 from mission.vehicle.px4 import BRAKE_DELAY_S, FENCE_ACTIONS, OFFBOARD_LOSS_ACTIONS, Mode, defaults
-from mission.vehicle.response import ACC_TILT, TAU, TAU_VELOCITY, horizontal_step
+from mission.vehicle.response import TAU, horizontal_step, velocity_loop
 
 from .estimate import Estimate
 from .mission_flight import MissionFlight
@@ -454,8 +454,7 @@ class Vehicle:
         # setpoints, and a mission's trajectory, which its position loop follows and slows to the lag
         offboard_velocity = not self.landed and self.mode is Mode.OFFBOARD and sp is not None and sp.pos is None
         velocity_only = offboard_velocity or (not self.landed and self.mode is Mode.MISSION)
-        # offboard velocity setpoints meet PX4's velocity loop alone, limited by tilt (not MPC_ACC_HOR)
-        tau, acc = (TAU_VELOCITY, ACC_TILT) if offboard_velocity else (TAU, P["MPC_ACC_HOR"])
+        tau, acc = velocity_loop(offboard_velocity, P["MPC_ACC_HOR"])
         horizontal_step(self.vel[:2].reshape(1, 2), self._vint, np.ascontiguousarray(target[:2]).reshape(1, 2), dt,
                         acc, P["MPC_XY_VEL_MAX"], velocity_only, tau)
         vz = min(max(target[2], -P["MPC_Z_VEL_MAX_UP"]), P["MPC_Z_VEL_MAX_DN"])

@@ -82,6 +82,12 @@ def horizontal_step(vel: np.ndarray, vint: np.ndarray, target: np.ndarray, dt: f
         vel[i, 1] += dy
 
 
+def velocity_loop(offboard_velocity: bool, acc_hor: float = ACC_HOR) -> tuple[float, float]:
+    """(lag s, acceleration limit m/s2) of PX4's velocity loop: velocity-only offboard setpoints meet it alone,
+    limited by tilt; anything else follows a trajectory at MPC_ACC_HOR (``acc_hor``)."""
+    return (TAU_VELOCITY, ACC_TILT) if offboard_velocity else (TAU, acc_hor)
+
+
 class OffboardResponse:
     """N vehicles' horizontal response to offboard setpoints: ``v = response(v, u, dt)``. Velocity-only
     setpoints first reach VEL_FF of u, through PX4's velocity loop alone (TAU_VELOCITY, ACC_TILT); trajectory
@@ -92,8 +98,8 @@ class OffboardResponse:
         """``acc``: the acceleration limit (None: the setpoint kind's); ``wander``: the reported position's
         wander, m per m/s of speed (0: reported where it is); ``seed`` its draw (the planner's one draw for
         every plan, unless another is asked for)."""
-        self.acc = float(acc if acc is not None else ACC_TILT if velocity_only else ACC_HOR)
-        self.tau = TAU_VELOCITY if velocity_only else TAU
+        self.tau, limit = velocity_loop(velocity_only)
+        self.acc = float(limit if acc is None else acc)
         self.vmax = float(vmax)
         self.vint = np.zeros((n, 2))
         self.velocity_only = velocity_only
