@@ -139,8 +139,14 @@ def plan_for_flight(sc: Scenario, fs: FlightConfig, px4: bool = True) -> Choice 
     n = sc.mission.fleet.n
     as_missions = px4 and sc.mission.plan.execution == "mission"
     missions = defaults() if as_missions else None
-    return sc.plan_flight(log.info,
-                          lambda: OffboardResponse(n, fs.setpoint == "velocity"), fs.lookahead, fs, missions)
+
+    def response() -> OffboardResponse:
+        r = OffboardResponse(n, fs.setpoint == "velocity", corrected=fs.velocity_correction)
+        # the bridge inverts PX4's velocity loop on lanes it sends; lanes flown as missions are screened as
+        # offboard lanes sent as they are, as the mission flights were measured with (README)
+        r.on_lanes = not as_missions
+        return r
+    return sc.plan_flight(log.info, response, fs.lookahead, fs, missions)
 
 
 @dataclass

@@ -525,7 +525,7 @@ class MissionManager:
             return None
         streamed = [k for k, mb in enumerate(members) if mb.flies is Role.OFFBOARD]    # not missions flown
         self.steering.send([members[k] for k in streamed], rec.cmd.u[streamed], dt,
-                           correct=ctrl.plan is None or ctrl.plan.done())
+                           lanes=ctrl.plan is not None and not ctrl.plan.done())
         z = np.full(len(self.fleet), np.nan)
         index = [mb.index for mb in members]
         z[index] = [mb.z for mb in members]

@@ -22,7 +22,7 @@ from mission.frames import FieldFrame
 from mission.plans.planner import Choice
 from mission.plans.survey import LanePlan
 from mission.scenario import Scenario
-from mission.vehicle.response import ACC_HOR, ACC_TILT, TAU, TAU_VELOCITY, VEL_FF, VEL_TI, XY_VEL_MAX
+from mission.vehicle.response import ACC_HOR, ACC_TILT, OBSERVE_S, TAU, TAU_VELOCITY, VEL_FF, VEL_TI, XY_VEL_MAX
 
 from .lane_mission import lane_items
 
@@ -44,7 +44,10 @@ def fingerprint(sc: Scenario, flight: FlightConfig) -> dict[str, str]:
         "controller": [m.controller.model_dump(mode="json"), m.plan.model_dump(mode="json"), m.run.duration],
         "vehicle model": {"setpoint": flight.setpoint, "lookahead": flight.lookahead,
                           "margin": flight.collision_margin, "brake": flight.brake_decel,
-                          "response": [TAU, TAU_VELOCITY, VEL_FF, VEL_TI, ACC_HOR, ACC_TILT, XY_VEL_MAX]},
+                          "correction": flight.velocity_correction,
+                          # lanes flown through PX4's velocity loop inverted, its integral observed
+                          "response": [TAU, TAU_VELOCITY, VEL_FF, VEL_TI, ACC_HOR, ACC_TILT, XY_VEL_MAX, OBSERVE_S,
+                                       "lanes inverted"]},
     }
     return {k: hashlib.sha256(json.dumps(v, sort_keys=True).encode()).hexdigest()[:16] for k, v in parts.items()}
 

@@ -2,13 +2,13 @@
 
 Trajectory setpoints carry each vehicle's reference forward by its velocity, so the reference only ever goes
 where the safety filter sent it, kept within ``leash`` of where the vehicle will be; the autopilot's position
-loop closes the lag and holds z_c itself. Velocity setpoints hold z_c with a vertical P-loop on the height;
-to an autopilot whose velocity loop lags (PX4) and off a lane plan, they are what its loop turns into the
-filtered velocity (mission.vehicle.response.VelocityInverse, flight.velocity_correction), so the vehicle flies
-it and stops where the filter brakes it. On a plan's lanes they stay as the planner predicted them (the lag
-model, within 2 % on PX4 SIH): the follower closes the track itself, and with the lag the planner keeps choosing
-the lanes PX4 flies best (a planner without the lag chose the orchard's missions on 2.22 m lanes, 235 s to
-10 % of J0 emulated, against 2.5 m and 218 s).
+loop closes the lag and holds z_c itself. Velocity setpoints hold z_c with a vertical P-loop on the height.
+To an autopilot whose velocity loop falls short (PX4), on a plan's lanes and, with flight.velocity_correction,
+off them, they are what its loop turns into the filtered velocity (mission.vehicle.response.VelocityInverse),
+so the vehicle flies it: PX4 SIH flew the orchard's lanes at 4.6 m/s mid-lane as they were, and at 5.1-5.2 m/s
+inverted (10 % of J0 at 1.12x the simulated time, against 1.21x). The planner predicts the lanes so
+(OffboardResponse.on_lanes). Off the lanes the inversion stays a choice: what it does at the flight box's edge
+and around a silent vehicle's obstacle is not solved (README).
 """
 from __future__ import annotations
 
@@ -33,16 +33,18 @@ class Steering:
     def __init__(self, frame: FieldFrame, settings: FlightConfig, z_c: float, u_max: float):
         self.frame, self.s, self.z_c, self.u_max = frame, settings, z_c, u_max
 
-    def send(self, members: list[Member], u: np.ndarray, dt: float, correct: bool = False) -> None:
-        """Each member's filtered field-frame velocity ``u`` (a row each), for a tick of ``dt``; ``correct``:
-        velocity setpoints through PX4's velocity loop inverted (off a lane plan: see the module's docstring)."""
+    def send(self, members: list[Member], u: np.ndarray, dt: float, lanes: bool = False) -> None:
+        """Each member's filtered field-frame velocity ``u`` (a row each), for a tick of ``dt``; ``lanes``: a
+        plan's lanes are being flown (velocity setpoints through PX4's velocity loop inverted: see the module's
+        docstring)."""
         ne = self.frame.velocity_to_ned(u)
+        invert = lanes or self.s.velocity_correction
         for mb, uf, (vn, ve) in zip(members, u, ne):
             local = self._local(mb)
             if local is None:
                 vd = -float(np.clip(self.s.z_gain * (self.z_c - mb.st.height), -self.s.vz_max, self.s.vz_max))
-                if self._corrects(mb):
-                    vn, ve = self.frame.velocity_to_ned(self._corrected(mb, uf, dt, correct)[None, :])[0]
+                if mb.st.family.velocity_lags:
+                    vn, ve = self.frame.velocity_to_ned(self._corrected(mb, uf, dt, invert)[None, :])[0]
                 mb.link.set_velocity(float(vn), float(ve), vd)
                 continue
             # where the vehicle is now: its report carried on over the report's age
@@ -61,9 +63,6 @@ class Steering:
         speed = float(np.hypot(*mb.v))
         mb.ref = mb.p + mb.v * speed / (2.0 * self.s.brake_decel)
         mb.link.set_target(Target((0.0, 0.0, 0.0), local(mb.ref)))
-
-    def _corrects(self, mb: Member) -> bool:
-        return self.s.velocity_correction and mb.st.family.velocity_lags
 
     def _corrected(self, mb: Member, u: np.ndarray, dt: float, invert: bool) -> np.ndarray:
         """The velocity setpoint for ``u``, through the vehicle's velocity loop inverted (``invert``) or as it is,

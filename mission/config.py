@@ -188,9 +188,10 @@ class FlightConfig(_Model):
     # z_c) with the QP's velocity fed forward, the autopilot's position loop holding z and closing the lag.
     # velocity is the default by measurement on PX4 SIH (README: the orchard 254 against 263 s to 10 % of J0)
     setpoint: Literal["trajectory", "velocity"] = "velocity"
-    # off a lane plan, velocity setpoints through the autopilot's velocity loop inverted where it lags (PX4:
-    # fleet_bridge.steering): the vehicle flies the filtered velocity and stops where the filter brakes it. Off
-    # by default until what it brings is solved (README): 0.6-0.7 m past the flight box at 5 m/s, one flight of
+    # off a plan's lanes too (on them they always are), velocity setpoints through the autopilot's velocity loop
+    # inverted where it falls short (PX4: fleet_bridge.steering): the vehicle flies the filtered velocity and
+    # stops where the filter brakes it. Off by default until what it brings is solved (README): 0.6-0.7 m past
+    # the flight box at 5 m/s, one flight of
     # a silent vehicle's obstacle entered 1.02 m (0.2 m in others; 0.9 m without), and with it on for the
     # whole test suite an emulated end-to-end flight came to 0.23 m on a loaded machine (session 26)
     velocity_correction: bool = False

@@ -253,10 +253,12 @@ async def test_a_survey_flown_on_the_vehicles_holds_at_its_end(tmp_path):
     assert np.nanmax(np.hypot(V[-20:, :, 0], V[-20:, :, 1])) < 0.2        # hovering at the end, not AACC
 
 
-@pytest.mark.parametrize("velocity_only", [True, False])
-def test_the_compiled_lane_flight_is_the_python_one(velocity_only):
+@pytest.mark.parametrize("velocity_only, on_lanes", [(True, True), (True, False), (False, True)])
+def test_the_compiled_lane_flight_is_the_python_one(velocity_only, on_lanes):
     """The planner's compiled flight of a lane plan (mission.vehicle.response.fly_lanes) against PathFollower and
-    OffboardResponse stepped in Python, tick by tick, for every lane plan of the small orchard."""
+    OffboardResponse stepped in Python, tick by tick, for every lane plan of the small orchard: velocity
+    setpoints inverted as a flight sends them on lanes, as they are (PX4's loop falling short), and trajectory
+    setpoints."""
     from mission.plans.planner import flown_track
     from mission.sources import scenario_for
     from mission.vehicle.response import OffboardResponse
@@ -266,9 +268,9 @@ def test_the_compiled_lane_flight_is_the_python_one(velocity_only):
     plans = lane_plans(sc.field, sc.footprint(), m.fleet.n, m.sensing.sigma)
     assert len(plans) >= 4
     for lp in plans:           # no wander: the Python stepping has none (tests/test_planning's wander test)
-        resp = OffboardResponse(m.fleet.n, velocity_only, wander=0.0)
-        fast, last = flown_track(lp, sc.start, m.fleet.u_max, m.run.dt, 900,
-                                 OffboardResponse(m.fleet.n, velocity_only, wander=0.0), 0.3)
+        resp, compiled = (OffboardResponse(m.fleet.n, velocity_only, wander=0.0) for _ in range(2))
+        resp.on_lanes = compiled.on_lanes = on_lanes
+        fast, last = flown_track(lp, sc.start, m.fleet.u_max, m.run.dt, 900, compiled, 0.3)
         # its bound method is no OffboardResponse: flown_track steps it in Python
         slow, last_py = flown_track(lp, sc.start, m.fleet.u_max, m.run.dt, 900, resp.__call__, 0.3)
         assert last == last_py and fast.shape == slow.shape
@@ -336,3 +338,29 @@ def test_another_wander_seed_is_another_draw_in_the_compiled_flight_and_the_pyth
     slow, _ = flown_track(*args, _Stepped(OffboardResponse(m.fleet.n, seed=7)), 0.3)
     np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-9)
     assert np.abs(fast - default).max() > 0.1
+
+
+def test_the_planner_predicts_lanes_inverted_and_aacc_as_sent():
+    """A flight sends velocity setpoints through PX4's velocity loop inverted while a plan's lanes are flown
+    (fleet_bridge.steering), and as they are after them and under AACC: the planner's rollout predicts the
+    lanes so (faster than vehicles falling short of them would fly), and AACC as sent (the same as a response
+    that never inverts)."""
+    from mission.plans.planner import fly_exactly
+    from mission.vehicle.response import OffboardResponse
+
+    sc = scenario_for(mission())
+    m = sc.mission
+    psi, target = sc.state.psi.copy(), 0.3 * sc.state.J0
+
+    def short():           # never inverted; no OffboardResponse, so the rollout does not switch it
+        r = OffboardResponse(m.fleet.n)
+        r.on_lanes = False
+        return _Stepped(r)
+
+    lp = lane_plans(sc.field, sc.footprint(), m.fleet.n, m.sensing.sigma)[0]
+    t_lanes, _ = fly_exactly(sc, lp, psi, 60.0, target, lambda: OffboardResponse(m.fleet.n), 0.3, m.flight)
+    t_short, _ = fly_exactly(sc, lp, psi, 60.0, target, short, 0.3, m.flight)
+    assert t_lanes is not None and t_short is not None and t_lanes < t_short - 1.0, (t_lanes, t_short)
+    aacc = [fly_exactly(sc, None, psi, 20.0, target, f, 0.3, m.flight)[1]
+            for f in (lambda: OffboardResponse(m.fleet.n), short)]
+    assert aacc[0] == aacc[1], aacc

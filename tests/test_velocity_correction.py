@@ -77,3 +77,37 @@ def test_a_correction_does_not_outrun_a_turn():
     a = np.array(track)
     after = a[a[:, 0] >= 10.0]
     assert after[:, 4].max() < 3.15 and abs(after[-1, 3]) < 0.05 and abs(after[-1, 4] - 3.0) < 0.05
+
+
+def _pid_loop(kp: float = 1.8, ki: float = 0.4, drag: float = 0.6):
+    """A velocity PID against linear drag, the loop PX4 runs (MPC_XY_VEL_P_ACC 1.8, MPC_XY_VEL_I_ACC 0.4):
+    its P part alone reaches kp / (kp + drag) = 75 % of a setpoint, as VEL_FF says, but its integral closes
+    the rest in seconds, not over VEL_TI. Returns step(setpoint, dt) -> velocity (2,)."""
+    state = {"i": np.zeros(2), "v": np.zeros(2)}
+
+    def step(sp: np.ndarray, dt: float) -> np.ndarray:
+        e = sp - state["v"]
+        state["i"] = state["i"] + ki * e * dt
+        state["v"] = state["v"] + (kp * e + state["i"] - drag * state["v"]) * dt
+        return state["v"]
+    return step
+
+
+def test_the_inverse_observes_a_loop_whose_integral_is_faster_than_the_model():
+    """Back and forth on 20 s lanes at 5 m/s through a loop whose integral closes faster than the model's (PX4
+    SIH's does: it flew the orchard's lanes at 4.6 m/s mid-lane uncorrected, the model 4.3): the inverse
+    follows that integral by the velocity reported, so the lanes are flown at 5 m/s, not the 5.7 m/s an
+    integral followed by the model alone pushes this loop to (PX4 SIH: 5.2-5.3 m/s on half its lanes)."""
+    loop, inverse, step = _pid_loop(), VelocityInverse(), 0.01
+    sent, v, speeds = np.zeros(2), np.zeros(2), []
+    for k in range(int(80 / step)):
+        t = k * step
+        heading = 1.0 if (t // 20) % 2 == 0 else -1.0
+        if k % round(TICK / step) == 0:
+            sent = inverse.correct(np.array([0.0, 5.0 * heading]), v.copy(), TICK, 10.0)
+        v = loop(sent, step)
+        speeds.append((t % 20, heading * v[1]))
+    a = np.array(speeds)
+    mid_lane = a[a[:, 0] >= 5.0, 1]
+    assert abs(mid_lane.mean() - 5.0) < 0.1 and mid_lane.max() < 5.25, (mid_lane.mean(), mid_lane.max())
+    assert a[a[:, 0] >= 3.0, 1].min() > 4.4, a[a[:, 0] >= 3.0, 1].min()      # up to speed 3 s into a lane

@@ -225,7 +225,15 @@ def fly_exactly(sc: Planned, plan: LanePlan | None, psi: np.ndarray, horizon: fl
         ctrl.plan.finish()
         start = track[min(k0, len(track) - 1)]
     dyn = None if dynamics is None else dynamics()
-    for rec in kinematic_ticks(step, start, dt, n_ticks - k0, m.run.velocity_lag, dyn, lookahead,
+    flown: Dynamics | None = dyn
+    if isinstance(dyn, OffboardResponse):
+        response = dyn
+
+        def flown(v: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+            # a flight inverts PX4's velocity loop while the plan's lanes are flown (fleet_bridge.steering)
+            response.on_lanes = ctrl.plan is not None and not ctrl.plan.done()
+            return response(v, u, dt)
+    for rec in kinematic_ticks(step, start, dt, n_ticks - k0, m.run.velocity_lag, flown, lookahead,
                                getattr(dyn, "reported", None), t0=k0 * dt):
         j = rec.J
         if j <= target:

@@ -27,6 +27,8 @@ ACC_TILT = 9.81       # m/s2: g tan(MPC_TILTMAX_AIR 45 deg)
 # Measured on the PX4 SITL (SIH) build with the same scripted session (tests/conformance.py):
 VEL_FF = 0.75         # a horizontal velocity target is first reached to this fraction (2.3 of 3 m/s in 2 s) ...
 VEL_TI = 15.0         # s ... and the rest is closed slowly (2.43 m/s after 5 s)
+OBSERVE_S = 2.0       # s: VelocityInverse's integral pulled towards the reported velocity's (PX4 SIH's closes
+                      # faster than VEL_TI on 97 m lanes: 4.6 m/s mid-lane, the model 4.3)
 ACC_HOR = 3.0         # m/s2: PX4's MPC_ACC_HOR default (mission.vehicle.px4.PARAMS)
 XY_VEL_MAX = 12.0     # m/s: PX4's MPC_XY_VEL_MAX default
 # PX4 SIH's horizontal position estimate wanders off the integral of its velocity: a low-passed OU error, std
@@ -90,23 +92,33 @@ def velocity_loop(offboard_velocity: bool, acc_hor: float = ACC_HOR) -> tuple[fl
 
 class OffboardResponse:
     """N vehicles' horizontal response to offboard setpoints: ``v = response(v, u, dt)``. Velocity-only
-    setpoints first reach VEL_FF of u, through PX4's velocity loop alone (TAU_VELOCITY, ACC_TILT); trajectory
-    setpoints (position with u fed forward) reach u, the position loop closing the lag."""
+    setpoints go through PX4's velocity loop alone (TAU_VELOCITY, ACC_TILT): as they are, it first reaches VEL_FF
+    of u; sent through the loop inverted (VelocityInverse: a plan's lanes, and with ``corrected`` everything
+    else), it reaches u. Trajectory setpoints (position with u fed forward) reach u, the position loop closing
+    the lag. ``on_lanes``: whether the vehicles fly a plan's lanes now (the flight's rollout says so)."""
 
     def __init__(self, n: int, velocity_only: bool = True, acc: float | None = None, vmax: float = XY_VEL_MAX,
-                 wander: float = WANDER_PER_MS, seed: int = WANDER_SEED):
+                 wander: float = WANDER_PER_MS, seed: int = WANDER_SEED, corrected: bool = False):
         """``acc``: the acceleration limit (None: the setpoint kind's); ``wander``: the reported position's
         wander, m per m/s of speed (0: reported where it is); ``seed`` its draw (the planner's one draw for
-        every plan, unless another is asked for)."""
+        every plan, unless another is asked for); ``corrected``: velocity setpoints inverted off the lanes too
+        (flight.velocity_correction)."""
         self.tau, limit = velocity_loop(velocity_only)
         self.acc = float(limit if acc is None else acc)
         self.vmax = float(vmax)
         self.vint = np.zeros((n, 2))
         self.velocity_only = velocity_only
+        self.corrected = corrected
+        self.on_lanes = True
         self.wander_per_ms = float(wander)
         self._ou = LowPassedOU(WANDER_TAU_S, (n, 2))
         self.seed = seed
         self._rng = np.random.default_rng(seed)
+
+    @property
+    def short(self) -> bool:
+        """Whether the vehicles fall short of u as PX4's velocity loop does (velocity setpoints not inverted)."""
+        return self.velocity_only and not (self.on_lanes or self.corrected)
 
     def reported(self, p: np.ndarray, v: np.ndarray, dt: float) -> np.ndarray:
         """Where the vehicles at ``p`` flying ``v`` say they are, one tick on."""
@@ -123,28 +135,36 @@ class OffboardResponse:
     def __call__(self, v: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
         v = np.array(v, dtype=float)
         horizontal_step(v, self.vint, np.ascontiguousarray(u, dtype=float), dt, self.acc, self.vmax,
-                        self.velocity_only, self.tau)
+                        self.short, self.tau)
         return v
 
 
 class VelocityInverse:
     """PX4's velocity loop inverted, for one vehicle's velocity-only setpoints: PX4 (SIH, measured) reaches
-    VEL_FF of a velocity setpoint at once and closes the rest with an integral over VEL_TI, the same slowly
-    when told to stop, so a vehicle the safety filter brakes runs on for seconds. The integral is followed as
-    PX4 keeps it (the setpoint sent less the velocity reported, over VEL_TI), and the setpoint sent is the one
-    PX4's loop turns into the wanted velocity: (u - integral) / VEL_FF. (A disturbance observer that took the
-    shortfall as independent of the setpoint kept pushing a vehicle on for a second after the filter stopped
-    it at the box's edge: the shortfall falls with the setpoint at once.)"""
+    VEL_FF of a velocity setpoint at once and closes the rest with an integral, the same slowly when told to
+    stop, so a vehicle the safety filter brakes runs on for seconds. The integral is followed as the model keeps
+    it (the setpoint sent less the velocity reported, over VEL_TI), pulled over OBSERVE_S towards what the
+    reported velocity says it is (an observer: PX4's own integral closes faster than VEL_TI, and followed open
+    loop it had PX4 SIH fly 5 m/s lanes at 5.2-5.3 m/s), and the setpoint sent is the one the loop turns into
+    the wanted velocity: (u - integral) / VEL_FF. (A disturbance observer that took the whole shortfall as
+    independent of the setpoint kept pushing a vehicle on for a second after the filter stopped it at the
+    box's edge: the shortfall falls with the setpoint at once; here only the integral is observed.)"""
 
     def __init__(self) -> None:
         self.integral = np.zeros(2)
         self.sent = np.zeros(2)
+        self.expected: np.ndarray | None = None     # the velocity the model expects the vehicle to report
 
     def correct(self, u: np.ndarray, v: np.ndarray, dt: float, cap: float, invert: bool = True) -> np.ndarray:
         """The setpoint to send for a wanted ``u`` with the vehicle reporting ``v``, a tick of ``dt`` after the
-        last; its length at most ``cap``. ``invert`` False: ``u`` as it is, the integral still followed (a lane
-        plan's 200 s wind it up, and the vehicle runs on with it after)."""
-        self.integral += (self.sent - np.asarray(v, dtype=float)) * (dt / VEL_TI)
+        last; its length at most ``cap``. ``invert`` False: ``u`` as it is, the integral still followed (it winds
+        up over a long leg, and the vehicle runs on with it after)."""
+        v = np.asarray(v, dtype=float)
+        if self.expected is None:
+            self.expected = v.copy()
+        self.integral += (self.sent - v) * (dt / VEL_TI)
+        self.expected += (VEL_FF * self.sent + self.integral - self.expected) * min(1.0, dt / TAU_VELOCITY)
+        self.integral += (v - self.expected) * (dt / OBSERVE_S)
         sent = np.array(u, dtype=float)
         if invert:
             sent = (sent - self.integral) / VEL_FF
@@ -175,7 +195,7 @@ class Airframe(NamedTuple):
 
     acc: float
     vmax: float
-    velocity_only: bool
+    short: bool             # OffboardResponse.short
     vint: np.ndarray
     wander: float
     tau: float
@@ -215,7 +235,7 @@ def _fly_lanes(lanes: Lanes, start: np.ndarray, steering: Steering, airframe: Ai
         steer(way, lengths, frm, nxt, q, u_max, dt, u)
         if np.all(nxt >= lengths):
             return k + 1
-        horizontal_step(v, airframe.vint, u, dt, airframe.acc, airframe.vmax, airframe.velocity_only, airframe.tau)
+        horizontal_step(v, airframe.vint, u, dt, airframe.acc, airframe.vmax, airframe.short, airframe.tau)
         for i in range(n):
             p[i, 0] += v[i, 0] * dt
             p[i, 1] += v[i, 1] * dt
@@ -232,7 +252,7 @@ def fly_lanes(lanes: Lanes, start: np.ndarray, steering: Steering, response: Off
     """The reported track (n_ticks, N, 2) of ``response``'s vehicles flying the lanes from ``start``, and the
     tick after which every one is done (n_ticks if not); response.vint is advanced."""
     track = np.empty((n_ticks, len(start), 2))
-    airframe = Airframe(response.acc, response.vmax, response.velocity_only, response.vint, response.wander_per_ms,
+    airframe = Airframe(response.acc, response.vmax, response.short, response.vint, response.wander_per_ms,
                         response.tau)
     last = _fly_lanes(lanes, np.ascontiguousarray(start, dtype=float), steering, airframe,
                       response.noise(n_ticks), track)
