@@ -94,11 +94,12 @@ def _pid_loop(kp: float = 1.8, ki: float = 0.4, drag: float = 0.6):
 
 
 def test_the_inverse_observes_a_loop_whose_integral_is_faster_than_the_model():
-    """Back and forth on 20 s lanes at 5 m/s through a loop whose integral closes faster than the model's (PX4
-    SIH's does: it flew the orchard's lanes at 4.6 m/s mid-lane uncorrected, the model 4.3): the inverse
-    follows that integral by the velocity reported, so the lanes are flown at 5 m/s, not the 5.7 m/s an
-    integral followed by the model alone pushes this loop to (PX4 SIH: 5.2-5.3 m/s on half its lanes)."""
-    loop, inverse, step = _pid_loop(), VelocityInverse(), 0.01
+    """Back and forth on 20 s lanes at 5 m/s through a loop whose integral closes much faster than the model's
+    (PX4 SIH's does: it flew the orchard's lanes at 4.6 m/s mid-lane uncorrected, the model 4.3): the inverse
+    follows that integral by the velocity reported and holds its push to u, so the lanes are flown at 5 m/s,
+    not the 6.2 m/s an integral followed by the model alone pushes this loop to, nor the 5.3 m/s after a turn
+    of the observer alone (PX4 SIH, observed: 5.1-5.2 m/s)."""
+    loop, inverse, step = _pid_loop(ki=0.8), VelocityInverse(), 0.01
     sent, v, speeds = np.zeros(2), np.zeros(2), []
     for k in range(int(80 / step)):
         t = k * step
@@ -108,6 +109,6 @@ def test_the_inverse_observes_a_loop_whose_integral_is_faster_than_the_model():
         v = loop(sent, step)
         speeds.append((t % 20, heading * v[1]))
     a = np.array(speeds)
-    mid_lane = a[a[:, 0] >= 5.0, 1]
-    assert abs(mid_lane.mean() - 5.0) < 0.1 and mid_lane.max() < 5.25, (mid_lane.mean(), mid_lane.max())
-    assert a[a[:, 0] >= 3.0, 1].min() > 4.4, a[a[:, 0] >= 3.0, 1].min()      # up to speed 3 s into a lane
+    on_lane = a[a[:, 0] >= 3.0, 1]                  # up to speed 3 s into a lane ...
+    assert abs(on_lane.mean() - 5.0) < 0.05 and on_lane.min() > 4.4, (on_lane.mean(), on_lane.min())
+    assert a[:, 1].max() < 5.15, a[:, 1].max()      # ... and never past it, a turn's push included

@@ -28,7 +28,8 @@ ACC_TILT = 9.81       # m/s2: g tan(MPC_TILTMAX_AIR 45 deg)
 VEL_FF = 0.75         # a horizontal velocity target is first reached to this fraction (2.3 of 3 m/s in 2 s) ...
 VEL_TI = 15.0         # s ... and the rest is closed slowly (2.43 m/s after 5 s)
 OBSERVE_S = 2.0       # s: VelocityInverse's integral pulled towards the reported velocity's (PX4 SIH's closes
-                      # faster than VEL_TI on 97 m lanes: 4.6 m/s mid-lane, the model 4.3)
+                      # faster than VEL_TI on 97 m lanes: 4.6 m/s mid-lane, the model 4.3) ...
+OVERSHOOT = 0.02      # ... and its push beyond u gone once the vehicle reports this much more speed along u
 ACC_HOR = 3.0         # m/s2: PX4's MPC_ACC_HOR default (mission.vehicle.px4.PARAMS)
 XY_VEL_MAX = 12.0     # m/s: PX4's MPC_XY_VEL_MAX default
 # PX4 SIH's horizontal position estimate wanders off the integral of its velocity: a low-passed OU error, std
@@ -146,9 +147,10 @@ class VelocityInverse:
     it (the setpoint sent less the velocity reported, over VEL_TI), pulled over OBSERVE_S towards what the
     reported velocity says it is (an observer: PX4's own integral closes faster than VEL_TI, and followed open
     loop it had PX4 SIH fly 5 m/s lanes at 5.2-5.3 m/s), and the setpoint sent is the one the loop turns into
-    the wanted velocity: (u - integral) / VEL_FF. (A disturbance observer that took the whole shortfall as
-    independent of the setpoint kept pushing a vehicle on for a second after the filter stopped it at the
-    box's edge: the shortfall falls with the setpoint at once; here only the integral is observed.)"""
+    the wanted velocity: (u - integral) / VEL_FF, its push held to u (``_held_to``). (A disturbance observer
+    that took the whole shortfall as independent of the setpoint kept pushing a vehicle on for a second after
+    the filter stopped it at the box's edge: the shortfall falls with the setpoint at once; here only the
+    integral is observed.)"""
 
     def __init__(self) -> None:
         self.integral = np.zeros(2)
@@ -167,12 +169,27 @@ class VelocityInverse:
         self.integral += (v - self.expected) * (dt / OBSERVE_S)
         sent = np.array(u, dtype=float)
         if invert:
-            sent = (sent - self.integral) / VEL_FF
+            sent = _held_to(u, v, (sent - self.integral) / VEL_FF)
             speed = float(np.hypot(*sent))
             if speed > cap:
                 sent = sent * (cap / speed)
         self.sent = sent
         return sent
+
+
+def _held_to(u: np.ndarray, v: np.ndarray, sent: np.ndarray) -> np.ndarray:
+    """``sent`` with its push beyond ``u`` along u tapered off as the reported ``v`` along u goes from u to
+    (1 + OVERSHOOT) u: observed, PX4's faster integral still carried SIH 2-4 % past u mid-lane (5.1-5.2 m/s
+    at 5). A push that brakes, or one across u (a turn), is kept whole."""
+    speed = float(np.hypot(*u))
+    if speed == 0.0:
+        return sent
+    along = np.asarray(u, dtype=float) / speed
+    push = float((sent - u) @ along)
+    if push <= 0.0:
+        return sent
+    keep = min(1.0, max(0.0, (speed * (1.0 + OVERSHOOT) - float(v @ along)) / (OVERSHOOT * speed)))
+    return sent - along * push * (1.0 - keep)
 
 
 class Lanes(NamedTuple):
