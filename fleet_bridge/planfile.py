@@ -22,7 +22,17 @@ from mission.frames import FieldFrame
 from mission.plans.planner import Choice
 from mission.plans.survey import LanePlan
 from mission.scenario import Scenario
-from mission.vehicle.response import ACC_HOR, ACC_TILT, OBSERVE_S, TAU, TAU_VELOCITY, VEL_FF, VEL_TI, XY_VEL_MAX
+from mission.vehicle.response import (
+    ACC_HOR,
+    ACC_TILT,
+    OBSERVE_S,
+    OVERSHOOT,
+    TAU,
+    TAU_VELOCITY,
+    VEL_FF,
+    VEL_TI,
+    XY_VEL_MAX,
+)
 
 from .lane_mission import lane_items
 
@@ -47,7 +57,7 @@ def fingerprint(sc: Scenario, flight: FlightConfig) -> dict[str, str]:
                           "correction": flight.velocity_correction,
                           # lanes flown through PX4's velocity loop inverted, its integral observed
                           "response": [TAU, TAU_VELOCITY, VEL_FF, VEL_TI, ACC_HOR, ACC_TILT, XY_VEL_MAX, OBSERVE_S,
-                                       "lanes inverted"]},
+                                       OVERSHOOT, "lanes inverted"]},
     }
     return {k: hashlib.sha256(json.dumps(v, sort_keys=True).encode()).hexdigest()[:16] for k, v in parts.items()}
 

@@ -5,7 +5,7 @@ where the safety filter sent it, kept within ``leash`` of where the vehicle will
 loop closes the lag and holds z_c itself. Velocity setpoints hold z_c with a vertical P-loop on the height.
 To an autopilot whose velocity loop falls short (PX4), on a plan's lanes and, with flight.velocity_correction,
 off them, they are what its loop turns into the filtered velocity (mission.vehicle.response.VelocityInverse),
-so the vehicle flies it: PX4 SIH flew the orchard's lanes at 4.6 m/s mid-lane as they were, and at 5.1-5.2 m/s
+so the vehicle flies it: PX4 SIH flew the orchard's lanes at 4.6 m/s mid-lane as they were, and at 5.00-5.03 m/s
 inverted (10 % of J0 at 1.12x the simulated time, against 1.21x). The planner predicts the lanes so
 (OffboardResponse.on_lanes). Off the lanes the inversion stays a choice: what it does at the flight box's edge
 and around a silent vehicle's obstacle is not solved (README).

@@ -191,9 +191,9 @@ class FlightConfig(_Model):
     # off a plan's lanes too (on them they always are), velocity setpoints through the autopilot's velocity loop
     # inverted where it falls short (PX4: fleet_bridge.steering): the vehicle flies the filtered velocity and
     # stops where the filter brakes it. Off by default until what it brings is solved (README): 0.6-0.7 m past
-    # the flight box at 5 m/s, one flight of
-    # a silent vehicle's obstacle entered 1.02 m (0.2 m in others; 0.9 m without), and with it on for the
-    # whole test suite an emulated end-to-end flight came to 0.23 m on a loaded machine (session 26)
+    # the flight box at 5 m/s, one flight of a silent vehicle's obstacle entered 1.02 m (0.2 m in others; 0.9 m
+    # without), and with it on for the whole test suite an emulated end-to-end flight came to 0.23 m on a
+    # loaded machine (session 26)
     velocity_correction: bool = False
     leash: float = Field(1.0, gt=0)                      # m a trajectory reference may lead the vehicle's position
     z_gain: float = Field(1.0, gt=0)                     # 1/s, the velocity mode's vertical loop on the height

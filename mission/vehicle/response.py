@@ -181,10 +181,11 @@ def _held_to(u: np.ndarray, v: np.ndarray, sent: np.ndarray) -> np.ndarray:
     """``sent`` with its push beyond ``u`` along u tapered off as the reported ``v`` along u goes from u to
     (1 + OVERSHOOT) u: observed, PX4's faster integral still carried SIH 2-4 % past u mid-lane (5.1-5.2 m/s
     at 5). A push that brakes, or one across u (a turn), is kept whole."""
+    u = np.asarray(u, dtype=float)
     speed = float(np.hypot(*u))
     if speed == 0.0:
         return sent
-    along = np.asarray(u, dtype=float) / speed
+    along = u / speed
     push = float((sent - u) @ along)
     if push <= 0.0:
         return sent
