@@ -524,8 +524,10 @@ class MissionManager:
             self.event("tick_overrun", compute_s=compute)
             return None
         streamed = [k for k, mb in enumerate(members) if mb.flies is Role.OFFBOARD]    # not missions flown
+        # lanes the bridge sends itself: with missions, a vehicle streamed while its lanes are flown holds or
+        # covers after its own mission, as the planner's rollout flies it
         self.steering.send([members[k] for k in streamed], rec.cmd.u[streamed], dt,
-                           lanes=ctrl.plan is not None and not ctrl.plan.done())
+                           lanes=ctrl.plan is not None and not ctrl.plan.done() and not self._missions)
         z = np.full(len(self.fleet), np.nan)
         index = [mb.index for mb in members]
         z[index] = [mb.z for mb in members]
