@@ -527,7 +527,7 @@ class MissionManager:
         # lanes the bridge sends itself: with missions, a vehicle streamed while its lanes are flown holds or
         # covers after its own mission, as the planner's rollout flies it
         self.steering.send([members[k] for k in streamed], rec.cmd.u[streamed], dt,
-                           lanes=ctrl.plan is not None and not ctrl.plan.done() and not self._missions)
+                           lanes=ctrl.on_plan and not self._missions)
         z = np.full(len(self.fleet), np.nan)
         index = [mb.index for mb in members]
         z[index] = [mb.z for mb in members]

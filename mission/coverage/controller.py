@@ -138,6 +138,11 @@ class CoverageController:
                             float(self.config.box_gain), float(self._inner), self._poly.start if m else -1,
                             self._cos, self._sin)
 
+    @property
+    def on_plan(self) -> bool:
+        """Whether a plan's lanes are being flown (followed and not yet done)."""
+        return self.plan is not None and not self.plan.done()
+
     # -- one tick ----------------------------------------------------------
     def command(self, positions: np.ndarray, state: ImportanceState, view: LocalView,
                 now: np.ndarray | None = None, others: np.ndarray | None = None) -> Command:
@@ -148,7 +153,7 @@ class CoverageController:
         p = np.ascontiguousarray(positions, dtype=float)
         n, cfg = self.n, self.config
         terms = coverage_terms(view, state.psi, self.sigma, self.delta)
-        on_plan = self.plan is not None and not self.plan.done()
+        on_plan = self.on_plan
         # a survey's end: hold, through the filter as the plan was (a real vehicle told 0 may run on: PX4's
         # velocity loop carries one on for seconds; the box and collision rows bring it back)
         holding = self.plan is not None and not on_plan and self.hold_after_plan

@@ -231,7 +231,7 @@ def fly_exactly(sc: Planned, plan: LanePlan | None, psi: np.ndarray, horizon: fl
 
         def flown(v: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
             # a flight inverts PX4's velocity loop while the plan's lanes are flown (fleet_bridge.steering)
-            response.on_lanes = ctrl.plan is not None and not ctrl.plan.done()
+            response.on_lanes = ctrl.on_plan
             return response(v, u, dt)
     for rec in kinematic_ticks(step, start, dt, n_ticks - k0, m.run.velocity_lag, flown, lookahead,
                                getattr(dyn, "reported", None), t0=k0 * dt):
