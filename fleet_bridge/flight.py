@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import functools
 import json
 import logging
 import signal
@@ -305,7 +306,9 @@ async def _connect_and_fly(sc: Scenario, links: list[VehicleLink], frame: FieldF
     if to_plan:     # the gate first, so that a refusal costs seconds; then the plan, the links kept alive
         await _judged(mgr, rec)
         # the flight's own settings: its braking as the preflight found the vehicles' autopilots
-        choice = await asyncio.to_thread(plan_for_flight, sc, mgr.s, all(mb.st.family is PX4 for mb in mgr.fleet))
+        plan = functools.partial(plan_for_flight, sc, mgr.s, all(mb.st.family is PX4 for mb in mgr.fleet))
+        # beside vehicles in the loop's own time the plan is computed in it: no time passes for them meanwhile
+        choice = plan() if any(ln.in_loop_time for ln in links) else await asyncio.to_thread(plan)
         if choice is not None:
             log.info("%s", choice.describe(sc.mission.plan.target))
             rec.planned(choice)

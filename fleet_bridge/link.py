@@ -335,6 +335,9 @@ class VehicleLink(ABC):
     """Common part of the backends: state, setpoint time-to-live, key (link URL, system id)."""
 
     backend = "base"
+    # its vehicle lives in this event loop's time (the in-memory fleet): work done in a thread meanwhile would
+    # let it fly on, under a virtual clock for as long as the loop idles, and make a flight unrepeatable
+    in_loop_time = False
 
     def __init__(self, url: str, sysid: int | None = None, tlog: Path | None = None):
         self.url = url

@@ -110,6 +110,7 @@ class MemoryFleet:
 
 class MemoryLink(VehicleLink):
     backend = "memory"
+    in_loop_time = True
 
     def __init__(self, fleet: MemoryFleet, index: int):
         super().__init__(f"memory://{index}", fleet.vehicles[index].sysid)

@@ -212,7 +212,8 @@ async def test_a_planned_flight_flies_its_lanes_on_the_vehicles(tmp_path):
     assert plan["chosen"] != "aacc" and "coverage_done" in [e["event"] for e in ev]
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["plan"] == plan["chosen"] and s["outcome"] == "completed"
-    assert s["t_final"] <= 1.6 * plan["t_target_s"]          # the vehicles accelerate at 3 m/s2 (see the note)
+    # the in-memory flight is repeatable (next test): 0.977-0.998x the plan over fleet seeds 0-9
+    assert s["t_final"] <= 1.05 * plan["t_target_s"]
     _head, a = read_ts(tmp_path)
     V = np.stack([a[:, [5 + 4 * i, 6 + 4 * i]] for i in range(3)], 1)
     speed = np.hypot(V[..., 0], V[..., 1])
@@ -231,14 +232,28 @@ async def test_a_planned_flight_with_trajectory_setpoints_flies_as_planned(tmp_p
     plan = next(e for e in ev if e["event"] == "plan")
     s = json.loads((tmp_path / "summary.json").read_text())
     # AACC (the plan chosen here) flown under PX4 SIH's position wander, whose draw in the flight is not the
-    # planner's: 1.18-1.37x the prediction over 4 runs of this mission (with velocity setpoints it flies a lane
-    # plan, 38.5 s against 40.35 s planned, every run; the orchard's lanes within 2 % on PX4, README)
+    # planner's, and AACC is chaotic: 0.92-1.36x the prediction over fleet seeds 0-9, 0.99x with this one's
+    # (with velocity setpoints it flies a lane plan within 2.5 %; the orchard's lanes within 0.1 % on PX4, README)
     assert s["outcome"] == "completed" and s["t_final"] <= 1.5 * plan["t_target_s"]
     _head, a = read_ts(tmp_path)
     V = np.stack([a[:, [5 + 4 * i, 6 + 4 * i]] for i in range(3)], 1)
     assert np.nanmax(np.hypot(V[..., 0], V[..., 1])) <= m.fleet.u_max + 0.05
     z = a[:, -3:]
     assert np.nanmean(np.abs(z - m.fleet.z_c) <= 1.0) > 0.9
+
+
+@pytest.mark.looptime
+async def test_a_planned_flight_in_the_loops_time_is_repeatable(tmp_path):
+    """The in-memory vehicles live in the event loop's time: planning before take-off takes none of it, so that
+    the same mission flies the same way twice (computed in a thread, the plan let them stand for however long
+    it took, under a virtual clock, and the chaotic AACC flight ended anywhere in 0.96-1.58x its plan)."""
+    m = mission()
+    runs = []
+    for k in range(2):
+        await demo(3, tmp_path / str(k), "memory", mission=m,
+                   settings=FlightConfig(end_fraction=0.1, time_limit=150, setpoint="trajectory"))
+        runs.append((tmp_path / str(k) / "timeseries.csv").read_text())
+    assert runs[0].count("\n") > 500 and runs[0] == runs[1]
 
 
 @pytest.mark.looptime
