@@ -30,6 +30,7 @@ FAILSAFE_TEXT_S = 5.0    # s: the autopilot's warnings this recent name the fail
 # s: how long an autopilot failsafe's report waits for the warning that names it. ArduCopter's heartbeat in the
 # new mode comes before its "GCS Failsafe" (its tlogs, 2026-12-22), and a loaded bridge judged in between
 FAILSAFE_NAMED_S = 1.0
+MISSION_END_S = 2.0    # s a mission's Hold may come before the report of its last item (Member.covering)
 
 
 @dataclass
@@ -45,6 +46,7 @@ class Member:
     was: tuple[Role, ...] = ()          # the parts its mode played before the bridge's last switch ...
     was_until: float = 0.0              # ... which still count until then (PX4 shows the old mode a while)
     done_since: float | None = None     # clock() when its mission was first seen flown
+    hold_wall: float | None = None      # clock() when, flying its mission, it was first seen in Hold short of its end
     mission_count: int = 0              # items of the mission uploaded to it
     mode_wall: float = 0.0              # clock() of the bridge's last mode request (take-off, land, return) ...
     mode_asked_from: str = ""           # ... and the mode the vehicle showed then
@@ -91,12 +93,20 @@ class Member:
 
     def covering(self) -> bool:
         """Its mode is the one the bridge has it cover in (or just had it in); a mission flown to its end holds
-        (PX4: "Mission finished, loitering", then Hold)."""
+        (PX4: "Mission finished, loitering", then Hold). A Hold heard before the mission's end is reported
+        counts for MISSION_END_S: the heartbeat (1 Hz) and MISSION_ITEM_REACHED (sent once) may come in
+        either order, or the latter not at all, and MISSION_CURRENT then says it within a second."""
         st = self.link.state
         if st.in_role(self.flies):
+            self.hold_wall = None
             return True
-        if self.flies is Role.MISSION and self.mission_done() and st.in_role(Role.HOLD):
-            return True
+        if self.flies is Role.MISSION and st.in_role(Role.HOLD):
+            if self.mission_done():
+                return True
+            if self.hold_wall is None:
+                self.hold_wall = clock()
+            if clock() - self.hold_wall < MISSION_END_S:
+                return True
         return clock() < self.was_until and st.in_role(*self.was)
 
     @property

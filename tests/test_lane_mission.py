@@ -1,11 +1,15 @@
 """Lane plans flown by the autopilots themselves (plan.execution = "mission"), on the in-memory fleet: the upload,
 the bridge's watch (separation, pilots, the end of the missions) and the switch to offboard after them."""
 
+import asyncio
+
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
 from fleet_bridge import planfile
+from fleet_bridge.autopilots import Role
+from fleet_bridge.crew import MISSION_END_S, Member
 from fleet_bridge.flight import FlyRequest, demo, fly, start_homes
 from fleet_bridge.lane_mission import closing_in, lane_items
 from fleet_bridge.memory_link import MemoryFleet
@@ -15,6 +19,7 @@ from mission.frames import FieldFrame
 from mission.plans.planner import Choice
 from mission.plans.survey import LanePlan
 from mission.sources import scenario_for
+from mission.vehicle.px4 import Mode
 from mission.vehicle.waypoints import acceptance
 
 from .test_bridge import events, phases, read_sent, read_ts
@@ -209,3 +214,39 @@ async def test_a_surveys_hold_through_px4s_velocity_loop_inverted_stops_a_vehicl
         runs[corrected] = a[:, 4 + 4]
     stopped, ran_on = runs[True].min(), runs[False].min()
     assert stopped > -3.5 and ran_on < stopped - 2.0, (ran_on, stopped)
+
+
+@pytest.mark.looptime
+async def test_a_missions_hold_heard_before_its_last_item_is_its_end():
+    """PX4 sends MISSION_ITEM_REACHED once, its heartbeat at 1 Hz and MISSION_CURRENT on its own: the Hold a
+    mission ends in may be heard before the last item is reported, or with the report lost. Such a Hold is
+    still the mission for MISSION_END_S, in which MISSION_CURRENT says the mission is complete; a Hold that
+    stays short of the end is not the mission's (a pilot's, or a failsafe's)."""
+    async with MemoryFleet(homes=[(44.5905605, 7.4917301, 0.0)]) as mem:
+        mb = Member(0, mem.links()[0], flies=Role.MISSION, mission_count=5)
+        st = mb.st
+
+        def heartbeat(mode: Mode) -> None:
+            mb.link.receive("HEARTBEAT", {"autopilot": mav.MAV_AUTOPILOT_PX4, "base_mode": 129 | 1,
+                                          "custom_mode": mode.custom_mode, "type": mav.MAV_TYPE_HEXAROTOR})
+
+        heartbeat(Mode.MISSION)
+        mb.link.receive("MISSION_ITEM_REACHED", {"seq": 3})
+        assert st.in_role(Role.MISSION) and mb.covering() and not mb.mission_done()
+        heartbeat(Mode.HOLD)              # the mission's end heard first ...
+        assert mb.covering()
+        await asyncio.sleep(0.8 * MISSION_END_S)
+        mb.link.receive("MISSION_CURRENT", {"seq": 4, "total": 5, "mission_state": mav.MISSION_STATE_COMPLETE})
+        await asyncio.sleep(MISSION_END_S)
+        assert mb.mission_done() and mb.covering()           # ... then said, by MISSION_CURRENT
+        # a Hold mid-mission: its mission for MISSION_END_S, then not
+        mb = Member(0, mem.links()[0], flies=Role.MISSION, mission_count=5)
+        mb.link.receive("MISSION_CURRENT", {"seq": 2, "total": 5, "mission_state": 3})
+        heartbeat(Mode.MISSION)
+        mb.link.receive("MISSION_ITEM_REACHED", {"seq": 1})
+        heartbeat(Mode.HOLD)
+        assert mb.covering()
+        await asyncio.sleep(0.5 * MISSION_END_S)
+        assert mb.covering()
+        await asyncio.sleep(0.6 * MISSION_END_S)
+        assert not mb.covering() and not mb.mission_done()
