@@ -143,10 +143,11 @@ def outcome(lives: list[Lifecycle], aborted: bool, covered: bool, sortie_over: b
     """The mission's outcome from where its vehicles ended.
 
     aborted: the operator or a signal ended it. vehicles_lost: a vehicle fell silent. incomplete: a
-    vehicle the bridge gave up on (but for SAFE_OUT), one not seen landed, or no vehicle left to
-    fly the coverage to its end (``covered`` False). completed: every vehicle landed and disarmed, or in
-    safe hands (a pilot, the autopilot's failsafe, a low-battery return or GPS-loss landing); sortie_done:
-    the same, with this battery load's coverage flown and the mission going on after a battery swap.
+    vehicle the bridge gave up on (but for SAFE_OUT), one not seen landed, or the coverage cut short
+    (``covered`` False: no vehicle left to fly it to its end, a controller fault, a tick overrun).
+    completed: every vehicle landed and disarmed, or in safe hands (a pilot, the autopilot's failsafe, a
+    low-battery return or GPS-loss landing); sortie_done: the same, with this battery load's coverage flown
+    and the mission going on after a battery swap.
     """
     if aborted:
         return Outcome.ABORTED

@@ -91,7 +91,8 @@ class MissionManager:
         self._peers: tuple[list[PeerVehicle], list[tuple[PeerVehicle, float]]] = ([], [])
         self.plan: SortiePlan | None = None           # the sorties the batteries allow (preflight)
         self._sortie_over = False                     # this sortie's coverage time ran out before the mission's
-        self._no_vehicles = False                     # the coverage ended because no vehicle was left to fly it
+        # why the coverage ended before its end test: no vehicle left to fly it, or the bridge's own fault
+        self._cut_short: str | None = None
         self._missions: dict[int, list[MissionItem]] = {}     # each vehicle's lanes as its mission (execution)
 
     # -- events and time -------------------------------------------------------
@@ -291,6 +292,8 @@ class MissionManager:
             await self.crew.failsafes_named()
         result = self.outcome()
         sorties: dict[str, object] = {} if self.plan is None else {"sorties_planned": self._sorties_planned()}
+        if self._cut_short is not None:
+            sorties["cut_short"] = self._cut_short
         if self.share is not None:
             sorties["share"] = self.share.summary()
         # where each vehicle ended, and why: whose hands it is in (a pilot's, its failsafe's) or why it left
@@ -324,7 +327,7 @@ class MissionManager:
 
     def outcome(self) -> Outcome:
         """From the vehicles' final phases (lifecycle.outcome)."""
-        return outcome([mb.life for mb in self.fleet], self.crew.aborted.is_set(), not self._no_vehicles,
+        return outcome([mb.life for mb in self.fleet], self.crew.aborted.is_set(), self._cut_short is None,
                        self._sortie_over)
 
     # -- photos ---------------------------------------------------------------------
@@ -442,7 +445,7 @@ class MissionManager:
             t_now = await self._next_report()
             if t_now is None:
                 self.event("no_vehicles")
-                self._no_vehicles = True
+                self._cut_short = "no vehicles"
                 return
             if t_now <= t_prev:
                 continue
@@ -517,11 +520,13 @@ class MissionManager:
         except Exception as e:
             self._hold_all(f"controller fault: {e!r}")
             self.event("controller_fault", error=repr(e))
+            self._cut_short = "controller fault"
             return None
         compute = time.perf_counter() - c0
         if compute > self.s.tick_budget:
             self._hold_all("tick overrun")
             self.event("tick_overrun", compute_s=compute)
+            self._cut_short = "tick overrun"
             return None
         streamed = [k for k, mb in enumerate(members) if mb.flies is Role.OFFBOARD]    # not missions flown
         # lanes the bridge sends itself: with missions, a vehicle streamed while its lanes are flown holds or

@@ -6,6 +6,7 @@ backends over UDP are covered by test_bridge.py.
 """
 import json
 import math
+import time
 
 import looptime
 import numpy as np
@@ -146,6 +147,40 @@ async def test_controller_fault_sends_zero_velocity_and_holds(tmp_path):
         assert all(math.hypot(r[1], r[2]) < 1e-6 for r in after if r[0] > zero[0][0])
         assert np.allclose(v.model.setpoint.vel, 0.0)    # what the vehicle holds when it is told to land
         assert v.model.landed and not v.model.armed
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["outcome"] == "incomplete" and s["cut_short"] == "controller fault", s
+
+
+async def test_a_tick_over_its_compute_budget_stops_the_fleet_and_lands_it(tmp_path):
+    """One tick whose compute takes longer than flight.tick_budget (a stalled solver, a machine swapping): its
+    velocities would be stale when sent, so zero velocity goes out at once, the coverage ends and the fleet
+    lands. Real time, as the budget is: a sleep in the controller stalls the loop without moving its clock."""
+    m = small_mission()
+    fleets, slow = [], []
+
+    def arm(mgr):
+        real = mgr._controller
+
+        def controller(alive):
+            if not slow and mgr._event_time() is not None and mgr._event_time() >= 8.0:
+                slow.append(mgr._event_time())
+                time.sleep(1.5 * mgr.s.tick_budget)
+            return real(alive)
+        mgr._controller = controller
+
+    s = await demo(3, tmp_path, "memory", mission=m, settings=FlightConfig(end_fraction=0.01, time_limit=120),
+                   on_fleet=fleets.append, on_manager=arm)
+    ev = events(tmp_path)
+    over = [e for e in ev if e["event"] == "tick_overrun"]
+    assert len(slow) == 1 and len(over) == 1 and over[0]["compute_s"] >= 1.5 * 0.25
+    assert next(e for e in ev if e["event"] == "hold")["reason"] == "tick overrun"
+    start = next(e for e in ev if e["event"] == "coverage_start")["vehicle_time"]
+    for v in fleets[0].vehicles:
+        after = [r for r in v.model.stats.recent if r[0] >= start + over[0]["t"] - 1e-9 and not math.isnan(r[1])]
+        assert after and math.hypot(after[0][1], after[0][2]) < 1e-6     # the stale velocities were never sent
+        assert v.model.landed and not v.model.armed
+    # cut short at 8 s of coverage and landed: incomplete, not completed (it said completed before)
+    assert s["outcome"] == "incomplete" and not s["completed"] and s["cut_short"] == "tick overrun", s
 
 
 async def test_preflight_refusals_arm_nobody(tmp_path):
