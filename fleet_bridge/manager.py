@@ -291,18 +291,18 @@ class MissionManager:
             await landing.come_home(self.crew, self.steering, self.ending)
             await self.crew.failsafes_named()
         result = self.outcome()
-        sorties: dict[str, object] = {} if self.plan is None else {"sorties_planned": self._sorties_planned()}
+        more: dict[str, object] = {} if self.plan is None else {"sorties_planned": self._sorties_planned()}
         if self._cut_short is not None:
-            sorties["cut_short"] = self._cut_short
+            more["cut_short"] = self._cut_short
         if self.share is not None:
-            sorties["share"] = self.share.summary()
+            more["share"] = self.share.summary()
         # where each vehicle ended, and why: whose hands it is in (a pilot's, its failsafe's) or why it left
         vehicles = {str(mb.sysid): {"phase": mb.life.phase.value, "why": mb.life.why,
                                     **({"out": mb.life.out.value} if mb.life.out else {})} for mb in self.fleet}
         # in a thread: the figures take 1-2 s, and a second bridge in this process (the tests fly PX4 and the
         # emulator side by side) lost its vehicles to the stalled loop
         return await asyncio.to_thread(self.rec.close, completed=result is Outcome.COMPLETED, outcome=result.value,
-                                       sortie=self.sortie, vehicles=vehicles, **sorties)
+                                       sortie=self.sortie, vehicles=vehicles, **more)
 
     def _lane_missions(self) -> dict[int, list[MissionItem]]:
         """plan.execution = "mission": each vehicle's lanes as the mission its autopilot flies (none: offboard)."""
