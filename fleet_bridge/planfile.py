@@ -19,7 +19,7 @@ import numpy as np
 from mission.config import FlightConfig
 from mission.errors import InputError
 from mission.frames import FieldFrame
-from mission.plans.planner import Choice
+from mission.plans.planner import AACC_DRAWS, Choice
 from mission.plans.survey import LanePlan
 from mission.scenario import Scenario
 from mission.vehicle.response import (
@@ -57,7 +57,7 @@ def fingerprint(sc: Scenario, flight: FlightConfig) -> dict[str, str]:
                           "correction": flight.velocity_correction,
                           # lanes flown through PX4's velocity loop inverted, its integral observed
                           "response": [TAU, TAU_VELOCITY, VEL_FF, VEL_TI, ACC_HOR, ACC_TILT, XY_VEL_MAX, OBSERVE_S,
-                                       OVERSHOOT, "lanes inverted"]},
+                                       OVERSHOOT, "lanes inverted"], "aacc draws": AACC_DRAWS},
     }
     return {k: hashlib.sha256(json.dumps(v, sort_keys=True).encode()).hexdigest()[:16] for k, v in parts.items()}
 

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 from fleet_bridge.compare import SURVEY_SPACINGS, planner_scenario
-from fleet_bridge.flight import demo
+from fleet_bridge.flight import demo, plan_for_flight
 from mission.config import FlightConfig, MissionError, load_mission
 from mission.coverage.grid import Box
 from mission.coverage.metrics import min_separation
 from mission.coverage.paths import PathFollower
-from mission.plans.planner import importance_area, lane_plans, placements, spacings
+from mission.plans.planner import AACC_DRAWS, importance_area, lane_plans, placements, spacings
 from mission.plans.survey import lanes, survey_paths
 from mission.sources import scenario_for
 from sim.simulator import Trace, simulate
@@ -49,6 +49,19 @@ def test_the_plan_chosen_is_the_one_that_flies_and_no_survey_of_the_sweep_is_fas
     assert "aacc" in labels and len(labels) == len(set(labels)) > 10
     exact = [r for r in choice.candidates if r.get("t_target_s") is not None]
     assert min(r["t_target_s"] for r in exact) == pytest.approx(choice.t_target, abs=0.01)
+
+
+def test_a_lucky_draw_of_the_wander_does_not_choose_aacc():
+    """With PX4's trajectory response AACC is chaotic under the position wander: its first draw beats the lanes
+    here, its mean over AACC_DRAWS draws does not, and the lanes are chosen (their flights hold to their
+    prediction; AACC's took 46.5 s on average against the 41.85 s one draw promised)."""
+    sc = scenario_for(mission())
+    choice = plan_for_flight(sc, FlightConfig(end_fraction=0.1, time_limit=150, setpoint="trajectory"))
+    assert choice is not None and choice.label != "aacc" and choice.t_target is not None
+    aacc = next(r for r in choice.candidates if r["plan"] == "aacc")
+    draws = aacc["draws_t_s"]        # each flown as far as the mean could still win: the last one may stop short
+    assert 1 < len(draws) <= AACC_DRAWS and len(set(draws)) == len(draws) and draws[0] < choice.t_target
+    assert aacc["t_target_s"] is None if len(draws) < AACC_DRAWS else aacc["t_target_s"] > choice.t_target
 
 
 def test_screening_predicts_the_exact_rollout():
@@ -231,10 +244,11 @@ async def test_a_planned_flight_with_trajectory_setpoints_flies_as_planned(tmp_p
     ev = events(tmp_path)
     plan = next(e for e in ev if e["event"] == "plan")
     s = json.loads((tmp_path / "summary.json").read_text())
-    # AACC (the plan chosen here) flown under PX4 SIH's position wander, whose draw in the flight is not the
-    # planner's, and AACC is chaotic: 0.92-1.36x the prediction over fleet seeds 0-9, 0.99x with this one's
-    # (with velocity setpoints it flies a lane plan within 2.5 %; the orchard's lanes within 0.1 % on PX4, README)
-    assert s["outcome"] == "completed" and s["t_final"] <= 1.5 * plan["t_target_s"]
+    # lanes: AACC, ranked by one draw of the position wander, was chosen here at 41.85 s and flew 0.92-1.36x
+    # that over fleet seeds 0-9 (46.5 s on average); ranked by its mean over the planner's draws (AACC_DRAWS) it
+    # loses to lanes 2 m, predicted at 42.8 s and flown 1.003-1.023x that over the same seeds
+    assert plan["chosen"] != "aacc" and s["outcome"] == "completed"
+    assert s["t_final"] <= 1.05 * plan["t_target_s"]
     _head, a = read_ts(tmp_path)
     V = np.stack([a[:, [5 + 4 * i, 6 + 4 * i]] for i in range(3)], 1)
     assert np.nanmax(np.hypot(V[..., 0], V[..., 1])) <= m.fleet.u_max + 0.05

@@ -19,6 +19,7 @@ QP is the safety filter: box, collisions, speed); once a drone's lanes are flown
 """
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -57,6 +58,11 @@ class Planned(Protocol):
 
 SPACING_RANGE = (1.0, 3.5)        # x sigma: the lane spacings tried
 _SCREEN_CUTOFF = 1e-5             # sensing below this is left out of the screening model
+# AACC is chaotic under PX4's position wander: on the tests' small orchard with trajectory setpoints one draw
+# predicted it anywhere in 38.6-50.7 s (20 draws, mean 43.6 s), its flights took 38.5-57.1 s (mean 46.5 s), and
+# the one draw every plan was compared under chose it when lucky, over lanes flown at 43 s. Its mean over these
+# draws ranks it.
+AACC_DRAWS = 5
 _CLOSE = 0.02                     # screened this much behind the best: not flown exactly
 _CHUNK_S = 2.0                    # s of flight per batch of the screening model
 _IMPORTANT = 0.01                 # of psi's richest cell: where lanes over the importance go
@@ -198,12 +204,13 @@ def screen(plan: LanePlan, stencil: Stencil, psi: np.ndarray, start: np.ndarray,
 def fly_exactly(sc: Planned, plan: LanePlan | None, psi: np.ndarray, horizon: float, target: float,
                 dynamics: Callable[[], Dynamics] | None = None, lookahead: float = 0.0,
                 flight: FlightConfig | None = None,
-                missions: dict[str, float] | None = None) -> tuple[float | None, float]:
+                missions: dict[str, float] | None = None, draw: int = 0) -> tuple[float | None, float]:
     """(time to J <= target, J at the end) of the mission flown with ``plan`` on a copy of psi, stopping at
     ``horizon``: the tick, controller and safety filter of the run (a ``flight``'s, with its vehicles'
     dynamics, when given). ``missions``: the autopilot's parameters, where each vehicle's lanes are flown as
     its own mission (plan.execution = "mission"): PX4's waypoint trajectory until every vehicle has flown its
-    lanes and settled (mission.vehicle.waypoints), then the controller from there, as a flight goes on."""
+    lanes and settled (mission.vehicle.waypoints), then the controller from there, as a flight goes on.
+    ``draw``: which draw of the dynamics' position wander (OffboardResponse.redraw)."""
     m = sc.mission
     dt, n_ticks = m.run.dt, int(round(horizon / m.run.dt))
     ctrl = safety_filter(m, sc.flight_box, m.fleet.n, sc.controller.nominal, flight)
@@ -225,6 +232,8 @@ def fly_exactly(sc: Planned, plan: LanePlan | None, psi: np.ndarray, horizon: fl
         ctrl.plan.finish()
         start = track[min(k0, len(track) - 1)]
     dyn = None if dynamics is None else dynamics()
+    if draw and isinstance(dyn, OffboardResponse):
+        dyn.redraw(draw)
     flown: Dynamics | None = dyn
     if isinstance(dyn, OffboardResponse):
         response = dyn
@@ -239,6 +248,29 @@ def fly_exactly(sc: Planned, plan: LanePlan | None, psi: np.ndarray, horizon: fl
         if j <= target:
             return rec.t, j
     return None, j
+
+
+def _aacc_mean(sc: Planned, psi: np.ndarray, horizon: float, limit: float, target: float,
+               dynamics: Callable[[], Dynamics] | None, lookahead: float, flight: FlightConfig | None,
+               missions: dict[str, float] | None, row: dict) -> tuple[float | None, float]:
+    """AACC's time to the target: the mean over AACC_DRAWS draws of the position wander (one draw without a
+    wander), or None. A first draw that does not beat ``limit`` loses, as before; one that does is checked by
+    the others, each flown only as far as could still bring the mean under ``limit`` (a lucky draw no longer
+    wins; an unlucky one leaves a lane plan, whose prediction holds). The draws' times go in ``row``."""
+    probe = None if dynamics is None else dynamics()
+    draws = AACC_DRAWS if isinstance(probe, OffboardResponse) and probe.wander_per_ms > 0 else 1
+    ts: list[float] = []
+    j = math.inf
+    for k in range(draws):
+        # the mean stays under limit only while this draw ends before draws * limit less the others' sum
+        reach = limit if k == 0 else min(horizon, draws * limit - sum(ts))
+        t, j = fly_exactly(sc, None, psi, reach, target, dynamics, lookahead, flight, missions, draw=k)
+        if t is None:
+            break
+        ts.append(t)
+    if draws > 1:
+        row["draws_t_s"] = [round(t, 2) for t in ts]
+    return (float(np.mean(ts)) if len(ts) == draws else None), j
 
 
 def choose(sc: Planned, progress: Callable[[str], None] | None = None,
@@ -299,7 +331,10 @@ def choose(sc: Planned, progress: Callable[[str], None] | None = None,
     for i in finalists:
         cand = plans[i] if i < len(plans) else None
         limit = horizon if best is None or not np.isfinite(best[0]) else best[0]
-        t, j = fly_exactly(sc, cand, psi, limit, target, dynamics, lookahead, flight, missions)
+        if cand is None:
+            t, j = _aacc_mean(sc, psi, horizon, limit, target, dynamics, lookahead, flight, missions, rows[i])
+        else:
+            t, j = fly_exactly(sc, cand, psi, limit, target, dynamics, lookahead, flight, missions)
         row = rows[i]
         row["t_target_s"] = None if t is None else round(t, 2)
         if t is None and limit < horizon:

@@ -129,6 +129,11 @@ class OffboardResponse:
         self._ou.step(dt, self.wander_per_ms * speed, self._rng.standard_normal(self._ou.value.shape))
         return p + self._ou.value
 
+    def redraw(self, draw: int) -> None:
+        """Another draw of the wander (``draw`` 0 is the seed's own): the planner's AACC is rolled under several."""
+        self.seed = self.seed if draw == 0 else int(np.random.SeedSequence([self.seed, draw]).generate_state(1)[0])
+        self._rng = np.random.default_rng(self.seed)
+
     def noise(self, n_ticks: int) -> np.ndarray:
         """The standard normals ``reported`` would draw over n_ticks (for the compiled fly_lanes)."""
         return np.random.default_rng(self.seed).standard_normal((n_ticks, *self._ou.value.shape))
