@@ -228,7 +228,8 @@ async def test_a_missions_hold_heard_before_its_last_item_is_its_end():
         st = mb.st
 
         def heartbeat(mode: Mode) -> None:
-            mb.link.receive("HEARTBEAT", {"autopilot": mav.MAV_AUTOPILOT_PX4, "base_mode": 129 | 1,
+            armed = mav.MAV_MODE_FLAG_SAFETY_ARMED | mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            mb.link.receive("HEARTBEAT", {"autopilot": mav.MAV_AUTOPILOT_PX4, "base_mode": armed,
                                           "custom_mode": mode.custom_mode, "type": mav.MAV_TYPE_HEXAROTOR})
 
         heartbeat(Mode.MISSION)
@@ -242,7 +243,7 @@ async def test_a_missions_hold_heard_before_its_last_item_is_its_end():
         assert mb.mission_done() and mb.covering()           # ... then said, by MISSION_CURRENT
         # a Hold mid-mission: its mission for MISSION_END_S, then not
         mb = Member(0, mem.links()[0], flies=Role.MISSION, mission_count=5)
-        mb.link.receive("MISSION_CURRENT", {"seq": 2, "total": 5, "mission_state": 3})
+        mb.link.receive("MISSION_CURRENT", {"seq": 2, "total": 5, "mission_state": mav.MISSION_STATE_ACTIVE})
         heartbeat(Mode.MISSION)
         mb.link.receive("MISSION_ITEM_REACHED", {"seq": 1})
         heartbeat(Mode.HOLD)

@@ -19,7 +19,6 @@ QP is the safety filter: box, collisions, speed); once a drone's lanes are flown
 """
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -260,7 +259,6 @@ def _aacc_mean(sc: Planned, psi: np.ndarray, horizon: float, limit: float, targe
     probe = None if dynamics is None else dynamics()
     draws = AACC_DRAWS if isinstance(probe, OffboardResponse) and probe.wander_per_ms > 0 else 1
     ts: list[float] = []
-    j = math.inf
     for k in range(draws):
         # the mean stays under limit only while this draw ends before draws * limit less the others' sum
         reach = limit if k == 0 else min(horizon, draws * limit - sum(ts))
